@@ -87,21 +87,47 @@ def simulate(
         })
 
 
-def _true_error(ds, system_spec: str | None, noise_scale: float | None):
+SYSTEM_OPTION_HELP = "the data's system (built-in name or file.py:factory); default: the spec the file records"
+
+
+def resolve_system(recorded: dict, override: str | None, *, source: str, n: int | None = None, p: int | None = None):
+    """The system a data/model file belongs to: ``override`` (``--system``) if given, else the load spec the
+    file records, else its name when that is a built-in. An unresolvable system raises ``SystemLoadError``
+    saying so and showing ``--system``; a system whose n/p differ from the file's raises too."""
+    from .errors import SystemLoadError
+    from .systems import BUILTIN, load_system
+
+    recorded = recorded if isinstance(recorded, dict) else {}
+    scale = recorded.get("noise_scale", recorded.get("params", {}).get("noise_scale", 1.0))
+    spec = override or recorded.get("spec") or (recorded.get("name") if recorded.get("name") in BUILTIN else None)
+    if spec is None:
+        raise SystemLoadError(
+            f"{source}: its system {recorded.get('name', '?')!r} cannot be resolved: the file records no load spec and "
+            f"the name is not a built-in ({', '.join(BUILTIN)}); give it with --system FILE.py:factory"
+        )
+    try:
+        system = load_system(spec, noise_scale=float(scale))
+    except SystemLoadError as exc:
+        how = "--system" if override else f"the spec recorded in the file ({spec!r})"
+        raise SystemLoadError(
+            f"{source}: its system cannot be resolved from {how}: {exc}; give it with --system FILE.py:factory"
+        ) from exc
+    for what, want, got in (("n", n, system.n), ("p", p, system.p)):
+        if want is not None and want != got:
+            raise SystemLoadError(
+                f"{source}: system {system.name!r} has {what}={got} but the file's data have {what}={want}; "
+                "give the right one with --system FILE.py:factory"
+            )
+    return system
+
+
+def _true_error(ds, system):
     """Error of the dataset's estimates against the true Δ when the system's oracle is available."""
     import torch
 
-    from .systems import load_system
-
-    name = system_spec or ds.system.get("name")
-    scale = noise_scale if noise_scale is not None else ds.system.get("params", {}).get("noise_scale", 1.0)
-    try:
-        sys_ = load_system(name, noise_scale=scale)
-    except DDSCBFError:
+    if system is None or system.oracle is None:
         return None, None
-    if sys_.oracle is None:
-        return None, None
-    true = sys_.oracle.delta(ds.points, sys_.barrier)
+    true = system.oracle.delta(ds.points, system.barrier)
     err = (ds.estimates - true).abs()
     return {"median": float(err.median()), "max": float(err.max())}, torch.as_tensor(true)
 
@@ -132,9 +158,8 @@ def collect(
         t0 = time.perf_counter()
         ds = collect_data(sys_, cfg, estimator=estimator, progress=True)
         secs = time.perf_counter() - t0
-        ds = type(ds)(**{**ds.__dict__, "system": {**ds.system, "spec": system}})
         ds.save(out)
-        err, _ = _true_error(ds, system, noise_scale)
+        err, _ = _true_error(ds, sys_)
     except DDSCBFError as exc:
         _fail(exc)
     med_se = float(ds.se.median())
@@ -152,6 +177,7 @@ def collect(
 @app.command()
 def inspect(
     data: Path = typer.Argument(..., help="dataset .npz"),
+    system: str | None = typer.Option(None, "--system", help=SYSTEM_OPTION_HELP),
     json_path: Path | None = typer.Option(None, "--json"),
 ) -> None:
     """Per-point SE and signal-to-noise of a dataset, and its error against the true Δ when an oracle exists."""
@@ -163,9 +189,9 @@ def inspect(
 
     try:
         ds = Dataset.load(data)
+        sys_ = resolve_system(ds.system, system, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1]))
     except DDSCBFError as exc:
         _fail(exc)
-    spec = ds.system.get("spec", ds.system.get("name"))
     table = Table(title=f"{data} · N={ds.N} · n={ds.draws} · dt={ds.dt:g} · current estimator {ds.estimator}")
     for col in ("estimator", "median Δ̃", "median SE", "median |Δ̃|/SE", "median |Δ̃−Δ|", "max |Δ̃−Δ|"):
         table.add_column(col)
@@ -174,7 +200,7 @@ def inspect(
         d2 = ds.with_estimator(est)
         val, se = d2.estimate()
         snr = (val.abs() / se.clamp(min=1e-300)).numpy()
-        err, _ = _true_error(d2, spec, None)
+        err, _ = _true_error(d2, sys_)
         rows[est] = {
             "median_estimate": float(val.median()), "median_se": float(se.median()),
             "se": se.numpy().tolist(), "snr_median": float(np.median(snr)), "true_error": err,
@@ -182,6 +208,8 @@ def inspect(
         table.add_row(est, f"{rows[est]['median_estimate']:.3g}", f"{rows[est]['median_se']:.3g}", f"{rows[est]['snr_median']:.3g}",
                       f"{err['median']:.3g}" if err else "–", f"{err['max']:.3g}" if err else "–")
     console.print(table)
+    if sys_.oracle is None:
+        console.print(f"note: system {escape(sys_.name)!s} has no oracle (no b): the error against the true Δ is skipped")
     if json_path:
         atomic_write_json(json_path, {"data": str(data), "N": ds.N, "draws": ds.draws, "dt": ds.dt, "estimator": ds.estimator,
                                       "system": ds.system, "seed": ds.seed, "config": ds.config, "estimators": rows,
@@ -198,6 +226,7 @@ def fit(
     delta: float = typer.Option(0.05, help="confidence 1 − δ of the margins"),
     estimator: str | None = typer.Option(None, help="re-estimate the data with this estimator first"),
     seed: int = typer.Option(0, min=0),
+    system_spec: str | None = typer.Option(None, "--system", help=SYSTEM_OPTION_HELP),
     out: Path = typer.Option(..., help="model file (.pt)"),
     json_path: Path | None = typer.Option(None, "--json"),
 ) -> None:
@@ -206,7 +235,6 @@ def fit(
     from .learners import fit_gp, fit_mlp
     from .margins import compute_margin, evaluate
     from .provenance import atomic_write_json, provenance
-    from .systems import load_system
 
     if learner not in ("gp", "gp-sparse", "mlp"):
         _fail(DDSCBFError(f"learner: got {learner!r}, expected gp, gp-sparse or mlp"))
@@ -214,8 +242,7 @@ def fit(
         ds = Dataset.load(data)
         if estimator:
             ds = ds.with_estimator(estimator)
-        spec = ds.system.get("spec", ds.system.get("name"))
-        system = load_system(spec, noise_scale=ds.system.get("params", {}).get("noise_scale", 1.0))
+        system = resolve_system(ds.system, system_spec, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1]))
         y, se = ds.estimate()
         t0 = time.perf_counter()
         if learner == "mlp":
@@ -226,6 +253,8 @@ def fit(
         grid = system.barrier.dense_points(10_000)
         m = compute_margin(margin, model, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(), grid=grid,
                            domain=system.dynamics.domain, delta=delta, beta=beta)
+        model.fit_info["system"] = system.spec()
+        model.fit_info["data"] = {"path": str(data), "hash": ds.hash(), "source": ds.source, "estimator": ds.estimator}
         model.save(out)
         ev = evaluate(model, m, grid, system.oracle.delta(grid, system.barrier)) if system.oracle is not None else None
     except DDSCBFError as exc:
@@ -233,6 +262,8 @@ def fit(
     console.print(f"{learner} ({kernel if learner != 'mlp' else '100-30'}) on {ds.N} points of {ds.estimator} data in "
                   f"{fit_seconds:.2f}s → {out}; {margin} margin: global {m.global_value:.3g}"
                   + (" [heuristic]" if m.heuristic else ""))
+    if ev is None:
+        console.print(f"note: system {escape(system.name)} has no oracle (no b): the evaluation against the true Δ is skipped")
     if ev:
         cov = ev["coverage"]
         console.print(f"on {grid.shape[0]} grid points of C: sup|Δ−μ| {ev['sup_error']:.3g} "
@@ -275,6 +306,7 @@ def run(
     noise_scale: float | None = typer.Option(None, help="multiplies the system's noise (sweeps)"),
     estimator: str | None = typer.Option(None, help="estimator of the GP's training data"),
     qp: str | None = typer.Option(None, help="exact | piqp | cvxpy"),
+    system: str | None = typer.Option(None, "--system", help="override the experiment's system (built-in name or file.py:factory)"),
     json_path: Path | None = typer.Option(None, "--json"),
     record: Path | None = typer.Option(None, "--record", help="write a rerun recording (.rrd)"),
     record_trajectories: int = typer.Option(20, help="trajectories per method in the recording"),
@@ -286,7 +318,7 @@ def run(
     try:
         exp = load_experiment(experiment)
         exp = exp.with_overrides(
-            trajectories=trajectories, seed=seed, noise_scale=noise_scale,
+            trajectories=trajectories, seed=seed, noise_scale=noise_scale, system=system,
             **{"data.estimator": estimator, "filter.qp": qp},
         )
         result = run_experiment(exp, record=record_trajectories if record else 0, progress=True)

@@ -77,6 +77,11 @@ class Dataset:
     config: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
 
+    def __repr__(self) -> str:
+        sysname = self.system.get("spec") or self.system.get("name") or "?"
+        return (f"Dataset(N={self.N}, n={int(self.points.shape[1])}, p={int(self.inputs.shape[1])}, draws={self.draws}, "
+                f"dt={self.dt:g}, estimator={self.estimator!r}, source={self.source!r}, system={sysname!r})")
+
     def __post_init__(self) -> None:
         Estimator.parse(self.estimator)
         N = self.points.shape[0]

@@ -117,6 +117,11 @@ class Margin:
     sd_coefficient: float = 0.0
     model: object = field(default=None, repr=False, compare=False)
 
+    def __repr__(self) -> str:
+        tag = ", heuristic" if self.heuristic else ""
+        return (f"Margin(kind={self.kind.value!r}, global={self.global_value:.4g}, offset={self.offset:.4g}, "
+                f"sd_coefficient={self.sd_coefficient:.4g}{tag})")
+
     def pointwise(self, x: Tensor) -> Tensor:
         """m(x) ``(B,)`` at ``x (B, n)``; a constant for ``paper``/``none``."""
         if not isinstance(x, Tensor) or x.ndim != 2:

@@ -52,6 +52,10 @@ class RolloutResult:
     fallback_paths: np.ndarray | None = None  # (R, T) bool: QP fallback at that step
     final_state: np.ndarray | None = None  # (K, n)
 
+    def __repr__(self) -> str:
+        return (f"RolloutResult(K={self.trajectories}, safe={int(self.safe.sum())}/{self.trajectories}, "
+                f"fallbacks={int(self.fallbacks.sum())}, T={self.horizon:g}s, dt={self.dt:g}, seed={self.seed})")
+
     @property
     def trajectories(self) -> int:
         return int(self.safe.size)

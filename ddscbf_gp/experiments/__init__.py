@@ -246,6 +246,11 @@ class ExperimentRun:
     results: dict[str, RolloutResult]
     timings: dict[str, float]
 
+    def __repr__(self) -> str:
+        rates = ", ".join(f"{m}={100 * float(r.safe.mean()):.1f}%" for m, r in self.results.items())
+        return (f"ExperimentRun({self.experiment.name!r}, system={self.system.name!r}, N={self.dataset.N}, "
+                f"K={self.x0.shape[0]}, safe: {rates})")
+
     def summary(self) -> dict:
         exp = self.experiment
         ref = self.results.get("scbf")

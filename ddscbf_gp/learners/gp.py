@@ -90,6 +90,9 @@ class Prediction:
     mean: Tensor
     sd: Tensor | None
 
+    def __repr__(self) -> str:
+        return f"Prediction(B={int(self.mean.shape[0])}, sd={'yes' if self.sd is not None else 'none'})"
+
     def to_dict(self) -> dict:
         return {
             "mean": self.mean.detach().cpu().tolist(),
@@ -428,6 +431,13 @@ class _GPBase:
         self.jitter_escalations = int(jitter_escalations)
         self._gp_module = None  # the fitted gpytorch module, kept only in the fitting process
         self._gp_likelihood = None
+
+    def __repr__(self) -> str:
+        extra = f", inducing={self._post.Zi.shape[0]}" if self.is_sparse else ""
+        conv = self.fit_info.get("converged")
+        conv_s = "" if conv is None else f", converged={conv}"
+        return (f"{type(self).__name__}(kernel={self.kernel_name!r}, mean={self.mean_kind!r}, n={self.n}, N={self.N}"
+                f"{extra}{conv_s}, fit_seconds={self.fit_seconds:.3g})")
 
     # -- normalisation ------------------------------------------------------------------------
     def _to_z(self, x: Tensor) -> Tensor:

@@ -96,6 +96,10 @@ class MLPModel:
         for p in self._net.parameters():
             p.requires_grad_(False)
 
+    def __repr__(self) -> str:
+        return (f"MLPModel(hidden={list(self.hidden)}, activation={self.activation!r}, n={self.n}, N={self.N}, "
+                f"fit_seconds={self.fit_seconds:.3g})")
+
     @property
     def hyperparameters(self) -> dict:
         return {

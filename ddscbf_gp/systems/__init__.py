@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import importlib.util
 import inspect
@@ -76,8 +77,10 @@ def load_system(spec: str, *, noise_scale: float = 1.0) -> System:
     The factory may accept ``noise_scale``; it must return a :class:`System` (build it with
     :func:`make_system`, which validates every callable on a dummy batch).
     """
+    if not isinstance(spec, str) or not spec:
+        raise SystemLoadError(f"system: got {spec!r}, expected a built-in name ({', '.join(BUILTIN)}) or 'file.py:factory'")
     if spec in BUILTIN:
-        return BUILTIN[spec](noise_scale=noise_scale)
+        return dataclasses.replace(BUILTIN[spec](noise_scale=noise_scale), load_spec=spec, load_noise_scale=float(noise_scale))
     if ":" not in spec:
         raise SystemLoadError(
             f"system: unknown name {spec!r}; built-in systems are {', '.join(BUILTIN)}, or give 'file.py:factory'"
@@ -90,4 +93,12 @@ def load_system(spec: str, *, noise_scale: float = 1.0) -> System:
             f"system: factory {spec!r} returned {type(system).__name__}, expected ddscbf_gp.System; "
             "build it with ddscbf_gp.make_system(...)"
         )
-    return system
+    return dataclasses.replace(system, load_spec=_canonical_spec(spec), load_noise_scale=float(noise_scale))
+
+
+def _canonical_spec(spec: str) -> str:
+    """``file.py:factory`` with the file made absolute (so a dataset's recorded spec resolves from any folder)."""
+    target, _, attr = spec.rpartition(":")
+    if target.endswith(".py") or "/" in target:
+        return f"{Path(target).expanduser().resolve()}:{attr}"
+    return spec

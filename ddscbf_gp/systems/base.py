@@ -133,6 +133,15 @@ class System:
     nominal: TensorFn | None = None
     description: str = ""
     params: dict = field(default_factory=dict)
+    #: How to load this system again (``load_system(load_spec, noise_scale=load_noise_scale)``); set by
+    #: :func:`~ddscbf_gp.systems.load_system`, ``None`` for a system built in code.
+    load_spec: str | None = None
+    load_noise_scale: float | None = None
+
+    def __repr__(self) -> str:
+        oracle = "oracle" if self.oracle is not None else "no oracle"
+        spec = f", spec={self.load_spec!r}" if self.load_spec else ""
+        return f"System(name={self.name!r}, n={self.n}, p={self.p}, d={self.d}, {oracle}{spec})"
 
     @property
     def n(self) -> int:
@@ -174,6 +183,8 @@ class System:
             "inputs": self.dynamics.inputs.to_dict(),
             "params": dict(self.params),
             "has_oracle": self.oracle is not None,
+            **({"spec": self.load_spec} if self.load_spec else {}),
+            **({"noise_scale": self.load_noise_scale} if self.load_noise_scale is not None else {}),
         }
 
 
