@@ -13,7 +13,7 @@ from ddscbf_gp.cli import app
 README = Path(__file__).resolve().parent.parent / "README.md"
 
 USER_SYSTEM = textwrap.dedent(
-    '''
+    """
     import torch
     from ddscbf_gp import Box, make_system
 
@@ -27,7 +27,7 @@ USER_SYSTEM = textwrap.dedent(
             inputs=Box(low=(-1.0,), high=(1.0,)),
             noise_dim=2,
         )
-    '''
+    """
 )
 
 
@@ -55,10 +55,16 @@ def _write_transitions(path: Path, seed: int = 0) -> None:
 def test_readme_recorded_section_runs_as_written(tmp_path, monkeypatch):
     sec = _section()
     code = re.findall(r"```python\n(.*?)```", sec, re.S)
-    cmds = [ln.split("#")[0].strip() for blk in re.findall(r"```bash\n(.*?)```", sec, re.S) for ln in blk.splitlines()]
+    cmds = [
+        ln.split("#")[0].strip()
+        for blk in re.findall(r"```bash\n(.*?)```", sec, re.S)
+        for ln in blk.splitlines()
+    ]
     cmds = [c for c in cmds if c]
     assert len(code) == 1 and code[0].count("ds.save(") == 1
-    assert any(c.startswith("ddscbf-gp fit data.npz") for c in cmds) and any(c.startswith("ddscbf-gp inspect data.npz") for c in cmds)
+    assert any(c.startswith("ddscbf-gp fit data.npz") for c in cmds) and any(
+        c.startswith("ddscbf-gp inspect data.npz") for c in cmds
+    )
     monkeypatch.chdir(tmp_path)
     (tmp_path / "my_system.py").write_text(USER_SYSTEM)
     _write_transitions(tmp_path / "transitions.npz")
@@ -97,7 +103,9 @@ def test_dataset_records_spec_and_system_override(tmp_path, monkeypatch):
     for cmd in (["fit", "bare.npz", "--out", "b.pt"], ["inspect", "bare.npz"]):
         res = runner.invoke(app, cmd)
         assert res.exit_code == 2, res.output
-        assert "cannot be resolved" in res.output and "--system" in res.output and "Traceback" not in res.output
+        assert (
+            "cannot be resolved" in res.output and "--system" in res.output and "Traceback" not in res.output
+        )
     res = runner.invoke(app, ["fit", "bare.npz", "--out", "b.pt", "--system", "my_system.py:make"])
     assert res.exit_code == 0, res.output
     # the model file records the system's spec
@@ -120,10 +128,25 @@ def test_concise_reprs(tmp_path):
     y, se = ds.estimate()
     gp = fit_gp(ds.points, y, se, restarts=1, seed=0)
     mlp = fit_mlp(ds.points, y, epochs=5, seed=0)
-    m = compute_margin("beta", gp, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(),
-                       grid=system.barrier.dense_points(200), domain=system.dynamics.domain, beta=2.0)
-    for obj, head in ((ds, "Dataset(N=20"), (gp, "GPModel("), (mlp, "MLPModel("), (m, "Margin(kind='beta'"),
-                      (system, "System(name='pendulum'"), (gp.predict(ds.points), "Prediction(B=20")):
+    m = compute_margin(
+        "beta",
+        gp,
+        X=ds.points,
+        y=y,
+        se=se,
+        bias_bound=ds.bias_bound(),
+        grid=system.barrier.dense_points(200),
+        domain=system.dynamics.domain,
+        beta=2.0,
+    )
+    for obj, head in (
+        (ds, "Dataset(N=20"),
+        (gp, "GPModel("),
+        (mlp, "MLPModel("),
+        (m, "Margin(kind='beta'"),
+        (system, "System(name='pendulum'"),
+        (gp.predict(ds.points), "Prediction(B=20"),
+    ):
         r = repr(obj)
         assert r.startswith(head), r
         assert "\n" not in r and "tensor(" not in r and len(r) < 200, r
