@@ -40,5 +40,13 @@ class InfeasibleQPError(DDSCBFError, RuntimeError):
     """A safety-filter QP has no solution and the caller asked not to fall back."""
 
 
+class FitWarning(UserWarning):
+    """A fit finished but did not converge, lost restarts, or hit numerical trouble (the model is still usable)."""
+
+
+class FormatError(DDSCBFError, ValueError):
+    """A file was written by another version of ddscbf-gp in a format this version cannot read."""
+
+
 class SystemLoadError(DDSCBFError, ValueError):
     """A user system spec (``file.py:factory`` or ``package.module:factory``) cannot be loaded."""

@@ -139,8 +139,9 @@ def test_kernel_matrix_matches_gpytorch():
 
 @pytest.mark.parametrize("which", ["gp_rbf", "gp_matern"])
 def test_mean_gradient_matches_finite_differences(which, request, data):
-    """∇μ by autograd vs central differences (h = 1e-5: truncation O(h²·μ''') ≈ 1e-12, rounding
-    O(eps·|μ|/h) ≈ 1e-12, against gradients of order 0.1) — absolute tolerance 1e-8."""
+    """∇μ by autograd vs central differences (h = 1e-5: truncation O(h²·μ''') ≈ 1e-12; rounding of the
+    sum μ = m + σ_y Σ k_i α_i is at most 2·eps·σ_y·s²·‖α‖₁ per evaluation, so the difference quotient
+    errs by ≤ 2·eps·σ_y·s²·‖α‖₁/h (≈ 6e-7 for the converged fit), against gradients of order 0.1)."""
     model = request.getfixturevalue(which)
     X, _, _ = data
     g = torch.Generator().manual_seed(11)
@@ -154,7 +155,9 @@ def test_mean_gradient_matches_finite_differences(which, request, data):
         e = torch.zeros(2, dtype=torch.float64)
         e[i] = h
         fd[:, i] = (model.predict(x + e).mean - model.predict(x - e).mean) / (2 * h)
-    assert float((grad - fd).abs().max()) <= 1e-8
+    post = model._post
+    rounding = 2 * torch.finfo(torch.float64).eps * model.y_scale * post.outputscale * float(post.alpha.abs().sum()) / h
+    assert float((grad - fd).abs().max()) <= 1e-8 + rounding
     # the differentiable mean and the cached predictor agree
     assert torch.allclose(model.mean(x), model.predict(x).mean, rtol=0, atol=1e-14)
 
@@ -402,5 +405,7 @@ def test_mean_kind_zero(data):
     g = torch.Generator().manual_seed(2)
     xt = DOMAIN.uniform(100, g)
     p, r = m.predict(xt), m.reference_predict(xt)
-    assert torch.allclose(p.mean, r.mean, rtol=1e-8, atol=0)
+    # two Cholesky solves of K̃ agree to about cond(K̃)·eps (the zero-mean optimum has a large outputscale)
+    rtol = max(1e-8, 4 * float(torch.linalg.cond(m._post.Ktilde)) * torch.finfo(torch.float64).eps)
+    assert torch.allclose(p.mean, r.mean, rtol=rtol, atol=0)
     assert math.isfinite(float(p.sd.max()))

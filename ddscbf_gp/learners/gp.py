@@ -41,7 +41,7 @@ from torch import Tensor
 
 from .._checks import check_finite
 from .._threads import torch_threads as fit_threads
-from ..errors import ConfigError, DataError, ModelError, NumericalError, ShapeError
+from ..errors import ConfigError, DataError, FitWarning, ModelError, NumericalError, ShapeError
 
 __all__ = [
     "Prediction",
@@ -757,9 +757,25 @@ def _get_hypers(module, lik) -> tuple[Tensor, float, float, float]:
 _TRAIN_ERRORS: tuple = (RuntimeError, ValueError)  # NotPSDError, LinAlgError are RuntimeErrors
 
 
-def _train_exact(Z, y, noise, *, kernel, mean, ls0, iters, lr, learn_additional_noise):
-    """One restart of Adam on the exact MLL; returns ``(module, likelihood, final_loss)``."""
+def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise):
+    from ._exact_mll import ExactMLL, Layout
+
+    # the bounds _set_hypers clamps to (strictly inside gpytorch's constraints), so a fit moves to gpytorch exactly
+    lay = Layout(n=Z.shape[1], constant=mean == "constant", learn_noise=learn_additional_noise,
+                 ls_bounds=(LENGTHSCALE_BOUNDS[0] * 1.001, LENGTHSCALE_BOUNDS[1] * 0.999),
+                 noise_floor=ADDITIONAL_NOISE_FLOOR * 1.01)
+    return ExactMLL(kernel, Z, y, noise, lay)
+
+
+def _train_exact(Z, y, noise, *, kernel, mean, ls0, iters, lr, learn_additional_noise, objective):
+    """One restart of Adam on the exact MLL; returns ``(module, likelihood, final_loss, run info)``.
+
+    Stops early when :func:`~ddscbf_gp.learners._exact_mll.convergence` holds (checked every 10 steps
+    with the analytic gradient in the log-parameters), else after ``iters`` steps.
+    """
     import gpytorch
+
+    from ._exact_mll import convergence, projected_gradient_norm
 
     lik = _make_likelihood(noise, learn_additional_noise)
     mod = _exact_module_class()(Z, y, lik, kernel, mean).to(torch.float64)
@@ -768,59 +784,150 @@ def _train_exact(Z, y, noise, *, kernel, mean, ls0, iters, lr, learn_additional_
     lik.train()
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, mod)
     opt = torch.optim.Adam(mod.parameters(), lr=lr)
-    for _ in range(iters):
+    losses: list[float] = []
+    converged, pg, it = False, math.inf, 0
+    for it in range(1, iters + 1):
         opt.zero_grad(set_to_none=True)
         loss = -mll(mod(Z), y)
         if not torch.isfinite(loss):
             raise NumericalError("marginal log-likelihood became non-finite during Adam")
         loss.backward()
         opt.step()
-    with torch.no_grad():
-        final = float(-mll(mod(Z), y))
-    return mod, lik, final
+        losses.append(float(loss.detach()))
+        if it % 10 == 0 or it == iters:
+            th = objective.layout.pack(*_get_hypers(mod, lik))
+            cur, g = objective(th)
+            pg = projected_gradient_norm(th, g, objective.layout) if g is not None else math.inf
+            if len(losses) >= 2 and convergence(losses[-2], cur, pg):
+                converged = True
+                break
+    th = objective.layout.pack(*_get_hypers(mod, lik))
+    final, _ = objective(th, grad=False)
+    return mod, lik, final, {"iterations": it, "converged": converged, "pgnorm": pg}
 
 
-def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_additional_noise, gen):
-    """Restarts of :func:`_train_exact`; returns the best ``(module, lik, info)``."""
-    import gpytorch
-    from gpytorch.utils.warnings import NumericalWarning
-
-    n = Z.shape[1]
+def _initial_lengthscales(n: int, restarts: int, gen) -> list[Tensor]:
     inits = [torch.full((n,), 0.3, dtype=torch.float64)]
     for _ in range(restarts - 1):
         u = torch.rand(n, generator=gen, dtype=torch.float64)
         inits.append(torch.exp(math.log(0.05) + u * (math.log(2.0) - math.log(0.05))))
+    return inits
+
+
+#: L-BFGS: iterations each restart gets before the best one is continued to convergence (early stopping).
+LBFGS_SCREEN_ITERS = 10
+OPTIMIZERS = ("lbfgs", "adam")
+
+
+def _fit_exact_lbfgs(Z, y, noise, *, kernel, mean, restarts, iters, learn_additional_noise, gen):
+    """L-BFGS-B on the analytic exact MLL: every restart screened for ``LBFGS_SCREEN_ITERS`` iterations (restarts
+    after the first warm-start outputscale, mean and noise from the best so far, with their own lengthscales),
+    then the best continued to convergence or ``iters`` iterations in all."""
+    from threadpoolctl import threadpool_limits
+
+    from ._exact_mll import lbfgs
+
+    with threadpool_limits(limits=1, user_api="blas"):  # scipy's own BLAS threads: ~15× slower steps on 2 cores
+        return _fit_exact_lbfgs_inner(Z, y, noise, kernel=kernel, mean=mean, restarts=restarts, iters=iters,
+                                      learn_additional_noise=learn_additional_noise, gen=gen, lbfgs=lbfgs)
+
+
+def _fit_exact_lbfgs_inner(Z, y, noise, *, kernel, mean, restarts, iters, learn_additional_noise, gen, lbfgs):
+    obj = _exact_objective(Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise)
+    lay = obj.layout
+    runs, best = [], None
+    for r, ls0 in enumerate(_initial_lengthscales(Z.shape[1], restarts, gen)):
+        if best is None:
+            th0 = lay.pack(ls0, 1.0, 0.0, 1e-3)
+        else:
+            _, os_b, c_b, a_b = lay.unpack(best["theta"])
+            th0 = lay.pack(ls0, os_b, c_b, a_b)
+        try:
+            res = lbfgs(obj, th0, maxiter=min(iters, LBFGS_SCREEN_ITERS))
+            err = None if math.isfinite(res["loss"]) else res["message"]
+        except (NumericalError, *_TRAIN_ERRORS) as exc:
+            res, err = {"loss": math.inf, "iterations": 0, "converged": False, "pgnorm": math.inf}, f"{type(exc).__name__}: {exc}"
+        runs.append({"restart": r, "init_lengthscale": ls0.tolist(), "final_neg_mll": res["loss"], "error": err,
+                     "iterations": res["iterations"], "converged": res["converged"]})
+        if err is None and (best is None or res["loss"] < best["loss"]):
+            best = {**res, "restart": r}
+    if best is None:
+        return None, runs, obj
+    total = sum(run["iterations"] for run in runs)
+    if not best["converged"] and iters > LBFGS_SCREEN_ITERS:
+        more = lbfgs(obj, best["theta"], maxiter=iters - best["iterations"])
+        if math.isfinite(more["loss"]) and more["loss"] <= best["loss"]:
+            best = {**more, "restart": best["restart"], "iterations": best["iterations"] + more["iterations"]}
+            runs[best["restart"]].update(final_neg_mll=best["loss"], converged=best["converged"],
+                                         iterations=best["iterations"])
+        total += more["iterations"]
+    best["total_iterations"] = total
+    return best, runs, obj
+
+
+def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_additional_noise, gen, optimizer="lbfgs"):
+    """Restarts of the exact-MLL fit (``optimizer`` ``"lbfgs"`` or ``"adam"``); returns the best ``(module, lik, info)``.
+
+    ``info`` holds ``converged``, ``iterations`` (of the kept restart), ``failed_restarts``, ``best_neg_mll``
+    (the per-point negative exact MLL in normalised units, by the same analytic formula for both optimisers)
+    and ``gpytorch_numerical_warnings``; problems are also reported by :func:`_warn_fit` (one ``FitWarning``).
+    """
+    import gpytorch
+    from gpytorch.utils.warnings import NumericalWarning
+
+    if optimizer == "lbfgs":
+        best, runs, obj = _fit_exact_lbfgs(Z, y, noise, kernel=kernel, mean=mean, restarts=restarts, iters=iters,
+                                           learn_additional_noise=learn_additional_noise, gen=gen)
+        if best is None:
+            raise NumericalError(
+                f"GP hyper-parameter fit failed in all {len(runs)} restarts (last: {runs[-1]['error']}); the training "
+                "kernel matrix could not be factorised — check for duplicate inputs with tiny noise, or enable "
+                "learn_additional_noise=True"
+            )
+        ls, os_, const, add = obj.layout.unpack(best["theta"])
+        lik = _make_likelihood(noise, learn_additional_noise)
+        mod = _exact_module_class()(Z, y, lik, kernel, mean).to(torch.float64)
+        _set_hypers(mod, lik, ls, os_, const, add if learn_additional_noise else None)
+        info = {
+            "restarts": runs, "best_restart": best["restart"], "best_neg_mll": best["loss"],
+            "converged": bool(best["converged"]), "iterations": int(best["iterations"]),
+            "total_iterations": int(best["total_iterations"]), "projected_gradient_norm": best["pgnorm"],
+            "failed_restarts": sum(1 for r in runs if r["error"] is not None), "gpytorch_numerical_warnings": 0,
+            "mll_evaluations": obj.evaluations, "cholesky_failures_in_line_search": obj.cholesky_failures,
+            "_hypers": (ls, os_, const, add),
+        }
+        return mod, lik, info
+    if optimizer != "adam":  # pragma: no cover - validated earlier
+        raise ConfigError(f"optimizer: got {optimizer!r}, choose one of {OPTIMIZERS}")
+    obj = _exact_objective(Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise)
     best = None
     runs = []
-    n_warn = 0
-    for r, ls0 in enumerate(inits):
+    n_warn, first_warn = 0, None
+    for r, ls0 in enumerate(_initial_lengthscales(Z.shape[1], restarts, gen)):
         with warnings.catch_warnings(record=True) as caught, gpytorch.settings.max_cholesky_size(10**9):
             warnings.simplefilter("always", NumericalWarning)
             try:
-                mod, lik, final = _train_exact(
-                    Z,
-                    y,
-                    noise,
-                    kernel=kernel,
-                    mean=mean,
-                    ls0=ls0,
-                    iters=iters,
-                    lr=lr,
-                    learn_additional_noise=learn_additional_noise,
+                mod, lik, final, rinfo = _train_exact(
+                    Z, y, noise, kernel=kernel, mean=mean, ls0=ls0, iters=iters, lr=lr,
+                    learn_additional_noise=learn_additional_noise, objective=obj,
                 )
                 err = None
             except (NumericalError, *_TRAIN_ERRORS) as exc:
                 mod, lik, final, err = None, None, math.inf, f"{type(exc).__name__}: {exc}"
-        n_warn += sum(1 for w in caught if issubclass(w.category, NumericalWarning))
+                rinfo = {"iterations": 0, "converged": False, "pgnorm": math.inf}
+        numw = [w for w in caught if issubclass(w.category, NumericalWarning)]
+        n_warn += len(numw)
+        if numw and first_warn is None:
+            first_warn = str(numw[0].message)
         for w in caught:  # pass on anything that is not gpytorch's internal jitter chatter
             if not issubclass(w.category, (NumericalWarning, DeprecationWarning)):
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        runs.append({"restart": r, "init_lengthscale": ls0.tolist(), "final_neg_mll": final, "error": err})
+        runs.append({"restart": r, "init_lengthscale": ls0.tolist(), "final_neg_mll": final, "error": err, **rinfo})
         if err is None and math.isfinite(final) and (best is None or final < best[2]):
-            best = (mod, lik, final, r)
+            best = (mod, lik, final, r, rinfo)
     if best is None:
         raise NumericalError(
-            f"GP hyper-parameter fit failed in all {len(inits)} restarts (last: {runs[-1]['error']}); the training "
+            f"GP hyper-parameter fit failed in all {len(runs)} restarts (last: {runs[-1]['error']}); the training "
             "kernel matrix could not be factorised — check for duplicate inputs with tiny noise, or enable "
             "learn_additional_noise=True"
         )
@@ -828,12 +935,39 @@ def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_a
         "restarts": runs,
         "best_restart": best[3],
         "best_neg_mll": best[2],
+        "converged": bool(best[4]["converged"]),
+        "iterations": int(best[4]["iterations"]),
+        "total_iterations": int(sum(r["iterations"] for r in runs)),
+        "projected_gradient_norm": best[4]["pgnorm"],
+        "failed_restarts": sum(1 for r in runs if r["error"] is not None),
         "gpytorch_numerical_warnings": n_warn,
+        "first_numerical_warning": first_warn,
     }
     return best[0], best[1], info
 
 
-def _validate_options(kernel, mean, restarts, iters, lr, sparse_threshold, inducing, batch_size):
+def _warn_fit(info: dict, what: str = "GP fit") -> None:
+    """One :class:`FitWarning` naming every problem of a fit (not converged, failed restarts, gpytorch warnings)."""
+    problems = []
+    if info.get("converged") is False:
+        problems.append(
+            f"did not converge in {info.get('iterations')} iterations ({info.get('optimizer')}; projected gradient "
+            f"{info.get('projected_gradient_norm', math.nan):.2g}) — raise iters or use optimizer='lbfgs'"
+        )
+    if info.get("failed_restarts"):
+        errs = [r["error"] for r in info.get("restarts", []) if r.get("error")]
+        problems.append(f"{info['failed_restarts']} of {len(info.get('restarts', []))} restarts failed (first: {errs[0] if errs else '?'})")
+    if info.get("gpytorch_numerical_warnings"):
+        problems.append(
+            f"gpytorch raised {info['gpytorch_numerical_warnings']} NumericalWarning(s) (first: {info.get('first_numerical_warning')})"
+        )
+    if problems:
+        warnings.warn(f"{what}: " + "; ".join(problems), FitWarning, stacklevel=3)
+
+
+def _validate_options(kernel, mean, restarts, iters, lr, sparse_threshold, inducing, batch_size, optimizer="lbfgs"):
+    if optimizer not in OPTIMIZERS:
+        raise ConfigError(f"optimizer: got {optimizer!r}, choose one of {OPTIMIZERS}")
     if kernel not in KERNELS:
         raise ConfigError(f"kernel: got {kernel!r}, choose one of {KERNELS}")
     if mean not in MEANS:
@@ -869,12 +1003,18 @@ def fit_gp(
     batch_size: int = 1024,
     learn_additional_noise: bool = True,
     threads: int | None = None,
+    optimizer: str = "lbfgs",
 ) -> GPModel | SparseGPModel:
     """Fit a heteroscedastic GP to estimates ``y (N,)`` of Δ at ``X (N, n)`` with standard errors ``se (N,)``.
 
-    Exact path (``N <= sparse_threshold`` and ``sparse`` not True): ``restarts`` Adam runs of
-    ``iters`` steps (default 200, ``lr`` default 0.1) on the exact marginal likelihood; the best is
-    kept. Sparse path (``N > sparse_threshold`` or ``sparse=True``): ``inducing`` inducing points
+    Exact path (``N <= sparse_threshold`` and ``sparse`` not True): the exact marginal likelihood is
+    maximised from ``restarts`` initial lengthscales, the best kept. ``optimizer="lbfgs"`` (default):
+    L-BFGS-B on the analytic MLL (one Cholesky per evaluation, see :mod:`._exact_mll`), each restart
+    screened for 10 iterations and the best continued to convergence, at most ``iters`` (default 200)
+    in all; ``optimizer="adam"`` (the original): Adam on gpytorch's MLL, ``iters`` steps (default 200,
+    ``lr`` default 0.1) per restart, stopping early at convergence. Both report ``converged``,
+    ``iterations`` and ``failed_restarts`` in ``fit_info`` and warn (one :class:`FitWarning`) when the
+    fit did not converge, restarts failed or gpytorch raised NumericalWarnings. Sparse path (``N > sparse_threshold`` or ``sparse=True``): ``inducing`` inducing points
     (a seeded subset of X, then learned), hyper-parameters initialised by an exact fit on a seeded
     subset of ``min(N, 300)`` points (100 Adam steps per restart), then ``iters`` minibatch Adam
     steps on all parameters (default 300, batches of
@@ -887,7 +1027,7 @@ def fit_gp(
     (options), :class:`NumericalError` (Cholesky fails even after jitter escalation).
     """
     _validate_options(
-        kernel, mean, restarts, iters, 0.1 if lr is None else lr, sparse_threshold, inducing, batch_size
+        kernel, mean, restarts, iters, 0.1 if lr is None else lr, sparse_threshold, inducing, batch_size, optimizer
     )
     X, y, se = _validate_training_data(X, y, se, need_se=True)
     with fit_threads(threads) as nthreads:
@@ -906,8 +1046,11 @@ def fit_gp(
             inducing=inducing,
             batch_size=batch_size,
             learn_additional_noise=learn_additional_noise,
+            optimizer=optimizer,
         )
     model.fit_info["threads"] = nthreads
+    _warn_fit(model.fit_info if not model.is_sparse else model.fit_info["init_from_subset"],
+              "GP fit" if not model.is_sparse else "sparse GP initialisation (exact fit on a subset)")
     return model
 
 
@@ -927,6 +1070,7 @@ def _fit_gp(
     inducing,
     batch_size,
     learn_additional_noise,
+    optimizer="lbfgs",
 ):
     t0 = time.perf_counter()
     N, n = X.shape
@@ -954,15 +1098,17 @@ def _fit_gp(
                 lr=lr or 0.1,
                 learn_additional_noise=learn_additional_noise,
                 gen=gen,
+                optimizer=optimizer,
             )
-            ls, os_, const, add = _get_hypers(mod, lik)
+            hyp = info.pop("_hypers", None)
+            ls, os_, const, add = hyp if hyp is not None else _get_hypers(mod, lik)
             post = _ExactPosterior(kernel, Z, yn, noise + add, ls, os_, const, jitter=None)
             info.update(
                 {
                     "path": "exact",
-                    "iters": iters or 200,
-                    "lr": lr or 0.1,
-                    "optimizer": "adam",
+                    "max_iters": iters or 200,
+                    "lr": (lr or 0.1) if optimizer == "adam" else None,
+                    "optimizer": optimizer,
                     "seed": int(seed),
                     "jitter": post.jitter,
                 }
@@ -1003,6 +1149,7 @@ def _fit_gp(
                 y_scale=y_scale,
                 data_hash_=h,
                 t0=t0,
+                optimizer=optimizer,
             )
             return model
     model._gp_module, model._gp_likelihood = mod, lik
@@ -1052,6 +1199,7 @@ def _fit_sparse(
     y_scale,
     data_hash_,
     t0,
+    optimizer="lbfgs",
 ) -> SparseGPModel:
     import gpytorch
     from gpytorch.utils.warnings import NumericalWarning
@@ -1070,8 +1218,11 @@ def _fit_sparse(
         lr=0.1,
         learn_additional_noise=learn_additional_noise,
         gen=gen,
+        optimizer=optimizer,
     )
-    ls, os_, const, add = _get_hypers(mod0, lik0)
+    hyp0 = info0.pop("_hypers", None)
+    info0["optimizer"] = optimizer
+    ls, os_, const, add = hyp0 if hyp0 is not None else _get_hypers(mod0, lik0)
     # 2. inducing points: a seeded subset of the inputs
     M = min(inducing, N)
     Zi0 = Z[torch.randperm(N, generator=gen)[:M]].clone()
