@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 import warnings
 from pathlib import Path
@@ -22,6 +23,24 @@ console = Console(width=None if __import__("sys").stdout.isatty() else 150)
 def _fail(exc: Exception) -> None:
     console.print(f"[bold red]error:[/] {escape(str(exc))}")
     raise typer.Exit(code=2)
+
+
+@contextlib.contextmanager
+def _warnings_to_console():
+    """Collect the library's warnings during a command and print each distinct one once, in one line."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        try:
+            yield
+        finally:
+            seen = set()
+            for w in caught:
+                msg = " ".join(str(w.message).split())
+                if msg in seen:
+                    continue
+                seen.add(msg)
+                console.print(f"[bold yellow]warning:[/] {escape(msg)}")
 
 
 @app.command()
@@ -226,6 +245,7 @@ def fit(
     delta: float = typer.Option(0.05, help="confidence 1 − δ of the margins"),
     estimator: str | None = typer.Option(None, help="re-estimate the data with this estimator first"),
     seed: int = typer.Option(0, min=0),
+    optimizer: str = typer.Option("lbfgs", help="GP hyper-parameter optimiser: lbfgs | adam"),
     system_spec: str | None = typer.Option(None, "--system", help=SYSTEM_OPTION_HELP),
     out: Path = typer.Option(..., help="model file (.pt)"),
     json_path: Path | None = typer.Option(None, "--json"),
@@ -248,7 +268,9 @@ def fit(
         if learner == "mlp":
             model = fit_mlp(ds.points, y, seed=seed)
         else:
-            model = fit_gp(ds.points, y, se, kernel=kernel, seed=seed, sparse=True if learner == "gp-sparse" else None)
+            with _warnings_to_console():
+                model = fit_gp(ds.points, y, se, kernel=kernel, seed=seed, sparse=True if learner == "gp-sparse" else None,
+                               optimizer=optimizer)
         fit_seconds = time.perf_counter() - t0
         grid = system.barrier.dense_points(10_000)
         m = compute_margin(margin, model, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(), grid=grid,
@@ -262,6 +284,12 @@ def fit(
     console.print(f"{learner} ({kernel if learner != 'mlp' else '100-30'}) on {ds.N} points of {ds.estimator} data in "
                   f"{fit_seconds:.2f}s → {out}; {margin} margin: global {m.global_value:.3g}"
                   + (" [heuristic]" if m.heuristic else ""))
+    from .experiments import fit_report
+
+    conv = fit_report(model) if learner != "mlp" else None
+    if conv:
+        console.print(f"hyper-parameters ({conv['optimizer']}): {'converged' if conv['converged'] else 'NOT converged'} after "
+                      f"{conv['iterations']} iterations, {conv['failed_restarts']} of {conv['restarts']} restarts failed")
     if ev is None:
         console.print(f"note: system {escape(system.name)} has no oracle (no b): the evaluation against the true Δ is skipped")
     if ev:
@@ -276,6 +304,10 @@ def fit(
             "sup_abs_delta": ev["sup_abs_delta"] if ev else None,
             "coverage": {k: ev["coverage"].get(k) for k in ("margin", "1sd", "2sd", "3sd")} if ev else None,
             "fit_seconds": fit_seconds, "jitter_escalations": int(getattr(model, "jitter_escalations", 0)),
+            "optimizer": optimizer if learner != "mlp" else None,
+            "converged": conv["converged"] if conv else None, "iterations": conv["iterations"] if conv else None,
+            "failed_restarts": conv["failed_restarts"] if conv else None,
+            "neg_mll_per_point": conv["neg_mll_per_point"] if conv else None, "fit": conv,
             "estimator": ds.estimator, "kernel": kernel, "delta": delta, "beta": beta, "seed": seed,
             "margin_breakdown": m.to_dict(), "data": str(data), "provenance": provenance(),
         })
@@ -321,7 +353,8 @@ def run(
             trajectories=trajectories, seed=seed, noise_scale=noise_scale, system=system,
             **{"data.estimator": estimator, "filter.qp": qp},
         )
-        result = run_experiment(exp, record=record_trajectories if record else 0, progress=True)
+        with _warnings_to_console():
+            result = run_experiment(exp, record=record_trajectories if record else 0, progress=True)
     except DDSCBFError as exc:
         _fail(exc)
     summary = result.summary()

@@ -6,7 +6,9 @@ Stages (issue 8):
    baseline in the same run: the same number of ``torch.randn`` normals, in the same blocks, and one
    evaluation of h per draw (``h(x + √dt·ξ)``, summed per point) — nothing else.
 2. ``gp`` — ``fit_gp`` wall time for N ∈ {200, 1 000, 5 000, 20 000} (exact up to the sparse threshold 2 000,
-   sparse above) and ``predict`` (mean + SD) of 1 000 points at N = 200.
+   sparse above) and ``predict`` (mean + SD) of 1 000 points at N = 200; for N ∈ {200, 1 000} the exact fit with
+   the old optimiser (Adam, 200 fixed steps) beside the default L-BFGS on the same data, with both fits' exact
+   marginal likelihood (issue 12: ``gp.optimizers.{adam,lbfgs}.{fit_seconds,fit_mll}``).
 3. ``qp`` — µs per state of the batched ``exact`` solver, the PIQP update+solve loop and the cvxpy reference,
    all on the same filter QPs (the pendulum DDSCBF-GP constraint at states of C).
 4. ``closed_loop`` — K = 1 000 trajectories × 1 000 steps (dt 0.01, 10 s) of the pendulum under the DDSCBF-GP
@@ -65,6 +67,8 @@ class Sizes:
     fit_single_repeat_from: int = 5_000  # N at and above which one timed fit is accepted (say so in the JSON)
     sparse_threshold: int = 2_000
     fit_options: dict = field(default_factory=dict)  # extra fit_gp keyword arguments (quick mode only)
+    compare_N: tuple[int, ...] = (200, 1_000)  # exact fits timed with both optimisers (old Adam vs new L-BFGS)
+    compare_single_repeat_from: int = 1_000  # N at and above which one timed Adam fit is accepted
     predict_points: int = 1_000
     predict_repeats: int = 200
     margin_grid: int = 4_000
@@ -100,6 +104,8 @@ class Sizes:
             fit_draws_large=200,
             fit_single_repeat_from=160,
             sparse_threshold=100,
+            compare_N=(40, 80),
+            compare_single_repeat_from=80,
             fit_options={"restarts": 1, "iters": 15, "inducing": 32, "batch_size": 64},
             predict_repeats=20,
             margin_grid=400,
@@ -207,11 +213,13 @@ def bench_collect(sz: Sizes, system) -> tuple[dict, object]:
 def bench_gp(sz: Sizes, system, ds) -> tuple[dict, object]:
     """Stage 2: fit times over N, predict time at the smallest N. Returns (figures, the smallest-N model)."""
     from ddscbf_gp.data import CollectConfig, collect
+    from ddscbf_gp.errors import FitWarning
     from ddscbf_gp.learners.gp import fit_gp
 
     opts = dict(sz.fit_options)
-    fit, details = {}, {}
+    fit, details, mll = {}, {}, {}
     model_small = None
+    caught_fit_warnings: list[str] = []
     for N in sz.fit_N:
         if N == sz.fit_N[0] and ds.N == N and ds.draws == sz.fit_draws_small:
             data = ds
@@ -230,11 +238,16 @@ def bench_gp(sz: Sizes, system, ds) -> tuple[dict, object]:
             fit_gp(X[:w], y[:w], se[:w], sparse=True, iters=5, restarts=1, inducing=16, batch_size=32)
         else:
             warm = 0
-        stats, model = timed(
-            lambda X=X, y=y, se=se: fit_gp(X, y, se, sparse_threshold=sz.sparse_threshold, **opts),
-            repeats=reps, warmup=warm,
-        )
+        with warnings.catch_warnings(record=True) as wlog:
+            warnings.simplefilter("always", FitWarning)
+            stats, model = timed(
+                lambda X=X, y=y, se=se: fit_gp(X, y, se, sparse_threshold=sz.sparse_threshold, **opts),
+                repeats=reps, warmup=warm,
+            )
+        caught_fit_warnings += [f"N={N}: {w.message}" for w in wlog if issubclass(w.category, FitWarning)]
         fit[str(N)] = stats["median"]
+        if not model.is_sparse:
+            mll[str(N)] = -model.fit_info["best_neg_mll"]
         details[str(N)] = {
             "path": "sparse" if model.is_sparse else "exact",
             "draws_per_point": data.draws,
@@ -246,14 +259,23 @@ def bench_gp(sz: Sizes, system, ds) -> tuple[dict, object]:
             "fit_seconds_reported_by_model": model.fit_seconds,
             "timing": stats,
         }
+        if N in sz.compare_N and not sparse:
+            details[str(N)]["optimizers"] = _compare_optimizers(sz, X, y, se, opts, stats, model, caught_fit_warnings, N)
         if N == sz.fit_N[0]:
             model_small = model
     xq = system.barrier.sample(sz.predict_points, torch.Generator().manual_seed(7))
     pstats, pred = timed(lambda: model_small.predict(xq), repeats=sz.predict_repeats, warmup=5)
     if pred.sd is None:
         raise RuntimeError("predict returned no SD")
+    comp = {opt: {"fit_seconds": {N: details[N]["optimizers"][opt]["seconds"] for N in details if "optimizers" in details[N]},
+                  "fit_mll": {N: details[N]["optimizers"][opt]["mll_per_point"] for N in details if "optimizers" in details[N]},
+                  "converged": {N: details[N]["optimizers"][opt]["converged"] for N in details if "optimizers" in details[N]}}
+            for opt in ("adam", "lbfgs")}
     out = {
         "fit_seconds": fit,
+        "fit_mll": mll,
+        "optimizers": comp,
+        "fit_warnings": caught_fit_warnings,
         "predict_ms_1000": pstats["median"] * 1e3,
         "predict": {"points": sz.predict_points, "N": sz.fit_N[0], "outputs": "mean and SD", "timing": pstats},
         "fit": details,
@@ -264,9 +286,35 @@ def bench_gp(sz: Sizes, system, ds) -> tuple[dict, object]:
             f"N >= {sz.fit_single_repeat_from}: one timed fit (slow); smaller N: median of {sz.repeats} after a warm-up",
             f"N = {sz.fit_N[0]} uses the {sz.fit_draws_small}-draw dataset of the collect stage; larger N are "
             f"collected with {sz.fit_draws_large} draws per point (only the fit is timed)",
+            "fit_seconds/fit_mll use fit_gp's default optimiser (lbfgs); 'optimizers' times the old Adam and the new "
+            f"L-BFGS exact fit on the same data for N in {list(sz.compare_N)}; fit_mll is the exact log marginal "
+            "likelihood per point at the fitted hyper-parameters (normalised units; higher is better), by the same formula for both",
         ],
     }
     return out, model_small
+
+
+def _compare_optimizers(sz: Sizes, X, y, se, opts: dict, lbfgs_stats: dict, lbfgs_model, log: list, N: int) -> dict:
+    """The exact fit at one N with the old optimiser (Adam) beside the default (L-BFGS, timed by the caller)."""
+    from ddscbf_gp.errors import FitWarning
+    from ddscbf_gp.learners.gp import fit_gp
+
+    reps = 1 if N >= sz.compare_single_repeat_from else sz.repeats
+    with warnings.catch_warnings(record=True) as wlog:
+        warnings.simplefilter("always", FitWarning)
+        stats, model = timed(lambda: fit_gp(X, y, se, sparse=False, optimizer="adam", **opts), repeats=reps, warmup=0)
+    log += [f"N={N} adam: {w.message}" for w in wlog if issubclass(w.category, FitWarning)]
+    out = {}
+    for opt, st, m in (("adam", stats, model), ("lbfgs", lbfgs_stats, lbfgs_model)):
+        fi = m.fit_info
+        out[opt] = {"seconds": st["median"], "mll_per_point": -fi["best_neg_mll"], "converged": fi["converged"],
+                    "iterations": fi["iterations"], "total_iterations": fi["total_iterations"],
+                    "failed_restarts": fi["failed_restarts"], "single_repeat": st["repeats"] == 1}
+        if opt == "adam":
+            out[opt]["timing"] = st
+    out["mll_lbfgs_minus_adam"] = out["lbfgs"]["mll_per_point"] - out["adam"]["mll_per_point"]
+    out["speedup"] = out["adam"]["seconds"] / out["lbfgs"]["seconds"]
+    return out
 
 
 def _gp_filter(system, model, margin, qp: str):
@@ -431,8 +479,14 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
 def targets(result: dict, sz: Sizes) -> dict:
     fit = result["gp"]["fit_seconds"]
     at = "5000" if "5000" in fit else str(next((n for n in sz.fit_N if n > sz.sparse_threshold), sz.fit_N[-1]))
+    comp = result["gp"]["optimizers"]
+    n_small, n_mid = (str(n) for n in sz.compare_N[:2])
     rows = {
         "collect.ratio": ("collect", "collect / baseline", result["collect"]["ratio"], "<=", 2.0),
+        f"gp.fit_seconds_{n_small}": ("gp", f"exact fit N={n_small}, lbfgs (s)", comp["lbfgs"]["fit_seconds"][n_small], "<=", 0.5),
+        f"gp.fit_seconds_{n_mid}": ("gp", f"exact fit N={n_mid}, lbfgs (s)", comp["lbfgs"]["fit_seconds"][n_mid], "<=", 5.0),
+        "gp.fit_mll_gain": ("gp", "min over N of MLL/N lbfgs − adam", min(
+            comp["lbfgs"]["fit_mll"][n] - comp["adam"]["fit_mll"][n] for n in comp["lbfgs"]["fit_mll"]), ">=", 0.0),
         "gp.fit_seconds_5000": ("gp", f"fit N={at} (s)", fit[at], "<=", 60.0),
         "gp.predict_ms_1000": ("gp", "predict 1000 pts (ms)", result["gp"]["predict_ms_1000"], "<=", 5.0),
         "closed_loop.seconds": ("closed_loop", f"K={sz.cl_trajectories} x {sz.cl_steps} steps (s)",
@@ -445,6 +499,8 @@ def targets(result: dict, sz: Sizes) -> dict:
         met = value <= thr if op == "<=" else value >= thr
         out[key] = {"stage": stage, "figure": figure, "value": value, "target": f"{op} {thr:g}", "threshold": thr,
                     "met": bool(met)}
+        if key == "gp.fit_mll_gain":
+            out[key]["note"] = "same-or-better marginal likelihood of the new optimiser (0 = equal)"
         if key == "gp.fit_seconds_5000":
             out[key]["N"] = int(at)
         if sz.name != "full":
@@ -502,6 +558,14 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
         reps = g["fit"][N]["repeats"]
         row = tgt("gp.fit_seconds_5000") if N == fit_at else ("", "")
         rows.append(("gp", f"fit N={N} ({path}, {reps} rep) (s)", _fmt(sec), *row))
+    for N in g["optimizers"]["lbfgs"]["fit_seconds"]:
+        for opt in ("adam", "lbfgs"):
+            o = g["optimizers"][opt]
+            key = f"gp.fit_seconds_{N}"
+            row = tgt(key) if opt == "lbfgs" and key in t else ("", "")
+            rows.append(("gp", f"exact fit N={N}, {opt}: s (MLL/N {o['fit_mll'][N]:.5g}, "
+                               f"{'conv' if o['converged'][N] else 'NOT conv'})", _fmt(o["fit_seconds"][N]), *row))
+    rows.append(("gp", "MLL/N lbfgs − adam (min over N)", f"{t['gp.fit_mll_gain']['value']:.3g}", *tgt("gp.fit_mll_gain")))
     rows.append(("gp", "predict 1000 pts, mean+SD (ms)", _fmt(g["predict_ms_1000"]), *tgt("gp.predict_ms_1000")))
     st = q["states"]
     rows += [

@@ -120,7 +120,7 @@ class Report:
         row("QP", lambda e, s: f"{e['filter']['qp']} solver, margin {e['filter']['margin_scope']}, most-safe fallback")
         row("data (Algorithm 1)", lambda e, s: f"N = {e['data']['points']} points ({e['data']['design']} in C, u = 0) × n = {e['data']['draws']} one-step draws")
         row("GP", lambda e, s: f"{e['gp']['kernel']} ARD, {e['gp']['mean']} mean, on {e['data']['estimator']} data, "
-                               f"{e['gp']['restarts']} restarts; margin {e['gp']['margin']} (δ = {e['gp']['delta']:g})")
+                               f"{e['gp']['restarts']} restarts ({e['gp'].get('optimizer', 'adam')}); margin {e['gp']['margin']} (δ = {e['gp']['delta']:g})")
         row("MLP (paper)", lambda e, s: f"100-30 ReLU, MSE, {e['mlp']['epochs']} epochs, Adam lr {e['mlp']['lr']:g}, on {e['mlp']['estimator']} data")
         row("paper's safe rates", lambda e, s: ", ".join(f"{LABELS.get(k, k)} {v:g}%" for k, v in e["paper"].items()))
         size = self.d["size"]
@@ -198,6 +198,17 @@ class Report:
         if polys:
             blocks.append(self.method_table("table-2", "Table II — polynomial system, b = 0.1x₂ and b = 0.15x₂", polys,
                                             ["safe rate", "95% CI", "paper", "Δ vs SCBF"]))
+        fits = []
+        for uid in ("pendulum", "polynomial-s010", "polynomial-s015"):
+            u = self.unit("pinned", uid)
+            fit = (u or {}).get("summary", {}).get("gp", {}).get("fit") if u else None
+            if fit:
+                state = "converged" if fit.get("converged") else "did NOT converge"
+                fits.append(f"{uid}: {fit.get('optimizer')} {state} after {fit.get('iterations')} iterations of the kept restart "
+                            f"({fit.get('total_iterations')} in all, {fit.get('failed_restarts')} of {fit.get('restarts')} restarts "
+                            f"failed, −MLL/N = {fit.get('neg_mll_per_point', float('nan')):.4g})")
+        if fits:
+            blocks.append({"kind": "p", "text": "GP hyper-parameter fits of these runs (exact marginal likelihood): " + "; ".join(fits) + "."})
         blocks.append({"kind": "h3", "text": "Where our measurements differ from the paper, and why"})
         blocks.append({"kind": "ul", "items": self.differences()})
         self.section("Tables I and II: safe rates", blocks)

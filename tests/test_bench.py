@@ -93,10 +93,19 @@ def test_quick_bench_writes_complete_json(tmp_path):
         assert k in m
     assert m["torch_threads"] == 1
 
-    expected = {"collect.ratio", "gp.fit_seconds_5000", "gp.predict_ms_1000", "closed_loop.seconds",
-                "closed_loop.vs_piqp", "closed_loop.vs_cvxpy"}
+    for opt in ("adam", "lbfgs"):  # old and new exact-fit optimiser on the same data, with their MLLs
+        o = g["optimizers"][opt]
+        assert set(o["fit_seconds"]) == set(o["fit_mll"]) == {"40", "80"}
+        for N in o["fit_seconds"]:
+            _positive_finite(o["fit_seconds"][N], f"gp.optimizers.{opt}.fit_seconds[{N}]")
+            assert math.isfinite(o["fit_mll"][N])
+    expected = {"collect.ratio", "gp.fit_seconds_5000", "gp.fit_seconds_40", "gp.fit_seconds_80", "gp.fit_mll_gain",
+                "gp.predict_ms_1000", "closed_loop.seconds", "closed_loop.vs_piqp", "closed_loop.vs_cvxpy"}
     assert set(d["targets"]) == expected
     for k, t in d["targets"].items():
+        if k == "gp.fit_mll_gain":  # a difference of log-likelihoods: any finite sign
+            assert math.isfinite(t["value"]) and isinstance(t["met"], bool)
+            continue
         _positive_finite(t["value"], f"targets.{k}.value")
         assert isinstance(t["met"], bool) and t["target"].startswith(("<=", ">="))
 
@@ -108,6 +117,9 @@ def test_quick_bench_writes_complete_json(tmp_path):
         if t["repeats"] < 5:
             assert where.startswith(".gp.fit.") and where.endswith(".timing"), where
             N = where.split(".")[3]
-            assert g["fit"][N]["single_repeat"] is True
+            if ".optimizers." in where:
+                assert g["fit"][N]["optimizers"][where.split(".")[5]]["single_repeat"] is True
+            else:
+                assert g["fit"][N]["single_repeat"] is True
 
     assert len(bench.table_rows(d)) >= 20

@@ -67,6 +67,13 @@ class GPConfig:
     beta: float = 2.0
     epsilon: float = 0.0
     restarts: int = 3
+    optimizer: str = "lbfgs"  # lbfgs (L-BFGS-B on the analytic exact MLL) | adam (the original fixed-step Adam)
+
+    def __post_init__(self):
+        if self.optimizer not in ("lbfgs", "adam"):
+            raise ConfigError(f"gp.optimizer: got {self.optimizer!r}, expected 'lbfgs' or 'adam'")
+        if not isinstance(self.restarts, int) or self.restarts < 1:
+            raise ConfigError(f"gp.restarts: got {self.restarts!r}, need an integer >= 1")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -274,12 +281,32 @@ class ExperimentRun:
             "methods": methods,
             "paper": dict(exp.paper),
             "margin": self.margin.to_dict() if self.margin is not None else None,
-            "gp": {"hyperparameters": getattr(self.gp, "hyperparameters", None), "fit_seconds": getattr(self.gp, "fit_seconds", None)},
+            "gp": {"hyperparameters": getattr(self.gp, "hyperparameters", None), "fit_seconds": getattr(self.gp, "fit_seconds", None),
+                   "fit": fit_report(self.gp)},
             "seconds": float(sum(self.timings.values())),
             "timings": dict(self.timings),
             "config": exp.to_dict(),
             "provenance": provenance(),
         }
+
+
+def fit_report(model) -> dict | None:
+    """``converged``, ``iterations``, ``failed_restarts``, ``optimizer`` and the MLL of a GP fit (None without a GP)."""
+    info = getattr(model, "fit_info", None)
+    if info is None:
+        return None
+    src = info.get("init_from_subset", info) if info.get("path") == "sparse" else info
+    return {
+        "optimizer": src.get("optimizer", info.get("optimizer")),
+        "converged": src.get("converged"),
+        "iterations": src.get("iterations"),
+        "total_iterations": src.get("total_iterations"),
+        "failed_restarts": src.get("failed_restarts"),
+        "restarts": len(src.get("restarts", [])),
+        "neg_mll_per_point": src.get("best_neg_mll"),
+        "gpytorch_numerical_warnings": info.get("gpytorch_numerical_warnings"),
+        "path": info.get("path"),
+    }
 
 
 def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
@@ -288,7 +315,8 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
     from ..margins import compute_margin
 
     y, se = ds.estimate()
-    gp = fit_gp(ds.points, y, se, kernel=exp.gp.kernel, mean=exp.gp.mean, restarts=exp.gp.restarts, seed=exp.seed)
+    gp = fit_gp(ds.points, y, se, kernel=exp.gp.kernel, mean=exp.gp.mean, restarts=exp.gp.restarts, seed=exp.seed,
+                optimizer=exp.gp.optimizer)
     grid = system.barrier.dense_points(4000, seed=exp.seed)
     margin = compute_margin(
         exp.gp.margin, gp, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(), grid=grid, domain=system.dynamics.domain,
