@@ -21,7 +21,7 @@ console = Console(width=None if __import__("sys").stdout.isatty() else 150)
 
 
 def _fail(exc: Exception) -> None:
-    console.print(f"[bold red]error:[/] {escape(str(exc))}")
+    console.print(f"[bold red]error:[/] {escape(' '.join(str(exc).split()))}", soft_wrap=True)
     raise typer.Exit(code=2)
 
 
@@ -40,7 +40,16 @@ def _warnings_to_console():
                 if msg in seen:
                     continue
                 seen.add(msg)
-                console.print(f"[bold yellow]warning:[/] {escape(msg)}")
+                console.print(f"[bold yellow]warning:[/] {escape(msg)}", soft_wrap=True)
+
+
+def _check_outputs(**paths) -> None:
+    """Check every output path (``--out``, ``--json``, ``--record``) before any work; one-line error naming the option."""
+    from .provenance import check_writable
+
+    for option, path in paths.items():
+        if path is not None:
+            check_writable(path, "--" + option.replace("_", "-"))
 
 
 @app.command()
@@ -85,6 +94,7 @@ def simulate(
     from .systems import load_system
 
     try:
+        _check_outputs(json=json_path)
         sys_ = load_system(system, noise_scale=noise_scale)
         x0 = sys_.barrier.sample(trajectories, make_generator(seed), h_min=max(h_min, 1e-12))
         t0 = time.perf_counter()
@@ -172,6 +182,7 @@ def collect(
     from .systems import load_system
 
     try:
+        _check_outputs(out=out, json=json_path)
         sys_ = load_system(system, noise_scale=noise_scale)
         cfg = CollectConfig(points=points, draws=draws, dt=dt, design=design, seed=seed, memory_mb=memory_mb)
         t0 = time.perf_counter()
@@ -207,6 +218,7 @@ def inspect(
     from .provenance import atomic_write_json, provenance
 
     try:
+        _check_outputs(json=json_path)
         ds = Dataset.load(data)
         sys_ = resolve_system(ds.system, system, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1]))
     except DDSCBFError as exc:
@@ -259,6 +271,7 @@ def fit(
     if learner not in ("gp", "gp-sparse", "mlp"):
         _fail(DDSCBFError(f"learner: got {learner!r}, expected gp, gp-sparse or mlp"))
     try:
+        _check_outputs(out=out, json=json_path)
         ds = Dataset.load(data)
         if estimator:
             ds = ds.with_estimator(estimator)
@@ -348,6 +361,7 @@ def run(
     from .provenance import atomic_write_json
 
     try:
+        _check_outputs(json=json_path, record=record)
         exp = load_experiment(experiment)
         exp = exp.with_overrides(
             trajectories=trajectories, seed=seed, noise_scale=noise_scale, system=system,
@@ -384,6 +398,7 @@ def verify(
     from .provenance import atomic_write_json, provenance
 
     try:
+        _check_outputs(json=json_path, record=record)
         ctx = Context.build(experiment, quick=quick, seed=seed)
         results = run_checks(check, context=ctx, progress=lambda name: console.print(f"[dim]running {name}…[/]"))
     except DDSCBFError as exc:

@@ -41,11 +41,71 @@ def provenance() -> dict:
     return {"versions": versions(), "git": git_revision(), "machine": platform.machine(), "cpus": os.cpu_count()}
 
 
+def current_umask() -> int:
+    """The process umask (read from /proc where possible; else set-and-restore)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def default_file_mode() -> int:
+    """The mode a plain ``open(path, "w")`` would give a new file: ``0o666 & ~umask`` (e.g. 0644)."""
+    return 0o666 & ~current_umask()
+
+
+def make_temp_file(path: Path) -> tuple[int, str]:
+    """A temp file beside ``path`` (for an atomic rename onto it) with the normal, umask-respecting mode.
+
+    ``tempfile.mkstemp`` creates files 0600; renamed onto ``path`` that would hide the user's files from
+    their group and others, unlike every other program's output.
+    """
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, default_file_mode())
+    except OSError:  # pragma: no cover - e.g. a filesystem without modes
+        pass
+    return fd, tmp
+
+
+def check_writable(path: str | os.PathLike, option: str) -> Path:
+    """Raise :class:`~ddscbf_gp.errors.ConfigError` naming ``option`` unless a file can be written at ``path``.
+
+    Checked before any work is done (so a long run never dies at the end): ``path`` must not be a folder,
+    its nearest existing ancestor must be a folder, and a probe file must be creatable there (this also
+    catches read-only file systems, and works for root, which ``os.access`` does not).
+    """
+    from .errors import ConfigError
+
+    p = Path(path)
+    try:
+        if p.is_dir():
+            raise ConfigError(f"{option}: {str(p)!r} is a folder; give a file path such as {str(p / 'out')!r}")
+        anc = p.parent
+        while not anc.exists() and anc != anc.parent:
+            anc = anc.parent
+        if not anc.is_dir():
+            raise ConfigError(f"{option}: cannot write {str(p)!r}: {str(anc)!r} is a file, not a folder; choose another path")
+        fd, tmp = tempfile.mkstemp(prefix=".ddscbf-write-check.", dir=anc)
+        os.close(fd)
+        os.unlink(tmp)
+        if p.exists() and not os.access(p, os.W_OK):
+            raise ConfigError(f"{option}: {str(p)!r} exists and is not writable; choose another path or fix its permissions")
+    except OSError as exc:
+        raise ConfigError(f"{option}: cannot write {str(p)!r} ({exc.strerror or exc}); choose a writable location") from exc
+    return p
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` via a temp file in the same folder and an atomic rename."""
+    """Write ``data`` to ``path`` via a temp file in the same folder and an atomic rename (umask-respecting mode)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = make_temp_file(path)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)

@@ -43,7 +43,6 @@ import os
 import re
 import subprocess
 import sys
-import tempfile
 import weakref
 from collections.abc import Sequence
 from pathlib import Path
@@ -214,7 +213,9 @@ class Recorder:
             raise ConfigError("recording_id: pass a non-empty string, e.g. f'{experiment}-seed-{seed}'")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        from .provenance import make_temp_file
+
+        fd, tmp = make_temp_file(self.path)
         os.close(fd)
         self._tmp = tmp
         self._blueprint = bool(blueprint)

@@ -197,6 +197,17 @@ def _check_query(x, n: int, name: str = "x") -> tuple[Tensor, torch.dtype]:
     return x.to(torch.float64), out_dtype
 
 
+def _save_atomic(d: dict, path) -> None:
+    """``torch.save`` of a model dict through an atomic, umask-respecting write (no half-written model files)."""
+    import io
+
+    from ..provenance import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(d, buf)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
 def _check_hash(saved: str, expected: str | None, path) -> None:
     if expected is not None and saved != expected:
         raise ModelError(
@@ -600,7 +611,7 @@ class GPModel(_GPBase):
                 "jitter": self._post.jitter,
             }
         )
-        torch.save(d, Path(path))
+        _save_atomic(d, path)
 
     @classmethod
     def load(cls, path, *, data_hash: str | None) -> GPModel:
@@ -641,7 +652,7 @@ class SparseGPModel(_GPBase):
                 "jitter": self._post.jitter,
             }
         )
-        torch.save(d, Path(path))
+        _save_atomic(d, path)
 
     @classmethod
     def load(cls, path, *, data_hash: str | None) -> SparseGPModel:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 import torch
 from torch import Tensor, nn
@@ -27,6 +26,7 @@ from .gp import (
     _check_query,
     _load_dict,
     _plain,
+    _save_atomic,
     _validate_training_data,
     data_hash,
     fit_threads,
@@ -156,7 +156,7 @@ class MLPModel:
             "fit_seconds": self.fit_seconds,
             "fit_info": _plain(self.fit_info),
         }
-        torch.save(d, Path(path))
+        _save_atomic(d, path)
 
     @classmethod
     def load(cls, path, *, data_hash: str | None) -> MLPModel:
