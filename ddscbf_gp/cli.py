@@ -98,7 +98,8 @@ def simulate(
         sys_ = load_system(system, noise_scale=noise_scale)
         x0 = sys_.barrier.sample(trajectories, make_generator(seed), h_min=max(h_min, 1e-12))
         t0 = time.perf_counter()
-        res = rollout(sys_, nominal_policy(sys_, controller), x0, dt=dt, horizon=horizon, seed=seed + 1)
+        with _warnings_to_console():
+            res = rollout(sys_, nominal_policy(sys_, controller), x0, dt=dt, horizon=horizon, seed=seed + 1)
         secs = time.perf_counter() - t0
     except DDSCBFError as exc:
         _fail(exc)
@@ -107,12 +108,15 @@ def simulate(
         f"{sys_.name} · controller={controller} · K={trajectories} · T={horizon:g}s: safe rate "
         f"[bold]{100 * summ['safe_rate']:.1f}%[/] (95% CI {100 * summ['ci95'][0]:.1f}–{100 * summ['ci95'][1]:.1f}%) "
         f"in {secs:.2f}s"
+        + (f"; {summ['numerical_failures']} numerical failures (NaN/inf states)" if summ["numerical_failures"] else "")
+        + (f"; {summ['nominal_fallbacks']} nominal-controller fallbacks" if summ["nominal_fallbacks"] else "")
     )
     if json_path:
         atomic_write_json(json_path, {
             "system": sys_.name, "safe_rate": summ["safe_rate"], "ci95": summ["ci95"], "trajectories": trajectories,
             "seed": seed, "controller": controller, "horizon": horizon, "dt": dt, "noise_scale": noise_scale,
-            "h_min": h_min, "seconds": secs, "provenance": provenance(),
+            "h_min": h_min, "seconds": secs, "numerical_failures": summ["numerical_failures"],
+            "nominal_fallbacks": summ["nominal_fallbacks"], "left_domain": summ["left_domain"], "provenance": provenance(),
         })
 
 
@@ -341,6 +345,10 @@ def print_run_table(summary: dict, title: str) -> None:
             str(m["fallbacks"]), f"{m['mean_abs_u']:.3g}",
         )
     console.print(table)
+    extra = [f"{name}: {m.get('nominal_fallbacks', 0)} nominal-controller fallbacks, {m.get('numerical_failures', 0)} numerical "
+             "failures" for name, m in summary["methods"].items() if m.get("nominal_fallbacks") or m.get("numerical_failures")]
+    if extra:
+        console.print("; ".join(extra), soft_wrap=True)
 
 
 @app.command()

@@ -63,9 +63,20 @@ def clf_qp(
         a = (-lfv - gamma * v.detach()).unsqueeze(-1)
         c = (-lgv).unsqueeze(1)
         u_nom = torch.zeros(x.shape[0], inputs.dim, dtype=x.dtype, device=x.device)
-        return solver.solve(u_nom, a, c).u
+        res = solver.solve(u_nom, a, c)
+        # where L_gV = 0 and the decrease condition fails the QP is infeasible: also a fallback
+        ctrl.last_fallback = res.fallback
+        return res.u
 
+    ctrl.last_fallback = None
     return ctrl
+
+
+def last_fallback(ctrl) -> torch.Tensor | None:
+    """The ``(B,)`` mask of states where ``ctrl``'s last call could not meet its own specification (a
+    nominal-controller fallback), for controllers that report it (CLF-QP, the polynomial's CLF law); else None."""
+    fb = getattr(ctrl, "last_fallback", None)
+    return fb if isinstance(fb, torch.Tensor) else None
 
 
 def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
@@ -77,6 +88,8 @@ def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
             raise ConfigError(f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})")
         check_shape(u, (x.shape[0], p), f"{name} output u")
         check_finite(u, f"{name} output u")
+        wrapped.last_fallback = last_fallback(ctrl)
         return u
 
+    wrapped.last_fallback = None
     return wrapped

@@ -22,7 +22,7 @@ import torch
 
 from . import __version__
 from ._checks import check_finite
-from .errors import ConfigError, DataError, ShapeError
+from .errors import ConfigError, DataError, DomainError, ShapeError
 from .estimators import ESTIMATORS, Estimator, draw_terms, estimate, point_terms, raw_terms, stats_from_raw
 from .provenance import atomic_write_bytes, atomic_write_json, provenance
 from .sde import check_dt, make_generator
@@ -241,6 +241,14 @@ def collect(
     budget = int(config.memory_mb * 2**20)
     draw_block = max(2, min(m, budget // per_draw))
     point_block = max(1, min(N, budget // (per_draw * draw_block)))
+    F = system.dynamics.drift(x, u)
+    bad = ~torch.isfinite(F).all(-1)
+    if bool(bad.any()):
+        first = x[bad][0].tolist()
+        raise DomainError(
+            f"f/g: the drift f(x) + g(x)u is NaN/inf at {int(bad.sum())} of the {N} sample points in C (first at x = "
+            f"{[round(v, 6) for v in first]}); the system's f and g must be finite on C"
+        )
     pt_all = point_terms(system, x, u, config.dt)
     raw = torch.zeros(N, 4, dtype=x.dtype)  # Σa, Σa², Σq, Σq² (estimators.raw_terms)
     blocks = [(i, j) for i in range(0, N, point_block) for j in range(0, m, draw_block)]

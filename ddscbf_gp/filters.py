@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .controllers import Controller, checked
+from .controllers import Controller, checked, last_fallback
 from .errors import ConfigError
 from .montecarlo import Action
 from .qp import make_solver
@@ -107,8 +107,9 @@ class SafetyFilter:
     def __call__(self, x: torch.Tensor) -> Action:
         u_nom = self.system.dynamics.inputs.clip(self.nominal(x))
         a, c = self.constraint(x)
+        nominal_fb = last_fallback(self.nominal)
         res = self.solver.solve(u_nom, a, c)
-        return Action(u=res.u, fallback=res.fallback)
+        return Action(u=res.u, fallback=res.fallback, nominal_fallback=nominal_fb)
 
 
 def oracle_delta(system: System) -> DeltaFn:

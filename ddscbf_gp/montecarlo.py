@@ -8,6 +8,7 @@ their safe flags can be compared pairwise.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -24,10 +25,13 @@ from .systems.base import System
 
 @dataclass(frozen=True)
 class Action:
-    """A policy's output: inputs ``u (K, p)`` and which states fell back to the most-safe input ``(K,)``."""
+    """A policy's output: inputs ``u (K, p)``, which states fell back to the most-safe input ``(K,)``, and
+    where the nominal controller itself fell back (could not meet its own specification, e.g. a CLF-QP
+    that is infeasible in U or has L_gV = 0) ``(K,)``."""
 
     u: torch.Tensor
     fallback: torch.Tensor | None = None
+    nominal_fallback: torch.Tensor | None = None
 
 
 Policy = Callable[[torch.Tensor], "Action | torch.Tensor"]
@@ -51,6 +55,8 @@ class RolloutResult:
     u_paths: np.ndarray | None = None  # (R, T, p)
     fallback_paths: np.ndarray | None = None  # (R, T) bool: QP fallback at that step
     final_state: np.ndarray | None = None  # (K, n)
+    numerical_failure: np.ndarray | None = None  # (K,) bool: the state became NaN/inf (unsafe, but not "left C")
+    nominal_fallbacks: np.ndarray | None = None  # (K,) int: steps where the nominal controller fell back
 
     def __repr__(self) -> str:
         return (f"RolloutResult(K={self.trajectories}, safe={int(self.safe.sum())}/{self.trajectories}, "
@@ -71,6 +77,9 @@ class RolloutResult:
             "trajectories_with_fallback": int((self.fallbacks > 0).sum()),
             "mean_abs_u": float(self.mean_abs_u.mean()),
             "left_domain": int(self.left_domain.sum()),
+            "numerical_failures": int(self.numerical_failure.sum()) if self.numerical_failure is not None else 0,
+            "nominal_fallbacks": int(self.nominal_fallbacks.sum()) if self.nominal_fallbacks is not None else 0,
+            "trajectories_with_nominal_fallback": int((self.nominal_fallbacks > 0).sum()) if self.nominal_fallbacks is not None else 0,
             "mean_min_h": float(self.min_h.mean()),
             "safe_flags": np.packbits(self.safe.astype(np.uint8)).tobytes().hex(),
         }
@@ -79,11 +88,11 @@ class RolloutResult:
         return out
 
 
-def _as_action(out, K: int, p: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _as_action(out, K: int, p: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     if isinstance(out, Action):
-        u, fb = out.u, out.fallback
+        u, fb, nfb = out.u, out.fallback, out.nominal_fallback
     else:
-        u, fb = out, None
+        u, fb, nfb = out, None, None
     if not isinstance(u, torch.Tensor):
         raise ConfigError(f"policy: returned {type(u).__name__}, expected a tensor (K, {p}) or an Action")
     check_shape(u, (K, p), "policy output u")
@@ -93,7 +102,9 @@ def _as_action(out, K: int, p: int) -> tuple[torch.Tensor, torch.Tensor]:
         )
     if fb is None:
         fb = torch.zeros(K, dtype=torch.bool, device=u.device)
-    return u, fb
+    if nfb is not None:
+        check_shape(nfb, (K,), "policy nominal_fallback")
+    return u, fb, nfb
 
 
 def rollout(
@@ -140,6 +151,8 @@ def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise) -> Rollout
     effort = torch.zeros(K, dtype=x.dtype)
     alive_steps = torch.zeros(K, dtype=x.dtype)
     fallbacks = torch.zeros(K, dtype=torch.long)
+    nominal_fb = torch.zeros(K, dtype=torch.long)
+    numerical = torch.zeros(K, dtype=torch.bool)
     R = min(record, K)
     paths = torch.empty(R, steps + 1, n, dtype=x.dtype) if R else None
     hp = torch.empty(R, steps + 1, dtype=x.dtype) if R else None
@@ -149,27 +162,37 @@ def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise) -> Rollout
         paths[:, 0], hp[:, 0] = x[:R], h[:R]
     zeros_xi = torch.zeros(K, d, dtype=x.dtype)
     for t in range(steps):
-        u, fb = _as_action(policy(x), K, p)
+        u, fb, nfb = _as_action(policy(x), K, p)
         xi = torch.randn((K, d), generator=gen, dtype=x.dtype) if noise else zeros_xi
         x_new = sampler.step(x, u, dt, xi)
         was_alive = alive
-        am = alive.unsqueeze(-1)
-        x = torch.where(am, x_new, x)
+        # a NaN/inf state (e.g. the user's f overflowing) ends its trajectory as a numerical failure; the
+        # trajectory keeps its last finite state, so the policy never sees a non-finite input
+        finite = torch.isfinite(x_new).all(-1)
+        numerical |= alive & ~finite
+        x = torch.where((alive & finite).unsqueeze(-1), x_new, x)
         effort += torch.where(alive, u.abs().sum(-1), 0.0)
         alive_steps += alive.to(x.dtype)
         fallbacks += (fb & alive).long()
-        finite = torch.isfinite(x).all(-1)
-        x = torch.where(finite.unsqueeze(-1), x, torch.nan_to_num(x, nan=0.0, posinf=1e6, neginf=-1e6))
+        if nfb is not None:
+            nominal_fb += (nfb & alive).long()
         h = barrier.value(x)
-        in_box = domain.contains(x) & finite
-        now_unsafe = alive & ((h <= 0) | ~in_box)
-        left |= now_unsafe & (h > 0)
+        in_box = domain.contains(x)
+        now_unsafe = alive & ((h <= 0) | ~in_box | ~finite)
+        left |= now_unsafe & (h > 0) & finite
         exit_step[now_unsafe] = t + 1
         min_h = torch.where(alive, torch.minimum(min_h, h), min_h)
         alive = alive & ~now_unsafe
         if R:
             paths[:, t + 1], hp[:, t + 1], up[:, t], fp[:, t] = x[:R], h[:R], u[:R], fb[:R] & was_alive[:R]
     check_finite(min_h, "min h")
+    if bool(numerical.any()):
+        warnings.warn(
+            f"rollout: {int(numerical.sum())} of {K} trajectories reached a non-finite state (NaN/inf) — counted as "
+            "numerical failures (unsafe, distinct from leaving C); check the system's f, g, b and dt",
+            RuntimeWarning,
+            stacklevel=3,
+        )
     exit_time = torch.where(exit_step >= 0, exit_step.to(x.dtype) * dt, torch.full_like(min_h, math.inf))
     return RolloutResult(
         safe=alive.numpy().copy(),
@@ -186,6 +209,8 @@ def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise) -> Rollout
         u_paths=up.numpy() if R else None,
         fallback_paths=fp.numpy() if R else None,
         final_state=x.numpy(),
+        numerical_failure=numerical.numpy(),
+        nominal_fallbacks=nominal_fb.numpy(),
     )
 
 
@@ -198,6 +223,8 @@ def nominal_policy(system: System, controller: str = "nominal") -> Policy:
     if controller == "nominal":
         if system.nominal is None:
             raise ConfigError(f"controller: system {system.name} has no nominal controller; use 'zero' or give one")
+        from .controllers import last_fallback
+
         ctrl = checked(system.nominal, system.p, "nominal controller")
-        return lambda x: system.dynamics.inputs.clip(ctrl(x))
+        return lambda x: Action(u=system.dynamics.inputs.clip(ctrl(x)), nominal_fallback=last_fallback(ctrl))
     raise ConfigError(f"controller: got {controller!r}, expected 'zero' or 'nominal'")
