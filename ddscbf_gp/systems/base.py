@@ -3,8 +3,9 @@
 The type structure enforces the oracle rule of DESIGN.md: the known part of a system
 (:class:`ControlAffineDynamics`: f, g, X, U) and the barrier are public; the diffusion b lives
 only in a :class:`DiffusionOracle`. Learning code receives an :class:`EulerMaruyamaSampler`
-(``System.sampler()``), which can draw transitions but exposes no b. Only the oracle baseline
-(``filters``' SCBF) and ``verification/`` call ``System.oracle``.
+(``System.sampler()``), which can draw transitions but exposes no b. ``System.oracle`` is read only
+by the SCBF baseline, ``verification/`` and the named evaluation points listed in README ("The oracle
+rule"); ``tests/test_oracle_rule.py`` enforces the list.
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ class ControlAffineDynamics:
 
 
 class DiffusionOracle:
-    """The true diffusion ``b (B, n, d)``. Only the oracle baseline and verification/ may use it."""
+    """The true diffusion ``b (B, n, d)``. Only the oracle baseline, verification/ and the named evaluation
+    points (README, "The oracle rule") may use it."""
 
     def __init__(self, b: TensorFn, *, n: int, d: int) -> None:
         self._b = b

@@ -1,0 +1,138 @@
+"""Issue 12 (7): the oracle rule, checked on the source (AST): only the allowed places read the true diffusion.
+
+Reading = an attribute access ``.oracle`` (the :class:`DiffusionOracle` on a ``System``), the sampler's
+name-mangled ``__oracle`` / ``_EulerMaruyamaSampler__oracle`` (also as a ``getattr`` string), or the name
+``DiffusionOracle``. Existence checks ``x.oracle is None`` / ``is not None`` read nothing and are allowed
+everywhere. The allowed readers are README's list ("The oracle rule"): the system definition itself, the
+SCBF oracle baseline, ``verification/``, and the named evaluation points that compare a result with the truth.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCANNED = ("ddscbf_gp", "reports", "examples")
+ALLOWED_FILES = (
+    "ddscbf_gp/systems/base.py",  # defines System, DiffusionOracle and the sampler
+    "ddscbf_gp/systems/__init__.py",  # re-exports DiffusionOracle (the type), reads nothing
+)
+ALLOWED_DIRS = ("verification/",)
+ALLOWED_FUNCTIONS = {  # (file, top-level function): why
+    ("ddscbf_gp/filters.py", "oracle_delta"): "the SCBF oracle baseline",
+    (
+        "ddscbf_gp/cli.py",
+        "_true_error",
+    ): "evaluation: collect/inspect error of the estimates against the true Δ",
+    ("ddscbf_gp/cli.py", "fit"): "evaluation: the fitted Δ̂ against the true Δ on a grid of C",
+    ("ddscbf_gp/recording.py", "record_run"): "evaluation: the true Δ drawn beside Δ̂ in a recording",
+    ("reports/stages.py", "learned_stats"): "evaluation: report statistics of Δ̂ against the true Δ",
+    ("reports/stages.py", "estimator_stats"): "evaluation: report errors of the estimators",
+    ("reports/stages.py", "learning_arrays"): "evaluation: the true Δ in Figs. 1-2",
+}
+HIDDEN = ("__oracle", "_EulerMaruyamaSampler__oracle")
+
+
+def oracle_reads(rel: str, source: str) -> list[str]:
+    """``"file:line function what"`` for every read of the true diffusion in ``source`` outside the allowed places."""
+    if rel in ALLOWED_FILES or rel.startswith(ALLOWED_DIRS):
+        return []
+    tree = ast.parse(source)
+    exempt: set[int] = set()
+    for node in ast.walk(tree):  # `x.oracle is None` / `is not None`: an existence check, no read of b
+        if (
+            isinstance(node, ast.Compare)
+            and isinstance(node.left, ast.Attribute)
+            and node.left.attr == "oracle"
+            and all(isinstance(op, ast.Is | ast.IsNot) for op in node.ops)
+            and all(isinstance(c, ast.Constant) and c.value is None for c in node.comparators)
+        ):
+            exempt.add(id(node.left))
+    found: list[str] = []
+
+    def visit(node, func: str | None):
+        for child in ast.iter_child_nodes(node):
+            f = func
+            if func is None and isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef):
+                f = child.name
+            what = None
+            if (
+                isinstance(child, ast.Attribute)
+                and id(child) not in exempt
+                and (child.attr == "oracle" or child.attr.endswith(HIDDEN))
+            ):
+                what = f".{child.attr}"
+            elif (isinstance(child, ast.Name) and child.id == "DiffusionOracle") or (
+                isinstance(child, ast.alias) and child.name == "DiffusionOracle"
+            ):
+                what = "DiffusionOracle"
+            elif (
+                isinstance(child, ast.Constant)
+                and isinstance(child.value, str)
+                and child.value.endswith(HIDDEN)
+            ):
+                what = f"string {child.value!r}"
+            elif (
+                isinstance(child, ast.Call)
+                and isinstance(child.func, ast.Name)
+                and child.func.id == "getattr"
+                and len(child.args) >= 2
+                and isinstance(child.args[1], ast.Constant)
+                and child.args[1].value == "oracle"
+            ):
+                what = "getattr(..., 'oracle')"
+            if what and (rel, f) not in ALLOWED_FUNCTIONS:
+                found.append(f"{rel}:{child.lineno} {f or '<module>'} {what}")
+            visit(child, f)
+
+    visit(tree, None)
+    return found
+
+
+def _sources():
+    for top in SCANNED:
+        for p in sorted((ROOT / top).rglob("*.py")):
+            yield p.relative_to(ROOT).as_posix(), p.read_text()
+
+
+def test_only_allowed_modules_read_the_true_diffusion():
+    bad = [hit for rel, src in _sources() for hit in oracle_reads(rel, src)]
+    assert not bad, (
+        "reads of the true diffusion outside the allowed list (README 'The oracle rule'):\n" + "\n".join(bad)
+    )
+
+
+@pytest.mark.parametrize(
+    "rel, planted",
+    [
+        ("ddscbf_gp/learners/gp.py", "def leak(system, x):\n    return system.oracle.b(x)\n"),
+        (
+            "ddscbf_gp/data.py",
+            "def leak(system, x):\n    return system.sampler()._EulerMaruyamaSampler__oracle.b(x)\n",
+        ),
+        (
+            "ddscbf_gp/margins.py",
+            "def leak(s):\n    return getattr(s.sampler(), '_EulerMaruyamaSampler__oracle')\n",
+        ),
+        ("ddscbf_gp/montecarlo.py", "def leak(s):\n    return getattr(s, 'oracle').b\n"),
+        (
+            "ddscbf_gp/cli.py",
+            "def inspect(s, x):\n    return s.oracle.delta(x, s.barrier)\n",
+        ),  # inspect is no evaluation point
+        ("reports/bench.py", "from ddscbf_gp.systems import DiffusionOracle\n"),
+    ],
+)
+def test_planted_access_is_caught(rel, planted):
+    src = (ROOT / rel).read_text() + "\n\n" + planted
+    assert oracle_reads(rel, src), f"a planted read in {rel} was not caught"
+
+
+def test_existence_checks_and_allowed_places_pass():
+    assert oracle_reads("ddscbf_gp/learners/gp.py", "def ok(s):\n    return s.oracle is None\n") == []
+    assert oracle_reads("verification/base.py", "def ok(s, x):\n    return s.oracle.b(x)\n") == []
+    readme = (ROOT / "README.md").read_text()
+    for (rel, func), _why in ALLOWED_FUNCTIONS.items():  # the README names every allowed reader
+        assert f"{Path(rel).stem}.{func}" in readme or f"`{func}`" in readme, (rel, func)
