@@ -22,7 +22,7 @@ import torch
 
 from . import __version__
 from ._checks import check_finite
-from .errors import ConfigError, DataError, DomainError, ShapeError
+from .errors import ConfigError, DataError, DDSCBFError, DomainError, FormatError, ShapeError
 from .estimators import ESTIMATORS, Estimator, draw_terms, estimate, point_terms, raw_terms, stats_from_raw
 from .provenance import atomic_write_bytes, atomic_write_json, provenance
 from .sde import check_dt, make_generator
@@ -180,14 +180,26 @@ class Dataset:
             raise DataError(f"dataset: {str(path)!r} does not exist; create it with `ddscbf-gp collect ... --out {path}`")
         try:
             with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
-                arrays = {k: z[k] for k in _ARRAYS}
+                files = set(z.files)
+                if "metadata" not in files:
+                    raise DataError(
+                        f"dataset: {str(path)!r} is an .npz but not a ddscbf-gp dataset (no 'metadata'; it holds "
+                        f"{sorted(files)[:8]}); recorded transitions go through data.from_transitions (README)"
+                    )
                 meta = json.loads(str(z["metadata"]))
+                if not isinstance(meta, dict):
+                    raise DataError(f"dataset: {str(path)!r} has metadata of type {type(meta).__name__}, not a ddscbf-gp dataset")
+                _check_format(path, meta, files)
+                arrays = {k: z[k] for k in _ARRAYS}
+        except DDSCBFError:
+            raise
         except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError) as exc:
             raise DataError(f"dataset: {str(path)!r} is corrupt or truncated ({type(exc).__name__}: {exc}); collect it again") from exc
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise DataError(f"dataset: {str(path)!r} has format_version {meta.get('format_version')}, this library reads {FORMAT_VERSION}")
         if list(meta.get("estimators", [])) != list(ESTIMATORS):
-            raise DataError(f"dataset: {str(path)!r} stores estimators {meta.get('estimators')}, expected {list(ESTIMATORS)}")
+            raise FormatError(
+                f"dataset: {str(path)!r} (written by ddscbf-gp {meta.get('ddscbf_gp_version', '?')}) stores estimators "
+                f"{meta.get('estimators')}; this is ddscbf-gp {__version__}, which expects {list(ESTIMATORS)}; collect it again"
+            )
         N, n = meta["N"], meta["n"]
         if arrays["points"].shape != (N, n):
             raise DataError(f"dataset: points have shape {arrays['points'].shape}, metadata says ({N}, {n})")
@@ -204,6 +216,22 @@ class Dataset:
             seed=meta.get("seed"),
             config=meta.get("config", {}),
             meta={k: v for k, v in meta.items() if k not in known},
+        )
+
+
+_META_KEYS = ("N", "n", "dt", "estimator")
+
+
+def _check_format(path: Path, meta: dict, files: set) -> None:
+    """A dataset from another package version/format: one message naming both versions (never a KeyError)."""
+    fv, theirs = meta.get("format_version"), meta.get("ddscbf_gp_version", "unknown")
+    missing = [k for k in _META_KEYS if k not in meta] + [k for k in _ARRAYS if k not in files]
+    if fv != FORMAT_VERSION or missing:
+        what = f"dataset format {fv}" if fv != FORMAT_VERSION else f"dataset format {fv} but lacks {missing}"
+        raise FormatError(
+            f"dataset: {str(path)!r} was written by ddscbf-gp {theirs} ({what}); this is ddscbf-gp {__version__}, "
+            f"which reads dataset format {FORMAT_VERSION}: re-create it with this version (ddscbf-gp collect ... or "
+            f"from_transitions) or read it with ddscbf-gp {theirs}"
         )
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .. import __version__
 from ..controllers import Controller, checked, clf_qp, linear_feedback, zero
 from ..data import CollectConfig, Dataset, collect
 from ..errors import ConfigError
@@ -157,7 +158,10 @@ def _check_keys(given: dict, cls, where: str) -> None:
         if key not in valid:
             close = difflib.get_close_matches(key, valid, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"{where}: unknown key {key!r}{hint}; valid keys are {', '.join(valid)}")
+            raise ConfigError(
+                f"{where}: unknown key {key!r}{hint}; valid keys are {', '.join(valid)} (this is ddscbf-gp "
+                f"{__version__}; a file written for another version may use other keys)"
+            )
 
 
 def experiment_from_dict(raw: dict, *, source: str = "<dict>") -> Experiment:

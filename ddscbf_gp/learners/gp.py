@@ -41,7 +41,7 @@ from torch import Tensor
 
 from .._checks import check_finite
 from .._threads import torch_threads as fit_threads
-from ..errors import ConfigError, DataError, FitWarning, ModelError, NumericalError, ShapeError
+from ..errors import ConfigError, DataError, FitWarning, FormatError, ModelError, NumericalError, ShapeError
 
 __all__ = [
     "Prediction",
@@ -231,11 +231,26 @@ def _load_dict(path, expected_format: str) -> dict:
             f"{path}: holds a {d['format']!r}, expected {expected_format!r}; use "
             "ddscbf_gp.learners.load_model(path, data_hash=...) to load any learner"
         )
-    if int(d.get("version", -1)) != _FILE_VERSION:
-        raise ModelError(
-            f"{path}: file version {d.get('version')} is not supported (expected {_FILE_VERSION})"
-        )
+    _check_model_version(path, d)
     return d
+
+
+def _check_model_version(path, d: dict, required: tuple[str, ...] = ()) -> None:
+    """A model file from another package version/format: one message naming both versions (never a KeyError)."""
+    from .. import __version__
+
+    theirs = d.get("ddscbf_gp_version", "unknown (before 0.1.0 files recorded it)")
+    missing = [k for k in required if k not in d]
+    try:
+        version = int(d.get("version", -1))
+    except (TypeError, ValueError):
+        version = -1
+    if version != _FILE_VERSION or missing:
+        what = f"model file version {d.get('version')}" + (f", lacking {missing}" if missing else "")
+        raise FormatError(
+            f"{path}: written by ddscbf-gp {theirs} ({what}); this is ddscbf-gp {__version__}, which reads model "
+            f"file version {_FILE_VERSION}: refit the model with this version (ddscbf-gp fit ...)"
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -534,9 +549,12 @@ class _GPBase:
         return Prediction(mean=(self.y_offset + self.y_scale * m).to(dt), sd=(self.y_scale * v.sqrt()).to(dt))
 
     def _base_dict(self, fmt: str) -> dict:
+        from .. import __version__
+
         return {
             "format": fmt,
             "version": _FILE_VERSION,
+            "ddscbf_gp_version": __version__,
             "kernel_name": self.kernel_name,
             "mean_kind": self.mean_kind,
             "x_low": self.x_low.clone(),
@@ -553,6 +571,10 @@ class _GPBase:
             "jitter_escalations": self.jitter_escalations,
             "fit_info": _plain(self.fit_info),
         }
+
+
+_SAVED_KEYS = ("kernel_name", "mean_kind", "x_low", "x_width", "y_offset", "y_scale", "additional_noise", "lengthscale",
+               "outputscale", "constant", "N", "data_hash", "fit_seconds", "jitter_escalations", "fit_info")
 
 
 def _plain(obj):
@@ -618,6 +640,7 @@ class GPModel(_GPBase):
         """Load a model saved by :meth:`save`; ``data_hash`` (or ``None`` to skip the check) must match
         the hash of the data the model was fitted on, else :class:`ModelError` names both hashes."""
         d = _load_dict(path, _FORMAT_EXACT)
+        _check_model_version(path, d, _SAVED_KEYS + ("Z", "y", "noise", "jitter"))
         _check_hash(d["data_hash"], data_hash, path)
         post = _ExactPosterior(
             d["kernel_name"],
@@ -657,6 +680,7 @@ class SparseGPModel(_GPBase):
     @classmethod
     def load(cls, path, *, data_hash: str | None) -> SparseGPModel:
         d = _load_dict(path, _FORMAT_SPARSE)
+        _check_model_version(path, d, _SAVED_KEYS + ("Zi", "m", "C", "jitter"))
         _check_hash(d["data_hash"], data_hash, path)
         post = _SparsePosterior(
             d["kernel_name"],

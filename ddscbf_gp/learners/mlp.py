@@ -23,6 +23,7 @@ from .gp import (
     _FILE_VERSION,
     Prediction,
     _check_hash,
+    _check_model_version,
     _check_query,
     _load_dict,
     _plain,
@@ -140,9 +141,12 @@ class MLPModel:
 
     def save(self, path) -> None:
         """Write the model as a plain dict of tensors/primitives (``torch.save``)."""
+        from .. import __version__
+
         d = {
             "format": _FORMAT_MLP,
             "version": _FILE_VERSION,
+            "ddscbf_gp_version": __version__,
             "n": self.n,
             "N": self.N,
             "hidden": list(self.hidden),
@@ -162,6 +166,8 @@ class MLPModel:
     def load(cls, path, *, data_hash: str | None) -> MLPModel:
         """Load a model saved by :meth:`save`; a different ``data_hash`` raises :class:`ModelError`."""
         d = _load_dict(path, _FORMAT_MLP)
+        _check_model_version(path, d, ("n", "N", "hidden", "activation", "state", "x_mean", "x_scale", "y_mean", "y_scale",
+                                       "data_hash", "fit_seconds", "fit_info"))
         _check_hash(d["data_hash"], data_hash, path)
         net = _build_net(int(d["n"]), tuple(d["hidden"]), d["activation"])
         net.load_state_dict(d["state"])
