@@ -109,6 +109,21 @@ class Barrier:
             hess = torch.stack(rows, dim=1)
         return BarrierEval(val.detach(), grad.detach(), hess.detach())
 
+    def is_quadratic(self) -> bool:
+        """Whether h is a quadratic polynomial on X: its second-order Taylor expansion is exact
+        (to 1e-9 relative) between the points of a 5-per-axis grid of X and their offsets, so
+        ½Fᵀ∇²hF·dt is the paper estimator's exact bias. Cached."""
+        if getattr(self, "_quadratic", None) is None:
+            x = self.domain.grid(5)
+            lo, hi = self.domain.tensors()
+            v = 0.37 * (hi - lo) * torch.cos(torch.arange(x.shape[0] * self.n, dtype=x.dtype).reshape(x.shape) * 1.7)
+            ev = self.autograd(x)
+            taylor = ev.value + (ev.grad * v).sum(-1) + 0.5 * torch.einsum("bn,bnm,bm->b", v, ev.hess, v)
+            actual = self.h(x + v)
+            scale = float((actual - ev.value).abs().max()) + float(ev.value.abs().max())
+            self._quadratic = bool((actual - taylor).abs().max() <= 1e-9 * max(scale, 1e-300))
+        return self._quadratic
+
     def lie(self, f: torch.Tensor, g: torch.Tensor, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(L_f h (B,), L_g h (B, p))`` from ``f (B, n)``, ``g (B, n, p)`` and ``∇h (B, n)``."""
         return (grad * f).sum(-1), torch.einsum("bn,bnp->bp", grad, g)

@@ -224,7 +224,7 @@ def fit(
             model = fit_gp(ds.points, y, se, kernel=kernel, seed=seed, sparse=True if learner == "gp-sparse" else None)
         fit_seconds = time.perf_counter() - t0
         grid = system.barrier.dense_points(10_000)
-        m = compute_margin(margin, model, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(), grid=grid,
+        m = compute_margin(margin, model, X=ds.points, y=y, se=se, bias_fn=ds.bias_function(system), grid=grid,
                            domain=system.dynamics.domain, delta=delta, beta=beta)
         model.save(out)
         ev = evaluate(model, m, grid, system.oracle.delta(grid, system.barrier)) if system.oracle is not None else None
@@ -324,11 +324,19 @@ def verify(
     except DDSCBFError as exc:
         _fail(exc)
     table = Table(title=f"verification · {ctx.experiment.name} · {'quick' if quick else 'full'} · seed {seed}")
-    for col in ("check", "statistic", "bound", "passed", "seconds"):
+    for col in ("check", "statistic", "bound", "passed", "controls failed", "verdict", "seconds"):
         table.add_column(col)
+    colour = {"pass": "green", "fail": "red", "inconclusive": "yellow"}
     for r in results:
-        table.add_row(r.name, f"{r.statistic:.4g}", f"{r.bound:.4g}", "[green]yes[/]" if r.passed else "[red]no[/]", f"{r.seconds:.1f}")
+        failed = sum(not c.passed for c in r.negative_controls)
+        table.add_row(r.name, f"{r.statistic:.4g}", f"{r.bound:.4g}", "[green]yes[/]" if r.passed else "[red]no[/]",
+                      f"{failed}/{len(r.negative_controls)}", f"[{colour[r.verdict]}]{r.verdict}[/]", f"{r.seconds:.1f}")
     console.print(table)
+    counts = {v: sum(r.verdict == v for r in results) for v in ("pass", "fail", "inconclusive")}
+    console.print(", ".join(f"{k} {v}" for k, v in counts.items()))
+    for r in results:
+        if r.verdict == "inconclusive":
+            console.print(f"[yellow]{r.name}[/] inconclusive: {r.reason}")
     payload = {"checks": [r.to_dict() for r in results], "seed": seed, "quick": quick, "experiment": ctx.experiment.name,
                "provenance": provenance()}
     if json_path:

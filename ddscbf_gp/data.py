@@ -122,6 +122,37 @@ class Dataset:
             return self.bias_paper.abs()
         return torch.zeros_like(self.bias_paper)
 
+    def bias_function(self, system: System, estimator: str | None = None):
+        """``x (B, n) ↦ |bias(x)| (B,)``: the estimator's deterministic bias as a function of the state,
+        for margins that need its sup over C (not its values at the training points).
+
+        ``quadratic_variation``: 0 (unbiased under Euler–Maruyama for any h). ``paper``: ``|½FᵀHF·dt|``
+        and ``drift_shifted``: 0 — both exact only for a quadratic barrier, so a non-quadratic h raises
+        :class:`ConfigError` (the leading-order formula is not a bound). ``F = f + g u`` at the data's
+        input, which must then be the same at every point.
+        """
+        est = Estimator.parse(estimator or self.estimator)
+        if est is Estimator.QUADRATIC_VARIATION:
+            return lambda x: torch.zeros(x.shape[0], dtype=torch.float64)
+        if not system.barrier.is_quadratic():
+            raise ConfigError(
+                f"estimator: {est.value!r} has a bias bound only for a quadratic barrier (½FᵀHF·dt is its leading "
+                f"term, not a bound, for h = {system.barrier.name}); use estimator='quadratic_variation'"
+            )
+        if est is Estimator.DRIFT_SHIFTED:
+            return lambda x: torch.zeros(x.shape[0], dtype=torch.float64)
+        u0 = self.inputs[:1].to(torch.float64)
+        if not bool((self.inputs == self.inputs[:1]).all()):
+            raise ConfigError("inputs: the paper estimator's bias ½FᵀHF·dt depends on u; a bias function over C needs "
+                              "data taken at one common input (default 0)")
+        dt = self.dt
+
+        def bias(x: torch.Tensor) -> torch.Tensor:
+            x = x.to(torch.float64)
+            return point_terms(system, x, u0.expand(x.shape[0], -1), dt)["bias_paper"].abs()
+
+        return bias
+
     def with_estimator(self, estimator: str) -> Dataset:
         """The same samples, re-estimated with another estimator (no re-sampling)."""
         return replace(self, estimator=Estimator.parse(estimator).value)

@@ -285,6 +285,7 @@ def compute_margin(
     beta: float = 2.0,
     epsilon: float = 0.0,
     lipschitz_delta: float | None = None,
+    bias_fn=None,
 ) -> Margin:
     """The margin of the given ``kind`` for a fitted learner.
 
@@ -293,7 +294,11 @@ def compute_margin(
     C (the sup is taken over them); ``domain``: the state box X (``paper`` with a GP's L_Δ, and
     ``lederer``); ``delta`` ∈ (0, 1): failure probability; ``beta`` > 0 (``beta`` kind);
     ``epsilon`` ≥ 0: Proposition 1's ε, added to every kind; ``lipschitz_delta``: a known
-    Lipschitz constant of Δ (``paper``).
+    Lipschitz constant of Δ (``paper``); ``bias_fn``: ``x (B, n) ↦ |bias(x)| (B,)``, the estimator's
+    bias as a function of the state (:meth:`Dataset.bias_function`). ``lederer`` adds its sup over
+    the grid of C (the GP learns Δ + bias, and |Δ − μ| ≤ |Δ + b − μ| + sup_C |b|); a non-zero
+    ``bias_bound`` without ``bias_fn`` is refused there (the max over the training points is not a
+    bound over C). ``paper`` uses ``bias_bound`` (else ``bias_fn`` at the training points) in its δ.
 
     Breakdown keys — ``paper``: eta, delta, theta, L, L_mu, L_delta, L_delta_source,
     fill_distance, sigma (= η + δ + 2θ), epsilon, total (= σ + ε), confidence_delta;
@@ -362,6 +367,8 @@ def compute_margin(
         raise ConfigError(f"domain: required for the {kind.value!r} margin (the state box X)")
 
     if kind is MarginKind.PAPER:
+        if bias_bound is None and bias_fn is not None:
+            bias_bound = torch.as_tensor(bias_fn(_as_points(X, n, "X")), dtype=torch.float64).abs()
         return _paper_margin(
             model,
             X=X,
@@ -374,12 +381,19 @@ def compute_margin(
             epsilon=epsilon,
             lipschitz_delta=lipschitz_delta,
         )
-    bias_max = 0.0
-    if bias_bound is not None:
-        bb = _as_vector(bias_bound, int(getattr(model, "N", len(bias_bound))), "bias_bound")
-        if (bb < 0).any():
-            raise ConfigError("bias_bound: must be >= 0 (a bound on |bias|)")
-        bias_max = float(bb.max())
+    if bias_fn is not None:
+        bias_max = float(torch.as_tensor(bias_fn(grid), dtype=torch.float64).abs().max())
+    else:
+        bias_max = 0.0
+        if bias_bound is not None:
+            bb = _as_vector(bias_bound, int(getattr(model, "N", len(bias_bound))), "bias_bound")
+            if (bb < 0).any():
+                raise ConfigError("bias_bound: must be >= 0 (a bound on |bias|)")
+            if float(bb.max()) > 0.0:
+                raise ConfigError(
+                    "bias_fn: the lederer margin needs the estimator's bias as a function of x (its sup over C, "
+                    "e.g. Dataset.bias_function(system)), not bias_bound at the training points"
+                )
     return _lederer_margin(model, grid=grid, domain=domain, delta=delta, epsilon=epsilon, bias_max=bias_max)
 
 
@@ -521,8 +535,8 @@ def _lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.
         "notes": [
             "Delta is assumed to be a sample of the fitted GP prior (hyper-parameters as fitted)",
             "delta split by a union bound: delta/2 for Thm 3.1, delta/2 for the Lipschitz constant (Thm 3.2)",
-            "Thm 3.1 needs zero-mean noise: with a biased estimator the GP learns Delta + bias, so the bias "
-            "bound's max over the training points is added (|Delta - mu| <= |Delta + b - mu| + sup|b|)",
+            "Thm 3.1 needs zero-mean noise: with a biased estimator the GP learns Delta + bias, so the sup over "
+            "the grid of C of the estimator's bias |b(x)| is added (|Delta - mu| <= |Delta + b - mu| + sup_C|b|)",
         ]
         + (
             [

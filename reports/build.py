@@ -198,7 +198,7 @@ def write_results(out: Path, specs: list[dict], payloads: dict, size: str) -> No
 def write_recordings(out: Path, cache_dir: Path, specs: list[dict], payloads: dict) -> list[Path]:
     """The runs' recordings (written by the pinned units) and one recording of each experiment's checks."""
     from ddscbf_gp.recording import record_checks
-    from verification import CheckResult, Curve
+    from verification import CheckResult
 
     written = []
     for s in specs:
@@ -217,8 +217,7 @@ def write_recordings(out: Path, cache_dir: Path, specs: list[dict], payloads: di
         if not rec.done():
             results = []
             for c in (p["check"] for p in checks):
-                curves = tuple(Curve(**cv) for cv in c["details"].get("curves", []))
-                results.append(CheckResult(c["name"], _num(c["statistic"]), _num(c["bound"]), c["passed"], c["details"], curves, c["seconds"]))
+                results.append(CheckResult.from_dict(c))
             rid = f"verify-{name}-seed{SEED}-{checks[0]['spec']['size']}"
             record_checks(results, rec.rrd, recording_id=rid)
             rec.save({"seconds": 0.0})
@@ -226,10 +225,6 @@ def write_recordings(out: Path, cache_dir: Path, specs: list[dict], payloads: di
         write_if_changed(dest, rec.rrd.read_bytes())
         written.append(dest)
     return written
-
-
-def _num(v):
-    return float("nan") if v is None else float(v)
 
 
 def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -> dict:

@@ -4,7 +4,7 @@ Each check measures a quantity and prints it beside its bound; see :data:`REGIST
 :func:`run_checks`. This package, like the oracle baseline, may read the true diffusion b.
 """
 
-from .base import REGISTRY, CheckResult, Context, Curve, run_checks
+from .base import REGISTRY, CheckResult, Context, Control, Curve, Verdict, run_checks
 from .checks import *  # noqa: F401,F403  (registers the checks)
 
-__all__ = ["REGISTRY", "CheckResult", "Context", "Curve", "run_checks"]
+__all__ = ["REGISTRY", "CheckResult", "Context", "Control", "Curve", "Verdict", "run_checks"]

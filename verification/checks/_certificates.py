@@ -20,8 +20,8 @@ def level_set_rates(ctx: Context, config: FilterConfig, levels, K: int, horizon:
     filt = make_filter("ddscbf-gp", s, nominal(ctx), config, model=gp, margin=margin)
     rows = []
     for i, c in enumerate(levels):
-        x0 = level_set_states(ctx, c, K, stream=100 + i)
-        res = rollout(s, filt, x0, dt=ctx.experiment.dt, horizon=horizon, seed=ctx.seed * 7 + i)
+        x0 = level_set_states(ctx, c, K, "certificates", i)
+        res = rollout(s, filt, x0, dt=ctx.experiment.dt, horizon=horizon, seed=ctx.seed_for("certificates", i))
         prop = wilson(int(res.safe.sum()), K)
         rows.append({
             "level": c, "h0_over_sup": float((s.barrier.value(x0) / s.barrier.sup()).mean()), "safe": prop.k,
@@ -37,7 +37,7 @@ def strict_hypothesis(ctx: Context, margin_value: float, epsilon: float) -> dict
     s = ctx.system
     _, gp, _ = fitted(ctx)
     # the dense grid plus the maximiser of h, where ∇h = 0 (grids rarely hit it exactly)
-    grid = torch.cat([s.barrier.dense_points(ctx.size(2500, 10_000), seed=ctx.seed), s.barrier.argmax().unsqueeze(0)])
+    grid = torch.cat([s.barrier.dense_points(ctx.size(2500, 10_000)), s.barrier.argmax().unsqueeze(0)])
     dyn = s.dynamics
     grad = s.barrier.gradient(grid)
     lf, lg = s.barrier.lie(dyn.f(grid), dyn.g(grid), grad)

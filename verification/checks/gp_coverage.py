@@ -17,12 +17,12 @@ def gp_coverage(ctx: Context) -> CheckResult:
     s, exp = ctx.system, ctx.experiment
     ds, gp, _ = fitted(ctx)
     y, se = ds.estimate()
-    grid = s.barrier.dense_points(ctx.size(2500, 10_000), seed=ctx.seed)
+    grid = s.barrier.dense_points(ctx.size(2500, 10_000))
     true = s.oracle.delta(grid, s.barrier)
     delta = exp.gp.delta
     per = {}
     for kind in KINDS:
-        m = compute_margin(kind, gp, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(), grid=grid,
+        m = compute_margin(kind, gp, X=ds.points, y=y, se=se, bias_fn=ds.bias_function(s), grid=grid,
                            domain=s.dynamics.domain, delta=delta, beta=exp.gp.beta)
         ev = evaluate(gp, m, grid, true)
         per[kind] = {"coverage": ev["coverage"]["margin"], "global_margin": m.global_value, "heuristic": m.heuristic,

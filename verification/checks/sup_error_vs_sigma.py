@@ -15,11 +15,11 @@ ALPHA = 0.05
 def sup_error_vs_sigma(ctx: Context) -> CheckResult:
     s = ctx.system
     R = ctx.size(3, 10)
-    grid = s.barrier.dense_points(ctx.size(2500, 10_000), seed=ctx.seed)
+    grid = s.barrier.dense_points(ctx.size(2500, 10_000))
     true = s.oracle.delta(grid, s.barrier)
     sups, sigmas = [], []
     for r in range(R):
-        _, gp, margin = fitted(ctx, seed_offset=r)
+        _, gp, margin = fitted(ctx, replicate=r)
         mu = gp.predict(grid).mean
         sups.append(float((mu - true).abs().max()))
         sigmas.append(float(margin.global_value))
