@@ -34,7 +34,22 @@ class Curve:
     bound_label: str = "bound"
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("name", "x", "y", "xlabel", "ylabel", "bound", "y_lo", "y_hi", "logx", "logy", "bound_label")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "name",
+                "x",
+                "y",
+                "xlabel",
+                "ylabel",
+                "bound",
+                "y_lo",
+                "y_hi",
+                "logx",
+                "logy",
+                "bound_label",
+            )
+        }
 
 
 @dataclass(frozen=True)
@@ -48,8 +63,13 @@ class Control:
     note: str = ""
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "passed": bool(self.passed), "statistic": _num(self.statistic), "bound": _num(self.bound),
-                "note": self.note}
+        return {
+            "name": self.name,
+            "passed": bool(self.passed),
+            "statistic": _num(self.statistic),
+            "bound": _num(self.bound),
+            "note": self.note,
+        }
 
 
 class Verdict:
@@ -78,7 +98,11 @@ class CheckResult:
 
     @property
     def conclusive(self) -> bool:
-        return bool(self.negative_controls) and not any(c.passed for c in self.negative_controls) and not self.gate_reason
+        return (
+            bool(self.negative_controls)
+            and not any(c.passed for c in self.negative_controls)
+            and not self.gate_reason
+        )
 
     @property
     def reason(self) -> str:
@@ -88,8 +112,10 @@ class CheckResult:
             why.append("no negative control")
         held = [c.name for c in self.negative_controls if c.passed]
         if held:
-            why.append(f"negative control(s) {', '.join(held)} did not fail under these settings, so the check cannot "
-                       "tell them from the real thing")
+            why.append(
+                f"negative control(s) {', '.join(held)} did not fail under these settings, so the check cannot "
+                "tell them from the real thing"
+            )
         return "; ".join(why)
 
     @property
@@ -116,12 +142,23 @@ class CheckResult:
     @classmethod
     def from_dict(cls, d: dict) -> CheckResult:
         """Rebuild from :meth:`to_dict` (curves are kept inside ``details``)."""
-        ctrls = tuple(Control(c["name"], c["passed"], _unnum(c["statistic"]), _unnum(c["bound"]), c.get("note", ""))
-                      for c in d.get("negative_controls", []))
+        ctrls = tuple(
+            Control(c["name"], c["passed"], _unnum(c["statistic"]), _unnum(c["bound"]), c.get("note", ""))
+            for c in d.get("negative_controls", [])
+        )
         gate = d.get("gate_reason", "") or ""
         curves = tuple(Curve(**cv) for cv in d.get("details", {}).get("curves", []))
-        return cls(d["name"], _unnum(d["statistic"]), _unnum(d["bound"]), d["passed"], d.get("details", {}), curves,
-                   d.get("seconds", 0.0), ctrls, gate)
+        return cls(
+            d["name"],
+            _unnum(d["statistic"]),
+            _unnum(d["bound"]),
+            d["passed"],
+            d.get("details", {}),
+            curves,
+            d.get("seconds", 0.0),
+            ctrls,
+            gate,
+        )
 
 
 def _unnum(v):
@@ -163,7 +200,9 @@ class Context:
     tag: str = ""  # distinguishes derived settings of one system (e.g. "noise x10") in the stream keys
 
     @classmethod
-    def build(cls, experiment: str | Experiment = "pendulum", *, quick: bool = False, seed: int = 0) -> Context:
+    def build(
+        cls, experiment: str | Experiment = "pendulum", *, quick: bool = False, seed: int = 0
+    ) -> Context:
         exp = load_experiment(experiment) if isinstance(experiment, str) else experiment
         return cls(exp, load_system(exp.system, noise_scale=exp.noise_scale), quick, seed)
 
@@ -174,8 +213,13 @@ class Context:
         key = ("noise", float(factor))
         if key not in self.cache:
             exp = self.experiment.with_overrides(noise_scale=self.experiment.noise_scale * factor)
-            self.cache[key] = Context(exp, load_system(exp.system, noise_scale=exp.noise_scale), self.quick, self.seed,
-                                      tag=f"{self.tag}|noise x{factor:g}")
+            self.cache[key] = Context(
+                exp,
+                load_system(exp.system, noise_scale=exp.noise_scale),
+                self.quick,
+                self.seed,
+                tag=f"{self.tag}|noise x{factor:g}",
+            )
         return self.cache[key]
 
     def size(self, quick, full):
@@ -186,7 +230,11 @@ class Context:
         system, then by check, then by task (``SeedSequence(seed, spawn_key=k)`` is exactly the
         child that ``spawn`` gives along the path ``k``; the system and check keys are stable CRC-32s
         of their names), so no two systems, checks or tasks share random numbers."""
-        key = (zlib.crc32(f"{self.experiment.name}{self.tag}".encode()), zlib.crc32(check.encode()), *map(int, task))
+        key = (
+            zlib.crc32(f"{self.experiment.name}{self.tag}".encode()),
+            zlib.crc32(check.encode()),
+            *map(int, task),
+        )
         return np.random.SeedSequence(self.seed, spawn_key=key)
 
     def seed_for(self, check: str, *task: int) -> int:
@@ -209,7 +257,9 @@ def register(name: str):
     return deco
 
 
-def run_checks(names=None, *, context: Context, progress: Callable[[str], None] | None = None) -> list[CheckResult]:
+def run_checks(
+    names=None, *, context: Context, progress: Callable[[str], None] | None = None
+) -> list[CheckResult]:
     """Run the named checks (all if ``names`` is empty) in registry order."""
     from . import checks  # noqa: F401  (registers the checks)
 

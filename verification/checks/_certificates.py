@@ -6,38 +6,119 @@ import numpy as np
 import torch
 
 from ddscbf_gp.filters import FilterConfig, make_filter
+from ddscbf_gp.margins import compute_margin
 from ddscbf_gp.montecarlo import rollout
 from ddscbf_gp.stats import wilson
 
 from ..base import Context
-from ._common import fitted, level_set_states, nominal
+from ._common import control, fitted, grid_of_C, level_set_states, nominal
+
+DISCRIMINATING_NOISE = (
+    10.0  # the sweep's largest scale (DESIGN.md §4): on the pendulum the CBF falls below the certificates
+)
+GATE_INFEASIBLE = 0.01  # Proposition 1's hypothesis may fail on at most this fraction of the grid of C …
+GATE_FALLBACK = 0.01  # … and at most this share of the simulated steps may fall back, else the strict check is inconclusive
+CONTROLS = ("cbf", "ddscbf-gp without margin")
 
 
-def level_set_rates(ctx: Context, config: FilterConfig, levels, K: int, horizon: float):
-    """Safe rates with Wilson intervals and fallback counts per level set ``h(x₀) = c·sup_C h``."""
+def level_set_rates(
+    ctx: Context, config: FilterConfig, levels, K: int, horizon: float, check: str
+) -> tuple[dict, object]:
+    """Safe rates with Wilson intervals, fallbacks and box exits per level set ``h(x₀) = c·sup_C h`` for the
+    DDSCBF-GP filter and its negative controls (the plain CBF, Δ̂ ≡ 0 and no margin; the same GP without its
+    margin), on common random numbers: ``({filter: rows}, margin)``."""
     s = ctx.system
     _, gp, margin = fitted(ctx)
-    filt = make_filter("ddscbf-gp", s, nominal(ctx), config, model=gp, margin=margin)
-    rows = []
+    nom = nominal(ctx)
+    filters = {
+        "ddscbf-gp": make_filter("ddscbf-gp", s, nom, config, model=gp, margin=margin),
+        "cbf": make_filter("cbf", s, nom, config),
+        "ddscbf-gp without margin": make_filter(
+            "ddscbf-gp", s, nom, config, model=gp, margin=compute_margin("none", gp)
+        ),
+    }
+    steps = int(round(horizon / ctx.experiment.dt))
+    out = {name: [] for name in filters}
     for i, c in enumerate(levels):
-        x0 = level_set_states(ctx, c, K, "certificates", i)
-        res = rollout(s, filt, x0, dt=ctx.experiment.dt, horizon=horizon, seed=ctx.seed_for("certificates", i))
-        prop = wilson(int(res.safe.sum()), K)
-        rows.append({
-            "level": c, "h0_over_sup": float((s.barrier.value(x0) / s.barrier.sup()).mean()), "safe": prop.k,
-            "safe_rate": prop.rate,
-            "ci95": [prop.lo, prop.hi], "trajectories": K, "fallbacks": int(res.fallbacks.sum()),
-            "trajectories_with_fallback": int((res.fallbacks > 0).sum()),
-        })
-    return rows, margin
+        x0 = level_set_states(ctx, c, K, check, i)
+        h0 = float((s.barrier.value(x0) / s.barrier.sup()).mean())
+        for name, filt in filters.items():
+            res = rollout(s, filt, x0, dt=ctx.experiment.dt, horizon=horizon, seed=ctx.seed_for(check, i))
+            prop = wilson(int(res.safe.sum()), K)
+            alive = np.where(np.isfinite(res.exit_time), np.round(res.exit_time / ctx.experiment.dt), steps)
+            out[name].append(
+                {
+                    "level": c,
+                    "h0_over_sup": h0,
+                    "safe": prop.k,
+                    "safe_rate": prop.rate,
+                    "ci95": [prop.lo, prop.hi],
+                    "trajectories": K,
+                    "fallbacks": int(res.fallbacks.sum()),
+                    "steps": int(alive.sum()),
+                    "fallback_share": float(res.fallbacks.sum() / max(alive.sum(), 1)),
+                    "trajectories_with_fallback": int((res.fallbacks > 0).sum()),
+                    "exits_via_box": int(res.left_domain.sum()),
+                }
+            )
+    return out, margin
+
+
+def run_settings(
+    ctx: Context,
+    config: FilterConfig,
+    levels,
+    K: int,
+    horizon: float,
+    check: str,
+    certificate,
+    confidence: float,
+    gate=None,
+) -> dict:
+    """The certificate judged for the filter and its controls at the pinned noise and at ``DISCRIMINATING_NOISE``."""
+    out = {}
+    for label, factor in (("pinned noise", 1.0), (f"noise ×{DISCRIMINATING_NOISE:g}", DISCRIMINATING_NOISE)):
+        sub = ctx.with_noise(factor)
+        rows, margin = level_set_rates(sub, config, levels, K, horizon, check)
+        held = {name: judge(r, certificate, confidence) for name, r in rows.items()}
+        res = {
+            "noise_factor": factor,
+            "noise_scale": sub.experiment.noise_scale,
+            "rows": rows,
+            "holds": held,
+            "margin": margin.to_dict(),
+            "worst": {n: min(r["upper"] - r["certificate"] for r in rs) for n, rs in rows.items()},
+            "min_rate_minus_certificate": {
+                n: min(r["safe_rate"] - r["certificate"] for r in rs) for n, rs in rows.items()
+            },
+            "exits_via_box": {n: sum(r["exits_via_box"] for r in rs) for n, rs in rows.items()},
+        }
+        res["controls_fail"] = all(not held[c] for c in CONTROLS)
+        res["gate_reason"] = gate(sub, margin, rows["ddscbf-gp"]) if gate else ""
+        res["conclusive"] = res["controls_fail"] and not res["gate_reason"]
+        out[label] = res
+    return out
+
+
+def control_list(primary: dict, label: str):
+    return tuple(
+        control(
+            f"{n} ({label})",
+            primary["holds"][n],
+            primary["worst"][n],
+            0.0,
+            "min over levels of (one-sided Wilson upper bound − certificate); the control fails when < 0",
+        )
+        for n in CONTROLS
+    )
 
 
 def strict_hypothesis(ctx: Context, margin_value: float, epsilon: float) -> dict:
     """Where Proposition 1's hypothesis sup_{u∈U} Âh(x) ≥ σ + ε fails on a grid of C."""
     s = ctx.system
     _, gp, _ = fitted(ctx)
-    # the dense grid plus the maximiser of h, where ∇h = 0 (grids rarely hit it exactly)
-    grid = torch.cat([s.barrier.dense_points(ctx.size(2500, 10_000)), s.barrier.argmax().unsqueeze(0)])
+    # the grid plus the maximiser of h, where ∇h = 0 (grids rarely hit it exactly)
+    grid = grid_of_C(ctx, 10_000)  # its last point is the maximiser of h, where ∇h = 0 (grids rarely hit it)
     dyn = s.dynamics
     grad = s.barrier.gradient(grid)
     lf, lg = s.barrier.lie(dyn.f(grid), dyn.g(grid), grad)
@@ -46,13 +127,15 @@ def strict_hypothesis(ctx: Context, margin_value: float, epsilon: float) -> dict
     fails = best < margin_value + epsilon
     gnorm = grad.norm(dim=-1)
     return {
-        "grid_points": int(grid.shape[0]), "fraction_infeasible": float(fails.double().mean()),
-        "infeasible_at_argmax_h": bool(fails[-1]), "argmax_h": grid[-1],
+        "grid_points": int(grid.shape[0]),
+        "fraction_infeasible": float(fails.double().mean()),
+        "infeasible_at_argmax_h": bool(fails[-1]),
+        "argmax_h": grid[-1],
         "min_grad_norm_where_infeasible": float(gnorm[fails].min()) if fails.any() else None,
         "median_h_where_infeasible": float(s.barrier.value(grid[fails]).median()) if fails.any() else None,
         "note": "where sup_u Âh < σ+ε the strict QP is infeasible and the filter applies the most-safe input "
-                "(counted as fallbacks); near ∇h = 0 (e.g. the pendulum's origin, the maximiser of h) L_g h = 0 "
-                "and no input can meet the strict condition, so Proposition 1's hypothesis fails there.",
+        "(counted as fallbacks); near ∇h = 0 (e.g. the pendulum's origin, the maximiser of h) L_g h = 0 "
+        "and no input can meet the strict condition, so Proposition 1's hypothesis fails there.",
     }
 
 

@@ -57,9 +57,14 @@ def discriminating_points(ctx: Context, count: int, draws: int) -> tuple[torch.T
         s, dt = ctx.system, ctx.experiment.dt
         cand = s.barrier.sample(2000, ctx.generator("discriminating_points"), h_min=0.05 * s.barrier.sup())
         mean, sd, pt = exact_term_moments(s, cand, dt)
-        visible = (pt["bias_paper"].abs() >= 10 * sd["paper"] / math.sqrt(draws)) & (sd["quadratic_variation"] > 0)
-        info = {"candidates": int(cand.shape[0]), "qualifying": int(visible.sum()),
-                "rule": f"|½FᵀHF·dt| ≥ 10·SD(paper term)/√{draws} and SD(QV term) > 0"}
+        visible = (pt["bias_paper"].abs() >= 10 * sd["paper"] / math.sqrt(draws)) & (
+            sd["quadratic_variation"] > 0
+        )
+        info = {
+            "candidates": int(cand.shape[0]),
+            "qualifying": int(visible.sum()),
+            "rule": f"|½FᵀHF·dt| ≥ 10·SD(paper term)/√{draws} and SD(QV term) > 0",
+        }
         if int(visible.sum()) >= count:
             c, q = cand[visible], sd["quadratic_variation"][visible]
             order = torch.argsort(q)
@@ -98,13 +103,19 @@ def fitted(ctx: Context, replicate: int = 0, estimator: str | None = None):
             ds = ctx.cache[("fitted", replicate, None)][0]
         else:
             cfg = CollectConfig(
-                points=ctx.size(min(d.points, 80), d.points), draws=ctx.size(min(d.draws, 10_000), d.draws), dt=exp.dt,
-                design=d.design, h_min=d.h_min, seed=ctx.seed_for("data", replicate),
+                points=ctx.size(min(d.points, 80), d.points),
+                draws=ctx.size(min(d.draws, 10_000), d.draws),
+                dt=exp.dt,
+                design=d.design,
+                h_min=d.h_min,
+                seed=ctx.seed_for("data", replicate),
             )
             ds = collect(ctx.system, cfg, estimator=d.estimator)
         if estimator is not None:
             ds = ds.with_estimator(estimator)
-        exp_q = exp.with_overrides(**{"gp.restarts": ctx.size(1, exp.gp.restarts)}, seed=ctx.seed_for("gp", replicate))
+        exp_q = exp.with_overrides(
+            **{"gp.restarts": ctx.size(1, exp.gp.restarts)}, seed=ctx.seed_for("gp", replicate)
+        )
         gp, margin = fit_gp_model(exp_q, ctx.system, ds)
         ctx.cache[key] = (ds, gp, margin)
     return ctx.cache[key]

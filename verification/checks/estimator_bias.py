@@ -56,7 +56,13 @@ def estimator_bias(ctx: Context) -> CheckResult:
         for e in ESTIMATORS:
             bias[e][:, j] = (ex[e] - true).numpy()
         predicted[:, j] = pt["bias_paper"].numpy()
-        ds = collect(s, CollectConfig(points=pts.shape[0], draws=n, dt=float(tau), seed=ctx.seed_for("estimator_bias", j)), points=pts)
+        ds = collect(
+            s,
+            CollectConfig(
+                points=pts.shape[0], draws=n, dt=float(tau), seed=ctx.seed_for("estimator_bias", j)
+            ),
+            points=pts,
+        )
         for e in ESTIMATORS:
             est, se = ds.estimate(e)
             mc_se[e][:, j] = se.numpy()
@@ -82,17 +88,39 @@ def estimator_bias(ctx: Context) -> CheckResult:
     matches = np.abs(bias["paper"] - predicted) <= 1e-6 * scale
     passed = bool(all(abs(sl.slope - 1) < 0.05 for sl in slopes) and matches.all() and mc_ok)
     ctrls = (
-        control("paper estimator declared unbiased (bias bound 0)", np.abs(z_unbiased_claim).max() < z,
-                float(np.abs(z_unbiased_claim).max()), z, "max |z| of (Ã − A h)/SE with no bias subtracted"),
-        control("SEs ÷ 10", 10 * max_z < z, 10 * max_z, z, "max |z| over estimators, points and τ with SE/10"),
+        control(
+            "paper estimator declared unbiased (bias bound 0)",
+            np.abs(z_unbiased_claim).max() < z,
+            float(np.abs(z_unbiased_claim).max()),
+            z,
+            "max |z| of (Ã − A h)/SE with no bias subtracted",
+        ),
+        control(
+            "SEs ÷ 10", 10 * max_z < z, 10 * max_z, z, "max |z| over estimators, points and τ with SE/10"
+        ),
     )
     curves = [
-        Curve(name="estimator_bias/paper", x=list(map(float, taus)), y=np.abs(bias["paper"]).max(0).tolist(),
-              bound=np.abs(predicted).max(0).tolist(), bound_label="½|Fᵀ∇²hF|·τ_s", xlabel="τ_s (s)",
-              ylabel="max |first-step bias| (paper)", logx=True, logy=True),
-        Curve(name="estimator_bias/unbiased_z", x=list(map(float, taus)),
-              y=np.abs(mc_z["quadratic_variation"]).max(0).tolist(), bound=[z] * len(taus), bound_label="Bonferroni z",
-              xlabel="τ_s (s)", ylabel="max |z| of QV estimates", logx=True),
+        Curve(
+            name="estimator_bias/paper",
+            x=list(map(float, taus)),
+            y=np.abs(bias["paper"]).max(0).tolist(),
+            bound=np.abs(predicted).max(0).tolist(),
+            bound_label="½|Fᵀ∇²hF|·τ_s",
+            xlabel="τ_s (s)",
+            ylabel="max |first-step bias| (paper)",
+            logx=True,
+            logy=True,
+        ),
+        Curve(
+            name="estimator_bias/unbiased_z",
+            x=list(map(float, taus)),
+            y=np.abs(mc_z["quadratic_variation"]).max(0).tolist(),
+            bound=[z] * len(taus),
+            bound_label="Bonferroni z",
+            xlabel="τ_s (s)",
+            ylabel="max |z| of QV estimates",
+            logx=True,
+        ),
     ]
     return CheckResult(
         name="estimator_bias",
@@ -100,14 +128,22 @@ def estimator_bias(ctx: Context) -> CheckResult:
         bound=1.0,
         passed=passed,
         details={
-            "tau": taus, "draws": n, "points": pts, "exact_bias": bias, "predicted_paper_bias": predicted,
+            "tau": taus,
+            "draws": n,
+            "points": pts,
+            "exact_bias": bias,
+            "predicted_paper_bias": predicted,
             "paper_bias_ratio_max_dev": float(np.abs(ratio - 1).max()),
             "paper_bias_max_abs_dev_rel": float(np.abs(bias["paper"] - predicted).max() / scale),
             "point_choice": pick,
             "pass_rule": "slopes within 1 ± 0.05, |exact bias − ½FᵀHFτ| ≤ 1e-6·max|½FᵀHFτ|, every estimator's MC |z| "
-                         "(less its bias bound) below the Bonferroni z", "slopes": [sl.to_dict() for sl in slopes],
-            "unbiased_exact_max_abs": exact_zero, "mc_z": mc_z, "mc_z_paper_declared_unbiased": z_unbiased_claim,
-            "z_crit": z, "delta_fit": fits,
+            "(less its bias bound) below the Bonferroni z",
+            "slopes": [sl.to_dict() for sl in slopes],
+            "unbiased_exact_max_abs": exact_zero,
+            "mc_z": mc_z,
+            "mc_z_paper_declared_unbiased": z_unbiased_claim,
+            "z_crit": z,
+            "delta_fit": fits,
             "false_failure_probability": f"≤ {ALPHA} for the Monte-Carlo z-scores (Bonferroni); the exact parts are deterministic",
         },
         curves=tuple(curves),

@@ -29,11 +29,22 @@ def l1_curves(ctx: Context, pts: torch.Tensor, ns, M: int, check: str = "lln_l1"
     true = s.oracle.delta(pts, s.barrier)
     out = {}
     for j, n in enumerate(ns):
-        ds = collect(s, CollectConfig(points=P * M, draws=int(n), dt=dt, seed=ctx.seed_for(check, j)), points=pts.repeat(M, 1))
+        ds = collect(
+            s,
+            CollectConfig(points=P * M, draws=int(n), dt=dt, seed=ctx.seed_for(check, j)),
+            points=pts.repeat(M, 1),
+        )
         for e in ("quadratic_variation", "paper"):
             est, se = ds.estimate(e)
             err = (est.reshape(M, P) - true).abs().numpy()
-            d = out.setdefault(e, {"l1": np.zeros((P, len(ns))), "l1_se": np.zeros((P, len(ns))), "mean_se": np.zeros((P, len(ns)))})
+            d = out.setdefault(
+                e,
+                {
+                    "l1": np.zeros((P, len(ns))),
+                    "l1_se": np.zeros((P, len(ns))),
+                    "mean_se": np.zeros((P, len(ns))),
+                },
+            )
             d["l1"][:, j] = err.mean(0)
             d["l1_se"][:, j] = err.std(0, ddof=1) / np.sqrt(M)
             d["mean_se"][:, j] = se.reshape(M, P).mean(0).numpy()
@@ -68,22 +79,49 @@ def lln_l1(ctx: Context) -> CheckResult:
     # control 2: the CLT band built from SEs divided by 10
     small = np.abs(l1 - expected / 10) <= band / 10
     ctrls = (
-        control("paper estimator (bias ½FᵀHF·dt) under the −½ rule", p_ok, worst_p, -0.5,
-                f"its L1 error plateaus at |bias| (exact: {np.abs(bias_exact).min():.3g}–{np.abs(bias_exact).max():.3g}); "
-                f"L1 at n = {ns[-1]}: {lp[:, -1].min():.3g}–{lp[:, -1].max():.3g}"),
-        control("QV with SEs ÷ 10 in the CLT band", bool(small.all()), float(np.abs(l1 / (expected / 10)).max()), 1.0,
-                "max ratio of measured L1 to the ÷10 CLT prediction"),
+        control(
+            "paper estimator (bias ½FᵀHF·dt) under the −½ rule",
+            p_ok,
+            worst_p,
+            -0.5,
+            f"its L1 error plateaus at |bias| (exact: {np.abs(bias_exact).min():.3g}–{np.abs(bias_exact).max():.3g}); "
+            f"L1 at n = {ns[-1]}: {lp[:, -1].min():.3g}–{lp[:, -1].max():.3g}",
+        ),
+        control(
+            "QV with SEs ÷ 10 in the CLT band",
+            bool(small.all()),
+            float(np.abs(l1 / (expected / 10)).max()),
+            1.0,
+            "max ratio of measured L1 to the ÷10 CLT prediction",
+        ),
     )
     curves = tuple(
-        Curve(name=f"lln_l1/point{i}", x=list(map(float, ns)), y=l1[i].tolist(),
-              y_lo=(l1[i] - 2 * cur["quadratic_variation"]["l1_se"][i]).tolist(),
-              y_hi=(l1[i] + 2 * cur["quadratic_variation"]["l1_se"][i]).tolist(), bound=expected[i].tolist(),
-              bound_label="√(2/π)·SD/√n (CLT)", xlabel="n (draws)", ylabel="E|Ãh − Ah| (QV, library)", logx=True, logy=True)
+        Curve(
+            name=f"lln_l1/point{i}",
+            x=list(map(float, ns)),
+            y=l1[i].tolist(),
+            y_lo=(l1[i] - 2 * cur["quadratic_variation"]["l1_se"][i]).tolist(),
+            y_hi=(l1[i] + 2 * cur["quadratic_variation"]["l1_se"][i]).tolist(),
+            bound=expected[i].tolist(),
+            bound_label="√(2/π)·SD/√n (CLT)",
+            xlabel="n (draws)",
+            ylabel="E|Ãh − Ah| (QV, library)",
+            logx=True,
+            logy=True,
+        )
         for i in range(pts.shape[0])
     ) + (
-        Curve(name="lln_l1/paper", x=list(map(float, ns)), y=lp.max(0).tolist(), bound=[float(np.abs(bias_exact).max())] * len(ns),
-              bound_label="|½FᵀHF·dt| (exact bias)", xlabel="n (draws)", ylabel="max E|Ãh − Ah| (paper, library)",
-              logx=True, logy=True),
+        Curve(
+            name="lln_l1/paper",
+            x=list(map(float, ns)),
+            y=lp.max(0).tolist(),
+            bound=[float(np.abs(bias_exact).max())] * len(ns),
+            bound_label="|½FᵀHF·dt| (exact bias)",
+            xlabel="n (draws)",
+            ylabel="max E|Ãh − Ah| (paper, library)",
+            logx=True,
+            logy=True,
+        ),
     )
     return CheckResult(
         name="lln_l1",
@@ -91,14 +129,24 @@ def lln_l1(ctx: Context) -> CheckResult:
         bound=-0.5,
         passed=passed,
         details={
-            "points": pts, "point_choice": pick, "n": ns, "replications": M, "true_delta": true, "sd_qv_term": sd["quadratic_variation"],
-            "sd_paper_term": sd["paper"], "paper_bias_exact": bias_exact, "l1": cur, "clt": expected, "within_clt_band": within,
-            "slopes": [sl.to_dict() for sl in slopes], "paper_slopes": [sl.to_dict() for sl in p_slopes],
+            "points": pts,
+            "point_choice": pick,
+            "n": ns,
+            "replications": M,
+            "true_delta": true,
+            "sd_qv_term": sd["quadratic_variation"],
+            "sd_paper_term": sd["paper"],
+            "paper_bias_exact": bias_exact,
+            "l1": cur,
+            "clt": expected,
+            "within_clt_band": within,
+            "slopes": [sl.to_dict() for sl in slopes],
+            "paper_slopes": [sl.to_dict() for sl in p_slopes],
             "slope_band": [-0.5 - SLOPE_TOL, -0.5 + SLOPE_TOL],
             "pass_rule": f"QV (collect + Dataset.estimate): every point's log-log slope within −½ ± {SLOPE_TOL} and every "
-                         "L1 inside its CLT band",
+            "L1 inside its CLT band",
             "false_failure_probability": f"≤ {ALPHA} for the CLT bands (Bonferroni, z = {z:.2f}); the slope band "
-                                        f"±{SLOPE_TOL} is ≥ 6 SE of the fitted slope (M = {M})",
+            f"±{SLOPE_TOL} is ≥ 6 SE of the fitted slope (M = {M})",
         },
         curves=curves,
         negative_controls=ctrls,

@@ -1,39 +1,97 @@
-"""Relaxed mode: safe rate on [0, T] against Kushner's finite-time certificate (h(x₀)/sup_C h)·e^{−αT}."""
+"""Relaxed mode: safe rate on [0, T] against Kushner's finite-time certificate (h(x₀)/sup_C h)·e^{−αT}.
+
+A lower-bound certificate is met by any safe-enough controller, so the check is judged where the
+theory discriminates: at the noise scale ×10 (DESIGN.md §4's largest sweep scale), where the
+plain CBF can fall below the certificate. Negative controls, same states and Brownian paths: the
+plain CBF (Δ̂ ≡ 0, no margin) and DDSCBF-GP with its margin removed must fail. The pinned-noise run
+is reported beside it with its own controls (there the certificate usually cannot discriminate).
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
 from ..base import CheckResult, Context, Curve, register
-from ._certificates import judge, kushner_finite, level_set_rates
+from ._certificates import DISCRIMINATING_NOISE, control_list, kushner_finite, run_settings
 
 CONFIDENCE = 0.999
+VACUOUS = 0.05  # a certificate below this everywhere cannot be evidence: inconclusive
 
 
 @register("prob_bound_finite")
 def prob_bound_finite(ctx: Context) -> CheckResult:
     exp = ctx.experiment
-    levels = ctx.size([0.3, 0.6, 0.9], [0.2, 0.4, 0.6, 0.8, 0.95])
+    levels = ctx.size([0.5, 0.75, 0.95], [0.2, 0.4, 0.6, 0.8, 0.95])
     K = ctx.size(200, 1000)
     alpha, T = exp.filter.alpha, exp.horizon
-    rows, margin = level_set_rates(ctx, dataclasses.replace(exp.filter, mode="relaxed"), levels, K, T)
-    passed = judge(rows, lambda r: kushner_finite(r["h0_over_sup"], alpha, T), CONFIDENCE)
-    for r in rows:
-        r["c_martingale"] = max(0.0, r["h0_over_sup"] - alpha * T)
+    cfg = dataclasses.replace(exp.filter, mode="relaxed")
+    runs = run_settings(
+        ctx,
+        cfg,
+        levels,
+        K,
+        T,
+        "prob_bound_finite",
+        lambda r: kushner_finite(r["h0_over_sup"], alpha, T),
+        CONFIDENCE,
+    )
+    label = f"noise ×{DISCRIMINATING_NOISE:g}"
+    primary = runs[label]
+    for run in runs.values():
+        for rows in run["rows"].values():
+            for r in rows:
+                r["c_martingale"] = max(0.0, r["h0_over_sup"] - alpha * T)
+    rows = primary["rows"]["ddscbf-gp"]
+    cert_max = max(r["certificate"] for r in rows)
+    vacuous = (
+        (
+            f"the certificate is at most {cert_max:.2g} at these levels (e^(−αT) = {kushner_finite(1.0, alpha, T):.2g}): "
+            "vacuous, any controller meets it"
+        )
+        if cert_max < VACUOUS
+        else ""
+    )
     return CheckResult(
         name="prob_bound_finite",
-        statistic=min(r["safe_rate"] - r["certificate"] for r in rows),
+        statistic=primary["min_rate_minus_certificate"]["ddscbf-gp"],
         bound=0.0,
-        passed=passed,
+        passed=bool(primary["holds"]["ddscbf-gp"]),
         details={
-            "levels": rows, "alpha": alpha, "horizon": T, "trajectories": K, "margin": margin.to_dict(),
-            "statistic_is": "min over levels of (safe rate − certificate)",
+            "setting": label,
+            "runs": runs,
+            "levels": rows,
+            "alpha": alpha,
+            "horizon": T,
+            "trajectories": K,
+            "largest_certificate": cert_max,
+            "pinned_noise": {
+                "holds": runs["pinned noise"]["holds"],
+                "conclusive": runs["pinned noise"]["conclusive"],
+                "label": "pinned noise: reported, not the verdict (the CBF meets the certificate there "
+                "whenever its controls hold)",
+            },
+            "statistic_is": f"min over levels of (safe rate − certificate) of DDSCBF-GP at {label}",
             "certificates": "Kushner finite-time: (h₀/sup h)·e^{−αT}; c-martingale with c = α·sup_C h: h₀/sup h − αT",
             "pass_rule": f"no {100 * CONFIDENCE:g}% Wilson upper bound falls below the Kushner certificate",
-            "false_failure_probability": f"≤ {len(rows) * (1 - CONFIDENCE) / 2:.1e} if the certificate holds",
+            "exits_via_box": primary["exits_via_box"],
+            "exits_note": "exits through the box face of X with h > 0 count as unsafe (C = {h ≥ 0} ∩ X) but lie outside "
+            "Kushner's argument for h; counted separately",
+            "false_failure_probability": f"≤ {len(rows) * (1 - CONFIDENCE):.1e} if the certificate holds (one-sided Wilson, "
+            "union over levels)",
         },
-        curves=(Curve(name="prob_bound_finite", x=[r["h0_over_sup"] for r in rows], y=[r["safe_rate"] for r in rows],
-                      y_lo=[r["ci95"][0] for r in rows], y_hi=[r["ci95"][1] for r in rows],
-                      bound=[r["certificate"] for r in rows], bound_label="(h₀/sup h)·e^{−αT}", xlabel="h(x₀)/sup_C h",
-                      ylabel="safe rate on [0, T] (relaxed)"),),
+        curves=(
+            Curve(
+                name="prob_bound_finite",
+                x=[r["h0_over_sup"] for r in rows],
+                y=[r["safe_rate"] for r in rows],
+                y_lo=[r["ci95"][0] for r in rows],
+                y_hi=[r["ci95"][1] for r in rows],
+                bound=[r["certificate"] for r in rows],
+                bound_label="(h₀/sup h)·e^{−αT}",
+                xlabel="h(x₀)/sup_C h",
+                ylabel=f"safe rate on [0, T] (relaxed, {label})",
+            ),
+        ),
+        negative_controls=control_list(primary, label),
+        gate_reason=vacuous,
     )

@@ -1,41 +1,122 @@
-"""Proposition 1: strict-mode safe rates from level sets h(x₀) = c·sup_C h against h(x₀)/sup_C h."""
+"""Proposition 1: strict-mode safe rates from level sets h(x₀) = c·sup_C h against h(x₀)/sup_C h.
+
+Judged at the noise scale ×10 (where the plain CBF can fall below the certificate), with the
+plain CBF (Δ̂ ≡ 0, no margin) and DDSCBF-GP without its margin as negative controls on the same
+states and Brownian paths; the pinned-noise run is reported beside it. Proposition 1's hypothesis
+(sup_{u∈U} Âh ≥ σ + ε on C) is a gate: where it fails on more than 1% of C, or more than 1% of the
+simulated steps fall back to the most-safe input, the check is inconclusive with that reason.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
 from ..base import CheckResult, Context, Curve, register
-from ._certificates import judge, level_set_rates, strict_hypothesis
+from ._certificates import (
+    DISCRIMINATING_NOISE,
+    GATE_FALLBACK,
+    GATE_INFEASIBLE,
+    control_list,
+    run_settings,
+    strict_hypothesis,
+)
 
 CONFIDENCE = 0.999
+
+
+def _gate(eps):
+    def gate(sub: Context, margin, rows) -> str:
+        hyp = strict_hypothesis(sub, margin.global_value, eps)
+        share = sum(r["fallbacks"] for r in rows) / max(sum(r["steps"] for r in rows), 1)
+        why = []
+        if hyp["fraction_infeasible"] > GATE_INFEASIBLE:
+            why.append(
+                f"Proposition 1's hypothesis sup_u Âh ≥ σ + ε fails on {100 * hyp['fraction_infeasible']:.1f}% "
+                f"of C (> {100 * GATE_INFEASIBLE:g}%)"
+            )
+        if share > GATE_FALLBACK:
+            why.append(
+                f"{100 * share:.1f}% of the simulated steps fell back to the most-safe input (> {100 * GATE_FALLBACK:g}%)"
+            )
+        gate.last = {"hypothesis": hyp, "fallback_share": share}
+        return "; ".join(why)
+
+    return gate
 
 
 @register("prob_bound_strict")
 def prob_bound_strict(ctx: Context) -> CheckResult:
     exp = ctx.experiment
-    levels = ctx.size([0.3, 0.6, 0.9], [0.2, 0.4, 0.6, 0.8, 0.95])
+    levels = ctx.size([0.5, 0.75, 0.95], [0.2, 0.4, 0.6, 0.8, 0.95])
     K = ctx.size(200, 1000)
     eps = exp.filter.epsilon
     cfg = dataclasses.replace(exp.filter, mode="strict", margin_scope="global")
-    rows, margin = level_set_rates(ctx, cfg, levels, K, exp.horizon)
-    passed = judge(rows, lambda r: r["h0_over_sup"], CONFIDENCE)
-    hyp = strict_hypothesis(ctx, margin.global_value, eps)
-    worst = min(r["upper"] - r["certificate"] for r in rows)
+    gate = _gate(eps)
+    hyps = {}
+
+    def recorded_gate(sub, margin, rows):
+        why = gate(sub, margin, rows)
+        hyps[sub.tag or "pinned"] = gate.last
+        return why
+
+    runs = run_settings(
+        ctx,
+        cfg,
+        levels,
+        K,
+        exp.horizon,
+        "prob_bound_strict",
+        lambda r: r["h0_over_sup"],
+        CONFIDENCE,
+        gate=recorded_gate,
+    )
+    label = f"noise ×{DISCRIMINATING_NOISE:g}"
+    primary = runs[label]
+    rows = primary["rows"]["ddscbf-gp"]
     return CheckResult(
         name="prob_bound_strict",
-        statistic=min(r["safe_rate"] for r in rows),
-        bound=min(r["certificate"] for r in rows),
-        passed=bool(passed),
+        statistic=primary["min_rate_minus_certificate"]["ddscbf-gp"],
+        bound=0.0,
+        passed=bool(primary["holds"]["ddscbf-gp"]),
         details={
-            "levels": rows, "sigma": margin.global_value, "epsilon": eps, "horizon": exp.horizon, "trajectories": K,
-            "worst_upper_minus_certificate": worst, "hypothesis": hyp,
+            "setting": label,
+            "runs": runs,
+            "levels": rows,
+            "epsilon": eps,
+            "horizon": exp.horizon,
+            "trajectories": K,
+            "sigma": primary["margin"]["global_value"],
+            "hypothesis": hyps,
+            "gate": {"max_infeasible_fraction": GATE_INFEASIBLE, "max_fallback_share": GATE_FALLBACK},
+            "pinned_noise": {
+                "holds": runs["pinned noise"]["holds"],
+                "conclusive": runs["pinned noise"]["conclusive"],
+                "gate_reason": runs["pinned noise"]["gate_reason"],
+                "label": "pinned noise: reported, not the verdict",
+            },
+            "statistic_is": f"min over levels of (safe rate − h(x₀)/sup_C h) of DDSCBF-GP at {label}",
             "pass_rule": f"no {100 * CONFIDENCE:g}% Wilson upper bound falls below h(x₀)/sup_C h",
+            "exits_via_box": primary["exits_via_box"],
+            "exits_note": "exits through the box face of X with h > 0 count as unsafe (C = {h ≥ 0} ∩ X) but lie outside "
+            "Kushner's argument for h; counted separately",
             "note": "Proposition 1 bounds P[X stays in C° for all t ≥ 0]; we simulate [0, T] (T = the experiment's "
-                    "horizon), whose safe rate can only be larger, so this finite-T check is necessary, not sufficient.",
-            "false_failure_probability": f"≤ {len(rows) * (1 - CONFIDENCE) / 2:.1e} if the certificate holds (one-sided Wilson, union over levels)",
+            "horizon), whose safe rate can only be larger, so this finite-T check is necessary, not sufficient.",
+            "false_failure_probability": f"≤ {len(rows) * (1 - CONFIDENCE):.1e} if the certificate holds (one-sided Wilson, "
+            "union over levels)",
         },
-        curves=(Curve(name="prob_bound_strict", x=[r["h0_over_sup"] for r in rows], y=[r["safe_rate"] for r in rows],
-                      y_lo=[r["ci95"][0] for r in rows], y_hi=[r["ci95"][1] for r in rows],
-                      bound=[r["certificate"] for r in rows], bound_label="h(x₀)/sup_C h", xlabel="h(x₀)/sup_C h",
-                      ylabel="safe rate (strict mode)"),),
+        curves=(
+            Curve(
+                name="prob_bound_strict",
+                x=[r["h0_over_sup"] for r in rows],
+                y=[r["safe_rate"] for r in rows],
+                y_lo=[r["ci95"][0] for r in rows],
+                y_hi=[r["ci95"][1] for r in rows],
+                bound=[r["certificate"] for r in rows],
+                bound_label="h(x₀)/sup_C h",
+                xlabel="h(x₀)/sup_C h",
+                ylabel=f"safe rate (strict mode, {label})",
+            ),
+        ),
+        negative_controls=control_list(primary, label),
+        gate_reason=primary["gate_reason"],
     )
