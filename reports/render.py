@@ -60,6 +60,61 @@ def lookup(obj, path: str):
     return obj
 
 
+def verdict_of(check: dict) -> str:
+    """pass / fail / inconclusive from a check's JSON (``verdict``, else derived from its fields)."""
+    if "verdict" in check:
+        return check["verdict"]
+    if not check["passed"]:
+        return "fail"
+    return "pass" if check.get("conclusive") else "inconclusive"
+
+
+def check_sentence(check: dict) -> str:
+    """What a check's numbers say, in one or two sentences generated from them."""
+    ctrls = check.get("negative_controls", [])
+    n_fail = sum(not x["passed"] for x in ctrls)
+    v = verdict_of(check)
+    text = (f"Statistic {fmt(check['statistic'], 'g6')} against bound {fmt(check['bound'], 'g6')}: the real thing "
+            f"{'passes' if check['passed'] else 'fails'}; {n_fail} of {len(ctrls)} negative controls fail. Verdict: {v}.")
+    if v == "inconclusive" and check.get("reason"):
+        text += f" Why: {check['reason']}."
+    return text
+
+
+def verification_summary(checks: list[tuple[dict, str]]) -> str:
+    """The summary line: counts of pass / fail / inconclusive, and what failed or was inconclusive."""
+    by = {"pass": [], "fail": [], "inconclusive": []}
+    for c, exp in checks:
+        by[verdict_of(c)].append(f"{c['name']} ({exp})")
+    text = f"Of {len(checks)} check runs: {len(by['pass'])} pass, {len(by['fail'])} fail, {len(by['inconclusive'])} inconclusive."
+    if by["fail"]:
+        text += f" Failed: {', '.join(by['fail'])}."
+    if by["inconclusive"]:
+        text += f" Inconclusive: {', '.join(by['inconclusive'])}."
+    return text
+
+
+def coverage_clause(coverage: float, margin_kind: str) -> str:
+    """The reading of a biased-data margin's coverage, from the number (no stale text)."""
+    if coverage >= 1.0:
+        return f": the {margin_kind} margin adds the estimator's bias (its sup over C), so it covers every grid point"
+    return (f": {100 * (1 - coverage):.1f}% of C lies outside the {margin_kind} margin, so that part of the estimator's "
+            "error is not covered")
+
+
+def two_by_two(uid: str, pinned: tuple[str, dict], estimators: tuple[str, dict]) -> list[list]:
+    """The learner × estimator rows of one system. The pinned unit trains the GP on QV data and the MLP on
+    paper data (the paper's method); the ``estimators`` unit swaps both (GP on paper, MLP on QV)."""
+    rows = []
+    for learner, m in (("MLP", "ddscbf-nn"), ("GP", "ddscbf-gp")):
+        paper_src = pinned if m == "ddscbf-nn" else estimators
+        qv_src = estimators if m == "ddscbf-nn" else pinned
+        rows.append([uid, learner] + [x for res, u in (paper_src, qv_src) for x in (
+            cell(res, u, f"summary.methods.{m}.safe_rate", "pct"), cell(res, u, f"summary.methods.{m}.diff_vs_scbf", "pp"),
+            cell(res, u, f"behaviour.{m}.intervention", "g3"))])
+    return rows
+
+
 def results_name(stage: str, uid: str) -> str:
     return f"{stage}-{uid}.json"
 
@@ -403,12 +458,7 @@ class Report:
                              cell(res, u, f"behaviour.{m}.final_dist", "g3"),
                              cell(res, u, f"{s}.fallbacks", "int"),
                              cell(res, u, "learned.gp.mean_pred", "e2") if m == "ddscbf-gp" else cell(res, u, "learned.true_mean", "e2")])
-            for learner, m in (("MLP", "ddscbf-nn"), ("GP", "ddscbf-gp")):
-                paper_src = (rb, base) if m == "ddscbf-nn" else (ra, alt)
-                qv_src = (ra, alt) if m == "ddscbf-nn" else (rb, base)
-                twobytwo.append([uid, learner] + [x for res, u in (paper_src, qv_src) for x in (
-                    cell(res, u, f"summary.methods.{m}.safe_rate", "pct"), cell(res, u, f"summary.methods.{m}.diff_vs_scbf", "pp"),
-                    cell(res, u, f"behaviour.{m}.intervention", "g3"))])
+            twobytwo += two_by_two(uid, (rb, base), (ra, alt))
         if rows:
             blocks.append({"kind": "table", "id": "table-estimator-effect", "caption": "DDSCBF-GP: paper estimator vs quadratic variation",
                            "header": ["system", "learner", "training data", "safe rate", "95% CI", "Δ vs SCBF", "mean |u − u_nom|",
@@ -437,8 +487,8 @@ class Report:
                 f"{e['true_abs_max']:.2e} in magnitude, and its SE is {ratio:.0f}× that of quadratic variation. A GP on those data "
                 f"learns Δ̂ ≈ {alt['learned']['gp']['mean_pred']:+.2e} on average (true {alt['learned']['true_mean']:+.2e}), with a "
                 f"margin of {alt['learned']['gp']['margin_global']:.2g} (QV: {base['learned']['gp']['margin_global']:.2g}) that covers |Δ − μ| on "
-                f"only {100 * alt['learned']['gp']['coverage']:.1f}% of C (QV: {100 * base['learned']['gp']['coverage']:.1f}%): the "
-                f"{base['summary']['config']['gp']['margin']} margin models the data as unbiased, so the estimator's bias is outside it. Closed loop: safe "
+                f"{100 * alt['learned']['gp']['coverage']:.1f}% of C (QV: {100 * base['learned']['gp']['coverage']:.1f}%)"
+                + coverage_clause(alt['learned']['gp']['coverage'], base['summary']['config']['gp']['margin']) + ". Closed loop: safe "
                 f"{pct(pa['safe_rate'])} vs {pct(qv['safe_rate'])} with QV data, mean |u − u_nom| {bp['intervention']:.3g} vs {bq['intervention']:.3g}, "
                 f"mean min_t h {bp['mean_min_h']:.3g} vs {bq['mean_min_h']:.3g}, final ‖x‖ {bp['final_dist']:.3g} vs {bq['final_dist']:.3g}, "
                 f"QP fallback steps {pa['fallbacks']} vs {qv['fallbacks']}. ")
@@ -449,22 +499,33 @@ class Report:
 
     # 7 ------------------------------------------------------------------------------------------
     def verification(self) -> None:
-        rows, figs = [], []
+        rows, ctrl_rows, figs, checks = [], [], [], []
         for key, u in self.units.items():
             if not key.startswith("verify/"):
                 continue
             c = u["check"]
+            checks.append((c, u["experiment"]))
             res = results_name("verify", key.split("/", 1)[1])
+            ctrls = c.get("negative_controls", [])
+            n_fail = sum(not x["passed"] for x in ctrls)
             rows.append([c["name"], u["experiment"], cell(res, u, "check.statistic", "g6"), cell(res, u, "check.bound", "g6"),
-                         "pass" if c["passed"] else "FAIL", cell(res, u, "check.seconds", "s")])
-            figs.append({"kind": "h3", "text": f"{c['name']} — {u['experiment']}: {'pass' if c['passed'] else 'FAIL'}"})
-            figs.append({"kind": "p", "text": f"{u['doc']} Statistic {fmt(c['statistic'], 'g6')} against bound {fmt(c['bound'], 'g6')}."})
+                         "yes" if c["passed"] else "no", f"{n_fail}/{len(ctrls)}", verdict_of(c), cell(res, u, "check.seconds", "s")])
+            for i, x in enumerate(ctrls):
+                ctrl_rows.append([c["name"], u["experiment"], x["name"], cell(res, u, f"check.negative_controls.{i}.statistic", "g6"),
+                                  cell(res, u, f"check.negative_controls.{i}.bound", "g6"),
+                                  "fails (as it must)" if not x["passed"] else "holds: cannot be told from the real thing"])
+            figs.append({"kind": "h3", "text": f"{c['name']} — {u['experiment']}: {verdict_of(c)}"})
+            figs.append({"kind": "p", "text": f"{u['doc']} " + check_sentence(c)})
             figs.append(self.figure(f"verify_{u['experiment']}_{c['name']}", figures.check_curves(c), f"{c['name']} on {u['experiment']}"))
-        failed = [f"{r[0]} ({r[1]})" for r in rows if r[4] == "FAIL"]
-        blocks = [{"kind": "p", "text": f"The verification checks ({self.d['size']['verify_text']}), each with its measured statistic, its bound "
-                                        "and its figure. " + (f"Failed: {', '.join(failed)}." if failed else "All checks pass.")},
+        blocks = [{"kind": "p", "text": f"The verification checks ({self.d['size']['verify_text']}), each with its measured statistic, its bound, "
+                                        "its negative controls (planted defects run under the same settings, which must fail) and its "
+                                        "verdict: pass only when the real thing passes and every control fails; inconclusive when a "
+                                        "control holds (the check cannot tell it from the real thing) or a stated hypothesis gate fails. "
+                                        + verification_summary(checks)},
                   {"kind": "table", "id": "table-verification", "caption": "Verification checks",
-                   "header": ["check", "experiment", "statistic", "bound", "result", "seconds"], "rows": rows}] + figs
+                   "header": ["check", "experiment", "statistic", "bound", "passed", "controls failed", "verdict", "seconds"], "rows": rows},
+                  {"kind": "table", "id": "table-verification-controls", "caption": "Negative controls (each must fail)",
+                   "header": ["check", "experiment", "control", "statistic", "bound", "outcome"], "rows": ctrl_rows}] + figs
         self.section("Verification", blocks)
 
     # 8 ------------------------------------------------------------------------------------------

@@ -7,9 +7,17 @@ from typer.testing import CliRunner
 
 from ddscbf_gp.cli import app
 from ddscbf_gp.recording import read_entities, verify_file
-from verification import REGISTRY, Context, run_checks
+from verification import REGISTRY, CheckResult, Context, Control, run_checks
 
-EXPECTED = ["lln_l1", "estimator_bias", "estimator_l1", "gp_coverage", "sup_error_vs_sigma", "prob_bound_strict", "prob_bound_finite"]
+EXPECTED = [
+    "lln_l1",
+    "estimator_bias",
+    "estimator_l1",
+    "gp_coverage",
+    "sup_error_vs_sigma",
+    "prob_bound_strict",
+    "prob_bound_finite",
+]
 
 
 def test_registry_order():
@@ -22,49 +30,179 @@ def quick_ctx(request):
     return Context.build("pendulum", quick=True, seed=offset)
 
 
+@pytest.fixture(scope="module")
+def quick_poly(request):
+    offset = request.config.getoption("--stat-seed") or 0
+    return Context.build("polynomial-s010", quick=True, seed=offset)
+
+
+def _brief(res):
+    return {k: v for k, v in res.to_dict().items() if k != "details"}
+
+
 @pytest.mark.statistical
 @pytest.mark.parametrize("name", ["lln_l1", "estimator_bias", "estimator_l1"])
-def test_estimator_checks_pass(quick_ctx, name):
-    """The LLN and estimator checks pass in quick form.
+def test_estimator_checks_mutation(quick_ctx, name):
+    """Mutation test: the real estimators pass and every planted defect fails, so the check is conclusive.
 
-    Their tolerances are CLT/Bonferroni bands with family-wise false-failure probability ≤ 1e-3
-    each (stated in each check's details); the slope bands (±0.1 around −½, ±0.05 around 1)
-    are ≥ 10 standard errors wide, so the false-failure probability of this test is ≤ 1e-3.
+    Real passes: CLT/Bonferroni bands with family-wise false-failure probability ≤ 1e-3 each (stated
+    in each check's details); the slope bands (±0.1 around −½, ±0.05 around 1) are ≥ 5 standard errors
+    wide (two-sided normal tail ≤ 6e-7). Controls: "paper estimator" (lln_l1: slope ≈ 0, 5 band widths
+    from −½), "declared unbiased" (|z| ≥ 10 by construction of the test points: the bias is ≥ 10 SE) and
+    "SE ÷ 10" (statistic = 10× a max of |z|-like values whose expectation is ≥ 0.8 per point, measured
+    ≥ 7 against bounds ≈ 4.2): a control holding would need |z| < 0.42 at every one of ≥ 24 points
+    (probability ≤ 0.33²⁴ < 1e-11). Total false-failure probability ≤ 1.1e-3.
     """
     (res,) = run_checks([name], context=quick_ctx)
-    assert res.passed, res.to_dict()
+    assert res.passed, _brief(res)
+    assert res.negative_controls and all(not c.passed for c in res.negative_controls), _brief(res)
+    assert res.conclusive and res.verdict == "pass"
     assert "false_failure_probability" in res.details
 
 
 @pytest.mark.statistical
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["gp_coverage", "sup_error_vs_sigma", "prob_bound_strict", "prob_bound_finite"])
-def test_learning_and_certificate_checks_pass(quick_ctx, name):
-    """GP coverage, Assumption 1(ii) and the two certificates hold in quick form on the pendulum.
+@pytest.mark.parametrize("system", ["pendulum", "polynomial-s010"])
+def test_gp_coverage_uniform_and_mutations(quick_ctx, quick_poly, system):
+    """The Lederer margin covers |Δ − μ| at every grid point and along the local search (max excess ≤ 0) on
+    QV data and on paper-estimator data of both pinned systems; ÷30, 0 and (paper data) the margin
+    without its bias term all leave points uncovered.
 
-    The certificate checks use one-sided 99.9% Wilson bounds over 3 levels (false failure
-    ≤ 1.5e-3 if the certificate holds). The GP checks are deterministic given the seed; their
-    pass rules (coverage ≥ 1 − δ; the t-interval of E sup below σ) hold with wide slack here
-    (measured: coverage 1.0 vs 0.95, E sup ≈ 5e-5 vs σ ≈ 4e-4), so a false failure needs a
-    very unlucky dataset.
+    False-failure probability ≤ 2δ = 0.1 under Lederer's assumption (Δ a GP sample) per system; Δ is a
+    fixed function here, and the measured max excess is ≤ −1e-5 (pendulum) / −1e-4 (polynomial) while the
+    ÷30 controls exceed 0 by ≥ 2e-6 / 2.5e-4 (measured, seed 0), so in practice the outcome is decided
+    by the model, not by chance: it is the regression test of the uniform bound.
     """
+    ctx = quick_ctx if system == "pendulum" else quick_poly
+    (res,) = run_checks(["gp_coverage"], context=ctx)
+    for data, per in res.details["per_data"].items():
+        assert per["lederer"]["max_excess"] <= 0, (system, data, per["lederer"]["max_excess"])
+        assert res.details["grid_points"] >= 10_000
+    assert res.passed and all(not c.passed for c in res.negative_controls), _brief(res)
+    assert {c.name for c in res.negative_controls} >= {
+        "Lederer margin ÷ 30 (quadratic_variation data)",
+        "margin 0 (quadratic_variation data)",
+        "Lederer margin without its bias term (paper data)",
+    }
+
+
+@pytest.mark.statistical
+@pytest.mark.slow
+def test_sup_error_mutation(quick_ctx):
+    """E sup_C |Δ − Δ̂| ≤ σ passes and σ ÷ 30, σ = 0 fail. False failure ≤ 0.025 at the boundary E sup = σ
+    (one-sided t); measured E sup ≈ σ/8 here, so the real rule passes with a wide margin, and σ/30 lies
+    below the smallest sup error of the fits (measured ratio ≥ 3)."""
+    (res,) = run_checks(["sup_error_vs_sigma"], context=quick_ctx)
+    assert res.passed and res.conclusive, _brief(res)
+
+
+@pytest.mark.statistical
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["prob_bound_strict", "prob_bound_finite"])
+def test_certificate_mutation(quick_ctx, name):
+    """At noise ×10 on the pendulum the DDSCBF-GP filter meets the certificate and the plain CBF (Δ̂ ≡ 0,
+    no margin) does not. False failure ≤ 3e-3 if the certificate holds (one-sided 99.9% Wilson bounds
+    over 3 levels); the CBF's shortfall was measured at ≥ 0.05 below its certificate at the worst level
+    (Wilson upper bound minus certificate), i.e. ≥ 1.5 SE at K = 200 — the least certain assertion here.
+    DDSCBF-GP without its margin is reported, not asserted: its margin is ~1e-4 against Δ ~ 0.1, so
+    that control does not fail and the check is honestly inconclusive (asserted)."""
     (res,) = run_checks([name], context=quick_ctx)
-    assert res.passed, {k: v for k, v in res.to_dict()["details"].items() if k != "curves"}
+    assert res.passed, _brief(res)
+    by = {c.name: c for c in res.negative_controls}
+    assert not by["cbf (noise ×10)"].passed, _brief(res)
+    assert "pinned_noise" in res.details and "exits_via_box" in res.details
+    if by["ddscbf-gp without margin (noise ×10)"].passed:
+        assert res.verdict == "inconclusive" and "ddscbf-gp without margin" in res.reason
+
+
+@pytest.mark.statistical
+@pytest.mark.slow
+def test_strict_gate_polynomial(quick_poly):
+    """Proposition 1's hypothesis fails on ~20–30% of C of the polynomial system and almost every step
+    falls back: the strict check must be inconclusive with that reason (deterministic given the fit:
+    the measured fractions are 20× the 1% gate)."""
+    (res,) = run_checks(["prob_bound_strict"], context=quick_poly)
+    assert res.verdict == "inconclusive" and "Proposition 1's hypothesis" in res.gate_reason, _brief(res)
+
+
+def test_verdict_mapping():
+    """pass needs the real thing to pass and every control to fail; a holding control or a gate → inconclusive."""
+    real = dict(name="x", statistic=0.0, bound=1.0, passed=True)
+    fails, holds = Control("c", False, 2.0, 1.0), Control("d", True, 0.5, 1.0)
+    assert CheckResult(**real, negative_controls=(fails,)).verdict == "pass"
+    assert CheckResult(**real, negative_controls=(fails, holds)).verdict == "inconclusive"
+    assert CheckResult(**real).verdict == "inconclusive"  # no control: never pass
+    assert (
+        CheckResult(**real, negative_controls=(fails,), gate_reason="hypothesis fails").verdict
+        == "inconclusive"
+    )
+    assert CheckResult(**{**real, "passed": False}, negative_controls=(fails,)).verdict == "fail"
+    d = CheckResult(**real, negative_controls=(fails, holds)).to_dict()
+    assert d["conclusive"] is False and d["verdict"] == "inconclusive" and "d" in d["reason"]
+    assert d["negative_controls"][0] == {
+        "name": "c",
+        "passed": False,
+        "statistic": 2.0,
+        "bound": 1.0,
+        "note": "",
+    }
+    back = CheckResult.from_dict(d)
+    assert back.verdict == "inconclusive" and back.negative_controls == (fails, holds)
+
+
+def test_streams_independent_per_system_and_check():
+    """Child streams come from SeedSequence spawn keys: same (seed, system, check, task) → same numbers;
+    another system, check or task → other numbers (the QV z-scores are no longer shared across systems)."""
+    a, b = Context.build("pendulum", quick=True, seed=3), Context.build("polynomial-s010", quick=True, seed=3)
+    assert a.seed_for("lln_l1", 0) == Context.build("pendulum", quick=True, seed=3).seed_for("lln_l1", 0)
+    seeds = {
+        a.seed_for("lln_l1", 0),
+        b.seed_for("lln_l1", 0),
+        a.seed_for("estimator_l1", 0),
+        a.seed_for("lln_l1", 1),
+        a.with_noise(10).seed_for("lln_l1", 0),
+    }
+    assert len(seeds) == 5
+    assert a.stream("lln_l1", 0).spawn_key == (a.stream("x").spawn_key[0], a.stream("lln_l1").spawn_key[1], 0)
 
 
 def test_verify_cli_json_and_record(tmp_path):
     runner = CliRunner()
     js, rrd = tmp_path / "v.json", tmp_path / "v.rrd"
-    res = runner.invoke(app, ["verify", "pendulum", "--check", "lln_l1", "--check", "estimator_bias", "--quick",
-                              "--json", str(js), "--record", str(rrd)])
+    res = runner.invoke(
+        app,
+        [
+            "verify",
+            "pendulum",
+            "--check",
+            "lln_l1",
+            "--check",
+            "estimator_bias",
+            "--quick",
+            "--json",
+            str(js),
+            "--record",
+            str(rrd),
+        ],
+    )
     assert res.exit_code == 0, res.output
     data = json.loads(js.read_text())
     assert data["quick"] is True and data["seed"] == 0
     assert [c["name"] for c in data["checks"]] == ["lln_l1", "estimator_bias"]
     for c in data["checks"]:
-        assert set(c) >= {"name", "statistic", "bound", "passed", "details"}
+        assert set(c) >= {
+            "name",
+            "statistic",
+            "bound",
+            "passed",
+            "conclusive",
+            "verdict",
+            "negative_controls",
+            "details",
+        }
+        assert c["negative_controls"] and all(not x["passed"] for x in c["negative_controls"])
     ents = read_entities(rrd)
-    assert ents["/verification/lln_l1.point0/value"] == 3 and ents["/verification/lln_l1.point0/bound"] == 3
+    assert ents["/verification/lln_l1.point0/value"] == 4 and ents["/verification/lln_l1.point0/bound"] == 4
     assert verify_file(rrd)
     res = runner.invoke(app, ["verify", "--check", "nope", "--quick"])
     assert res.exit_code == 2 and "unknown" in res.output
@@ -73,8 +211,19 @@ def test_verify_cli_json_and_record(tmp_path):
 def test_run_cli_record(tmp_path):
     runner = CliRunner()
     js, rrd = tmp_path / "r.json", tmp_path / "r.rrd"
-    res = runner.invoke(app, ["run", str(_tiny_experiment(tmp_path)), "--json", str(js), "--record", str(rrd),
-                              "--record-trajectories", "4"])
+    res = runner.invoke(
+        app,
+        [
+            "run",
+            str(_tiny_experiment(tmp_path)),
+            "--json",
+            str(js),
+            "--record",
+            str(rrd),
+            "--record-trajectories",
+            "4",
+        ],
+    )
     assert res.exit_code == 0, res.output
     data = json.loads(js.read_text())
     assert set(data["methods"]) == {"cbf", "scbf", "ddscbf-nn", "ddscbf-gp"}
@@ -94,7 +243,7 @@ def _tiny_experiment(tmp_path):
     p.write_text(
         'name = "tiny"\nsystem = "pendulum"\nhorizon = 0.5\ntrajectories = 30\n'
         "[x0]\nh_min = 0.1\n[data]\npoints = 40\ndraws = 2000\n[gp]\nrestarts = 1\n[mlp]\nepochs = 50\n"
-        '[filter]\nalpha = 0.1\n[paper]\nscbf = 92.0\n'
+        "[filter]\nalpha = 0.1\n[paper]\nscbf = 92.0\n"
     )
     return p
 
@@ -106,7 +255,11 @@ def test_recording_logs_exits_and_fallbacks(tmp_path):
     from ddscbf_gp.recording import record_run
 
     exp = load_experiment("polynomial-s010").with_overrides(
-        trajectories=40, horizon=2.0, methods=("cbf",), noise_scale=3.0, **{"data.points": 20, "data.draws": 200}
+        trajectories=40,
+        horizon=2.0,
+        methods=("cbf",),
+        noise_scale=3.0,
+        **{"data.points": 20, "data.draws": 200},
     )
     run = run_experiment(exp, record=40)
     res = run.results["cbf"]

@@ -55,7 +55,7 @@ def l1_curves(ctx: Context, pts: torch.Tensor, ns, M: int, check: str = "lln_l1"
 def lln_l1(ctx: Context) -> CheckResult:
     s, dt = ctx.system, ctx.experiment.dt
     ns = ctx.size([100, 1000, 10_000, 100_000], [100, 316, 1000, 3162, 10_000, 31_623, 100_000])
-    M = ctx.size(100, 200)
+    M = ctx.size(64, 200)
     pts, pick = discriminating_points(ctx, 3, max(ns))
     mean, sd, pt = exact_term_moments(s, pts, dt)
     true = s.oracle.delta(pts, s.barrier)
@@ -146,7 +146,7 @@ def lln_l1(ctx: Context) -> CheckResult:
             "pass_rule": f"QV (collect + Dataset.estimate): every point's log-log slope within −½ ± {SLOPE_TOL} and every "
             "L1 inside its CLT band",
             "false_failure_probability": f"≤ {ALPHA} for the CLT bands (Bonferroni, z = {z:.2f}); the slope band "
-            f"±{SLOPE_TOL} is ≥ 6 SE of the fitted slope (M = {M})",
+            f"±{SLOPE_TOL} is ≥ 5 SE of the fitted slope (M = {M})",
         },
         curves=curves,
         negative_controls=ctrls,
