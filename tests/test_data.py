@@ -212,3 +212,27 @@ def test_cli_collect_and_inspect(tmp_path):
     assert set(info["estimators"]) == set(ESTIMATORS)
     res = runner.invoke(app, ["collect", "pendulum", "--draws", "1", "--out", str(out)])
     assert res.exit_code == 2 and "draws" in res.output
+
+
+def test_bias_function_over_C_and_non_quadratic_refused():
+    """The paper estimator's bias as a function of x is ½FᵀHF·dt (exact for the quadratic paper barriers,
+    equal to the dataset's per-point values at its points); QV is 0; a non-quadratic h is refused for
+    ``paper`` and ``drift_shifted`` with an error naming the estimator."""
+    from types import SimpleNamespace
+
+    from ddscbf_gp.barrier import Barrier
+    from ddscbf_gp.box import Box
+
+    s = load_system("pendulum")
+    ds = collect(s, CollectConfig(points=10, draws=50, seed=3), estimator="paper")
+    assert s.barrier.is_quadratic() and load_system("polynomial").barrier.is_quadratic()
+    b = ds.bias_function(s)
+    assert torch.allclose(b(ds.points), ds.bias_paper.abs(), rtol=1e-12, atol=0)
+    assert torch.all(ds.bias_function(s, "quadratic_variation")(ds.points) == 0)
+    bumpy = Barrier(lambda x: 0.2 - (x**2).sum(-1) + 0.05 * torch.sin(3 * x[:, 0]), domain=Box(low=(-1.0, -1.0), high=(1.0, 1.0)))
+    assert not bumpy.is_quadratic()
+    other = SimpleNamespace(barrier=bumpy)
+    for est in ("paper", "drift_shifted"):
+        with pytest.raises(ConfigError, match=f"estimator: '{est}' has a bias bound only for a quadratic barrier"):
+            ds.bias_function(other, est)
+    assert torch.all(ds.bias_function(other, "quadratic_variation")(ds.points) == 0)

@@ -309,3 +309,15 @@ def test_kernel_matrix_is_stationary_helper():
     assert float(kernel_matrix("matern52", a, a, torch.ones(2, dtype=torch.float64), 3.0)) == pytest.approx(
         3.0
     )
+
+
+def test_lederer_bias_term_is_sup_over_C(gp, data, grid):
+    """A biased estimator's bias enters the Lederer margin as its sup over the grid of C (bias_fn), and a
+    per-training-point bias_bound alone is refused (its max over the N points is not a bound over C)."""
+    base = margin("lederer", gp, data, grid)
+    bias_fn = lambda x: 0.01 + 0.02 * x[:, 0].abs()  # noqa: E731
+    m = compute_margin("lederer", gp, grid=grid, domain=DOMAIN, bias_fn=bias_fn)
+    assert m.breakdown["estimator_bias"] == pytest.approx(float(bias_fn(grid).max()), rel=1e-12)
+    assert m.global_value == pytest.approx(base.global_value + m.breakdown["estimator_bias"], rel=1e-12)
+    with pytest.raises(ConfigError, match="bias_fn"):
+        compute_margin("lederer", gp, grid=grid, domain=DOMAIN, bias_bound=torch.full((gp.N,), 0.01, dtype=torch.float64))

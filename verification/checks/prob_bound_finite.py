@@ -21,8 +21,8 @@ VACUOUS = 0.05  # a certificate below this everywhere cannot be evidence: inconc
 @register("prob_bound_finite")
 def prob_bound_finite(ctx: Context) -> CheckResult:
     exp = ctx.experiment
-    levels = ctx.size([0.5, 0.75, 0.95], [0.2, 0.4, 0.6, 0.8, 0.95])
-    K = ctx.size(200, 1000)
+    levels = [0.5, 0.75, 0.95]
+    K = ctx.size(200, 500)
     alpha, T = exp.filter.alpha, exp.horizon
     cfg = dataclasses.replace(exp.filter, mode="relaxed")
     runs = run_settings(

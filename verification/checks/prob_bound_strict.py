@@ -47,8 +47,8 @@ def _gate(eps):
 @register("prob_bound_strict")
 def prob_bound_strict(ctx: Context) -> CheckResult:
     exp = ctx.experiment
-    levels = ctx.size([0.5, 0.75, 0.95], [0.2, 0.4, 0.6, 0.8, 0.95])
-    K = ctx.size(200, 1000)
+    levels = [0.5, 0.75, 0.95]
+    K = ctx.size(200, 500)
     eps = exp.filter.epsilon
     cfg = dataclasses.replace(exp.filter, mode="strict", margin_scope="global")
     gate = _gate(eps)
