@@ -43,7 +43,7 @@ SIZES = {
               "sweep_trajectories": 100, "verify_quick": True},
 }
 # Rough compute seconds per unit (one thread, full size): the longest are started first.
-COST = {"verify/sup_error_vs_sigma": 45, "pinned": 25, "sweep": 15, "estimators": 15, "verify": 10}
+COST = {"verify/sup_error_vs_sigma": 45, "verify/prob_bound_strict": 40, "verify/prob_bound_finite": 45, "verify/gp_coverage": 25, "pinned": 25, "sweep": 15, "estimators": 15, "verify": 10}
 
 console = Console(stderr=True, highlight=False)
 
