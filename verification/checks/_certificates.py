@@ -10,7 +10,7 @@ from ddscbf_gp.margins import compute_margin
 from ddscbf_gp.montecarlo import rollout
 from ddscbf_gp.stats import wilson
 
-from ..base import Context
+from ..base import Context, Curve
 from ._common import control, fitted, grid_of_C, level_set_states, nominal
 
 DISCRIMINATING_NOISE = (
@@ -98,6 +98,27 @@ def run_settings(
         res["conclusive"] = res["controls_fail"] and not res["gate_reason"]
         out[label] = res
     return out
+
+
+EXITS_NOTE = (
+    "exits through the box face of X with h > 0 count as unsafe (C = {h ≥ 0} ∩ X) but lie outside "
+    "Kushner's argument for h; counted separately"
+)
+
+
+def rate_curve(name: str, rows: list[dict], bound_label: str, ylabel: str) -> Curve:
+    """Safe rate with its 95% interval against the certificate, per level set."""
+    return Curve(
+        name=name,
+        x=[r["h0_over_sup"] for r in rows],
+        y=[r["safe_rate"] for r in rows],
+        y_lo=[r["ci95"][0] for r in rows],
+        y_hi=[r["ci95"][1] for r in rows],
+        bound=[r["certificate"] for r in rows],
+        bound_label=bound_label,
+        xlabel="h(x₀)/sup_C h",
+        ylabel=ylabel,
+    )
 
 
 def control_list(primary: dict, label: str):

@@ -11,8 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..base import CheckResult, Context, Curve, register
-from ._certificates import DISCRIMINATING_NOISE, control_list, kushner_finite, run_settings
+from ..base import CheckResult, Context, register
+from ._certificates import (
+    DISCRIMINATING_NOISE,
+    EXITS_NOTE,
+    control_list,
+    kushner_finite,
+    rate_curve,
+    run_settings,
+)
 
 CONFIDENCE = 0.999
 VACUOUS = 0.05  # a certificate below this everywhere cannot be evidence: inconclusive
@@ -74,22 +81,13 @@ def prob_bound_finite(ctx: Context) -> CheckResult:
             "certificates": "Kushner finite-time: (h₀/sup h)·e^{−αT}; c-martingale with c = α·sup_C h: h₀/sup h − αT",
             "pass_rule": f"no {100 * CONFIDENCE:g}% Wilson upper bound falls below the Kushner certificate",
             "exits_via_box": primary["exits_via_box"],
-            "exits_note": "exits through the box face of X with h > 0 count as unsafe (C = {h ≥ 0} ∩ X) but lie outside "
-            "Kushner's argument for h; counted separately",
+            "exits_note": EXITS_NOTE,
             "false_failure_probability": f"≤ {len(rows) * (1 - CONFIDENCE):.1e} if the certificate holds (one-sided Wilson, "
             "union over levels)",
         },
         curves=(
-            Curve(
-                name="prob_bound_finite",
-                x=[r["h0_over_sup"] for r in rows],
-                y=[r["safe_rate"] for r in rows],
-                y_lo=[r["ci95"][0] for r in rows],
-                y_hi=[r["ci95"][1] for r in rows],
-                bound=[r["certificate"] for r in rows],
-                bound_label="(h₀/sup h)·e^{−αT}",
-                xlabel="h(x₀)/sup_C h",
-                ylabel=f"safe rate on [0, T] (relaxed, {label})",
+            rate_curve(
+                "prob_bound_finite", rows, "(h₀/sup h)·e^{−αT}", f"safe rate on [0, T] (relaxed, {label})"
             ),
         ),
         negative_controls=control_list(primary, label),

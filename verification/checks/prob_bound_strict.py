@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..base import CheckResult, Context, Curve, register
+from ..base import CheckResult, Context, register
 from ._certificates import (
     DISCRIMINATING_NOISE,
+    EXITS_NOTE,
     GATE_FALLBACK,
     GATE_INFEASIBLE,
     control_list,
+    rate_curve,
     run_settings,
     strict_hypothesis,
 )
@@ -97,26 +99,13 @@ def prob_bound_strict(ctx: Context) -> CheckResult:
             "statistic_is": f"min over levels of (safe rate − h(x₀)/sup_C h) of DDSCBF-GP at {label}",
             "pass_rule": f"no {100 * CONFIDENCE:g}% Wilson upper bound falls below h(x₀)/sup_C h",
             "exits_via_box": primary["exits_via_box"],
-            "exits_note": "exits through the box face of X with h > 0 count as unsafe (C = {h ≥ 0} ∩ X) but lie outside "
-            "Kushner's argument for h; counted separately",
+            "exits_note": EXITS_NOTE,
             "note": "Proposition 1 bounds P[X stays in C° for all t ≥ 0]; we simulate [0, T] (T = the experiment's "
             "horizon), whose safe rate can only be larger, so this finite-T check is necessary, not sufficient.",
             "false_failure_probability": f"≤ {len(rows) * (1 - CONFIDENCE):.1e} if the certificate holds (one-sided Wilson, "
             "union over levels)",
         },
-        curves=(
-            Curve(
-                name="prob_bound_strict",
-                x=[r["h0_over_sup"] for r in rows],
-                y=[r["safe_rate"] for r in rows],
-                y_lo=[r["ci95"][0] for r in rows],
-                y_hi=[r["ci95"][1] for r in rows],
-                bound=[r["certificate"] for r in rows],
-                bound_label="h(x₀)/sup_C h",
-                xlabel="h(x₀)/sup_C h",
-                ylabel=f"safe rate (strict mode, {label})",
-            ),
-        ),
+        curves=(rate_curve("prob_bound_strict", rows, "h(x₀)/sup_C h", f"safe rate (strict mode, {label})"),),
         negative_controls=control_list(primary, label),
         gate_reason=primary["gate_reason"],
     )
