@@ -2,6 +2,7 @@
 
 See README.md for the five-minute tour. The data flow is
 System → sampler → estimator → Dataset → learner → margin → safety filter → Monte Carlo.
+The loop API: ``learned = learn(system)``, ``shield = Shield(system, learned=learned)``, ``u = shield(x, u_nom)``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from .errors import (
     ShapeError,
     SystemLoadError,
 )
+from .learned import LearnedDelta, learn
+from .shield import Shield, ShieldOutput
 from .systems import System, load_system, make_system
 
 __all__ = [
@@ -32,12 +35,16 @@ __all__ = [
     "DataError",
     "DomainError",
     "InfeasibleQPError",
+    "LearnedDelta",
     "ModelError",
     "NumericalError",
     "ShapeError",
+    "Shield",
+    "ShieldOutput",
     "System",
     "SystemLoadError",
     "__version__",
+    "learn",
     "load_system",
     "make_system",
 ]

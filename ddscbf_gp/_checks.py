@@ -36,3 +36,35 @@ def check_finite(t: torch.Tensor, name: str) -> torch.Tensor:
         bad = int((~torch.isfinite(t)).sum())
         raise DomainError(f"{name}: {bad} non-finite entries (NaN or inf); check the inputs that produced it")
     return t
+
+
+def as_state_or_batch(x, n: int, name: str = "x") -> tuple[torch.Tensor, bool]:
+    """``x (n,)`` or ``(B, n)`` (tensor, numpy array or sequence) as a finite float64 ``(B, n)`` tensor.
+
+    Returns the tensor and whether ``x`` was a single ``(n,)`` state; raise :class:`ShapeError` naming ``name``.
+    """
+    t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(x)
+    if t.ndim == 1 and t.shape[0] == n:
+        single, t = True, t.reshape(1, n)
+    elif t.ndim == 2 and t.shape[1] == n:
+        single = False
+    else:
+        raise ShapeError(f"{name}: got shape {tuple(t.shape)}, expected ({n},) or (B, {n})")
+    if t.dtype != torch.float64:
+        if not (t.is_floating_point() or t.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
+            raise ShapeError(f"{name}: got dtype {t.dtype}, expected real numbers")
+        t = t.to(torch.float64)
+    check_finite(t, name)
+    return t, single
+
+
+def as_inputs_like(u, B: int, p: int, single: bool, name: str = "u_nom") -> torch.Tensor:
+    """``u (p,)`` (when ``single``) or ``(B, p)`` as a finite float64 ``(B, p)`` tensor, or raise naming ``name``."""
+    t = u if isinstance(u, torch.Tensor) else torch.as_tensor(u)
+    expected = (p,) if single else (B, p)
+    if tuple(t.shape) != expected:
+        exp = f"({p},)" if single else f"(B, p) = ({B}, {p})"
+        raise ShapeError(f"{name}: got shape {tuple(t.shape)}, expected {exp} to match x")
+    t = t.to(torch.float64).reshape(B, p)
+    check_finite(t, name)
+    return t

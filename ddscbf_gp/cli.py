@@ -223,7 +223,7 @@ def fit(
         else:
             model = fit_gp(ds.points, y, se, kernel=kernel, seed=seed, sparse=True if learner == "gp-sparse" else None)
         fit_seconds = time.perf_counter() - t0
-        grid = system.barrier.dense_points(10_000)
+        grid = system.margin_grid(seed=seed)
         m = compute_margin(margin, model, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(), grid=grid,
                            domain=system.dynamics.domain, delta=delta, beta=beta)
         model.save(out)

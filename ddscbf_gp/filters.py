@@ -28,9 +28,45 @@ import torch
 
 from .controllers import Controller, checked
 from .errors import ConfigError
-from .montecarlo import Action
-from .qp import make_solver
+from .qp import QPResult, make_solver
 from .systems.base import System
+
+__all__ = [
+    "Action",
+    "ConstraintTerms",
+    "DeltaFn",
+    "FilterConfig",
+    "METHODS",
+    "Method",
+    "Mode",
+    "SafetyFilter",
+    "learned_delta",
+    "make_filter",
+    "oracle_delta",
+    "zero_delta",
+]
+
+@dataclass(frozen=True)
+class Action:
+    """A policy's output: inputs ``u (K, p)`` and which states fell back to the most-safe input ``(K,)``."""
+
+    u: torch.Tensor
+    fallback: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class ConstraintTerms:
+    """The pieces of the filter constraint at ``B`` states, all ``(B,)`` except ``lg (B, p)``.
+
+    ``h``: barrier value; ``lf``, ``lg``: Lie derivatives; ``delta``: Δ̂(x); ``margin``: m(x).
+    """
+
+    h: torch.Tensor
+    lf: torch.Tensor
+    lg: torch.Tensor
+    delta: torch.Tensor
+    margin: torch.Tensor
+
 
 DeltaFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # x (B,n) -> (Δ̂ (B,), m (B,))
 
@@ -92,22 +128,34 @@ class SafetyFilter:
         R = None if config.R is None else torch.as_tensor(config.R, dtype=torch.float64)
         self.solver = make_solver(config.qp, R=R, lo=inputs.low, hi=inputs.high)
 
-    def constraint(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``a (B, 1)``, ``c (B, 1, p)`` of the constraint ``a + cᵀu ≥ 0`` at ``x (B, n)``."""
+    def terms(self, x: torch.Tensor) -> ConstraintTerms:
+        """h, L_f h, L_g h, Δ̂ and m at ``x (B, n)`` (one learner call)."""
         dyn, bar = self.system.dynamics, self.system.barrier
         grad = bar.gradient(x)
         lf, lg = bar.lie(dyn.f(x), dyn.g(x), grad)
         delta, margin = self.delta_fn(x)
+        return ConstraintTerms(h=bar.value(x), lf=lf, lg=lg, delta=delta, margin=margin)
+
+    def constraint_from(self, t: ConstraintTerms) -> tuple[torch.Tensor, torch.Tensor]:
+        """``a (B, 1)``, ``c (B, 1, p)`` of the constraint ``a + cᵀu ≥ 0`` from its :class:`ConstraintTerms`."""
         if self.config.mode == Mode.RELAXED.value:
-            a = lf + delta - margin + self.config.alpha * bar.value(x)
+            a = t.lf + t.delta - t.margin + self.config.alpha * t.h
         else:
-            a = lf + delta - margin - self.config.epsilon
-        return a.unsqueeze(-1), lg.unsqueeze(1)
+            a = t.lf + t.delta - t.margin - self.config.epsilon
+        return a.unsqueeze(-1), t.lg.unsqueeze(1)
+
+    def constraint(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``a (B, 1)``, ``c (B, 1, p)`` of the constraint ``a + cᵀu ≥ 0`` at ``x (B, n)``."""
+        return self.constraint_from(self.terms(x))
+
+    def solve(self, x: torch.Tensor, u_nom: torch.Tensor) -> tuple[QPResult, ConstraintTerms]:
+        """The filter QP at ``x (B, n)`` around the given ``u_nom (B, p)`` (clipped to U first)."""
+        t = self.terms(x)
+        a, c = self.constraint_from(t)
+        return self.solver.solve(self.system.dynamics.inputs.clip(u_nom), a, c), t
 
     def __call__(self, x: torch.Tensor) -> Action:
-        u_nom = self.system.dynamics.inputs.clip(self.nominal(x))
-        a, c = self.constraint(x)
-        res = self.solver.solve(u_nom, a, c)
+        res, _ = self.solve(x, self.nominal(x))
         return Action(u=res.u, fallback=res.fallback)
 
 

@@ -17,18 +17,10 @@ import torch
 from ._checks import as_state, check_finite, check_shape
 from ._threads import torch_threads
 from .errors import ConfigError, DomainError
+from .filters import Action
 from .sde import check_dt, make_generator
 from .stats import paired_difference, wilson
 from .systems.base import System
-
-
-@dataclass(frozen=True)
-class Action:
-    """A policy's output: inputs ``u (K, p)`` and which states fell back to the most-safe input ``(K,)``."""
-
-    u: torch.Tensor
-    fallback: torch.Tensor | None = None
-
 
 Policy = Callable[[torch.Tensor], "Action | torch.Tensor"]
 

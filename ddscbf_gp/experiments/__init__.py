@@ -284,7 +284,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
 
     y, se = ds.estimate()
     gp = fit_gp(ds.points, y, se, kernel=exp.gp.kernel, mean=exp.gp.mean, restarts=exp.gp.restarts, seed=exp.seed)
-    grid = system.barrier.dense_points(4000, seed=exp.seed)
+    grid = system.margin_grid(seed=exp.seed)
     margin = compute_margin(
         exp.gp.margin, gp, X=ds.points, y=y, se=se, bias_bound=ds.bias_bound(), grid=grid, domain=system.dynamics.domain,
         delta=exp.gp.delta, beta=exp.gp.beta, epsilon=exp.gp.epsilon,

@@ -579,6 +579,29 @@ class GPModel(_GPBase):
             "max_k": p.outputscale * self.y_scale**2,
         }
 
+    def posterior_factors(self) -> dict:
+        """The cached exact posterior, for single-state fast paths (``ddscbf_gp.shield``); tensors are copies.
+
+        In normalised space ``z = (x − x_low)/x_width``: ``Z (N, n)`` training inputs, ``alpha (N,) = K̃⁻¹(y − c)``,
+        ``L (N, N)`` lower Cholesky factor of K̃, ``lengthscale (n,)``, ``outputscale``, ``constant`` c; and the
+        affine maps back, so that ``μ(x) = y_offset + y_scale (c + k(z, Z) alpha)`` and
+        ``s(x) = y_scale √(outputscale − ‖L⁻¹k(z, Z)‖²)`` as in :meth:`predict`.
+        """
+        p = self._post
+        return {
+            "kernel": self.kernel_name,
+            "Z": p.Z.clone(),
+            "alpha": p.alpha.clone(),
+            "L": p.L.clone(),
+            "lengthscale": p.lengthscale.clone(),
+            "outputscale": p.outputscale,
+            "constant": p.constant,
+            "x_low": self.x_low.clone(),
+            "x_width": self.x_width.clone(),
+            "y_offset": self.y_offset,
+            "y_scale": self.y_scale,
+        }
+
     def save(self, path) -> None:
         """Write the model as a plain dict of tensors/primitives (``torch.save``)."""
         d = self._base_dict(_FORMAT_EXACT)

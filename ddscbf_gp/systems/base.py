@@ -23,6 +23,11 @@ from ..sde import em_step
 
 TensorFn = Callable[[torch.Tensor], torch.Tensor]
 
+#: Points of the design of C over which every margin takes its sup (``System.margin_grid``): a tensor grid of
+#: about this many points of X kept where h >= 0 for n <= 3 (63² = 3 969 cells for n = 2), a Sobol sample of
+#: C beyond. ``ddscbf-gp fit``, ``ddscbf-gp run``, the experiments and ``ddscbf_gp.learn`` all use it.
+MARGIN_GRID_POINTS = 4000
+
 
 def _probe(fn: TensorFn, x: torch.Tensor, expected: tuple, what: str) -> None:
     """Call a user function on a dummy batch and check its output shape and finiteness."""
@@ -162,6 +167,14 @@ class System:
                 "clip them or enlarge the system's domain"
             )
         return x
+
+    def margin_grid(self, seed: int = 0) -> torch.Tensor:
+        """``(G, n)`` points of C over which a margin takes its sup: ``barrier.dense_points(MARGIN_GRID_POINTS)``.
+
+        The one place the margin grid is chosen (a tensor grid for n <= 3, a Sobol sample seeded by ``seed``
+        beyond); every caller (CLI ``fit`` and ``run``, the experiments, :func:`ddscbf_gp.learn`) uses it.
+        """
+        return self.barrier.dense_points(MARGIN_GRID_POINTS, seed=seed)
 
     def spec(self) -> dict:
         """JSON-serialisable description (no callables)."""

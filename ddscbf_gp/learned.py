@@ -1,0 +1,462 @@
+"""``learn``: data + learner + margin in one object, and the deployable bundle (``LearnedDelta.save/load``).
+
+A :class:`LearnedDelta` holds the fitted learner of Δ(x) = ½ tr(b bᵀ ∇²h) and the margin computed *for
+that learner* (the margin is built here from the model and bound to it; a margin of another model is
+refused), the fingerprint of the system it was fitted for (the known part only: f, g, h and ∇h on a fixed
+probe batch, n, p, d, the boxes X and U and the system's parameters — b stays hidden), the configuration
+and the package versions. ``predict(x)`` returns ``(Δ̂(x), m(x))`` for ``(n,)`` or ``(B, n)`` states,
+torch or numpy, in the layout given.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ._checks import as_state_or_batch
+from .barrier import Barrier
+from .errors import ConfigError, ModelError
+from .systems.base import ControlAffineDynamics, System
+
+__all__ = ["LearnedDelta", "learn", "system_fingerprint", "fingerprint_mismatches", "LEARNERS"]
+
+LEARNERS = ("gp", "gp-sparse", "mlp")
+_FORMAT = "ddscbf_gp.LearnedDelta"
+_VERSION = 1
+#: The fixed probe batch of a fingerprint: this many states uniform in X from a generator with this seed.
+PROBE_POINTS, PROBE_SEED = 8, 20_261_213
+#: Relative / absolute tolerance when comparing probe values (a refactored but equal f, g, h passes).
+PROBE_RTOL, PROBE_ATOL = 1e-9, 1e-12
+
+
+# --------------------------------------------------------------------------------------------------
+# Fingerprints
+# --------------------------------------------------------------------------------------------------
+
+
+def _parts(system) -> tuple[ControlAffineDynamics, Barrier, dict]:
+    if isinstance(system, System):
+        return system.dynamics, system.barrier, dict(system.params)
+    if isinstance(system, tuple) and len(system) == 2:
+        dyn, bar = system
+        if isinstance(dyn, ControlAffineDynamics) and isinstance(bar, Barrier):
+            return dyn, bar, {}
+    raise ConfigError(
+        f"system: got {type(system).__name__}, expected a ddscbf_gp.System or a (ControlAffineDynamics, Barrier) pair"
+    )
+
+
+def _plain_params(params: Mapping) -> dict:
+    out = {}
+    for k, v in params.items():
+        if isinstance(v, (bool, int, float, str)) or v is None:
+            out[str(k)] = v
+        else:
+            out[str(k)] = repr(v)
+    return out
+
+
+def system_fingerprint(system) -> dict:
+    """The fingerprint of a :class:`System` or ``(dynamics, barrier)`` pair (known part only; b is never read).
+
+    Keys: ``n, p, d, domain, inputs, params`` and ``probe`` — ``x (P, n)`` (``PROBE_POINTS`` states uniform in
+    X, seed ``PROBE_SEED``) with ``f (P, n)``, ``g (P, n, p)``, ``h (P,)``, ``grad (P, n)`` there — and
+    ``digest``, a short sha256 of all of it (probe values rounded to 10 significant digits).
+    """
+    dyn, bar, params = _parts(system)
+    x = dyn.domain.uniform(PROBE_POINTS, torch.Generator().manual_seed(PROBE_SEED))
+    with torch.no_grad():
+        probe = {
+            "x": x,
+            "f": dyn.f(x).detach().to(torch.float64).clone(),
+            "g": dyn.g(x).detach().to(torch.float64).clone(),
+            "h": bar.value(x).detach().to(torch.float64).clone(),
+        }
+    probe["grad"] = bar.gradient(x).detach().to(torch.float64).clone()
+    fp = {
+        "n": dyn.n,
+        "p": dyn.p,
+        "d": dyn.d,
+        "domain": dyn.domain.to_dict(),
+        "inputs": dyn.inputs.to_dict(),
+        "params": _plain_params(params),
+        "probe": probe,
+    }
+    h = hashlib.sha256(repr({k: fp[k] for k in ("n", "p", "d", "domain", "inputs", "params")}).encode())
+    for key in ("f", "g", "h", "grad"):
+        h.update(
+            np.array2string(probe[key].numpy(), precision=10, floatmode="maxprec", separator=",").encode()
+        )
+    fp["digest"] = h.hexdigest()[:16]
+    return fp
+
+
+def fingerprint_mismatches(saved: Mapping, current: Mapping) -> list[str]:
+    """The parts in which two fingerprints differ (empty when they match); probe values within tolerance."""
+    bad = [k for k in ("n", "p", "d", "domain", "inputs", "params") if saved.get(k) != current.get(k)]
+    if bad and any(k in bad for k in ("n", "p", "d")):
+        return bad
+    sp, cp = saved.get("probe", {}), current.get("probe", {})
+    for key, what in (("f", "f (drift)"), ("g", "g (input matrix)"), ("h", "h (barrier)"), ("grad", "∇h")):
+        a, b = sp.get(key), cp.get(key)
+        if a is None or b is None or tuple(a.shape) != tuple(b.shape):
+            bad.append(what)
+        elif not torch.allclose(a.to(torch.float64), b.to(torch.float64), rtol=PROBE_RTOL, atol=PROBE_ATOL):
+            bad.append(what)
+    return bad
+
+
+# --------------------------------------------------------------------------------------------------
+# LearnedDelta
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Info:
+    learner: str
+    config: dict
+    data: dict
+    versions: dict
+
+
+class LearnedDelta:
+    """A fitted learner of Δ with its margin, for one system. Build it with :func:`learn` or :meth:`load`.
+
+    Attributes: ``model`` (the learner: ``GPModel``, ``SparseGPModel`` or ``MLPModel``), ``margin`` (a
+    :class:`~ddscbf_gp.margins.Margin` computed for ``model``), ``fingerprint`` (:func:`system_fingerprint` of
+    the system it was fitted for), ``config``, ``data`` (dataset summary) and ``versions``.
+    """
+
+    def __init__(
+        self, *, model, margin, fingerprint: dict, learner: str, config: dict, data: dict, versions: dict
+    ):
+        if getattr(margin, "model", None) is not model:
+            raise ModelError(
+                "margin: was computed for another model than the one given; a margin is valid only for the "
+                "model it was computed for — build the pair with ddscbf_gp.learn(...)"
+            )
+        if getattr(model, "n", fingerprint["n"]) != fingerprint["n"]:
+            raise ModelError(
+                f"model: has n={model.n} inputs, the system fingerprint has n={fingerprint['n']}"
+            )
+        self.model = model
+        self.margin = margin
+        self.fingerprint = fingerprint
+        self._info = _Info(learner=learner, config=dict(config), data=dict(data), versions=dict(versions))
+
+    # -- read-only views -----------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return int(self.fingerprint["n"])
+
+    @property
+    def learner(self) -> str:
+        return self._info.learner
+
+    @property
+    def config(self) -> dict:
+        return dict(self._info.config)
+
+    @property
+    def data(self) -> dict:
+        return dict(self._info.data)
+
+    @property
+    def versions(self) -> dict:
+        return dict(self._info.versions)
+
+    # -- prediction ----------------------------------------------------------------------------
+    def predict(self, x):
+        """``(Δ̂(x), m(x))`` at ``x (n,)`` or ``(B, n)`` (torch or numpy): floats-in-0-d for one state, ``(B,)`` else.
+
+        ``m`` is the pointwise margin ``margin.pointwise(x)`` (``offset + sd_coefficient · s(x)``); outputs
+        have the type of ``x`` (torch tensors of ``x``'s floating dtype, or numpy float64 arrays).
+        """
+        t, single = as_state_or_batch(x, self.n, "x")
+        pred = self.model.predict(t)
+        mean = pred.mean.to(torch.float64)
+        if self.margin.sd_coefficient == 0.0:
+            m = torch.full_like(mean, float(self.margin.offset))
+        else:
+            m = self.margin.offset + self.margin.sd_coefficient * pred.sd.to(torch.float64)
+        return _like(mean, x, single), _like(m, x, single)
+
+    def check_system(self, system) -> None:
+        """Raise :class:`ModelError` naming the differing parts unless ``system`` matches the fingerprint."""
+        current = system_fingerprint(system)
+        bad = fingerprint_mismatches(self.fingerprint, current)
+        if bad:
+            raise ModelError(
+                f"system: does not match the system this LearnedDelta was fitted for (differs in {', '.join(bad)}; "
+                f"fingerprint {self.fingerprint.get('digest')} saved, {current['digest']} given); refit with "
+                "ddscbf_gp.learn(system, ...) or load the bundle for this system"
+            )
+
+    def summary(self) -> dict:
+        """JSON-ready: learner, data, margin (kind, global value, breakdown), config, fingerprint digest, versions."""
+        return {
+            "learner": self.learner,
+            "n": self.n,
+            "model": self.model.summary(),
+            "margin": self.margin.to_dict(),
+            "data": self.data,
+            "config": self.config,
+            "system": {
+                k: self.fingerprint[k] for k in ("n", "p", "d", "domain", "inputs", "params", "digest")
+            },
+            "versions": self.versions,
+        }
+
+    def __repr__(self) -> str:
+        kernel = getattr(self.model, "kernel_name", None)
+        what = self.learner + (f" {kernel}" if kernel else "")
+        name = self._info.data.get("system", "?")
+        return (
+            f"LearnedDelta({what}, N={self._info.data.get('N')}, {self._info.data.get('estimator')} data, "
+            f"{self.margin.kind.value} margin sup={self.margin.global_value:.4g}"
+            f"{' (heuristic)' if self.margin.heuristic else ''}, system={name} [{self.fingerprint.get('digest')}])"
+        )
+
+    # -- the bundle ----------------------------------------------------------------------------
+    def save(self, path) -> Path:
+        """Write the deployable bundle (``torch.save`` of plain tensors and primitives; atomic)."""
+        from .learners.gp import _plain
+        from .provenance import atomic_write_bytes
+
+        with tempfile.TemporaryDirectory() as tmp:  # the learner's own file format, embedded as a dict
+            f = Path(tmp) / "model.pt"
+            self.model.save(f)
+            model_state = torch.load(f, map_location="cpu", weights_only=True)
+            m = self.margin
+            bundle = {
+                "format": _FORMAT,
+                "version": _VERSION,
+                "learner": self.learner,
+                "model": model_state,
+                "margin": {
+                    "kind": m.kind.value,
+                    "global_value": float(m.global_value),
+                    "heuristic": bool(m.heuristic),
+                    "offset": float(m.offset),
+                    "sd_coefficient": float(m.sd_coefficient),
+                    "breakdown": _plain(_finite_or_str(m.breakdown)),
+                },
+                "fingerprint": _plain(self.fingerprint),
+                "config": _plain(self.config),
+                "data": _plain(self.data),
+                "versions": _plain(self.versions),
+            }
+            out = Path(tmp) / "bundle.pt"
+            torch.save(bundle, out)
+            return atomic_write_bytes(path, out.read_bytes())
+
+    @classmethod
+    def load(cls, path, *, system=None) -> LearnedDelta:
+        """Load a bundle written by :meth:`save` (``torch.load(weights_only=True)``: no code is unpickled).
+
+        ``system``: the system it will filter (a :class:`System` or ``(dynamics, barrier)``); when given, a
+        mismatch with the saved fingerprint raises :class:`ModelError` naming the differing parts.
+        """
+        from .learners import load_model
+        from .margins import Margin, MarginKind
+
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"path: {str(path)!r} does not exist; write a bundle with learned.save(path)")
+        try:
+            d = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad bundle
+            raise ModelError(
+                f"path: {str(path)!r} is not a ddscbf-gp bundle ({type(exc).__name__}: {exc})"
+            ) from exc
+        if not isinstance(d, dict) or d.get("format") != _FORMAT:
+            fmt = d.get("format") if isinstance(d, dict) else type(d).__name__
+            raise ModelError(
+                f"path: {str(path)!r} holds {fmt!r}, expected a {_FORMAT!r} bundle (learned.save)"
+            )
+        if d.get("version") != _VERSION:
+            raise ModelError(
+                f"path: {str(path)!r} has bundle version {d.get('version')}, this library reads {_VERSION}"
+            )
+        with tempfile.TemporaryDirectory() as tmp:
+            f = Path(tmp) / "model.pt"
+            torch.save(d["model"], f)
+            model = load_model(f, data_hash=None)
+        m = d["margin"]
+        margin = Margin(
+            kind=MarginKind(m["kind"]),
+            global_value=m["global_value"],
+            breakdown=m["breakdown"],
+            heuristic=m["heuristic"],
+            offset=m["offset"],
+            sd_coefficient=m["sd_coefficient"],
+            model=model,
+        )
+        out = cls(
+            model=model,
+            margin=margin,
+            fingerprint=d["fingerprint"],
+            learner=d["learner"],
+            config=d["config"],
+            data=d["data"],
+            versions=d["versions"],
+        )
+        if system is not None:
+            out.check_system(system)
+        return out
+
+
+def _finite_or_str(obj):
+    if isinstance(obj, dict):
+        return {k: _finite_or_str(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_str(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    return obj
+
+
+def _like(t: torch.Tensor, x, single: bool):
+    """``t (B,)`` float64 in the type of ``x``: a 0-d value for a single state, ``(B,)`` else."""
+    if single:
+        t = t.reshape(())
+    if isinstance(x, torch.Tensor):
+        return t.to(x.dtype) if x.is_floating_point() else t
+    return t.numpy()
+
+
+# --------------------------------------------------------------------------------------------------
+# learn
+# --------------------------------------------------------------------------------------------------
+
+
+def learn(
+    source,
+    *,
+    system: System | None = None,
+    points: int = 200,
+    draws: int = 50_000,
+    dt: float = 0.01,
+    design: str = "uniform",
+    estimator: str = "quadratic_variation",
+    learner: str = "gp",
+    kernel: str = "rbf",
+    margin: str = "lederer",
+    delta: float = 0.05,
+    beta: float = 2.0,
+    epsilon: float = 0.0,
+    seed: int = 0,
+    restarts: int = 3,
+    progress: bool = False,
+) -> LearnedDelta:
+    """Collect (or take) data, fit a learner of Δ and its margin: one :class:`LearnedDelta`.
+
+    Args:
+        source: a :class:`System` (Algorithm 1 collects ``points`` × ``draws`` transitions through its sampler),
+            a :class:`~ddscbf_gp.data.Dataset`, or the path of a dataset ``.npz``.
+        system: the system of a dataset (default: loaded from the dataset's recorded spec); not used with a System.
+        estimator: ``quadratic_variation`` (default), ``drift_shifted`` or ``paper``.
+        learner: ``gp`` (exact, or sparse above 2 000 points), ``gp-sparse`` or ``mlp``.
+        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``paper``, ``beta`` or ``none``.
+        delta: failure probability of the margin; beta: the ``beta`` margin's factor; epsilon: Proposition 1's ε.
+        seed: seeds the collection, the fit and the margin grid (``System.margin_grid``).
+
+    With ``seed = s`` and the defaults this gives the GP and margin that ``ddscbf-gp run`` fits for a pinned
+    experiment with seed ``s`` (same collect settings, same grid).
+    """
+    from .data import CollectConfig, Dataset, collect
+    from .estimators import Estimator
+    from .learners import fit_gp, fit_mlp
+    from .margins import compute_margin
+    from .provenance import versions as pkg_versions
+    from .systems import load_system
+
+    if learner not in LEARNERS:
+        raise ConfigError(f"learner: got {learner!r}, expected one of {', '.join(LEARNERS)}")
+    est = Estimator.parse(estimator).value
+    if isinstance(source, System):
+        if system is not None and system is not source:
+            raise ConfigError("system: give the system once (as source), not a second one")
+        system = source
+        cfg = CollectConfig(points=points, draws=draws, dt=dt, design=design, seed=seed)
+        ds = collect(system, cfg, estimator=est, progress=progress)
+    else:
+        if isinstance(source, (str, Path)):
+            source = Dataset.load(source)
+        if not isinstance(source, Dataset):
+            raise ConfigError(
+                f"source: got {type(source).__name__}, expected a System, a Dataset or the path of a dataset .npz"
+            )
+        ds = source.with_estimator(est)
+        if system is None:
+            spec = ds.system.get("spec", ds.system.get("name"))
+            if not spec:
+                raise ConfigError(
+                    "system: the dataset records no system; pass system=... (the System it was collected on)"
+                )
+            system = load_system(spec, noise_scale=ds.system.get("params", {}).get("noise_scale", 1.0))
+        if system.n != ds.points.shape[1]:
+            raise ConfigError(f"system: has n={system.n}, the dataset's points have n={ds.points.shape[1]}")
+    y, se = ds.estimate()
+    if learner == "mlp":
+        model = fit_mlp(ds.points, y, seed=seed)
+    else:
+        model = fit_gp(
+            ds.points,
+            y,
+            se,
+            kernel=kernel,
+            restarts=restarts,
+            seed=seed,
+            sparse=True if learner == "gp-sparse" else None,
+        )
+    m = compute_margin(
+        margin,
+        model,
+        X=ds.points,
+        y=y,
+        se=se,
+        bias_bound=ds.bias_bound(),
+        grid=system.margin_grid(seed=seed),
+        domain=system.dynamics.domain,
+        delta=delta,
+        beta=beta,
+        epsilon=epsilon,
+    )
+    config = {
+        "learner": learner,
+        "kernel": kernel if learner != "mlp" else None,
+        "margin": margin,
+        "delta": delta,
+        "beta": beta,
+        "epsilon": epsilon,
+        "seed": seed,
+        "restarts": restarts,
+        "estimator": est,
+    }
+    data = {
+        "N": ds.N,
+        "draws": ds.draws,
+        "dt": ds.dt,
+        "estimator": est,
+        "hash": ds.hash(),
+        "source": ds.source,
+        "system": system.name,
+        "collect": dict(ds.config),
+    }
+    return LearnedDelta(
+        model=model,
+        margin=m,
+        fingerprint=system_fingerprint(system),
+        learner=learner,
+        config=config,
+        data=data,
+        versions=pkg_versions(),
+    )
