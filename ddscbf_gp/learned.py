@@ -41,19 +41,21 @@ PROBE_RTOL, PROBE_ATOL = 1e-9, 1e-12
 # --------------------------------------------------------------------------------------------------
 
 
-def _parts(system) -> tuple[ControlAffineDynamics, Barrier, dict]:
+def _parts(system) -> tuple[ControlAffineDynamics, Barrier, dict | None]:
     if isinstance(system, System):
         return system.dynamics, system.barrier, dict(system.params)
     if isinstance(system, tuple) and len(system) == 2:
         dyn, bar = system
         if isinstance(dyn, ControlAffineDynamics) and isinstance(bar, Barrier):
-            return dyn, bar, {}
+            return dyn, bar, None
     raise ConfigError(
         f"system: got {type(system).__name__}, expected a ddscbf_gp.System or a (ControlAffineDynamics, Barrier) pair"
     )
 
 
-def _plain_params(params: Mapping) -> dict:
+def _plain_params(params: Mapping | None) -> dict | None:
+    if params is None:
+        return None
     out = {}
     for k, v in params.items():
         if isinstance(v, (bool, int, float, str)) or v is None:
@@ -68,7 +70,8 @@ def system_fingerprint(system) -> dict:
 
     Keys: ``n, p, d, domain, inputs, params`` and ``probe`` — ``x (P, n)`` (``PROBE_POINTS`` states uniform in
     X, seed ``PROBE_SEED``) with ``f (P, n)``, ``g (P, n, p)``, ``h (P,)``, ``grad (P, n)`` there — and
-    ``digest``, a short sha256 of all of it (probe values rounded to 10 significant digits).
+    ``digest``, a short sha256 of all of it (probe values rounded to 10 significant digits). A
+    ``(dynamics, barrier)`` pair has no parameters (``params`` is ``None``, not compared).
     """
     dyn, bar, params = _parts(system)
     x = dyn.domain.uniform(PROBE_POINTS, torch.Generator().manual_seed(PROBE_SEED))
@@ -100,7 +103,13 @@ def system_fingerprint(system) -> dict:
 
 def fingerprint_mismatches(saved: Mapping, current: Mapping) -> list[str]:
     """The parts in which two fingerprints differ (empty when they match); probe values within tolerance."""
-    bad = [k for k in ("n", "p", "d", "domain", "inputs", "params") if saved.get(k) != current.get(k)]
+    bad = [k for k in ("n", "p", "d", "domain", "inputs") if saved.get(k) != current.get(k)]
+    if (
+        saved.get("params") is not None
+        and current.get("params") is not None
+        and saved["params"] != current["params"]
+    ):
+        bad.append("params")
     if bad and any(k in bad for k in ("n", "p", "d")):
         return bad
     sp, cp = saved.get("probe", {}), current.get("probe", {})

@@ -128,6 +128,7 @@ class Shield:
         R=None,
     ) -> None:
         dyn, bar, _ = _parts(system)
+        given = system
         if not isinstance(system, System):
             system = System(name="user", dynamics=dyn, barrier=bar, oracle=None)
         if qp not in ("exact", "piqp"):
@@ -136,7 +137,7 @@ class Shield:
         if learned is None:
             fn, name = zero_delta, "cbf"
         elif isinstance(learned, LearnedDelta):
-            learned.check_system(system)
+            learned.check_system(given)
             fn, name = (
                 learned_delta(learned.model, learned.margin, scope=margin_scope),
                 "ddscbf-" + ("nn" if learned.learner == "mlp" else "gp"),
