@@ -14,6 +14,11 @@ Stages (issue 8):
    (timed on the first steps and scaled per step).
 5. ``scaling`` — closed-loop time against K (pendulum, DDSCBF-GP) and against the state dimension
    (``benchmark_nd``, CBF filter), with log-log growth exponents.
+6. ``latency`` — the control-loop API ``Shield(x, u_nom)`` on the pendulum: µs per call for one state
+   (B = 1, numpy ``(n,)`` in, the single-state float path) and µs per state at B = 1 000, for the CBF and
+   DDSCBF-GP (pointwise Lederer margin, ``exact`` QP), against the batched filter of the experiments
+   (``make_filter(...)(x)``) called per state at B = 1 and at B = 1 000 in the same run; the largest
+   difference between the B = 1 and the batched outputs is recorded.
 
 Every figure is the median over ``repeats`` timed calls after ``warmup`` untimed ones (both recorded next to
 it); every ratio is formed from figures measured in this run. Speed claims live here, never in tests.
@@ -37,10 +42,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "bench.json"
-TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "machine", "targets", "provenance")
+TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "latency", "machine", "targets", "provenance")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -84,6 +90,10 @@ class Sizes:
     scale_dims: tuple[int, ...] = (2, 4, 8)
     scale_dim_K: int = 1_000
     scale_steps: int = 200
+    # 6. latency
+    latency_states: int = 2_000  # distinct states cycled through by the B = 1 loops
+    latency_old_states: int = 500  # the old per-state dispatch is slower: fewer states per timed call
+    latency_batch: int = 1_000
 
     @classmethod
     def full(cls) -> Sizes:
@@ -114,6 +124,9 @@ class Sizes:
             scale_K=(20, 50, 100),
             scale_dim_K=50,
             scale_steps=10,
+            latency_states=200,
+            latency_old_states=50,
+            latency_batch=200,
         )
 
 
@@ -423,6 +436,61 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
     }
 
 
+def bench_latency(sz: Sizes, system, model, margin) -> dict:
+    """Stage 6: µs per ``Shield`` call at B = 1 and per state at B = 1 000, against the experiments' filter."""
+    from ddscbf_gp import LearnedDelta, Shield
+    from ddscbf_gp.filters import FilterConfig, make_filter
+    from ddscbf_gp.learned import system_fingerprint
+
+    learned = LearnedDelta(model=model, margin=margin, fingerprint=system_fingerprint(system), learner="gp",
+                           config={"note": "the bench's GP and margin"}, data={"N": model.N}, versions={})
+    gen = torch.Generator().manual_seed(51)
+    S, Bb = sz.latency_states, sz.latency_batch
+    x = system.barrier.sample(max(S, Bb), gen)
+    u_nom = system.dynamics.inputs.clip(system.nominal(x))
+    xs, us = list(x[:S].numpy()), list(u_nom[:S].numpy())
+    xo = [x[i : i + 1] for i in range(sz.latency_old_states)]
+    out: dict = {"system": system.name, "states_b1": S, "batch": Bb, "old_states_b1": sz.latency_old_states}
+    timing: dict = {}
+    for key, method, lrn, kw in (("cbf", "cbf", None, {}),
+                                 ("ddscbf_gp", "ddscbf-gp", learned, {"model": model, "margin": margin})):
+        shield = Shield(system, lrn)
+        old = make_filter(method, system, system.nominal, FilterConfig(qp="exact"), **kw)
+
+        def loop_new(shield=shield):
+            for xi, ui in zip(xs, us, strict=True):
+                shield(xi, ui)
+
+        def loop_old(old=old):
+            for xi in xo:
+                old(xi)
+
+        t_new, _ = timed(loop_new, repeats=sz.repeats, warmup=sz.warmup)
+        t_old, _ = timed(loop_old, repeats=sz.repeats, warmup=sz.warmup)
+        t_nb, res = timed(lambda shield=shield: shield(x[:Bb], u_nom[:Bb]), repeats=sz.repeats, warmup=sz.warmup)
+        t_ob, _ = timed(lambda old=old: old(x[:Bb]), repeats=sz.repeats, warmup=sz.warmup)
+        one = torch.as_tensor(np.stack([shield(xi, ui) for xi, ui in zip(xs, us, strict=True)]))
+        agree = float((one - res[:S]).abs().max()) if S <= Bb else float((one[:Bb] - res).abs().max())
+        out[f"{key}_b1_us"] = t_new["median"] / S * 1e6
+        out[f"{key}_b{Bb}_us_per_state"] = t_nb["median"] / Bb * 1e6
+        out[f"old_{key}_b1_us"] = t_old["median"] / sz.latency_old_states * 1e6
+        out[f"old_{key}_b{Bb}_us_per_state"] = t_ob["median"] / Bb * 1e6
+        out[f"{key}_b1_speedup_vs_old"] = out[f"old_{key}_b1_us"] / out[f"{key}_b1_us"]
+        out[f"{key}_max_abs_u_difference_b1_vs_batched"] = agree
+        timing.update({f"{key}_b1": t_new, f"old_{key}_b1": t_old, f"{key}_b{Bb}": t_nb, f"old_{key}_b{Bb}": t_ob})
+    if Bb != 1_000:  # the documented keys are the B = 1 000 ones; quick sizes say which B they used
+        for key in ("cbf", "ddscbf_gp"):
+            out[f"{key}_b1000_us_per_state"] = out[f"{key}_b{Bb}_us_per_state"]
+    out["how"] = (
+        "new: ddscbf_gp.Shield(x, u_nom) with numpy x (n,), u_nom (p,) (the single-state float path), one call per "
+        "state over distinct states of C, and the same Shield at a (B, n) batch; old: the experiments' "
+        "make_filter(method, ...)(x) (nominal inside) called with x of shape (1, n) per state (per-call dispatch) "
+        "and at the batch; every figure is the median of the timed repeats divided by the calls or states"
+    )
+    out["timing"] = timing
+    return out
+
+
 # --------------------------------------------------------------------------------------------------
 # Targets, machine, table
 # --------------------------------------------------------------------------------------------------
@@ -439,6 +507,8 @@ def targets(result: dict, sz: Sizes) -> dict:
                                 result["closed_loop"]["seconds"], "<=", 5.0),
         "closed_loop.vs_piqp": ("closed_loop", "per-state PIQP / exact", result["closed_loop"]["vs_piqp"], ">=", 5.0),
         "closed_loop.vs_cvxpy": ("closed_loop", "per-state cvxpy / exact", result["closed_loop"]["vs_cvxpy"], ">=", 100.0),
+        "latency.ddscbf_gp_b1_us": ("latency", "Shield B=1, DDSCBF-GP (us)", result["latency"]["ddscbf_gp_b1_us"], "<=", 50.0),
+        "latency.cbf_b1_us": ("latency", "Shield B=1, CBF (us)", result["latency"]["cbf_b1_us"], "<=", 50.0),
     }
     out = {}
     for key, (stage, figure, value, op, thr) in rows.items():
@@ -516,6 +586,15 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
         ("closed_loop", f"vs per-state cvxpy ({cl['baselines']['cvxpy']['steps_timed']} steps, scaled)", _fmt(cl["vs_cvxpy"]),
          *tgt("closed_loop.vs_cvxpy")),
     ]
+    lat = result["latency"]
+    B = lat["batch"]
+    for key, name in (("cbf", "CBF"), ("ddscbf_gp", "DDSCBF-GP")):
+        rows += [
+            ("latency", f"Shield B=1, {name} (us/call)", _fmt(lat[f"{key}_b1_us"]), *tgt(f"latency.{key}_b1_us")),
+            ("latency", f"old filter B=1, {name} (us/call)", _fmt(lat[f"old_{key}_b1_us"]), "", ""),
+            ("latency", f"Shield B={B}, {name} (us/state)", _fmt(lat[f"{key}_b{B}_us_per_state"]), "", ""),
+            ("latency", f"old filter B={B}, {name} (us/state)", _fmt(lat[f"old_{key}_b{B}_us_per_state"]), "", ""),
+        ]
     sk, sd = s["trajectories"], s["dimension"]
     for K, sec in zip(sk["K"], sk["seconds"], strict=True):
         rows.append(("scaling", f"pendulum GP, K={K}, {sk['steps']} steps (s)", _fmt(sec), "", ""))
@@ -572,6 +651,8 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         result["closed_loop"] = bench_closed_loop(sz, system, gp, margin)
         log("scaling")
         result["scaling"] = bench_scaling(sz, system, gp, margin)
+        log("latency")
+        result["latency"] = bench_latency(sz, system, gp, margin)
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     machine["note"] = "timings are wall-clock medians; the machine may be shared (see loadavg)"
     result["machine"] = machine

@@ -88,13 +88,20 @@ def test_quick_bench_writes_complete_json(tmp_path):
             _positive_finite(v, f"scaling.{part}.seconds[{i}]")
         assert math.isfinite(s["exponent"]["slope"]) and math.isfinite(s["exponent"]["stderr"])
 
+    lat = d["latency"]
+    for k in ("cbf_b1_us", "ddscbf_gp_b1_us", "cbf_b1000_us_per_state", "ddscbf_gp_b1000_us_per_state",
+              "old_cbf_b1_us", "old_ddscbf_gp_b1_us"):
+        _positive_finite(lat[k], f"latency.{k}")
+    for k in ("cbf", "ddscbf_gp"):  # the single-state path gives the batched path's inputs
+        assert lat[f"{k}_max_abs_u_difference_b1_vs_batched"] <= 1e-9
+
     m = d["machine"]
     for k in ("cpu_count", "torch_threads", "platform", "blas_env"):
         assert k in m
     assert m["torch_threads"] == 1
 
     expected = {"collect.ratio", "gp.fit_seconds_5000", "gp.predict_ms_1000", "closed_loop.seconds",
-                "closed_loop.vs_piqp", "closed_loop.vs_cvxpy"}
+                "closed_loop.vs_piqp", "closed_loop.vs_cvxpy", "latency.ddscbf_gp_b1_us", "latency.cbf_b1_us"}
     assert set(d["targets"]) == expected
     for k, t in d["targets"].items():
         _positive_finite(t["value"], f"targets.{k}.value")
