@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from scipy.stats import qmc
 
@@ -132,6 +133,22 @@ class Barrier:
                 "sample points with Barrier.sample or drop the unsafe ones"
             )
         return x
+
+    def boundary_lines(self, resolution: int = 301) -> list[np.ndarray]:
+        """Polylines ``(M, 2)`` of the boundary h = 0 in the plane of the first two state coordinates (the
+        others at the centre of X), clipped to X, from a ``resolution``² grid (contourpy)."""
+        import contourpy
+
+        box = self.domain
+        xs = np.linspace(box.low[0], box.high[0], resolution)
+        ys = np.linspace(box.low[1], box.high[1], resolution)
+        X, Y = np.meshgrid(xs, ys)
+        centre = [(lo + hi) / 2 for lo, hi in zip(box.low, box.high, strict=True)]
+        pts = np.tile(np.asarray(centre), (X.size, 1))
+        pts[:, 0], pts[:, 1] = X.ravel(), Y.ravel()
+        H = self.value(torch.as_tensor(pts, dtype=torch.float64)).numpy().reshape(X.shape)
+        lines = contourpy.contour_generator(xs, ys, H).lines(0.0)
+        return [np.asarray(line) for line in lines if len(line) > 1]
 
     def sample(
         self,

@@ -53,6 +53,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from .colors import DEFAULT_METHOD_COLOR, METHOD_COLORS, method_color  # noqa: F401 - re-exported
 from .errors import ConfigError, DomainError, ShapeError
 
 __all__ = [
@@ -64,14 +65,6 @@ __all__ = [
     "verify_file",
 ]
 
-#: Fixed colour (RGB, 0-255) per method name; other names get :data:`DEFAULT_METHOD_COLOR`.
-METHOD_COLORS: dict[str, tuple[int, int, int]] = {
-    "cbf": (31, 119, 180),  # blue
-    "scbf": (255, 127, 14),  # orange
-    "ddscbf-nn": (148, 103, 189),  # purple
-    "ddscbf-gp": (44, 160, 44),  # green
-}
-DEFAULT_METHOD_COLOR: tuple[int, int, int] = (127, 127, 127)
 SAFE_SET_COLOR = (230, 230, 230)
 DOMAIN_COLOR = (110, 110, 110)
 EXIT_COLOR = (214, 39, 40)
@@ -85,11 +78,6 @@ _ROW_ID = "rerun.controls.RowId"
 _VIRIDIS = np.array(
     [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64
 )
-
-
-def method_color(method: str) -> tuple[int, int, int]:
-    """RGB colour of a method: a fixed palette for cbf, scbf, ddscbf-nn, ddscbf-gp, grey otherwise."""
-    return METHOD_COLORS.get(method, DEFAULT_METHOD_COLOR)
 
 
 # --------------------------------------------------------------------------- validation helpers
@@ -809,24 +797,6 @@ def verify_file(path: str | os.PathLike, *, timeout: float = 120.0) -> bool:
 # -- views of whole runs --------------------------------------------------------------------------------
 
 
-def safe_set_boundary(system, resolution: int = 301) -> list[np.ndarray]:
-    """Polylines ``(M, 2)`` of the boundary h = 0 in the plane of the first two state coordinates
-    (other coordinates at the box centre), clipped to the state box."""
-    import contourpy
-    import torch
-
-    box = system.dynamics.domain
-    xs = np.linspace(box.low[0], box.high[0], resolution)
-    ys = np.linspace(box.low[1], box.high[1], resolution)
-    X, Y = np.meshgrid(xs, ys)
-    centre = [(lo + hi) / 2 for lo, hi in zip(box.low, box.high, strict=True)]
-    pts = np.tile(np.asarray(centre), (X.size, 1))
-    pts[:, 0], pts[:, 1] = X.ravel(), Y.ravel()
-    H = system.barrier.value(torch.as_tensor(pts, dtype=torch.float64)).numpy().reshape(X.shape)
-    lines = contourpy.contour_generator(xs, ys, H).lines(0.0)
-    return [np.asarray(line) for line in lines if len(line) > 1]
-
-
 def record_run(run, path, *, max_trajectories: int | None = None) -> Path:
     """A recording of an :class:`~ddscbf_gp.experiments.ExperimentRun`: safe set, training data, the GP
     mean and margin band over C, and per method the recorded trajectories with h(t), u(t), exits and fallbacks."""
@@ -836,7 +806,7 @@ def record_run(run, path, *, max_trajectories: int | None = None) -> Path:
     rid = f"{exp.name}-seed{exp.seed}-noise{exp.noise_scale:g}"
     box = system.dynamics.domain
     with Recorder(path, recording_id=rid, name=exp.name) as rec:
-        rec.safe_set(safe_set_boundary(system), domain_box=(np.array(box.low[:2]), np.array(box.high[:2])))
+        rec.safe_set(system.barrier.boundary_lines(), domain_box=(np.array(box.low[:2]), np.array(box.high[:2])))
         rec.training_points(run.dataset.points.numpy(), run.dataset.estimates.numpy())
         if run.gp is not None and system.n == 2:
             grid = system.barrier.dense_points(4000)

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ddscbf_gp.recording import method_color  # noqa: E402
+from ddscbf_gp.colors import method_color  # noqa: E402
 
 METHOD_LABELS = {"cbf": "CBF", "scbf": "SCBF (oracle)", "ddscbf-nn": "DDSCBF-NN (paper)", "ddscbf-gp": "DDSCBF-GP (ours)"}
 ESTIMATOR_LABELS = {"paper": "paper (eq. E:est_Ah)", "drift_shifted": "drift-shifted", "quadratic_variation": "quadratic variation"}

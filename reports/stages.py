@@ -154,7 +154,6 @@ def portrait_arrays(run, count: int) -> dict[str, np.ndarray]:
     from ddscbf_gp.experiments import nominal_controller
     from ddscbf_gp.filters import make_filter
     from ddscbf_gp.montecarlo import rollout
-    from ddscbf_gp.recording import safe_set_boundary
 
     exp, system = run.experiment, run.system
     cbf_safe = run.results["cbf"].safe
@@ -173,7 +172,7 @@ def portrait_arrays(run, count: int) -> dict[str, np.ndarray]:
     for panel, method in (("c", "cbf"), ("d", "ddscbf-gp")):
         res = run.results[method]
         arr[f"paths_{panel}"], arr[f"exit_{panel}"] = res.paths[idx], res.exit_time[idx]
-    lines = safe_set_boundary(system)
+    lines = system.barrier.boundary_lines()
     arr["boundary"] = np.concatenate([np.vstack([ln, np.full((1, 2), np.nan)]) for ln in lines])
     box = system.dynamics.domain
     arr["box"] = np.array([box.low[:2], box.high[:2]], dtype=float)
