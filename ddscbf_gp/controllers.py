@@ -80,3 +80,30 @@ def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
         return u
 
     return wrapped
+
+
+NOMINAL_KINDS = ("system", "zero", "linear", "clf")
+
+
+def make_nominal(system, kind: str = "system", *, K=None, gamma: float = 1.0) -> Controller:
+    """The one nominal-controller factory (experiments' ``[nominal]``, ``simulate --controller``, the report).
+
+    ``system``: the system's own law (validated by :func:`checked`); ``zero``; ``linear``: ``u = −K x`` clipped
+    to U (``K (p, n)`` required); ``clf``: the min-norm CLF-QP with ``V = |x|²`` and decay ``gamma``.
+    """
+    if kind == "system":
+        if system.nominal is None:
+            raise ConfigError(
+                f"nominal: system {system.name} defines no nominal controller; use kind 'zero', 'linear' or 'clf'"
+            )
+        return checked(system.nominal, system.p, "nominal controller")
+    if kind == "zero":
+        return zero(system.p)
+    if kind == "linear":
+        if K is None:
+            raise ConfigError("K: a linear nominal controller needs K = [[...], ...] (p × n)")
+        return linear_feedback(K, inputs=system.dynamics.inputs)
+    if kind == "clf":
+        dyn = system.dynamics
+        return clf_qp(lambda x: (x * x).sum(-1), dyn.f, dyn.g, inputs=dyn.inputs, gamma=gamma)
+    raise ConfigError(f"kind: got {kind!r}, expected one of {', '.join(NOMINAL_KINDS)}")

@@ -179,13 +179,13 @@ def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise) -> Rollout
 
 def nominal_policy(system: System, controller: str = "nominal") -> Policy:
     """``zero`` or the system's ``nominal`` controller as a policy (outputs clipped to U)."""
-    from .controllers import checked, zero
+    from .controllers import make_nominal
 
+    if controller not in ("zero", "nominal"):
+        raise ConfigError(f"controller: got {controller!r}, expected 'zero' or 'nominal'")
     if controller == "zero":
-        return zero(system.p)
-    if controller == "nominal":
-        if system.nominal is None:
-            raise ConfigError(f"controller: system {system.name} has no nominal controller; use 'zero' or give one")
-        ctrl = checked(system.nominal, system.p, "nominal controller")
-        return lambda x: system.dynamics.inputs.clip(ctrl(x))
-    raise ConfigError(f"controller: got {controller!r}, expected 'zero' or 'nominal'")
+        return make_nominal(system, "zero")
+    if system.nominal is None:
+        raise ConfigError(f"controller: system {system.name} has no nominal controller; use 'zero' or give one")
+    ctrl = make_nominal(system, "system")
+    return lambda x: system.dynamics.inputs.clip(ctrl(x))

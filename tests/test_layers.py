@@ -40,3 +40,25 @@ def test_barrier_boundary_lines_lie_on_h_zero():
     h = system.barrier.value(torch.as_tensor(lines[0]))
     assert float(h.abs().max()) < 1e-3  # linear interpolation on a 201² grid of a quadratic h
     assert np.allclose(lines[0][0], lines[0][-1])  # the ellipse is closed
+
+
+def test_one_nominal_controller_factory():
+    import pytest
+
+    from ddscbf_gp import ConfigError
+    from ddscbf_gp.controllers import make_nominal
+    from ddscbf_gp.experiments import load_experiment, nominal_controller
+    from ddscbf_gp.montecarlo import nominal_policy
+
+    system = load_system("pendulum")
+    x = system.barrier.sample(20, torch.Generator().manual_seed(0))
+    exp = load_experiment("pendulum")
+    assert torch.equal(nominal_controller(exp, system)(x), system.nominal(x))
+    assert torch.equal(nominal_policy(system)(x), system.dynamics.inputs.clip(make_nominal(system)(x)))
+    assert torch.equal(make_nominal(system, "linear", K=[[5.25, 0.0]])(x), (-5.25 * x[:, :1]).clamp(-5, 5))
+    assert torch.equal(make_nominal(system, "zero")(x), torch.zeros(20, 1, dtype=torch.float64))
+    assert make_nominal(system, "clf")(x).shape == (20, 1)
+    with pytest.raises(ConfigError, match="kind: got 'pid'"):
+        make_nominal(system, "pid")
+    with pytest.raises(ConfigError, match="K: a linear nominal controller needs K"):
+        make_nominal(system, "linear")

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..controllers import Controller, checked, clf_qp, linear_feedback, zero
+from ..controllers import NOMINAL_KINDS, Controller, make_nominal
 from ..data import CollectConfig, Dataset, collect
 from ..errors import ConfigError
 from ..estimators import Estimator
@@ -88,7 +88,7 @@ class NominalConfig:
     gamma: float = 1.0
 
     def __post_init__(self):
-        if self.kind not in ("system", "zero", "linear", "clf"):
+        if self.kind not in NOMINAL_KINDS:
             raise ConfigError(f"nominal.kind: got {self.kind!r}, expected 'system', 'zero', 'linear' or 'clf'")
         if self.kind == "linear" and self.K is None:
             raise ConfigError("nominal.K: a linear nominal controller needs K = [[...], ...] (p × n)")
@@ -199,16 +199,9 @@ def load_experiment(spec: str | Path) -> Experiment:
 # -- running -------------------------------------------------------------------------------------------
 
 def nominal_controller(exp: Experiment, system: System) -> Controller:
+    """The experiment's ``[nominal]`` controller (:func:`ddscbf_gp.controllers.make_nominal`)."""
     nc = exp.nominal
-    if nc.kind == "system":
-        if system.nominal is None:
-            raise ConfigError(f"nominal: system {system.name} defines no nominal controller; set [nominal] kind = 'zero'|'linear'|'clf'")
-        return checked(system.nominal, system.p, "nominal controller")
-    if nc.kind == "zero":
-        return zero(system.p)
-    if nc.kind == "linear":
-        return linear_feedback(nc.K, inputs=system.dynamics.inputs)
-    return clf_qp(lambda x: (x * x).sum(-1), system.dynamics.f, system.dynamics.g, inputs=system.dynamics.inputs, gamma=nc.gamma)
+    return make_nominal(system, nc.kind, K=nc.K, gamma=nc.gamma)
 
 
 def initial_states(exp: Experiment, system: System, nominal: Controller) -> torch.Tensor:
