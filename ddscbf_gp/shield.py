@@ -63,41 +63,55 @@ class ShieldOutput:
 
 
 class _FastGP:
-    """The exact GP posterior at one state from precomputed numpy factors (no torch, no autograd)."""
+    """The exact GP posterior at one state from precomputed numpy factors (no torch, no autograd).
+
+    The same arithmetic as :meth:`GPModel.predict` (differences per input dimension, no ‖a‖² + ‖b‖² − 2ab
+    expansion); ``alpha`` and ``L⁻¹`` are stacked so one matrix-vector product gives the mean and ``L⁻¹k``.
+    """
 
     def __init__(self, model) -> None:
         fac = model.posterior_factors()
         self.kernel = fac["kernel"]
         ls = fac["lengthscale"]
-        self.x_low = fac["x_low"].numpy()
-        self.x_width = fac["x_width"].numpy()
-        self.ls = ls.numpy()
-        self.Zs = np.ascontiguousarray((fac["Z"] / ls).numpy().T)  # (n, N): one contiguous row per dimension
-        self.alpha = fac["alpha"].numpy()
+        self.x_low = fac["x_low"].tolist()
+        self.x_width = fac["x_width"].tolist()
+        self.ls = ls.tolist()
+        self.Zs = [
+            np.ascontiguousarray(row) for row in (fac["Z"] / ls).T.numpy()
+        ]  # one (N,) row per dimension
         L = fac["L"]
-        eye = torch.eye(L.shape[0], dtype=L.dtype)
-        self.Linv = torch.linalg.solve_triangular(L, eye, upper=False).numpy()
+        Linv = torch.linalg.solve_triangular(L, torch.eye(L.shape[0], dtype=L.dtype), upper=False)
+        self.W = np.ascontiguousarray(torch.cat([fac["alpha"][None], Linv]).numpy())  # (N + 1, N)
+        self.alpha = np.ascontiguousarray(fac["alpha"].numpy())
         self.outputscale, self.constant = float(fac["outputscale"]), float(fac["constant"])
         self.y_offset, self.y_scale = float(fac["y_offset"]), float(fac["y_scale"])
+        self._q2 = np.empty(L.shape[0])
+        self._d = np.empty(L.shape[0])
 
     def __call__(self, x: np.ndarray, need_sd: bool) -> tuple[float, float]:
-        zs = (x - self.x_low) / self.x_width / self.ls
-        Zs = self.Zs
-        d = zs[0] - Zs[0]
-        q2 = d * d
-        for i in range(1, Zs.shape[0]):
-            d = zs[i] - Zs[i]
-            q2 += d * d
+        q2, d = self._q2, self._d
+        for i, (xi, lo, w, ls, Zi) in enumerate(
+            zip(x.tolist(), self.x_low, self.x_width, self.ls, self.Zs, strict=True)
+        ):
+            np.subtract((xi - lo) / w / ls, Zi, out=d if i else q2)
+            if i:
+                np.multiply(d, d, out=d)
+                q2 += d
+            else:
+                np.multiply(q2, q2, out=q2)
         if self.kernel == "rbf":
-            k = np.exp(q2 * -0.5) * self.outputscale
+            np.multiply(q2, -0.5, out=q2)
+            k = np.exp(q2, out=q2)
+            k *= self.outputscale
         else:  # matern52
             q = np.sqrt(np.maximum(q2, 1e-300))
             k = (1.0 + math.sqrt(5.0) * q + (5.0 / 3.0) * q2) * np.exp(q * -math.sqrt(5.0)) * self.outputscale
-        mean = self.y_offset + self.y_scale * (self.constant + float(k @ self.alpha))
         if not need_sd:
-            return mean, 0.0
-        v = self.Linv @ k
+            return self.y_offset + self.y_scale * (self.constant + float(self.alpha @ k)), 0.0
+        r = self.W @ k
+        v = r[1:]
         var = self.outputscale - float(v @ v)
+        mean = self.y_offset + self.y_scale * (self.constant + float(r[0]))
         return mean, self.y_scale * math.sqrt(var if var > 0.0 else 0.0)
 
 

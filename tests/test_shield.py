@@ -305,3 +305,18 @@ def test_public_names():
     for name in ("learn", "LearnedDelta", "Shield", "ShieldOutput"):
         assert name in ddscbf_gp.__all__ and hasattr(ddscbf_gp, name)
     assert (Path(ddscbf_gp.__file__).parent / "py.typed").is_file()
+
+
+def test_single_state_path_matern_kernel(pendulum):
+    ld = learn(pendulum, points=40, draws=1_000, seed=3, kernel="matern52", restarts=1)
+    shield = Shield(pendulum, ld)
+    assert shield._gp is not None and shield._gp.kernel == "matern52"
+    x, u = _states(pendulum, 200, seed=11)
+    batch = shield.filter(x, u)
+    for i in range(200):
+        one = shield.filter(x[i].numpy(), u[i].numpy())
+        assert abs(float(one.u[0]) - float(batch.u[i, 0])) <= 1e-9
+        assert (
+            abs(one.margin - float(batch.margin[i])) <= 1e-9
+            and abs(one.delta - float(batch.delta[i])) <= 1e-9
+        )
