@@ -289,7 +289,7 @@ def fit(
                 model = fit_gp(ds.points, y, se, kernel=kernel, seed=seed, sparse=True if learner == "gp-sparse" else None,
                                optimizer=optimizer)
         fit_seconds = time.perf_counter() - t0
-        grid = system.barrier.dense_points(10_000)
+        grid = system.margin_grid(seed=seed)
         m = compute_margin(margin, model, X=ds.points, y=y, se=se, bias_fn=ds.bias_function(system), grid=grid,
                            domain=system.dynamics.domain, delta=delta, beta=beta)
         model.fit_info["system"] = system.spec()

@@ -18,21 +18,10 @@ import torch
 from ._checks import as_state, check_finite, check_shape
 from ._threads import torch_threads
 from .errors import ConfigError, DomainError
+from .filters import Action
 from .sde import check_dt, make_generator
 from .stats import paired_difference, wilson
 from .systems.base import System
-
-
-@dataclass(frozen=True)
-class Action:
-    """A policy's output: inputs ``u (K, p)``, which states fell back to the most-safe input ``(K,)``, and
-    where the nominal controller itself fell back (could not meet its own specification, e.g. a CLF-QP
-    that is infeasible in U or has L_gV = 0) ``(K,)``."""
-
-    u: torch.Tensor
-    fallback: torch.Tensor | None = None
-    nominal_fallback: torch.Tensor | None = None
-
 
 Policy = Callable[[torch.Tensor], "Action | torch.Tensor"]
 
@@ -216,15 +205,15 @@ def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise) -> Rollout
 
 def nominal_policy(system: System, controller: str = "nominal") -> Policy:
     """``zero`` or the system's ``nominal`` controller as a policy (outputs clipped to U)."""
-    from .controllers import checked, zero
+    from .controllers import make_nominal
 
+    if controller not in ("zero", "nominal"):
+        raise ConfigError(f"controller: got {controller!r}, expected 'zero' or 'nominal'")
     if controller == "zero":
-        return zero(system.p)
-    if controller == "nominal":
-        if system.nominal is None:
-            raise ConfigError(f"controller: system {system.name} has no nominal controller; use 'zero' or give one")
-        from .controllers import last_fallback
+        return make_nominal(system, "zero")
+    if system.nominal is None:
+        raise ConfigError(f"controller: system {system.name} has no nominal controller; use 'zero' or give one")
+    from .controllers import last_fallback
 
-        ctrl = checked(system.nominal, system.p, "nominal controller")
-        return lambda x: Action(u=system.dynamics.inputs.clip(ctrl(x)), nominal_fallback=last_fallback(ctrl))
-    raise ConfigError(f"controller: got {controller!r}, expected 'zero' or 'nominal'")
+    ctrl = make_nominal(system, "system")
+    return lambda x: Action(u=system.dynamics.inputs.clip(ctrl(x)), nominal_fallback=last_fallback(ctrl))

@@ -88,6 +88,13 @@ def test_quick_bench_writes_complete_json(tmp_path):
             _positive_finite(v, f"scaling.{part}.seconds[{i}]")
         assert math.isfinite(s["exponent"]["slope"]) and math.isfinite(s["exponent"]["stderr"])
 
+    lat = d["latency"]
+    for k in ("cbf_b1_us", "ddscbf_gp_b1_us", "cbf_b1000_us_per_state", "ddscbf_gp_b1000_us_per_state",
+              "old_cbf_b1_us", "old_ddscbf_gp_b1_us"):
+        _positive_finite(lat[k], f"latency.{k}")
+    for k in ("cbf", "ddscbf_gp"):  # the single-state path gives the batched path's inputs
+        assert lat[f"{k}_max_abs_u_difference_b1_vs_batched"] <= 1e-9
+
     m = d["machine"]
     for k in ("cpu_count", "torch_threads", "platform", "blas_env"):
         assert k in m
@@ -100,7 +107,8 @@ def test_quick_bench_writes_complete_json(tmp_path):
             _positive_finite(o["fit_seconds"][N], f"gp.optimizers.{opt}.fit_seconds[{N}]")
             assert math.isfinite(o["fit_mll"][N])
     expected = {"collect.ratio", "gp.fit_seconds_5000", "gp.fit_seconds_40", "gp.fit_seconds_80", "gp.fit_mll_gain",
-                "gp.predict_ms_1000", "closed_loop.seconds", "closed_loop.vs_piqp", "closed_loop.vs_cvxpy"}
+                "gp.predict_ms_1000", "closed_loop.seconds", "closed_loop.vs_piqp", "closed_loop.vs_cvxpy",
+                "latency.ddscbf_gp_b1_us", "latency.cbf_b1_us"}
     assert set(d["targets"]) == expected
     for k, t in d["targets"].items():
         if k == "gp.fit_mll_gain":  # a difference of log-likelihoods: any finite sign

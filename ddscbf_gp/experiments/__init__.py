@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..controllers import Controller, checked, clf_qp, linear_feedback, zero
+from ..controllers import NOMINAL_KINDS, Controller, make_nominal
 from ..data import CollectConfig, Dataset, collect
 from ..errors import ConfigError
 from ..estimators import Estimator
@@ -96,7 +96,7 @@ class NominalConfig:
     gamma: float = 1.0
 
     def __post_init__(self):
-        if self.kind not in ("system", "zero", "linear", "clf"):
+        if self.kind not in NOMINAL_KINDS:
             raise ConfigError(f"nominal.kind: got {self.kind!r}, expected 'system', 'zero', 'linear' or 'clf'")
         if self.kind == "linear" and self.K is None:
             raise ConfigError("nominal.K: a linear nominal controller needs K = [[...], ...] (p × n)")
@@ -210,16 +210,9 @@ def load_experiment(spec: str | Path) -> Experiment:
 # -- running -------------------------------------------------------------------------------------------
 
 def nominal_controller(exp: Experiment, system: System) -> Controller:
+    """The experiment's ``[nominal]`` controller (:func:`ddscbf_gp.controllers.make_nominal`)."""
     nc = exp.nominal
-    if nc.kind == "system":
-        if system.nominal is None:
-            raise ConfigError(f"nominal: system {system.name} defines no nominal controller; set [nominal] kind = 'zero'|'linear'|'clf'")
-        return checked(system.nominal, system.p, "nominal controller")
-    if nc.kind == "zero":
-        return zero(system.p)
-    if nc.kind == "linear":
-        return linear_feedback(nc.K, inputs=system.dynamics.inputs)
-    return clf_qp(lambda x: (x * x).sum(-1), system.dynamics.f, system.dynamics.g, inputs=system.dynamics.inputs, gamma=nc.gamma)
+    return make_nominal(system, nc.kind, K=nc.K, gamma=nc.gamma)
 
 
 def initial_states(exp: Experiment, system: System, nominal: Controller) -> torch.Tensor:
@@ -321,7 +314,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
     y, se = ds.estimate()
     gp = fit_gp(ds.points, y, se, kernel=exp.gp.kernel, mean=exp.gp.mean, restarts=exp.gp.restarts, seed=exp.seed,
                 optimizer=exp.gp.optimizer)
-    grid = system.barrier.dense_points(4000, seed=exp.seed)
+    grid = system.margin_grid(seed=exp.seed)
     bias_fn = ds.bias_function(system)
     margin = compute_margin(
         exp.gp.margin, gp, X=ds.points, y=y, se=se, bias_bound=bias_fn(ds.points), bias_fn=bias_fn, grid=grid,

@@ -1,0 +1,64 @@
+"""Layering of the house: what each surface imports, and the concepts that moved down a layer."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ddscbf_gp import load_system
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _imported(stmt: str, mods: tuple[str, ...]) -> list[str]:
+    code = f"import sys; {stmt}; print(','.join(m for m in {mods!r} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    return [m for m in out.stdout.strip().split(",") if m]
+
+
+def test_figures_do_not_import_rerun():
+    assert _imported("import reports.figures", ("rerun",)) == []
+
+
+def test_filters_and_colors_import_no_recording_or_monte_carlo():
+    assert _imported("import ddscbf_gp.colors, ddscbf_gp.filters", ("rerun", "ddscbf_gp.montecarlo")) == []
+
+
+def test_action_lives_in_the_filter_layer():
+    from ddscbf_gp import filters, montecarlo
+
+    assert montecarlo.Action is filters.Action
+
+
+def test_barrier_boundary_lines_lie_on_h_zero():
+    system = load_system("pendulum")
+    lines = system.barrier.boundary_lines(resolution=201)
+    assert len(lines) == 1 and lines[0].shape[1] == 2 and lines[0].shape[0] > 100
+    h = system.barrier.value(torch.as_tensor(lines[0]))
+    assert float(h.abs().max()) < 1e-3  # linear interpolation on a 201² grid of a quadratic h
+    assert np.allclose(lines[0][0], lines[0][-1])  # the ellipse is closed
+
+
+def test_one_nominal_controller_factory():
+    import pytest
+
+    from ddscbf_gp import ConfigError
+    from ddscbf_gp.controllers import make_nominal
+    from ddscbf_gp.experiments import load_experiment, nominal_controller
+    from ddscbf_gp.montecarlo import nominal_policy
+
+    system = load_system("pendulum")
+    x = system.barrier.sample(20, torch.Generator().manual_seed(0))
+    exp = load_experiment("pendulum")
+    assert torch.equal(nominal_controller(exp, system)(x), system.nominal(x))
+    assert torch.equal(nominal_policy(system)(x).u, system.dynamics.inputs.clip(make_nominal(system)(x)))
+    assert torch.equal(make_nominal(system, "linear", K=[[5.25, 0.0]])(x), (-5.25 * x[:, :1]).clamp(-5, 5))
+    assert torch.equal(make_nominal(system, "zero")(x), torch.zeros(20, 1, dtype=torch.float64))
+    assert make_nominal(system, "clf")(x).shape == (20, 1)
+    with pytest.raises(ConfigError, match="kind: got 'pid'"):
+        make_nominal(system, "pid")
+    with pytest.raises(ConfigError, match="K: a linear nominal controller needs K"):
+        make_nominal(system, "linear")
