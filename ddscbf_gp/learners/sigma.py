@@ -1,0 +1,572 @@
+r"""Σ-mode: a barrier-agnostic GP model of the diffusion Σ(x) = b bᵀ, learned from transitions.
+
+Targets (DESIGN.md §7). For a transition ``(x, u) → x'`` over ``dt`` with the known drift
+``F = f + g u``, the innovation ``e = x' − x − F dt`` is, under Euler–Maruyama, ``N(0, Σ(x) dt)``;
+so ``T_kl = e_k e_l / dt`` is unbiased for ``Σ_kl(x)`` and (Isserlis) has variance
+``v_kl(x) = Σ_kk Σ_ll + Σ_kl²``. One GP per unique entry ``(k, l), k ≤ l`` (or per entry among
+the rows of b that a user declares possibly non-zero, ``structure``) gives
+``Δ̂_h(x) = ½ tr(Σ̂(x) ∇²h(x))`` for **every** barrier h — also one written after the data.
+
+**Aggregation (how 10⁶ transitions fit the memory budget).** Transitions are binned into the
+cells of a regular grid over the state box X (``cells_per_dim`` per axis); a cell contributes one
+observation: the mean target at the centroid x̄_c of its transition start states, with noise
+variance ``v(x̄_c)/count_c``. For exact replicates (``cells_per_dim=None``: Algorithm 1, or
+duplicates in a log) this is *exactly* equivalent to the GP on the individual targets with those
+variances (the mean is sufficient for a common mean under equal Gaussian noise). For cells it is
+an approximation: the cell mean estimates the average of Σ over the cell's start states, which
+equals Σ(x̄_c) exactly when Σ is affine in x and differs by ≤ ½ sup‖∇²Σ_kl‖ · s_c² otherwise, with
+``s_c² = mean ‖x − x̄_c‖²`` the cell's spread (reported as ``max_cell_spread`` in ``fit_info``; it
+shrinks like the squared cell width). The fit then costs O(C³) for C occupied cells, independent
+of the number of transitions; binning is O(M).
+
+**Noise model (which and why).** ``noise="plugin"`` (default): the exact per-transition variance
+``v_kl = Σ_kk Σ_ll + Σ_kl²`` evaluated at a pilot estimate Σ̂ — iteration 0 fits with a pooled
+(homoscedastic) variance, each further iteration (``plugin_iters``) plugs the previous GP means in
+(diagonals clamped at ≥ 0, a floor of 1e−8·max v) and refits. It is right for Gaussian innovations
+and stable in thin cells. The alternative ``noise="empirical"`` uses each cell's sample variance
+of the targets (pooled where a cell has < 2 transitions); with few transitions per cell (the
+exploration-log case) those variances are themselves χ²-noisy, often far too small, which makes
+the GP overconfident exactly where the data are thin — the test suite and
+``reports/bench.py`` measure both on the same data. (Fitting the Gaussian likelihood of e itself
+would need a non-Gaussian-likelihood GP per entry and is not done.)
+
+Margin (:func:`sigma_margin`): per-entry Lederer et al. (2019) bounds, each at confidence
+``1 − δ/E`` (union bound over the E learned entries), combined as
+``|Δ_h − Δ̂_h| ≤ ½ Σ_kl |∇²h_kl(x)| m_kl(x)`` — a uniform bound on X for any barrier h; and the
+heuristic β·sd(Δ̂_h). Entries whose every target is below ``zero_tol`` times the largest diagonal
+target mean (e.g. the rows of b that are zero, observed exactly as zero innovations up to round-off)
+are *structural zeros*: predicted 0 with margin 0, and listed in ``fit_info``.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..errors import ConfigError, DataError, ModelError, ShapeError
+from .gp import GPModel, Prediction, _check_query, _ExactPosterior, fit_gp
+
+__all__ = [
+    "CellData",
+    "SigmaModel",
+    "SigmaDelta",
+    "SigmaMargin",
+    "entries_for",
+    "aggregate",
+    "sigma_cells",
+    "sigma_cells_replicates",
+    "delta_cells",
+    "fit_sigma",
+    "fit_delta_cells",
+    "sigma_margin",
+    "data_reach",
+]
+
+SIGMA_FORMAT = "ddscbf_gp.SigmaModel"
+SIGMA_VERSION = 1
+NOISE_MODELS = ("plugin", "empirical")
+#: Relative variance floor of the plug-in noise model.
+VAR_FLOOR = 1e-8
+
+
+def entries_for(n: int, structure=None) -> list[tuple[int, int]]:
+    """Unique entries ``(k, l), k ≤ l`` of Σ among the rows ``structure`` of b that may be non-zero (all if None)."""
+    rows = list(range(n)) if structure is None else sorted({int(r) for r in structure})
+    if not rows or any(r < 0 or r >= n for r in rows):
+        raise ConfigError(f"noise_structure: got {structure!r}; give the rows of b (0..{n - 1}) that may be non-zero, e.g. [0]")
+    return [(k, l) for i, k in enumerate(rows) for l in rows[i:]]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CellData:
+    """Aggregated targets: centroids ``x (C, n)``, ``count (C,)``, per-entry ``mean (C, E)``, ``sumsq (C, E)``
+    (sum of squared targets), ``spread (C,)`` (mean ‖x − x̄‖² in the cell)."""
+
+    x: Tensor
+    count: Tensor
+    mean: Tensor
+    sumsq: Tensor
+    spread: Tensor
+    entries: list
+    cells_per_dim: int | None
+    transitions: int
+    hess_semidefinite: bool | None = None  # Δ-mode: ∇²h semi-definite on every transition (plug-in 2Δ̂² valid)
+    meta: dict = field(default_factory=dict)
+
+    def empirical_var(self) -> Tensor:
+        """Per-transition sample variance ``(C, E)`` (pooled over all transitions where count < 2)."""
+        c = self.count.to(torch.float64).unsqueeze(-1)
+        tot = (self.mean * c).sum(0) / c.sum()
+        pooled = (self.sumsq.sum(0) / c.sum() - tot**2).clamp_min(0.0) * c.sum() / (c.sum() - 1).clamp_min(1)
+        var = (self.sumsq - c * self.mean**2).clamp_min(0.0) / (c - 1).clamp_min(1)
+        return torch.where(c >= 2, var, pooled.expand_as(var))
+
+
+def _cell_index(x: Tensor, low: Tensor, width: Tensor, per_dim: int) -> Tensor:
+    idx = ((x - low) / width * per_dim).floor().clamp(0, per_dim - 1).long()
+    mult = per_dim ** torch.arange(x.shape[1] - 1, -1, -1)
+    return (idx * mult).sum(-1)
+
+
+def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, entries: list) -> CellData:
+    """Bin ``x (M, n)`` with ``targets (M, E)`` into cells of X (or exact duplicates when ``cells_per_dim`` is None)."""
+    if x.ndim != 2 or targets.ndim != 2 or targets.shape[0] != x.shape[0]:
+        raise ShapeError(f"aggregate: got x {tuple(x.shape)} and targets {tuple(targets.shape)}, expected (M, n) and (M, E)")
+    M = x.shape[0]
+    if M == 0:
+        raise DataError("transitions: none start in C ∩ X; collect more episodes or check the log against the system")
+    if cells_per_dim is None:
+        _, inv = torch.unique(x, dim=0, return_inverse=True)
+    else:
+        if not isinstance(cells_per_dim, int) or cells_per_dim < 1:
+            raise ConfigError(f"cells_per_dim: got {cells_per_dim!r}, need an integer >= 1 (or None for exact replicates)")
+        low, high = domain.tensors(dtype=x.dtype)
+        key = _cell_index(x, low, high - low, cells_per_dim)
+        _, inv = torch.unique(key, return_inverse=True)
+    C = int(inv.max()) + 1
+    count = torch.bincount(inv, minlength=C)
+    cnt = count.to(x.dtype).unsqueeze(-1)
+    xbar = torch.zeros(C, x.shape[1], dtype=x.dtype).index_add_(0, inv, x) / cnt
+    mean = torch.zeros(C, targets.shape[1], dtype=x.dtype).index_add_(0, inv, targets) / cnt
+    sumsq = torch.zeros(C, targets.shape[1], dtype=x.dtype).index_add_(0, inv, targets * targets)
+    spread = torch.zeros(C, dtype=x.dtype).index_add_(0, inv, ((x - xbar[inv]) ** 2).sum(-1)) / count.to(x.dtype)
+    return CellData(x=xbar, count=count, mean=mean, sumsq=sumsq, spread=spread, entries=list(entries),
+                    cells_per_dim=cells_per_dim, transitions=M)
+
+
+def _sigma_targets(e: Tensor, dt: Tensor, entries: list) -> Tensor:
+    k = torch.tensor([a for a, _ in entries])
+    l_ = torch.tensor([b for _, b in entries])
+    return e[:, k] * e[:, l_] / dt.reshape(-1, 1)
+
+
+def sigma_cells(log, system, *, cells_per_dim: int | None = 24, structure=None) -> CellData:
+    """Σ targets ``e eᵀ/dt`` of the transitions of ``log`` that start in C ∩ X, aggregated into cells."""
+    tr = log.transitions(system)
+    e = tr.innovations(system)
+    ent = entries_for(system.n, structure)
+    cd = aggregate(tr.x, _sigma_targets(e, tr.dt, ent), domain=system.dynamics.domain, cells_per_dim=cells_per_dim, entries=ent)
+    return cd
+
+
+def delta_cells(log, system, *, cells_per_dim: int | None = 24) -> CellData:
+    """Δ-mode targets ``q = ½ eᵀ∇²h(x) e/dt`` of the transitions of ``log`` starting in C ∩ X, aggregated."""
+    tr = log.transitions(system)
+    e = tr.innovations(system)
+    H = system.barrier.hessian(tr.x)
+    q = 0.5 * torch.einsum("bn,bnm,bm->b", e, H, e) / tr.dt
+    ev = torch.linalg.eigvalsh(0.5 * (H + H.transpose(1, 2)))
+    tol = 1e-12 * ev.abs().max().clamp_min(1e-300)
+    semidef = bool((ev <= tol).all() or (ev >= -tol).all())
+    cd = aggregate(tr.x, q.unsqueeze(-1), domain=system.dynamics.domain, cells_per_dim=cells_per_dim, entries=[("q", "q")])
+    return CellData(**{**cd.__dict__, "hess_semidefinite": semidef})
+
+
+def sigma_cells_replicates(system, config, *, structure=None) -> CellData:
+    """Algorithm 1 for Σ: N start points in C × n one-step draws each (u = 0), per-point sums of ``e eᵀ/dt``.
+
+    Memory-bounded like :func:`ddscbf_gp.data.collect` (blocks of draws); exact replicates, so the
+    aggregation is the exact sufficient statistic. Uses only the system's sampler.
+    """
+    from ..sde import make_generator
+
+    gen = make_generator(config.seed)
+    x = system.barrier.sample(config.points, gen, h_min=config.h_min, method=config.design)
+    N, n, p, d, m = x.shape[0], system.n, system.p, system.d, config.draws
+    ent = entries_for(n, structure)
+    u = torch.zeros(N, p, dtype=x.dtype)
+    sampler = system.sampler()
+    per_draw = 8 * (d + 4 * n + 2 * len(ent) + 8)
+    block = max(2, int(config.memory_mb * 2**20) // (per_draw * N))
+    s1 = torch.zeros(N, len(ent), dtype=x.dtype)
+    s2 = torch.zeros(N, len(ent), dtype=x.dtype)
+    k = torch.tensor([a for a, _ in ent])
+    l_ = torch.tensor([b for _, b in ent])
+    for j in range(0, m, block):
+        mm = min(block, m - j)
+        xi = torch.randn((N, mm, d), generator=gen, dtype=x.dtype)
+        _, e = sampler.step_draws_innovations(x, u, config.dt, xi)
+        t = e[..., k] * e[..., l_] / config.dt
+        s1 += t.sum(1)
+        s2 += (t * t).sum(1)
+    count = torch.full((N,), m, dtype=torch.long)
+    return CellData(x=x, count=count, mean=s1 / m, sumsq=s2, spread=torch.zeros(N, dtype=x.dtype), entries=ent,
+                    cells_per_dim=None, transitions=N * m, meta={"source": "algorithm1", "points": N, "draws": m})
+
+
+# -- the model -------------------------------------------------------------------------------------
+
+
+def _gp_to_dict(gp: GPModel) -> dict:
+    d = gp._base_dict("ddscbf_gp.GPModel")
+    d.update({"Z": gp._post.Z.clone(), "y": gp._post.y.clone(), "noise": gp._post.noise.clone(), "jitter": gp._post.jitter})
+    return d
+
+
+def _gp_from_dict(d: dict) -> GPModel:
+    post = _ExactPosterior(d["kernel_name"], d["Z"], d["y"], d["noise"], d["lengthscale"], d["outputscale"], d["constant"],
+                           jitter=float(d["jitter"]))
+    return GPModel._from_saved(d, post)
+
+
+class SigmaModel:
+    """A fitted model of Σ(x): one exact GP per learned entry (``None`` for structural zeros).
+
+    ``predict(x)`` → ``(mean (B, E), sd (B, E))`` over ``entries``; ``matrix(x)`` → Σ̂ ``(B, n, n)``;
+    ``for_barrier(barrier)`` → a Δ̂_h learner (:class:`SigmaDelta`). It carries no barrier.
+    """
+
+    def __init__(self, *, n: int, d: int | None, domain: dict, entries: list, models: list, fit_info: dict, cells: dict):
+        self.n, self.d, self.domain = int(n), d, {"low": list(domain["low"]), "high": list(domain["high"])}
+        self.entries = [tuple(int(v) for v in e) for e in entries]
+        self.models = models
+        self.fit_info = fit_info
+        self.cells = cells  # {"x": (C, n), "count": (C,), "cells_per_dim": int | None}
+
+    @property
+    def learned(self) -> list[int]:
+        return [i for i, m in enumerate(self.models) if m is not None]
+
+    def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        x, _ = _check_query(x, self.n)
+        B, E = x.shape[0], len(self.entries)
+        mean = torch.zeros(B, E, dtype=torch.float64)
+        sd = torch.zeros(B, E, dtype=torch.float64)
+        for i in self.learned:
+            pr = self.models[i].predict(x)
+            mean[:, i], sd[:, i] = pr.mean, pr.sd
+        return mean, sd
+
+    def entry_means(self, x: Tensor) -> Tensor:
+        """Differentiable entry means ``(B, E)``."""
+        cols = [self.models[i].mean(x) if self.models[i] is not None else torch.zeros(x.shape[0], dtype=x.dtype) for i in range(len(self.entries))]
+        return torch.stack(cols, -1)
+
+    def matrix(self, x: Tensor) -> Tensor:
+        """Σ̂(x) ``(B, n, n)`` (symmetric; not projected onto the PSD cone)."""
+        mean, _ = self.predict(x)
+        S = torch.zeros(x.shape[0], self.n, self.n, dtype=torch.float64)
+        for i, (k, l_) in enumerate(self.entries):
+            S[:, k, l_] = mean[:, i]
+            S[:, l_, k] = mean[:, i]
+        return S
+
+    def check_compatible(self, system) -> None:
+        """Raise :class:`ModelError` unless ``system`` has the same n and state box X (and d when known)."""
+        if system.n != self.n:
+            raise ModelError(f"model: fitted for n={self.n} states, system {system.name} has n={system.n}; fit a Σ model for this system")
+        dom = system.dynamics.domain.to_dict()
+        if any(abs(a - b) > 1e-12 * max(1.0, abs(b)) for a, b in zip(list(dom["low"]) + list(dom["high"]), self.domain["low"] + self.domain["high"], strict=True)):
+            raise ModelError(f"model: fitted on the state box X={self.domain}, system {system.name} has X={dom}; the Σ model is valid only on its own X — refit")
+        if self.d is not None and system.d != self.d:
+            raise ModelError(f"model: fitted for d={self.d} noise channels, system {system.name} has d={system.d}; refit")
+
+    def for_barrier(self, barrier) -> SigmaDelta:
+        if barrier.n != self.n:
+            raise ModelError(f"barrier: has n={barrier.n}, the Σ model n={self.n}")
+        return SigmaDelta(self, barrier)
+
+    def save(self, path) -> Path:
+        d = {
+            "format": SIGMA_FORMAT, "version": SIGMA_VERSION, "n": self.n, "d": self.d, "domain": self.domain,
+            "entries": [list(e) for e in self.entries], "models": [None if m is None else _gp_to_dict(m) for m in self.models],
+            "fit_info": _plain(self.fit_info), "cells": _plain(self.cells),
+        }
+        path = Path(path)
+        buf = io.BytesIO()
+        torch.save(d, buf)
+        from ..provenance import atomic_write_bytes
+
+        atomic_write_bytes(path, buf.getvalue())
+        return path
+
+    @classmethod
+    def load(cls, path) -> SigmaModel:
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"model: {str(path)!r} does not exist; fit one with `ddscbf-gp fit LOG --target sigma --out {path}`")
+        try:
+            d = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001
+            raise ModelError(f"model: {str(path)!r} is not a ddscbf-gp model file ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(d, dict) or d.get("format") != SIGMA_FORMAT:
+            fmt = d.get("format") if isinstance(d, dict) else None
+            raise ModelError(f"model: {str(path)!r} holds {fmt!r}, expected a Σ model ({SIGMA_FORMAT}); fit one with --target sigma")
+        if d.get("version") != SIGMA_VERSION:
+            raise ModelError(f"model: {str(path)!r} has version {d.get('version')}, this library reads {SIGMA_VERSION}")
+        return cls(n=d["n"], d=d["d"], domain=d["domain"], entries=d["entries"],
+                   models=[None if m is None else _gp_from_dict(m) for m in d["models"]], fit_info=d["fit_info"], cells=d["cells"])
+
+
+def _plain(obj):
+    from .gp import _plain as plain
+
+    return plain(obj)
+
+
+class SigmaDelta:
+    """Δ̂_h(x) = ½ tr(Σ̂(x)∇²h(x)) of a :class:`SigmaModel` for one barrier; the learner interface of the filters.
+
+    ``predict(x)`` → ``Prediction(mean, sd)`` with sd² = Σ_e w_e² s_e² (entries' posteriors independent);
+    ``weights(x)`` → ``w (B, E)`` (``½∇²h_kk`` on the diagonal, ``∇²h_kl`` off it).
+    """
+
+    is_sigma_delta = True
+
+    def __init__(self, sigma: SigmaModel, barrier):
+        self.sigma, self.barrier, self.n = sigma, barrier, sigma.n
+        self._cache: tuple | None = None
+
+    def weights(self, x: Tensor) -> Tensor:
+        H = self.barrier.hessian(x.to(torch.float64))
+        w = torch.stack([(0.5 if k == l_ else 1.0) * H[:, k, l_] for k, l_ in self.sigma.entries], -1)
+        return w
+
+    def entry_prediction(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(w, mean, sd)``, each ``(B, E)``; cached for the last ``x`` object (one GP pass per filter step)."""
+        if self._cache is not None and self._cache[0] is x:
+            return self._cache[1]
+        mean, sd = self.sigma.predict(x)
+        out = (self.weights(x), mean, sd)
+        self._cache = (x, out)
+        return out
+
+    def predict(self, x: Tensor) -> Prediction:
+        w, mean, sd = self.entry_prediction(x)
+        dt = x.dtype if x.is_floating_point() else torch.float64
+        return Prediction(mean=(w * mean).sum(-1).to(dt), sd=((w * sd) ** 2).sum(-1).sqrt().to(dt))
+
+    def mean(self, x: Tensor) -> Tensor:
+        return (self.weights(x) * self.sigma.entry_means(x)).sum(-1)
+
+    def __call__(self, x: Tensor) -> Prediction:
+        return self.predict(x)
+
+
+def _fit_entry(x, y, se, *, kernel, restarts, seed):
+    return fit_gp(x, y, se, kernel=kernel, restarts=restarts, seed=seed, sparse=False)
+
+
+def fit_sigma(
+    cells: CellData,
+    *,
+    system_spec: dict,
+    kernel: str = "rbf",
+    restarts: int = 2,
+    noise: str = "plugin",
+    plugin_iters: int = 1,
+    zero_tol: float = 1e-16,
+    seed: int = 0,
+) -> SigmaModel:
+    """Fit one exact heteroscedastic GP per entry of Σ to aggregated targets (see the module docstring).
+
+    ``system_spec``: ``System.spec()`` of the system (n, d and the state box X are stored).
+    """
+    if noise not in NOISE_MODELS:
+        raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
+    if not isinstance(plugin_iters, int) or plugin_iters < 0:
+        raise ConfigError(f"plugin_iters: got {plugin_iters!r}, need an integer >= 0")
+    t0 = time.perf_counter()
+    ent = cells.entries
+    n = int(system_spec["n"])
+    X, mean, cnt = cells.x, cells.mean, cells.count.to(torch.float64)
+    diag = [i for i, (k, l_) in enumerate(ent) if k == l_]
+    scale = float(mean[:, diag].abs().max()) if diag else 0.0
+    if not scale > 0:
+        raise DataError("targets: every diagonal target e_k²/dt is zero; the log shows no noise at all (check dt and the drift)")
+    absmax = (cells.sumsq / cnt.unsqueeze(-1)).sqrt().max(0).values  # RMS-max per entry
+    zero_diag = {ent[i][0] for i in diag if float(absmax[i]) <= zero_tol * scale}
+    zero = [i for i, (k, l_) in enumerate(ent) if k in zero_diag or l_ in zero_diag]
+    learn = [i for i in range(len(ent)) if i not in zero]
+    emp = cells.empirical_var()
+    pooled = ((cells.sumsq.sum(0) / cnt.sum()) - ((mean * cnt.unsqueeze(-1)).sum(0) / cnt.sum()) ** 2).clamp_min(1e-300)
+    models: list = [None] * len(ent)
+    history = []
+
+    def fit_all(var: Tensor, it: int) -> None:
+        for i in learn:
+            v = var[:, i].clamp_min(VAR_FLOOR * float(var[:, i].max()) + 1e-300)
+            models[i] = _fit_entry(X, mean[:, i], (v / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed + 97 * i)
+        history.append({"iteration": it, "neg_mll": [models[i].fit_info.get("best_neg_mll") for i in learn]})
+
+    if noise == "empirical":
+        fit_all(emp, 0)
+    else:
+        fit_all(pooled.expand_as(mean).clone(), 0)
+        for it in range(1, plugin_iters + 1):
+            S = torch.zeros(X.shape[0], n, n, dtype=torch.float64)
+            for i in learn:
+                k, l_ = ent[i]
+                mu = models[i].predict(X).mean.to(torch.float64)
+                if k == l_:
+                    mu = mu.clamp_min(0.0)
+                S[:, k, l_] = mu
+                S[:, l_, k] = mu
+            var = torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
+            fit_all(var, it)
+    info = {
+        "target": "sigma",
+        "entries": [list(e) for e in ent],
+        "learned_entries": [list(ent[i]) for i in learn],
+        "structural_zero_entries": [list(ent[i]) for i in zero],
+        "noise": noise,
+        "plugin_iters": plugin_iters if noise == "plugin" else 0,
+        "cells": int(X.shape[0]),
+        "cells_per_dim": cells.cells_per_dim,
+        "transitions": int(cells.transitions),
+        "max_cell_spread": float(cells.spread.max()),
+        "kernel": kernel,
+        "restarts": restarts,
+        "seed": seed,
+        "history": history,
+        "fit_seconds": time.perf_counter() - t0,
+        **cells.meta,
+    }
+    return SigmaModel(n=n, d=system_spec.get("d"), domain=system_spec["domain"], entries=ent, models=models, fit_info=info,
+                      cells={"x": X.clone(), "count": cells.count.clone(), "cells_per_dim": cells.cells_per_dim})
+
+
+def fit_delta_cells(cells: CellData, *, kernel: str = "rbf", restarts: int = 2, noise: str = "plugin", plugin_iters: int = 1, seed: int = 0) -> GPModel:
+    """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt``.
+
+    Plug-in variance of one q: ``½ tr((∇²hΣ)²) ≤ 2Δ²`` when ∇²h is semi-definite (eigenvalues of
+    ∇²hΣ share a sign, Σλ² ≤ (Σλ)²; equality for rank-one b), so ``2Δ̂²`` is used there; otherwise
+    (indefinite ∇²h) the cells' empirical variance is used and ``fit_info['noise']`` says so.
+    """
+    if noise not in NOISE_MODELS:
+        raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
+    cnt = cells.count.to(torch.float64)
+    y = cells.mean[:, 0]
+    emp = cells.empirical_var()[:, 0]
+    used = noise if (noise == "empirical" or cells.hess_semidefinite) else "empirical (indefinite Hessian)"
+    if used.startswith("empirical"):
+        var = emp
+        gp = fit_gp(cells.x, y, (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False)
+    else:
+        pooled = ((cells.sumsq[:, 0].sum() / cnt.sum()) - ((y * cnt).sum() / cnt.sum()) ** 2).clamp_min(1e-300)
+        var = pooled.expand_as(y)
+        for _ in range(plugin_iters + 1):
+            gp = fit_gp(cells.x, y, (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False)
+            var = 2.0 * gp.predict(cells.x).mean.to(torch.float64) ** 2
+    gp.fit_info.update({"target": "delta", "noise": used, "cells": int(cells.x.shape[0]), "transitions": int(cells.transitions),
+                        "cells_per_dim": cells.cells_per_dim, "max_cell_spread": float(cells.spread.max())})
+    return gp
+
+
+# -- margins ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class SigmaMargin:
+    """m(x) for Δ̂_h of a Σ model: ``Σ_e |w_e(x)| (offset_e + coef_e s_e(x)) + ε`` (uniform) or ``β·sd(Δ̂_h) + ε``.
+
+    Duck-types :class:`ddscbf_gp.margins.Margin` (``kind``, ``global_value``, ``breakdown``,
+    ``heuristic``, ``pointwise``, ``to_dict``); ``pointwise_override`` tells the filter to call
+    :meth:`pointwise`.
+    """
+
+    kind: object
+    global_value: float
+    breakdown: dict
+    heuristic: bool
+    model: SigmaDelta = field(repr=False, compare=False)
+    offsets: tuple = ()
+    coefs: tuple = ()
+    beta: float | None = None
+    epsilon: float = 0.0
+    pointwise_override: bool = True
+    offset: float = 0.0
+    sd_coefficient: float = float("nan")
+
+    def pointwise(self, x: Tensor) -> Tensor:
+        if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[1] != self.model.n:
+            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ShapeError(f"x: got {shape}, expected (B, {self.model.n})")
+        w, _, sd = self.model.entry_prediction(x)
+        if self.beta is not None:
+            m = self.beta * ((w * sd) ** 2).sum(-1).sqrt()
+        else:
+            off = torch.tensor(self.offsets, dtype=torch.float64)
+            co = torch.tensor(self.coefs, dtype=torch.float64)
+            m = (w.abs() * (off + co * sd)).sum(-1)
+        return (m + self.epsilon).to(x.dtype if x.is_floating_point() else torch.float64)
+
+    def to_dict(self) -> dict:
+        from ..margins import _jsonable
+
+        return {"kind": getattr(self.kind, "value", self.kind), "global_value": self.global_value, "heuristic": self.heuristic,
+                "offset": None, "sd_coefficient": None, "breakdown": _jsonable(self.breakdown)}
+
+
+def sigma_margin(kind, model: SigmaDelta, *, grid: Tensor, domain, delta: float = 0.05, beta: float = 2.0, epsilon: float = 0.0):
+    """The margin of Δ̂_h from a Σ model (called by :func:`ddscbf_gp.margins.compute_margin`).
+
+    ``lederer``: per learned entry the Lederer et al. Thm 3.1 bound at δ/E (union bound over the
+    E learned entries; each entry's own δ is split again between Thm 3.1 and its Lipschitz
+    constant), combined as ½ Σ_kl |∇²h_kl| m_kl(x); structural zeros contribute 0.
+    ``beta``: β·sd(Δ̂_h) (heuristic). ``none``: ε.
+    """
+    from ..margins import Margin, MarginKind, compute_margin
+
+    kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
+    sig = model.sigma
+    if kind is MarginKind.NONE:
+        return Margin(kind=kind, global_value=epsilon, heuristic=False, offset=epsilon, sd_coefficient=0.0,
+                      breakdown={"epsilon": epsilon, "total": epsilon, "note": "no learning-error margin"}, model=model)
+    if kind is MarginKind.PAPER:
+        raise ModelError("paper margin: not defined for a Σ model (it bounds one Δ fit); use kind='lederer', 'beta' or 'none'")
+    grid = torch.as_tensor(grid, dtype=torch.float64)
+    E = len(sig.entries)
+    if kind is MarginKind.BETA:
+        mm = SigmaMargin(kind=kind, global_value=0.0, breakdown={}, heuristic=True, model=model, beta=float(beta), epsilon=epsilon)
+        g = float(mm.pointwise(grid).max())
+        return SigmaMargin(kind=kind, global_value=g, heuristic=True, model=model, beta=float(beta), epsilon=epsilon,
+                           breakdown={"beta": beta, "epsilon": epsilon, "total": g, "note": "heuristic, no guarantee: beta * sd(Delta_h)"})
+    learned = sig.learned
+    d_e = delta / max(1, len(learned))
+    offsets, coefs, per = [0.0] * E, [0.0] * E, {}
+    for i in learned:
+        mi = compute_margin("lederer", sig.models[i], grid=grid, domain=domain, delta=d_e)
+        offsets[i], coefs[i] = float(mi.offset), float(mi.sd_coefficient)
+        per[str(tuple(sig.entries[i]))] = {"offset": offsets[i], "sqrt_beta": coefs[i], "global": mi.global_value,
+                                            "tau": mi.breakdown["tau"], "gamma": mi.breakdown["gamma"]}
+    mm = SigmaMargin(kind=kind, global_value=0.0, breakdown={}, heuristic=False, model=model, offsets=tuple(offsets),
+                     coefs=tuple(coefs), epsilon=epsilon)
+    g = float(mm.pointwise(grid).max())
+    breakdown = {
+        "entries": per,
+        "delta": delta,
+        "delta_per_entry": d_e,
+        "learned_entries": len(learned),
+        "structural_zero_entries": [list(sig.entries[i]) for i in range(E) if i not in learned],
+        "combination": "1/2 sum_kl |d2h_kl(x)| m_kl(x) (union bound over entries)",
+        "epsilon": epsilon,
+        "total": g,
+        "sd_max": float(model.predict(grid).sd.max()),
+    }
+    return SigmaMargin(kind=kind, global_value=g, breakdown=breakdown, heuristic=False, model=model, offsets=tuple(offsets),
+                       coefs=tuple(coefs), epsilon=epsilon)
+
+
+def data_reach(model, grid: Tensor, *, domain, cells_x: Tensor, cells_per_dim: int | None, sd_ratio: float = 0.5) -> dict:
+    """Fraction of the grid of C within the data's reach: (a) grid points whose cell holds a transition,
+    (b) points where every learned GP's posterior SD is ≤ ``sd_ratio`` × its prior SD."""
+    grid = torch.as_tensor(grid, dtype=torch.float64)
+    gps = [model.sigma.models[i] for i in model.sigma.learned] if isinstance(model, SigmaDelta) else [model]
+    ok = torch.ones(grid.shape[0], dtype=torch.bool)
+    for gp in gps:
+        prior = math.sqrt(gp.hyperparameters["outputscale"])
+        ok &= gp.predict(grid).sd.to(torch.float64) <= sd_ratio * prior
+    out = {"sd_ratio": sd_ratio, "fraction_sd_below_ratio_of_prior": float(ok.double().mean())}
+    if cells_per_dim is not None:
+        low, high = domain.tensors(dtype=torch.float64)
+        occupied = set(_cell_index(cells_x, low, high - low, cells_per_dim).tolist())
+        gk = _cell_index(grid, low, high - low, cells_per_dim)
+        out["fraction_in_occupied_cells"] = float(torch.tensor([int(k) in occupied for k in gk.tolist()]).double().mean())
+    return out
