@@ -21,6 +21,7 @@ from ..data import CollectConfig, Dataset, collect
 from ..errors import ConfigError
 from ..estimators import Estimator
 from ..filters import METHODS, FilterConfig, make_filter
+from ..margins import _jsonable
 from ..montecarlo import RolloutResult, rollout
 from ..provenance import provenance
 from ..sde import make_generator
@@ -53,9 +54,22 @@ class DataConfig:
     design: str = "uniform"
     h_min: float = 0.0
     memory_mb: float = 32.0
+    # trajectory logs (issue 14; see ddscbf_gp/logs.py and experiments/logged.py)
+    source: str = "algorithm1"  # or "rollouts" | "log"
+    policy: str = "nominal"
+    exploration: float = 0.0
+    episodes: int = 100
+    episode_horizon: float = 1.0
+    log: str | None = None
+    transitions: int | None = None
+    cells_per_dim: int = 24
 
     def __post_init__(self):
         Estimator.parse(self.estimator)
+        if self.source not in ("algorithm1", "rollouts", "log"):
+            raise ConfigError(f"data.source: got {self.source!r}, expected 'algorithm1', 'rollouts' or 'log'")
+        if self.source == "log" and not self.log:
+            raise ConfigError("data.log: source = 'log' needs log = 'path/to/log.csv' (or .npz)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,6 +81,13 @@ class GPConfig:
     beta: float = 2.0
     epsilon: float = 0.0
     restarts: int = 3
+    target: str = "delta"  # or "sigma": a barrier-agnostic model of Σ = b bᵀ (learners/sigma.py)
+    noise_structure: tuple | None = None  # rows of b that may be non-zero (Σ-mode)
+    noise_model: str = "plugin"  # or "empirical" (Σ-mode and Δ-mode on logs)
+
+    def __post_init__(self):
+        if self.target not in ("delta", "sigma"):
+            raise ConfigError(f"gp.target: got {self.target!r}, expected 'delta' or 'sigma'")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -193,6 +214,9 @@ def load_experiment(spec: str | Path) -> Experiment:
         cand = path.parent / sysspec.split(":")[0]
         if cand.is_file():
             raw["system"] = f"{cand}:{sysspec.split(':', 1)[1]}"
+    logspec = raw.get("data", {}).get("log") if isinstance(raw.get("data"), dict) else None
+    if isinstance(logspec, str) and not Path(logspec).is_absolute() and (path.parent / logspec).is_file():
+        raw["data"] = {**raw["data"], "log": str(path.parent / logspec)}
     return experiment_from_dict(raw, source=str(path))
 
 
@@ -274,6 +298,7 @@ class ExperimentRun:
             "timings": dict(self.timings),
             "config": exp.to_dict(),
             "provenance": provenance(),
+            **({"logged": _jsonable(self.logged_info)} if getattr(self, "logged_info", None) is not None else {}),
         }
 
 
@@ -306,8 +331,16 @@ def fit_models(exp: Experiment, system: System, ds: Dataset):
     return gp, margin, fit_mlp_model(exp, ds)
 
 
-def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False) -> ExperimentRun:
-    """collect → fit (GP and MLP) → closed-loop Monte Carlo of every method on common random numbers."""
+def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False, model: str | Path | None = None) -> ExperimentRun:
+    """collect → fit (GP and MLP) → closed-loop Monte Carlo of every method on common random numbers.
+
+    Trajectory logs (``data.source`` ``rollouts``/``log``), Σ-mode (``gp.target = "sigma"``) and a
+    saved Σ ``model`` (skips collection and fitting) run through :func:`.logged.run_logged`.
+    """
+    if model is not None or exp.data.source != "algorithm1" or exp.gp.target != "delta":
+        from .logged import run_logged
+
+        return run_logged(exp, record=record, model=model)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     system = load_system(exp.system, noise_scale=exp.noise_scale)

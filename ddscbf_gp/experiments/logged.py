@@ -1,0 +1,109 @@
+"""Experiments on trajectory logs and with Σ models (issue 14): data → (Σ- or Δ-mode GP) → margin → Monte Carlo.
+
+``[data] source``: ``algorithm1`` (resets; Σ-mode uses exact replicate sums), ``rollouts`` (K
+episodes of the simulator under ``policy`` + exploration noise) or ``log`` (a CSV/.npz file).
+``[gp] target``: ``delta`` (a GP on Δ_h for the experiment's barrier) or ``sigma`` (a GP per entry
+of Σ = b bᵀ, serving any barrier). ``model=`` a saved Σ model skips collection and fitting; the
+system must have the same n, d and state box X. The paper's MLP needs Algorithm-1 data, so
+``ddscbf-nn`` is left out of these runs (listed under ``skipped_methods``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..data import CollectConfig
+from ..errors import ConfigError
+from ..filters import make_filter
+from ..learners.sigma import (
+    SigmaModel,
+    data_reach,
+    delta_cells,
+    fit_delta_cells,
+    fit_sigma,
+    sigma_cells,
+    sigma_cells_replicates,
+)
+from ..logs import RolloutConfig, TransitionLog, collect_rollouts, load_log
+from ..margins import compute_margin
+from ..montecarlo import rollout
+from ..systems import System, load_system
+
+__all__ = ["collect_log", "fit_logged", "run_logged"]
+
+
+def collect_log(exp, system: System) -> TransitionLog:
+    """The experiment's trajectory log (``data.source`` ``rollouts`` or ``log``), truncated to ``data.transitions``."""
+    d = exp.data
+    if d.source == "rollouts":
+        return collect_rollouts(system, RolloutConfig(episodes=d.episodes, episode_horizon=d.episode_horizon, dt=exp.dt,
+                                                      policy=d.policy, exploration=d.exploration, h_min=d.h_min,
+                                                      transitions=d.transitions, seed=exp.seed))
+    if d.source == "log":
+        log = load_log(d.log, system)
+        return log.truncate(d.transitions) if d.transitions else log
+    raise ConfigError(f"data.source: {d.source!r} is not a log source; expected 'rollouts' or 'log'")
+
+
+def fit_logged(exp, system: System, *, model: str | Path | None = None):
+    """``(learner, margin, data, info)``: Δ̂ for the experiment's barrier and its margin."""
+    d, g = exp.data, exp.gp
+    info: dict = {"target": g.target, "source": d.source}
+    data = None
+    if model is not None:
+        sm = SigmaModel.load(model)
+        sm.check_compatible(system)
+        learner = sm.for_barrier(system.barrier)
+        info.update({"model": str(model), "target": "sigma", "source": "model"})
+        cells_x, cpd = sm.cells["x"], sm.cells["cells_per_dim"]
+    elif g.target == "sigma":
+        if d.source == "algorithm1":
+            cfg = CollectConfig(points=d.points, draws=d.draws, dt=exp.dt, design=d.design, h_min=d.h_min, memory_mb=d.memory_mb, seed=exp.seed)
+            cells = sigma_cells_replicates(system, cfg, structure=g.noise_structure)
+        else:
+            data = collect_log(exp, system)
+            cells = sigma_cells(data, system, cells_per_dim=d.cells_per_dim, structure=g.noise_structure)
+        sm = fit_sigma(cells, system_spec=system.spec(), kernel=g.kernel, restarts=g.restarts, noise=g.noise_model, seed=exp.seed)
+        learner = sm.for_barrier(system.barrier)
+        info["fit"] = sm.fit_info
+        cells_x, cpd = cells.x, cells.cells_per_dim
+    else:
+        data = collect_log(exp, system)
+        cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim)
+        learner = fit_delta_cells(cells, kernel=g.kernel, restarts=g.restarts, noise=g.noise_model, seed=exp.seed)
+        info["fit"] = learner.fit_info
+        cells_x, cpd = cells.x, cells.cells_per_dim
+    grid = system.barrier.dense_points(4000, seed=exp.seed)
+    margin = compute_margin(g.margin, learner, grid=grid, domain=system.dynamics.domain, delta=g.delta, beta=g.beta, epsilon=g.epsilon)
+    info["reach"] = data_reach(learner, grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd)
+    if data is not None:
+        info["transitions"] = data.num_transitions
+        info["episodes"] = data.episodes
+    return learner, margin, data, info
+
+
+def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
+    from . import ExperimentRun, initial_states, nominal_controller
+
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    methods = [m for m in exp.methods if m != "ddscbf-nn"]
+    need = "ddscbf-gp" in methods
+    learner, margin, data, info = fit_logged(exp, system, model=model) if need else (None, None, None, {})
+    timings["collect+fit"] = time.perf_counter() - t
+    t = time.perf_counter()
+    nominal = nominal_controller(exp, system)
+    x0 = initial_states(exp, system, nominal)
+    timings["x0"] = time.perf_counter() - t
+    results = {}
+    noise_seed = exp.seed + 1000  # common random numbers, as in run_experiment
+    for method in methods:
+        t = time.perf_counter()
+        filt = make_filter(method, system, nominal, exp.filter, model=learner, margin=margin if method == "ddscbf-gp" else None)
+        results[method] = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record)
+        timings[f"mc:{method}"] = time.perf_counter() - t
+    run = ExperimentRun(exp, system, data, learner, margin, None, x0, results, timings)
+    run.logged_info = {**info, "skipped_methods": [m for m in exp.methods if m not in methods]}
+    return run
