@@ -119,8 +119,25 @@ def collect(
     memory_mb: float = typer.Option(32.0, help="memory budget of the sampler (MiB)"),
     out: Path = typer.Option(..., help="output .npz"),
     json_path: Path | None = typer.Option(None, "--json"),
+    source: str = typer.Option("algorithm1", help="algorithm1 | rollouts (trajectory log; see --policy)"),
+    from_log: Path | None = typer.Option(None, "--from-log", help="validate a CSV/.npz log (episode,t,x0..,u0..) → log .npz"),
+    policy: str = typer.Option("nominal", help="rollouts: nominal | zero | file.py:function"),
+    exploration: float = typer.Option(0.0, help="rollouts: SD of the Gaussian noise added to u (clipped to U)"),
+    episodes: int = typer.Option(100, help="rollouts: K episodes started uniformly in C"),
+    episode_horizon: float = typer.Option(1.0, help="rollouts: seconds per episode at most"),
+    transitions: int | None = typer.Option(None, help="rollouts/--from-log: keep the first M transitions"),
 ) -> None:
-    """Algorithm 1: sample transitions at N points and estimate Δ with standard errors."""
+    """Algorithm 1 (default), or a trajectory log: `--source rollouts` or `--from-log FILE`."""
+    if source != "algorithm1" or from_log is not None:
+        from .cli_logs import collect_log_command
+
+        try:
+            collect_log_command(console, system=system, source=source, from_log=from_log, policy=policy, exploration=exploration,
+                                episodes=episodes, episode_horizon=episode_horizon, transitions=transitions, dt=dt, seed=seed,
+                                noise_scale=noise_scale, out=out, json_path=json_path)
+        except DDSCBFError as exc:
+            _fail(exc)
+        return
     from .data import CollectConfig
     from .data import collect as collect_data
     from .provenance import atomic_write_json, provenance
@@ -200,8 +217,24 @@ def fit(
     seed: int = typer.Option(0, min=0),
     out: Path = typer.Option(..., help="model file (.pt)"),
     json_path: Path | None = typer.Option(None, "--json"),
+    target: str = typer.Option("delta", help="delta | sigma (Σ = b bᵀ, any barrier; needs a trajectory log or --source data)"),
+    cells_per_dim: int = typer.Option(24, help="logs: aggregation cells per axis of X"),
+    noise_model: str = typer.Option("plugin", help="logs/Σ: plugin | empirical"),
 ) -> None:
-    """Fit a learner of Δ and its margin; with the system's oracle, evaluate on a dense grid of C."""
+    """Fit a learner of Δ (or of Σ with --target sigma) and its margin; with the oracle, evaluate on a grid of C."""
+    from .logs import LOG_FORMAT
+
+    if target not in ("delta", "sigma"):
+        _fail(DDSCBFError(f"target: got {target!r}, expected delta or sigma"))
+    if target == "sigma" or _is_log(data, LOG_FORMAT):
+        from .cli_logs import fit_log_command
+
+        try:
+            fit_log_command(console, data=data, target=target, kernel=kernel, margin=margin, beta=beta, delta=delta, seed=seed,
+                            out=out, json_path=json_path, cells_per_dim=cells_per_dim, noise_model=noise_model)
+        except DDSCBFError as exc:
+            _fail(exc)
+        return
     from .data import Dataset
     from .learners import fit_gp, fit_mlp
     from .margins import compute_margin, evaluate
@@ -250,6 +283,19 @@ def fit(
         })
 
 
+def _is_log(path: Path, fmt: str) -> bool:
+    """True when ``path`` is a trajectory log (.csv, or .npz whose metadata names ``fmt``)."""
+    import zipfile
+
+    if path.suffix.lower() == ".csv":
+        return True
+    try:
+        with zipfile.ZipFile(path) as z, z.open("metadata.npy") as f:
+            return f'"format": "{fmt}"' in f.read().decode("utf-8", "ignore")
+    except (OSError, KeyError, zipfile.BadZipFile):
+        return False
+
+
 def print_run_table(summary: dict, title: str) -> None:
     """The per-method table of a run, beside the paper's numbers."""
     table = Table(title=title)
@@ -278,6 +324,7 @@ def run(
     json_path: Path | None = typer.Option(None, "--json"),
     record: Path | None = typer.Option(None, "--record", help="write a rerun recording (.rrd)"),
     record_trajectories: int = typer.Option(20, help="trajectories per method in the recording"),
+    model: Path | None = typer.Option(None, "--model", help="a saved Σ model (fit --target sigma): skips collection and fitting"),
 ) -> None:
     """collect → fit (GP and MLP) → closed-loop Monte Carlo of cbf, scbf, ddscbf-nn, ddscbf-gp; prints the table."""
     from .experiments import load_experiment, run_experiment
@@ -289,7 +336,7 @@ def run(
             trajectories=trajectories, seed=seed, noise_scale=noise_scale,
             **{"data.estimator": estimator, "filter.qp": qp},
         )
-        result = run_experiment(exp, record=record_trajectories if record else 0, progress=True)
+        result = run_experiment(exp, record=record_trajectories if record else 0, progress=True, model=model)
     except DDSCBFError as exc:
         _fail(exc)
     summary = result.summary()
