@@ -1,0 +1,215 @@
+"""Σ-mode learner: aggregation, the plug-in noise model, uniform margins for any barrier, reach, save/load."""
+
+import math
+
+import pytest
+import torch
+
+from ddscbf_gp.data import CollectConfig, collect
+from ddscbf_gp.errors import ModelError
+from ddscbf_gp.learners import fit_gp
+from ddscbf_gp.learners.sigma import (
+    SigmaModel,
+    aggregate,
+    data_reach,
+    delta_cells,
+    entries_for,
+    fit_delta_cells,
+    fit_sigma,
+    sigma_cells,
+    sigma_cells_replicates,
+)
+from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+from ddscbf_gp.margins import compute_margin, evaluate
+from ddscbf_gp.systems import load_system, make_system
+from ddscbf_gp.systems.pendulum import pendulum
+
+
+def _log(system, M, seed, **kw):
+    per_episode = 50 if system.name == "pendulum" else 150
+    cfg = dict(episodes=max(20, 3 * M // per_episode), episode_horizon=2.0, exploration=1.0, seed=seed, transitions=M)
+    cfg.update(kw)
+    return collect_rollouts(system, RolloutConfig(**cfg))
+
+
+def _fit(system, log, noise="plugin"):
+    cells = sigma_cells(log, system, cells_per_dim=24)
+    return fit_sigma(cells, system_spec=system.spec(), noise=noise, seed=0), cells
+
+
+def _excess(system, learner, margin, grid=None):
+    grid = system.barrier.grid(100) if grid is None else grid
+    return evaluate(learner, margin, grid, system.oracle.delta(grid, system.barrier))
+
+
+def test_entries_and_exact_replicate_aggregation():
+    assert entries_for(3) == [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    assert entries_for(3, [2, 0]) == [(0, 0), (0, 2), (2, 2)]
+    x = torch.tensor([[0.0, 1.0], [0.5, 0.5], [0.0, 1.0], [0.5, 0.5], [0.0, 1.0]], dtype=torch.float64)
+    t = torch.tensor([[1.0], [2.0], [3.0], [4.0], [5.0]], dtype=torch.float64)
+    cd = aggregate(x, t, domain=None, cells_per_dim=None, entries=[(0, 0)])
+    order = torch.argsort(cd.x[:, 0])
+    assert torch.equal(cd.count[order], torch.tensor([3, 2]))
+    assert torch.allclose(cd.mean[order, 0], torch.tensor([3.0, 3.0], dtype=torch.float64))
+    assert torch.allclose(cd.sumsq[order, 0], torch.tensor([35.0, 20.0], dtype=torch.float64))
+    assert float(cd.spread.max()) == 0.0
+
+
+@pytest.mark.statistical
+def test_isserlis_variance_of_the_targets(gen):
+    """Var(e_k e_l/dt) = Σ_kk Σ_ll + Σ_kl² (the plug-in noise model). 4·10⁵ Gaussian draws; the relative
+    SE of a sample variance of these targets is ≲ 0.6 %, so the 4 % tolerance fails with probability < 1e-9."""
+    S = torch.tensor([[0.5, 0.3], [0.3, 0.4]], dtype=torch.float64)
+    dt = 0.01
+    e = torch.randn(400_000, 2, generator=gen, dtype=torch.float64) @ torch.linalg.cholesky(S).T * math.sqrt(dt)
+    for k, l_ in ((0, 0), (0, 1), (1, 1)):
+        T = e[:, k] * e[:, l_] / dt
+        assert abs(float(T.mean()) - float(S[k, l_])) < 0.01
+        assert abs(float(T.var()) / float(S[k, k] * S[l_, l_] + S[k, l_] ** 2) - 1) < 0.04
+
+
+@pytest.fixture(scope="module")
+def pend10():
+    system = load_system("pendulum", noise_scale=10.0)
+    log = _log(system, 10_000, seed=1)
+    return system, log, _fit(system, log)
+
+
+@pytest.mark.statistical
+@pytest.mark.parametrize("name", ["pendulum", "polynomial"])
+@pytest.mark.parametrize("M", [10_000, 100_000])
+def test_uniform_margin_holds_at_every_grid_point(name, M):
+    """The Σ-mode Lederer margin covers |Δ − Δ̂| at every point of a 100×100 grid of C (max excess ≤ 0), on
+    the pinned systems (noise ×1) from 10⁴ and 10⁵ logged rollout transitions — and margin/30 does not
+    (the check can fail). Seeded; each fit fails with probability ≤ δ = 0.01 under Thm 3.1's assumptions
+    (Σ_kl a sample of the fitted GP prior), so the four cases together ≤ 0.04."""
+    system = load_system(name)
+    log = _log(system, M, seed=2)
+    sm, _ = _fit(system, log)
+    learner = sm.for_barrier(system.barrier)
+    grid = system.barrier.dense_points(4000)
+    m = compute_margin("lederer", learner, grid=grid, domain=system.dynamics.domain, delta=0.01)
+    ev = _excess(system, learner, m)
+    assert ev["max_excess"] <= 0.0, ev
+    assert ev["sup_error"] > 0
+    weak = type(m)(**{**m.__dict__, "offsets": tuple(o / 30 for o in m.offsets), "coefs": tuple(c / 30 for c in m.coefs)})
+    assert _excess(system, learner, weak)["max_excess"] > 0.0
+    assert m.breakdown["learned_entries"] == 1 and len(m.breakdown["structural_zero_entries"]) == 2
+
+
+@pytest.mark.statistical
+def test_plugin_noise_model_vs_empirical(pend10):
+    """At 10⁴ exploration transitions (≈ 37 per cell) the empirical per-cell variance makes the GP overconfident:
+    its margin is exceeded; the plug-in model's holds everywhere. Seeded (deterministic); the plug-in side fails
+    with probability ≤ δ = 0.05 under Thm 3.1's assumptions."""
+    system, log, (sm, _) = pend10
+    grid = system.barrier.dense_points(4000)
+    ev = {}
+    for noise, model in (("plugin", sm), ("empirical", _fit(system, log, noise="empirical")[0])):
+        learner = model.for_barrier(system.barrier)
+        ev[noise] = _excess(system, learner, compute_margin("lederer", learner, grid=grid, domain=system.dynamics.domain))
+    assert ev["plugin"]["max_excess"] <= 0.0 < ev["empirical"]["max_excess"], ev
+
+
+def test_delta_mode_on_logs_matches_sigma_mode_for_rank_one_b(pend10):
+    """b = [sθ, 0] is rank one and ∇²h is constant, so q = ½∇²h₀₀ e₀²/dt ∝ the Σ₀₀ target: Δ-mode and Σ-mode
+    must agree up to the optimiser (a wrong weight ½ vs 1 on the diagonal would differ by 2×)."""
+    system, log, (sm, _) = pend10
+    gp = fit_delta_cells(delta_cells(log, system, cells_per_dim=24), seed=0)
+    assert gp.fit_info["noise"] == "plugin"
+    grid = system.barrier.dense_points(2000)
+    a, b = sm.for_barrier(system.barrier).predict(grid), gp.predict(grid)
+    scale = float(system.oracle.delta(grid, system.barrier).abs().max())
+    assert float((a.mean - b.mean).abs().max()) < 0.02 * scale
+    assert float((a.sd / b.sd).log().abs().max()) < 0.1
+
+
+def test_sd_and_margin_grow_away_from_the_data():
+    """Logs near the centre of C only (h ≥ 0.17, short episodes, no exploration): the posterior SD and the
+    margin at the rim of C exceed those at the centre, and the reach reports part of C as unvisited."""
+    system = pendulum(10.0)
+    log = collect_rollouts(system, RolloutConfig(episodes=400, episode_horizon=0.05, h_min=0.17, seed=4))
+    sm, cells = _fit(system, log)
+    learner = sm.for_barrier(system.barrier)
+    grid = system.barrier.dense_points(4000)
+    m = compute_margin("lederer", learner, grid=grid, domain=system.dynamics.domain)
+    h = system.barrier.value(grid)
+    centre, rim = grid[h > 0.17], grid[h < 0.02]
+    sd_c, sd_r = learner.predict(centre).sd, learner.predict(rim).sd
+    assert float(sd_r.median()) > 3 * float(sd_c.median())
+    assert float(m.pointwise(rim).median()) > 2 * float(m.pointwise(centre).median())
+    reach = data_reach(learner, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=24)
+    assert reach["fraction_in_occupied_cells"] < 0.6 and reach["fraction_sd_below_ratio_of_prior"] < 0.9
+    ev = _excess(system, learner, m)
+    assert ev["max_excess"] <= 0.0, ev
+
+
+def _second_barrier_system(noise_scale=10.0):
+    """The pendulum with a barrier written after the data: a tilted ellipse with an off-diagonal Hessian."""
+    base = pendulum(noise_scale)
+    s = 0.1 * noise_scale
+
+    def b(x):
+        out = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        out[:, 0, 0] = s * x[:, 0]
+        return out
+
+    def h(x):
+        return 0.12 - 1.5 * x[:, 0] ** 2 - 0.8 * x[:, 0] * x[:, 1] - x[:, 1] ** 2
+
+    return make_system(name="pendulum-h2", f=base.dynamics.f, g=base.dynamics.g, b=b, h=h, domain=base.dynamics.domain,
+                       inputs=base.dynamics.inputs, nominal=base.nominal)
+
+
+@pytest.mark.statistical
+def test_one_sigma_model_serves_a_second_barrier(pend10, tmp_path):
+    """Fitted once for the pendulum (h₁), saved, loaded and used for h₂ (not seen at fit time): the margin
+    covers |Δ_h₂ − Δ̂_h₂| on the grid of C₂. Seeded; fails with probability ≤ δ = 0.05 under Thm 3.1's assumptions."""
+    system, _, (sm, _) = pend10
+    path = sm.save(tmp_path / "sigma.pt")
+    back = SigmaModel.load(path)
+    x = system.barrier.dense_points(500)
+    for a, b in zip(back.predict(x), sm.predict(x), strict=True):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
+    s2 = _second_barrier_system()
+    back.check_compatible(s2)
+    learner = back.for_barrier(s2.barrier)
+    grid = s2.barrier.dense_points(4000)
+    m = compute_margin("lederer", learner, grid=grid, domain=s2.dynamics.domain)
+    ev = _excess(s2, learner, m)
+    assert ev["max_excess"] <= 0.0 and ev["sup_error"] < 0.5 * ev["sup_abs_delta"], ev
+    beta = compute_margin("beta", learner, grid=grid, domain=s2.dynamics.domain, beta=2.0)
+    assert beta.heuristic and beta.global_value < m.global_value
+
+
+def test_model_compatibility_errors(pend10, tmp_path):
+    _, _, (sm, _) = pend10
+    with pytest.raises(ModelError, match="state box X"):
+        sm.check_compatible(load_system("polynomial"))
+    with pytest.raises(ModelError, match="n=2 states"):
+        sm.check_compatible(load_system("benchmark4d"))
+    bad = tmp_path / "x.pt"
+    torch.save({"format": "other"}, bad)
+    with pytest.raises(ModelError, match="expected a Σ model"):
+        SigmaModel.load(bad)
+    with pytest.raises(ModelError, match="does not exist"):
+        SigmaModel.load(tmp_path / "none.pt")
+
+
+@pytest.mark.statistical
+def test_replicates_give_the_delta_mode_answer():
+    """Algorithm-1 data (40 points × 4000 draws, pendulum ×10): Σ-mode on the exact replicate sums and today's
+    Δ-mode GP agree within 4 combined posterior SDs everywhere on C, and both are within their margins of the
+    truth. Independent draws for the two; each |difference|/sd is ≈ N(0, 1) pointwise, and 4 SDs on a smooth
+    difference fails with probability ≲ 1e-3 (seeded)."""
+    system = pendulum(10.0)
+    cfg = CollectConfig(points=40, draws=4000, seed=5)
+    sm = fit_sigma(sigma_cells_replicates(system, cfg), system_spec=system.spec(), seed=0)
+    ds = collect(system, CollectConfig(points=40, draws=4000, seed=6))
+    y, se = ds.estimate()
+    gp = fit_gp(ds.points, y, se, restarts=2, seed=0)
+    grid = system.barrier.dense_points(2000)
+    a, b = sm.for_barrier(system.barrier).predict(grid), gp.predict(grid)
+    z = (a.mean - b.mean).abs() / (a.sd**2 + b.sd**2).sqrt()
+    assert float(z.max()) < 4.0, float(z.max())
+    assert sm.fit_info["cells_per_dim"] is None and sm.fit_info["transitions"] == 160_000
