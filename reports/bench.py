@@ -40,7 +40,7 @@ from pathlib import Path
 import torch
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "bench.json"
-TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "machine", "targets", "provenance")
+TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "sigma", "machine", "targets", "provenance")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -84,6 +84,10 @@ class Sizes:
     scale_dims: tuple[int, ...] = (2, 4, 8)
     scale_dim_K: int = 1_000
     scale_steps: int = 200
+    # 6. Σ-mode from trajectory logs (reports/bench_sigma.py)
+    sigma_M: tuple[int, ...] = (100_000, 1_000_000)
+    sigma_cells_per_dim: int = 24
+    sigma_restarts: int = 2
 
     @classmethod
     def full(cls) -> Sizes:
@@ -114,6 +118,9 @@ class Sizes:
             scale_K=(20, 50, 100),
             scale_dim_K=50,
             scale_steps=10,
+            sigma_M=(2_000, 5_000),
+            sigma_cells_per_dim=8,
+            sigma_restarts=1,
         )
 
 
@@ -523,6 +530,11 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
     for n, p, sec in zip(sd["n"], sd["p"], sd["seconds"], strict=True):
         rows.append(("scaling", f"benchmark_nd n={n} p={p} CBF, K={sd['trajectories']} (s)", _fmt(sec), "", ""))
     rows.append(("scaling", "exponent in n", f"{sd['exponent']['slope']:.2f} ± {sd['exponent']['stderr']:.2f}", "", ""))
+    sg = result.get("sigma")
+    if sg:
+        for M, st in sg["fit_seconds"].items():
+            rows.append(("sigma", f"Σ-mode fit, {int(M):,} log transitions ({sg['cells'][M]} cells) (s)", _fmt(st["median"]), "", ""))
+        rows.append(("sigma", f"Σ-mode predict Δ̂_h+SD, {sg['predict_points']} states (ms)", _fmt(1e3 * sg["predict_seconds"]["median"]), "", ""))
     return rows
 
 
@@ -572,6 +584,10 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         result["closed_loop"] = bench_closed_loop(sz, system, gp, margin)
         log("scaling")
         result["scaling"] = bench_scaling(sz, system, gp, margin)
+        log("sigma")
+        from reports.bench_sigma import bench_sigma
+
+        result["sigma"] = bench_sigma(sz, system, timed)
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     machine["note"] = "timings are wall-clock medians; the machine may be shared (see loadavg)"
     result["machine"] = machine

@@ -88,6 +88,10 @@ def test_quick_bench_writes_complete_json(tmp_path):
             _positive_finite(v, f"scaling.{part}.seconds[{i}]")
         assert math.isfinite(s["exponent"]["slope"]) and math.isfinite(s["exponent"]["stderr"])
 
+    sg = d["sigma"]
+    assert list(sg["fit_seconds"]) == [str(M) for M in sg["transitions"]] and sg["predict_points"] == 1000
+    assert all(0 < sg["cells"][M] <= 8**2 for M in sg["cells"])
+
     m = d["machine"]
     for k in ("cpu_count", "torch_threads", "platform", "blas_env"):
         assert k in m
@@ -105,6 +109,9 @@ def test_quick_bench_writes_complete_json(tmp_path):
     for where, t in found:
         _check_timing(t, where)
         # a single repeat is allowed only where the JSON says so (the slow GP fits)
+        if t["repeats"] < 5 and where.startswith(".sigma.fit_seconds."):
+            assert d["sigma"]["single_repeat"] is True  # one timed Σ-mode fit per log size, said in the JSON
+            continue
         if t["repeats"] < 5:
             assert where.startswith(".gp.fit.") and where.endswith(".timing"), where
             N = where.split(".")[3]
