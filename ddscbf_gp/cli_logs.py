@@ -16,16 +16,35 @@ from .errors import DataError
 
 def _log_meta(path: Path) -> dict:
     if path.suffix.lower() == ".csv":
-        raise DataError(f"data: {str(path)!r} is a CSV log; validate it first with `ddscbf-gp collect SYSTEM --from-log {path} --out log.npz`")
+        raise DataError(
+            f"data: {str(path)!r} is a CSV log; validate it first with `ddscbf-gp collect SYSTEM --from-log {path} --out log.npz`"
+        )
     try:
         with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
             return json.loads(str(z["metadata"]))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
-        raise DataError(f"data: {str(path)!r} is not a trajectory log .npz ({type(exc).__name__}); write one with `collect --source rollouts` or `--from-log`") from exc
+        raise DataError(
+            f"data: {str(path)!r} is not a trajectory log .npz ({type(exc).__name__}); write one with `collect --source rollouts` or `--from-log`"
+        ) from exc
 
 
-def collect_log_command(console, *, system, source, from_log, policy, exploration, episodes, episode_horizon, transitions, dt, seed,
-                        noise_scale, out, json_path) -> None:
+def collect_log_command(
+    console,
+    *,
+    system,
+    source,
+    from_log,
+    policy,
+    exploration,
+    episodes,
+    episode_horizon,
+    transitions,
+    dt,
+    seed,
+    noise_scale,
+    out,
+    json_path,
+) -> None:
     from .errors import ConfigError
     from .logs import RolloutConfig, collect_rollouts, load_log
     from .provenance import atomic_write_json, provenance
@@ -39,25 +58,50 @@ def collect_log_command(console, *, system, source, from_log, policy, exploratio
             log = log.truncate(transitions)
         cfg = {"from_log": str(from_log), "transitions": transitions}
     elif source == "rollouts":
-        rc = RolloutConfig(episodes=episodes, episode_horizon=episode_horizon, dt=dt, policy=policy, exploration=exploration,
-                           transitions=transitions, seed=seed)
+        rc = RolloutConfig(
+            episodes=episodes,
+            episode_horizon=episode_horizon,
+            dt=dt,
+            policy=policy,
+            exploration=exploration,
+            transitions=transitions,
+            seed=seed,
+        )
         log = collect_rollouts(sys_, rc)
         cfg = rc.to_dict()
     else:
-        raise ConfigError(f"source: got {source!r}, expected algorithm1 or rollouts (or give --from-log FILE)")
+        raise ConfigError(
+            f"source: got {source!r}, expected algorithm1 or rollouts (or give --from-log FILE)"
+        )
     log = type(log)(**{**log.__dict__, "system": {**sys_.spec(), "spec": system}})
     log.save(out)
     secs = time.perf_counter() - t0
     kept = log.transitions(sys_).M
-    console.print(f"log: {log.rows} rows, {log.episodes} episodes, {log.num_transitions} transitions ({kept} start in C ∩ X) "
-                  f"in {secs:.2f}s → {out}")
+    console.print(
+        f"log: {log.rows} rows, {log.episodes} episodes, {log.num_transitions} transitions ({kept} start in C ∩ X) "
+        f"in {secs:.2f}s → {out}"
+    )
     if json_path:
-        atomic_write_json(json_path, {"rows": log.rows, "episodes": log.episodes, "transitions": log.num_transitions,
-                                      "transitions_in_C": kept, "seconds": secs, "system": system, "noise_scale": noise_scale,
-                                      "config": cfg, "out": str(out), "provenance": provenance()})
+        atomic_write_json(
+            json_path,
+            {
+                "rows": log.rows,
+                "episodes": log.episodes,
+                "transitions": log.num_transitions,
+                "transitions_in_C": kept,
+                "seconds": secs,
+                "system": system,
+                "noise_scale": noise_scale,
+                "config": cfg,
+                "out": str(out),
+                "provenance": provenance(),
+            },
+        )
 
 
-def fit_log_command(console, *, data, target, kernel, margin, beta, delta, seed, out, json_path, cells_per_dim, noise_model) -> None:
+def fit_log_command(
+    console, *, data, target, kernel, margin, beta, delta, seed, out, json_path, cells_per_dim, noise_model
+) -> None:
     from .learners.sigma import data_reach, delta_cells, fit_delta_cells, fit_sigma, sigma_cells
     from .logs import LOG_FORMAT, load_log
     from .margins import compute_margin, evaluate
@@ -69,8 +113,10 @@ def fit_log_command(console, *, data, target, kernel, margin, beta, delta, seed,
         raise DataError(f"data: {str(data)!r} does not exist")
     meta = _log_meta(data)
     if meta.get("format") != LOG_FORMAT:
-        raise DataError(f"data: {str(data)!r} is not a trajectory log (Σ-mode needs transitions e eᵀ); collect one with "
-                        "`collect SYSTEM --source rollouts` or `--from-log`, or use an experiment with [data] source = 'algorithm1'")
+        raise DataError(
+            f"data: {str(data)!r} is not a trajectory log (Σ-mode needs transitions e eᵀ); collect one with "
+            "`collect SYSTEM --source rollouts` or `--from-log`, or use an experiment with [data] source = 'algorithm1'"
+        )
     sysinfo = meta.get("system", {})
     spec = sysinfo.get("spec", sysinfo.get("name"))
     system = load_system(spec, noise_scale=sysinfo.get("params", {}).get("noise_scale", 1.0))
@@ -90,18 +136,41 @@ def fit_log_command(console, *, data, target, kernel, margin, beta, delta, seed,
         model.save(out)
     grid = system.barrier.dense_points(10_000)
     m = compute_margin(margin, model, grid=grid, domain=system.dynamics.domain, delta=delta, beta=beta)
-    reach = data_reach(model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells_per_dim)
-    ev = evaluate(model, m, grid, system.oracle.delta(grid, system.barrier)) if system.oracle is not None else None
-    console.print(f"{target}-mode GP on {cells.transitions} transitions ({cells.x.shape[0]} cells) in {fit_seconds:.2f}s → {out}; "
-                  f"{margin} margin for {system.barrier.name}: global {m.global_value:.3g}; C in occupied cells "
-                  f"{100 * reach.get('fraction_in_occupied_cells', float('nan')):.1f}%")
+    reach = data_reach(
+        model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells_per_dim
+    )
+    ev = (
+        evaluate(model, m, grid, system.oracle.delta(grid, system.barrier))
+        if system.oracle is not None
+        else None
+    )
+    console.print(
+        f"{target}-mode GP on {cells.transitions} transitions ({cells.x.shape[0]} cells) in {fit_seconds:.2f}s → {out}; "
+        f"{margin} margin for {system.barrier.name}: global {m.global_value:.3g}; C in occupied cells "
+        f"{100 * reach.get('fraction_in_occupied_cells', float('nan')):.1f}%"
+    )
     if ev:
-        console.print(f"on {grid.shape[0]} grid points of C: sup|Δ−Δ̂| {ev['sup_error']:.3g} (sup|Δ| {ev['sup_abs_delta']:.3g}), "
-                      f"max excess over the margin {ev['max_excess']:.3g}, 2-sd coverage {100 * ev['coverage']['2sd']:.1f}%")
+        console.print(
+            f"on {grid.shape[0]} grid points of C: sup|Δ−Δ̂| {ev['sup_error']:.3g} (sup|Δ| {ev['sup_abs_delta']:.3g}), "
+            f"max excess over the margin {ev['max_excess']:.3g}, 2-sd coverage {100 * ev['coverage']['2sd']:.1f}%"
+        )
     if json_path:
-        atomic_write_json(json_path, {
-            "target": target, "margin": margin, "global_margin": m.global_value, "margin_breakdown": m.to_dict(),
-            "evaluation": ev, "reach": reach, "fit_seconds": fit_seconds, "transitions": cells.transitions,
-            "cells": int(cells.x.shape[0]), "noise_model": noise_model, "kernel": kernel, "seed": seed, "data": str(data),
-            "provenance": provenance(),
-        })
+        atomic_write_json(
+            json_path,
+            {
+                "target": target,
+                "margin": margin,
+                "global_margin": m.global_value,
+                "margin_breakdown": m.to_dict(),
+                "evaluation": ev,
+                "reach": reach,
+                "fit_seconds": fit_seconds,
+                "transitions": cells.transitions,
+                "cells": int(cells.x.shape[0]),
+                "noise_model": noise_model,
+                "kernel": kernel,
+                "seed": seed,
+                "data": str(data),
+                "provenance": provenance(),
+            },
+        )

@@ -128,8 +128,14 @@ class TransitionLog:
         last_row = int(i[transitions - 1]) + 1  # the end state of the last kept transition
         sl = slice(0, last_row + 1)
         return TransitionLog(
-            episode=self.episode[sl], t=self.t[sl], x=self.x[sl], u=self.u[sl], system=self.system,
-            source=self.source, config={**self.config, "truncated_to": int(transitions)}, meta=self.meta,
+            episode=self.episode[sl],
+            t=self.t[sl],
+            x=self.x[sl],
+            u=self.u[sl],
+            system=self.system,
+            source=self.source,
+            config={**self.config, "truncated_to": int(transitions)},
+            meta=self.meta,
         )
 
     def metadata(self) -> dict:
@@ -167,7 +173,15 @@ class TransitionLog:
         """Write the documented CSV (header ``episode,t,x0..,u0..``)."""
         path = Path(path)
         cols = ["episode", "t"] + [f"x{i}" for i in range(self.n)] + [f"u{j}" for j in range(self.p)]
-        arr = np.concatenate([self.episode.numpy()[:, None].astype(np.float64), self.t.numpy()[:, None], self.x.numpy(), self.u.numpy()], 1)
+        arr = np.concatenate(
+            [
+                self.episode.numpy()[:, None].astype(np.float64),
+                self.t.numpy()[:, None],
+                self.x.numpy(),
+                self.u.numpy(),
+            ],
+            1,
+        )
         buf = io.StringIO()
         np.savetxt(buf, arr, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
         atomic_write_bytes(path, buf.getvalue().encode())
@@ -191,7 +205,9 @@ def _validate_rows(episode, t, x, u) -> None:
     for name, arr in (("t", t), ("x", x), ("u", u)):
         bad = ~torch.isfinite(arr) if arr.ndim == 1 else ~torch.isfinite(arr).all(-1)
         if bad.any():
-            raise DataError(f"log: row {_first_bad(bad)} has a non-finite {name} (NaN or inf); drop that row or end the episode before it")
+            raise DataError(
+                f"log: row {_first_bad(bad)} has a non-finite {name} (NaN or inf); drop that row or end the episode before it"
+            )
     if R < 2:
         return
     same = episode[1:] == episode[:-1]
@@ -201,18 +217,24 @@ def _validate_rows(episode, t, x, u) -> None:
         for i in torch.nonzero(starts).reshape(-1).tolist():
             e = int(episode[i])
             if e in seen:
-                raise DataError(f"log: row {i} restarts episode {e}, whose rows are not contiguous; sort the rows by (episode, t)")
+                raise DataError(
+                    f"log: row {i} restarts episode {e}, whose rows are not contiguous; sort the rows by (episode, t)"
+                )
             seen.add(e)
     bad = same & (t[1:] <= t[:-1])
     if bad.any():
         i = _first_bad(bad) + 1
-        raise DataError(f"log: row {i} has t = {float(t[i]):.6g} <= t = {float(t[i - 1]):.6g} of the previous row of episode "
-                        f"{int(episode[i])}; t must increase strictly within an episode")
+        raise DataError(
+            f"log: row {i} has t = {float(t[i]):.6g} <= t = {float(t[i - 1]):.6g} of the previous row of episode "
+            f"{int(episode[i])}; t must increase strictly within an episode"
+        )
 
 
 def check_compatible_log(log: TransitionLog, system: System) -> None:
     if log.n != system.n or log.p != system.p:
-        raise DataError(f"log: rows have n={log.n} states and p={log.p} inputs, system {system.name} has n={system.n}, p={system.p}")
+        raise DataError(
+            f"log: rows have n={log.n} states and p={log.p} inputs, system {system.name} has n={system.n}, p={system.p}"
+        )
 
 
 # -- files ----------------------------------------------------------------------------------------
@@ -224,8 +246,10 @@ def _columns(n: int, p: int) -> list[str]:
 
 def _from_table(arr: np.ndarray, n: int, p: int, *, what: str) -> tuple:
     if arr.ndim != 2 or arr.shape[1] != 2 + n + p:
-        raise DataError(f"log: {what} has {arr.shape[1] if arr.ndim == 2 else '?'} columns, expected {2 + n + p} "
-                        f"({','.join(_columns(n, p))}) for a system with n={n}, p={p}")
+        raise DataError(
+            f"log: {what} has {arr.shape[1] if arr.ndim == 2 else '?'} columns, expected {2 + n + p} "
+            f"({','.join(_columns(n, p))}) for a system with n={n}, p={p}"
+        )
     ep = arr[:, 0]
     fin = np.isfinite(ep)
     if not fin.all() or (ep != np.round(ep)).any():
@@ -243,7 +267,9 @@ def load_log(path: str | Path, system: System) -> TransitionLog:
     """Read a log (CSV, or ``.npz`` as documented in the module) for ``system`` and validate it."""
     path = Path(path)
     if not path.is_file():
-        raise DataError(f"log: {str(path)!r} does not exist; give a .csv or .npz with columns {','.join(_columns(system.n, system.p))}")
+        raise DataError(
+            f"log: {str(path)!r} does not exist; give a .csv or .npz with columns {','.join(_columns(system.n, system.p))}"
+        )
     n, p = system.n, system.p
     meta: dict = {}
     if path.suffix.lower() == ".csv":
@@ -251,13 +277,17 @@ def load_log(path: str | Path, system: System) -> TransitionLog:
         header = text.split("\n", 1)[0].strip()
         expect = ",".join(_columns(n, p))
         if [c.strip() for c in header.split(",")] != _columns(n, p):
-            raise DataError(f"log: {str(path)!r} has header {header!r}, expected {expect!r} for system {system.name}")
+            raise DataError(
+                f"log: {str(path)!r} has header {header!r}, expected {expect!r} for system {system.name}"
+            )
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("error")
                 arr = np.loadtxt(io.StringIO(text), delimiter=",", skiprows=1, dtype=np.float64, ndmin=2)
         except (ValueError, UserWarning) as exc:
-            raise DataError(f"log: {str(path)!r} is not a valid table ({exc}); every row needs {len(_columns(n, p))} numeric values") from exc
+            raise DataError(
+                f"log: {str(path)!r} is not a valid table ({exc}); every row needs {len(_columns(n, p))} numeric values"
+            ) from exc
         ep, t, x, u = _from_table(arr, n, p, what=str(path))
     elif path.suffix.lower() == ".npz":
         try:
@@ -271,19 +301,31 @@ def load_log(path: str | Path, system: System) -> TransitionLog:
             R = arrays["episode"].shape[0]
             xs, us = arrays["x"].reshape(R, -1), arrays["u"].reshape(R, -1)
             if xs.shape[1] != n or us.shape[1] != p:
-                raise DataError(f"log: {str(path)!r} has x of width {xs.shape[1]} and u of width {us.shape[1]}, system {system.name} needs {n} and {p}")
-            arr = np.concatenate([arrays["episode"].reshape(R, 1).astype(np.float64), arrays["t"].reshape(R, 1), xs, us], 1)
+                raise DataError(
+                    f"log: {str(path)!r} has x of width {xs.shape[1]} and u of width {us.shape[1]}, system {system.name} needs {n} and {p}"
+                )
+            arr = np.concatenate(
+                [arrays["episode"].reshape(R, 1).astype(np.float64), arrays["t"].reshape(R, 1), xs, us], 1
+            )
         else:
             missing = [c for c in _columns(n, p) if c not in arrays]
             if missing:
-                raise DataError(f"log: {str(path)!r} lacks columns {missing}; expected arrays {_columns(n, p)} or episode, t, x, u")
+                raise DataError(
+                    f"log: {str(path)!r} lacks columns {missing}; expected arrays {_columns(n, p)} or episode, t, x, u"
+                )
             arr = np.stack([arrays[c].reshape(-1).astype(np.float64) for c in _columns(n, p)], 1)
         ep, t, x, u = _from_table(arr, n, p, what=str(path))
     else:
         raise DataError(f"log: {str(path)!r} has suffix {path.suffix!r}; expected .csv or .npz")
     return TransitionLog(
-        episode=ep, t=t, x=x, u=u, system=meta.get("system", system.spec()), source=meta.get("source", f"file:{path.name}"),
-        config=meta.get("config", {}), meta={"loaded_from": str(path)},
+        episode=ep,
+        t=t,
+        x=x,
+        u=u,
+        system=meta.get("system", system.spec()),
+        source=meta.get("source", f"file:{path.name}"),
+        config=meta.get("config", {}),
+        meta={"loaded_from": str(path)},
     )
 
 
@@ -307,17 +349,35 @@ class RolloutConfig:
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise ConfigError(f"episodes: got {self.episodes!r}, need an integer K >= 1")
         if not (math.isfinite(self.episode_horizon) and self.episode_horizon > 0):
-            raise ConfigError(f"episode_horizon: got {self.episode_horizon!r}, need a finite number of seconds > 0")
+            raise ConfigError(
+                f"episode_horizon: got {self.episode_horizon!r}, need a finite number of seconds > 0"
+            )
         check_dt(self.dt)
         if not (math.isfinite(self.exploration) and self.exploration >= 0):
-            raise ConfigError(f"exploration: got {self.exploration!r}, need a finite SD >= 0 of the noise added to u")
+            raise ConfigError(
+                f"exploration: got {self.exploration!r}, need a finite SD >= 0 of the noise added to u"
+            )
         if self.transitions is not None and (not isinstance(self.transitions, int) or self.transitions < 1):
             raise ConfigError(f"transitions: got {self.transitions!r}, need an integer >= 1 (or omit it)")
         if not isinstance(self.policy, str) or not self.policy:
-            raise ConfigError(f"policy: got {self.policy!r}, expected 'nominal', 'zero' or 'file.py:function'")
+            raise ConfigError(
+                f"policy: got {self.policy!r}, expected 'nominal', 'zero' or 'file.py:function'"
+            )
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("episodes", "episode_horizon", "dt", "policy", "exploration", "h_min", "transitions", "seed")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "episodes",
+                "episode_horizon",
+                "dt",
+                "policy",
+                "exploration",
+                "h_min",
+                "transitions",
+                "seed",
+            )
+        }
 
 
 def load_policy(spec: str, system: System) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -328,7 +388,9 @@ def load_policy(spec: str, system: System) -> Callable[[torch.Tensor], torch.Ten
         return zero(system.p)
     if spec == "nominal":
         if system.nominal is None:
-            raise ConfigError(f"policy: system {system.name} defines no nominal controller; use policy 'zero' or 'file.py:function'")
+            raise ConfigError(
+                f"policy: system {system.name} defines no nominal controller; use policy 'zero' or 'file.py:function'"
+            )
         return checked(system.nominal, system.p, "nominal policy")
     if ":" not in spec:
         raise ConfigError(f"policy: got {spec!r}, expected 'nominal', 'zero' or 'file.py:function'")
@@ -354,12 +416,20 @@ def collect_rollouts(system: System, config: RolloutConfig = RolloutConfig()) ->
     for k in range(steps + 1):
         xs[k] = x
         rec[k] = alive
-        inside = torch.isfinite(x).all(-1) & domain.contains(torch.nan_to_num(x)) & (barrier.value(torch.nan_to_num(x)) > 0)
+        inside = (
+            torch.isfinite(x).all(-1)
+            & domain.contains(torch.nan_to_num(x))
+            & (barrier.value(torch.nan_to_num(x)) > 0)
+        )
         alive = alive & inside  # a state outside C ∩ X is logged, then its episode ends
         if k == steps or not alive.any():
             break
         u_nom = policy(torch.nan_to_num(x))
-        noise = config.exploration * torch.randn((K, p), generator=gen, dtype=x.dtype) if config.exploration > 0 else 0.0
+        noise = (
+            config.exploration * torch.randn((K, p), generator=gen, dtype=x.dtype)
+            if config.exploration > 0
+            else 0.0
+        )
         u = inputs.clip(torch.nan_to_num(u_nom + noise))
         us[k] = u
         xi = torch.randn((K, d), generator=gen, dtype=x.dtype)
@@ -371,13 +441,22 @@ def collect_rollouts(system: System, config: RolloutConfig = RolloutConfig()) ->
     ep = torch.arange(K).unsqueeze(1).expand(K, last + 1)
     tt = (torch.arange(last + 1, dtype=x.dtype) * config.dt).unsqueeze(0).expand(K, last + 1)
     log = TransitionLog(
-        episode=ep[rec].contiguous(), t=tt[rec].contiguous(), x=xs[rec].contiguous(), u=us[rec].contiguous(),
-        system=system.spec(), source="rollouts", config=config.to_dict(),
+        episode=ep[rec].contiguous(),
+        t=tt[rec].contiguous(),
+        x=xs[rec].contiguous(),
+        u=us[rec].contiguous(),
+        system=system.spec(),
+        source="rollouts",
+        config=config.to_dict(),
         meta={"provenance": provenance(), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
     )
     if config.transitions is not None:
         if log.num_transitions < config.transitions:
-            warnings.warn(f"rollouts: only {log.num_transitions} transitions from {K} episodes, fewer than transitions="
-                          f"{config.transitions}; raise episodes or episode_horizon", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"rollouts: only {log.num_transitions} transitions from {K} episodes, fewer than transitions="
+                f"{config.transitions}; raise episodes or episode_horizon",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         log = log.truncate(config.transitions)
     return log

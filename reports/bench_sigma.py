@@ -20,7 +20,12 @@ def bench_sigma(sz, system, timed) -> dict:
     model = None
     for M in sz.sigma_M:
         t0 = time.perf_counter()
-        log = collect_rollouts(system, RolloutConfig(episodes=max(50, 3 * M // 50), episode_horizon=2.0, exploration=1.0, seed=0, transitions=M))
+        log = collect_rollouts(
+            system,
+            RolloutConfig(
+                episodes=max(50, 3 * M // 50), episode_horizon=2.0, exploration=1.0, seed=0, transitions=M
+            ),
+        )
         out["log_seconds"][str(M)] = time.perf_counter() - t0
 
         def fit(log=log):
@@ -44,7 +49,9 @@ def bench_sigma(sz, system, timed) -> dict:
     out["restarts"] = sz.sigma_restarts
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     out["single_repeat"] = True
-    out["note"] = "fit = innovations + binning + per-entry exact GPs (plug-in noise, 1 iteration); one timed fit per size"
+    out["note"] = (
+        "fit = innovations + binning + per-entry exact GPs (plug-in noise, 1 iteration); one timed fit per size"
+    )
     return out
 
 
@@ -62,11 +69,17 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     sz = Sizes.quick() if args.quick else Sizes.full()
-    res = {"sigma": bench_sigma(sz, _pendulum(), timed), "machine": machine_info(), "provenance": provenance()}
+    res = {
+        "sigma": bench_sigma(sz, _pendulum(), timed),
+        "machine": machine_info(),
+        "provenance": provenance(),
+    }
     atomic_write_json(args.out, res)
     for M, st in res["sigma"]["fit_seconds"].items():
         print(f"Σ-mode fit, {M} transitions ({res['sigma']['cells'][M]} cells): {st['median']:.2f} s")
-    print(f"predict {res['sigma']['predict_points']} states: {1e3 * res['sigma']['predict_seconds']['median']:.2f} ms; wrote {args.out}")
+    print(
+        f"predict {res['sigma']['predict_points']} states: {1e3 * res['sigma']['predict_seconds']['median']:.2f} ms; wrote {args.out}"
+    )
     return 0
 
 

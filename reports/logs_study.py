@@ -38,8 +38,17 @@ def _second_barrier(noise_scale: float):
     def h(x):
         return 0.12 - 1.5 * x[:, 0] ** 2 - 0.8 * x[:, 0] * x[:, 1] - x[:, 1] ** 2
 
-    return make_system(name="pendulum-h2", f=base.dynamics.f, g=base.dynamics.g, b=b, h=h, domain=base.dynamics.domain,
-                       inputs=base.dynamics.inputs, nominal=base.nominal, description="pendulum, barrier h2 = 0.12 − 1.5θ² − 0.8θθ̇ − θ̇²")
+    return make_system(
+        name="pendulum-h2",
+        f=base.dynamics.f,
+        g=base.dynamics.g,
+        b=b,
+        h=h,
+        domain=base.dynamics.domain,
+        inputs=base.dynamics.inputs,
+        nominal=base.nominal,
+        description="pendulum, barrier h2 = 0.12 − 1.5θ² − 0.8θθ̇ − θ̇²",
+    )
 
 
 def _row(res, ref) -> dict:
@@ -48,8 +57,13 @@ def _row(res, ref) -> dict:
     k = int(res.safe.sum())
     w = wilson(k, res.safe.size)
     d = paired_difference(res.safe, ref.safe)
-    return {"safe_rate": w.rate, "ci95": [w.lo, w.hi], "diff_vs_scbf": list(d), "fallbacks": int(res.fallbacks.sum()),
-            "mean_abs_u": float(res.mean_abs_u.mean())}
+    return {
+        "safe_rate": w.rate,
+        "ci95": [w.lo, w.hi],
+        "diff_vs_scbf": list(d),
+        "fallbacks": int(res.fallbacks.sum()),
+        "mean_abs_u": float(res.mean_abs_u.mean()),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,7 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    base = load_experiment(Path(__file__).resolve().parent.parent / "ddscbf_gp" / "experiments" / "pendulum-x10-logs.toml")
+    base = load_experiment(
+        Path(__file__).resolve().parent.parent / "ddscbf_gp" / "experiments" / "pendulum-x10-logs.toml"
+    )
     base = base.with_overrides(trajectories=args.trajectories)
     system = load_system(base.system, noise_scale=base.noise_scale)
     nominal = nominal_controller(base, system)
@@ -81,33 +97,67 @@ def main(argv: list[str] | None = None) -> int:
         return rollout(sys_, filt, x, dt=base.dt, horizon=base.horizon, seed=seed)
 
     ref = {m: sim(m) for m in ("cbf", "scbf")}
-    out: dict = {"experiment": base.to_dict(), "baselines": {m: _row(r, ref["scbf"]) for m, r in ref.items()}, "runs": []}
+    out: dict = {
+        "experiment": base.to_dict(),
+        "baselines": {m: _row(r, ref["scbf"]) for m, r in ref.items()},
+        "runs": [],
+    }
     grid = system.barrier.grid(100)
     true = system.oracle.delta(grid, system.barrier)
     sigma_for_h2 = None
     for M in args.sizes:
         episodes = max(100, 3 * M // 50)
         for target in args.targets:
-            exp = base.with_overrides(**{"data.transitions": M, "data.episodes": episodes, "gp.target": target, "gp.margin": "lederer"})
+            exp = base.with_overrides(
+                **{
+                    "data.transitions": M,
+                    "data.episodes": episodes,
+                    "gp.target": target,
+                    "gp.margin": "lederer",
+                }
+            )
             t0 = time.perf_counter()
             learner, margin0, data, info = fit_logged(exp, system)
             fit_s = time.perf_counter() - t0
             if target == "sigma" and M == 10_000:
                 sigma_for_h2 = learner.sigma
             for kind in args.margins:
-                margin = margin0 if kind == "lederer" else compute_margin(kind, learner, grid=system.barrier.dense_points(4000),
-                                                                          domain=system.dynamics.domain, beta=base.gp.beta)
+                margin = (
+                    margin0
+                    if kind == "lederer"
+                    else compute_margin(
+                        kind,
+                        learner,
+                        grid=system.barrier.dense_points(4000),
+                        domain=system.dynamics.domain,
+                        beta=base.gp.beta,
+                    )
+                )
                 ev = evaluate(learner, margin, grid, true)
                 t1 = time.perf_counter()
                 res = sim("ddscbf-gp", learner, margin)
-                row = {"transitions": M, "episodes_used": info.get("episodes"), "target": target, "margin": kind, "fit_seconds": fit_s,
-                       "mc_seconds": time.perf_counter() - t1, "max_excess": ev["max_excess"], "sup_error": ev["sup_error"],
-                       "sup_abs_delta": ev["sup_abs_delta"], "coverage_2sd": ev["coverage"]["2sd"], "margin_global": margin.global_value,
-                       "reach": info.get("reach"), **_row(res, ref["scbf"])}
+                row = {
+                    "transitions": M,
+                    "episodes_used": info.get("episodes"),
+                    "target": target,
+                    "margin": kind,
+                    "fit_seconds": fit_s,
+                    "mc_seconds": time.perf_counter() - t1,
+                    "max_excess": ev["max_excess"],
+                    "sup_error": ev["sup_error"],
+                    "sup_abs_delta": ev["sup_abs_delta"],
+                    "coverage_2sd": ev["coverage"]["2sd"],
+                    "margin_global": margin.global_value,
+                    "reach": info.get("reach"),
+                    **_row(res, ref["scbf"]),
+                }
                 out["runs"].append(row)
-                print(f"M={M:>8} {target:5} {kind:7} safe {100 * row['safe_rate']:.1f}% Δ vs scbf {100 * row['diff_vs_scbf'][0]:+.1f} pp "
-                      f"[{100 * row['diff_vs_scbf'][1]:+.1f}, {100 * row['diff_vs_scbf'][2]:+.1f}] max excess {ev['max_excess']:.3g} "
-                      f"fit {fit_s:.1f}s", flush=True)
+                print(
+                    f"M={M:>8} {target:5} {kind:7} safe {100 * row['safe_rate']:.1f}% Δ vs scbf {100 * row['diff_vs_scbf'][0]:+.1f} pp "
+                    f"[{100 * row['diff_vs_scbf'][1]:+.1f}, {100 * row['diff_vs_scbf'][2]:+.1f}] max excess {ev['max_excess']:.3g} "
+                    f"fit {fit_s:.1f}s",
+                    flush=True,
+                )
             atomic_write_json(args.out, {**out, "provenance": provenance()})
     if sigma_for_h2 is not None:
         s2 = _second_barrier(base.noise_scale)
@@ -115,15 +165,29 @@ def main(argv: list[str] | None = None) -> int:
         learner = sigma_for_h2.for_barrier(s2.barrier)
         g2 = s2.barrier.dense_points(4000)
         ref2 = {m: sim(m, sys_=s2, x=x2) for m in ("cbf", "scbf")}
-        part = {"barrier": s2.description, "sigma_fitted_on": "pendulum h (10^4 logged transitions)",
-                "baselines": {m: _row(r, ref2["scbf"]) for m, r in ref2.items()}, "runs": []}
+        part = {
+            "barrier": s2.description,
+            "sigma_fitted_on": "pendulum h (10^4 logged transitions)",
+            "baselines": {m: _row(r, ref2["scbf"]) for m, r in ref2.items()},
+            "runs": [],
+        }
         for kind in args.margins:
             margin = compute_margin(kind, learner, grid=g2, domain=s2.dynamics.domain, beta=base.gp.beta)
-            ev = evaluate(learner, margin, s2.barrier.grid(100), s2.oracle.delta(s2.barrier.grid(100), s2.barrier))
-            row = {"margin": kind, "max_excess": ev["max_excess"], "sup_error": ev["sup_error"], **_row(sim("ddscbf-gp", learner, margin, s2, x2), ref2["scbf"])}
+            ev = evaluate(
+                learner, margin, s2.barrier.grid(100), s2.oracle.delta(s2.barrier.grid(100), s2.barrier)
+            )
+            row = {
+                "margin": kind,
+                "max_excess": ev["max_excess"],
+                "sup_error": ev["sup_error"],
+                **_row(sim("ddscbf-gp", learner, margin, s2, x2), ref2["scbf"]),
+            }
             part["runs"].append(row)
-            print(f"second barrier {kind:7} safe {100 * row['safe_rate']:.1f}% Δ vs scbf {100 * row['diff_vs_scbf'][0]:+.1f} pp "
-                  f"[{100 * row['diff_vs_scbf'][1]:+.1f}, {100 * row['diff_vs_scbf'][2]:+.1f}] max excess {ev['max_excess']:.3g}", flush=True)
+            print(
+                f"second barrier {kind:7} safe {100 * row['safe_rate']:.1f}% Δ vs scbf {100 * row['diff_vs_scbf'][0]:+.1f} pp "
+                f"[{100 * row['diff_vs_scbf'][1]:+.1f}, {100 * row['diff_vs_scbf'][2]:+.1f}] max excess {ev['max_excess']:.3g}",
+                flush=True,
+            )
         out["second_barrier"] = part
     out["provenance"] = provenance()
     atomic_write_json(args.out, out)

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from ddscbf_gp.cli import app
 
-SYSTEM = '''
+SYSTEM = """
 import torch
 from ddscbf_gp import make_system
 
@@ -31,9 +31,9 @@ def make(noise_scale=1.0):
         return (0.5 * x[:, 1]).unsqueeze(-1)
     return make_system(name="user2d", f=f, g=g, b=b, h=h, domain=((-0.6, -0.6), (0.6, 0.6)), inputs=((-2.0,), (2.0,)),
                        nominal=nominal)
-'''
+"""
 
-EXPERIMENT = '''
+EXPERIMENT = """
 name = "user2d-model"
 system = "user2d.py:make"
 dt = 0.01
@@ -45,7 +45,7 @@ h_min = 0.05
 [gp]
 target = "sigma"
 margin = "lederer"
-'''
+"""
 
 
 def _robot_log(path):
@@ -77,7 +77,9 @@ def test_user_system_csv_logs_through_collect_fit_run(tmp_path, monkeypatch):
     (tmp_path / "exp.toml").write_text(EXPERIMENT)
     runner = CliRunner()
     rows = _robot_log(tmp_path / "log.csv")
-    res = runner.invoke(app, ["collect", "user2d.py:make", "--from-log", "log.csv", "--out", "log.npz", "--json", "c.json"])
+    res = runner.invoke(
+        app, ["collect", "user2d.py:make", "--from-log", "log.csv", "--out", "log.npz", "--json", "c.json"]
+    )
     assert res.exit_code == 0, res.output
     c = json.loads((tmp_path / "c.json").read_text())
     assert c["rows"] == rows and c["transitions"] > 4000
@@ -85,8 +87,14 @@ def test_user_system_csv_logs_through_collect_fit_run(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     f = json.loads((tmp_path / "f.json").read_text())
     assert f["target"] == "sigma" and f["evaluation"]["max_excess"] <= 0.0 and f["global_margin"] > 0
-    assert set(f["margin_breakdown"]["breakdown"]["entries"]) == {"(0, 0)", "(0, 1)", "(1, 1)"}  # full Σ learned
-    res = runner.invoke(app, ["run", "exp.toml", "--model", "sigma.pt", "--trajectories", "100", "--json", "r.json"])
+    assert set(f["margin_breakdown"]["breakdown"]["entries"]) == {
+        "(0, 0)",
+        "(0, 1)",
+        "(1, 1)",
+    }  # full Σ learned
+    res = runner.invoke(
+        app, ["run", "exp.toml", "--model", "sigma.pt", "--trajectories", "100", "--json", "r.json"]
+    )
     assert res.exit_code == 0, res.output
     r = json.loads((tmp_path / "r.json").read_text())
     assert set(r["methods"]) == {"cbf", "scbf", "ddscbf-gp"} and r["logged"]["source"] == "model"
@@ -98,8 +106,15 @@ def test_user_system_csv_logs_through_collect_fit_run(tmp_path, monkeypatch):
 def test_fit_sigma_needs_a_log(tmp_path):
     runner = CliRunner()
     data = tmp_path / "d.npz"
-    assert runner.invoke(app, ["collect", "pendulum", "--points", "20", "--draws", "100", "--out", str(data)]).exit_code == 0
+    assert (
+        runner.invoke(
+            app, ["collect", "pendulum", "--points", "20", "--draws", "100", "--out", str(data)]
+        ).exit_code
+        == 0
+    )
     res = runner.invoke(app, ["fit", str(data), "--target", "sigma", "--out", str(tmp_path / "s.pt")])
     assert res.exit_code == 2 and "not a trajectory log" in res.output
-    res = runner.invoke(app, ["fit", str(tmp_path / "x.csv"), "--target", "sigma", "--out", str(tmp_path / "s.pt")])
+    res = runner.invoke(
+        app, ["fit", str(tmp_path / "x.csv"), "--target", "sigma", "--out", str(tmp_path / "s.pt")]
+    )
     assert res.exit_code == 2 and "does not exist" in res.output

@@ -37,16 +37,22 @@ def test_rollouts_are_seeded_and_capped(pend):
     cfg = RolloutConfig(episodes=40, episode_horizon=1.0, exploration=0.5, seed=9, transitions=700)
     a, b = collect_rollouts(pend, cfg), collect_rollouts(pend, cfg)
     assert a.num_transitions == 700 and torch.equal(a.x, b.x) and torch.equal(a.u, b.u)
-    c = collect_rollouts(pend, RolloutConfig(episodes=40, episode_horizon=1.0, exploration=0.5, seed=10, transitions=700))
+    c = collect_rollouts(
+        pend, RolloutConfig(episodes=40, episode_horizon=1.0, exploration=0.5, seed=10, transitions=700)
+    )
     assert not torch.equal(a.x, c.x)
     with pytest.warns(RuntimeWarning, match="fewer than transitions"):
         collect_rollouts(pend, RolloutConfig(episodes=2, episode_horizon=0.05, transitions=10_000))
 
 
 def test_exploration_noise_changes_inputs(pend):
-    z = collect_rollouts(pend, RolloutConfig(episodes=20, episode_horizon=0.3, policy="zero", exploration=0.0, seed=1))
+    z = collect_rollouts(
+        pend, RolloutConfig(episodes=20, episode_horizon=0.3, policy="zero", exploration=0.0, seed=1)
+    )
     assert float(z.u.abs().max()) == 0.0
-    e = collect_rollouts(pend, RolloutConfig(episodes=20, episode_horizon=0.3, policy="zero", exploration=2.0, seed=1))
+    e = collect_rollouts(
+        pend, RolloutConfig(episodes=20, episode_horizon=0.3, policy="zero", exploration=2.0, seed=1)
+    )
     sd = float(e.transitions().u.std())
     assert 1.5 < sd < 2.5  # N(0, 2²) clipped to |u| ≤ 5
 
@@ -67,7 +73,13 @@ def test_csv_and_npz_round_trip(pend, log, tmp_path):
         assert torch.equal(back.episode, log.episode) and torch.allclose(back.x, log.x, rtol=0, atol=0)
         assert torch.equal(back.t, log.t) and back.num_transitions == log.num_transitions
     # the column-per-array .npz form
-    arrs = {"episode": log.episode.numpy(), "t": log.t.numpy(), "x0": log.x[:, 0].numpy(), "x1": log.x[:, 1].numpy(), "u0": log.u[:, 0].numpy()}
+    arrs = {
+        "episode": log.episode.numpy(),
+        "t": log.t.numpy(),
+        "x0": log.x[:, 0].numpy(),
+        "x1": log.x[:, 1].numpy(),
+        "u0": log.u[:, 0].numpy(),
+    }
     np.savez(tmp_path / "cols.npz", **arrs)
     assert torch.equal(load_log(tmp_path / "cols.npz", pend).x, log.x)
 
@@ -104,8 +116,12 @@ def test_csv_validation_names_the_row(pend, tmp_path):
 
 def test_irregular_dt_and_truncate(pend):
     x = torch.tensor([[0.1, 0.0], [0.1, 0.01], [0.1, 0.03], [0.0, 0.1], [0.0, 0.2]], dtype=torch.float64)
-    lg = TransitionLog(episode=torch.tensor([0, 0, 0, 1, 1]), t=torch.tensor([0.0, 0.01, 0.04, 0.0, 0.5], dtype=torch.float64),
-                       x=x, u=torch.zeros(5, 1, dtype=torch.float64))
+    lg = TransitionLog(
+        episode=torch.tensor([0, 0, 0, 1, 1]),
+        t=torch.tensor([0.0, 0.01, 0.04, 0.0, 0.5], dtype=torch.float64),
+        x=x,
+        u=torch.zeros(5, 1, dtype=torch.float64),
+    )
     tr = lg.transitions()
     assert torch.allclose(tr.dt, torch.tensor([0.01, 0.03, 0.5], dtype=torch.float64))
     t2 = lg.truncate(2)

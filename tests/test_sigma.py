@@ -27,7 +27,9 @@ from ddscbf_gp.systems.pendulum import pendulum
 
 def _log(system, M, seed, **kw):
     per_episode = 50 if system.name == "pendulum" else 150
-    cfg = dict(episodes=max(20, 3 * M // per_episode), episode_horizon=2.0, exploration=1.0, seed=seed, transitions=M)
+    cfg = dict(
+        episodes=max(20, 3 * M // per_episode), episode_horizon=2.0, exploration=1.0, seed=seed, transitions=M
+    )
     cfg.update(kw)
     return collect_rollouts(system, RolloutConfig(**cfg))
 
@@ -61,7 +63,11 @@ def test_isserlis_variance_of_the_targets(gen):
     SE of a sample variance of these targets is ≲ 0.6 %, so the 4 % tolerance fails with probability < 1e-9."""
     S = torch.tensor([[0.5, 0.3], [0.3, 0.4]], dtype=torch.float64)
     dt = 0.01
-    e = torch.randn(400_000, 2, generator=gen, dtype=torch.float64) @ torch.linalg.cholesky(S).T * math.sqrt(dt)
+    e = (
+        torch.randn(400_000, 2, generator=gen, dtype=torch.float64)
+        @ torch.linalg.cholesky(S).T
+        * math.sqrt(dt)
+    )
     for k, l_ in ((0, 0), (0, 1), (1, 1)):
         T = e[:, k] * e[:, l_] / dt
         assert abs(float(T.mean()) - float(S[k, l_])) < 0.01
@@ -92,7 +98,9 @@ def test_uniform_margin_holds_at_every_grid_point(name, M):
     ev = _excess(system, learner, m)
     assert ev["max_excess"] <= 0.0, ev
     assert ev["sup_error"] > 0
-    weak = type(m)(**{**m.__dict__, "offsets": tuple(o / 30 for o in m.offsets), "coefs": tuple(c / 30 for c in m.coefs)})
+    weak = type(m)(
+        **{**m.__dict__, "offsets": tuple(o / 30 for o in m.offsets), "coefs": tuple(c / 30 for c in m.coefs)}
+    )
     assert _excess(system, learner, weak)["max_excess"] > 0.0
     assert m.breakdown["learned_entries"] == 1 and len(m.breakdown["structural_zero_entries"]) == 2
 
@@ -107,7 +115,9 @@ def test_plugin_noise_model_vs_empirical(pend10):
     ev = {}
     for noise, model in (("plugin", sm), ("empirical", _fit(system, log, noise="empirical")[0])):
         learner = model.for_barrier(system.barrier)
-        ev[noise] = _excess(system, learner, compute_margin("lederer", learner, grid=grid, domain=system.dynamics.domain))
+        ev[noise] = _excess(
+            system, learner, compute_margin("lederer", learner, grid=grid, domain=system.dynamics.domain)
+        )
     assert ev["plugin"]["max_excess"] <= 0.0 < ev["empirical"]["max_excess"], ev
 
 
@@ -157,8 +167,16 @@ def _second_barrier_system(noise_scale=10.0):
     def h(x):
         return 0.12 - 1.5 * x[:, 0] ** 2 - 0.8 * x[:, 0] * x[:, 1] - x[:, 1] ** 2
 
-    return make_system(name="pendulum-h2", f=base.dynamics.f, g=base.dynamics.g, b=b, h=h, domain=base.dynamics.domain,
-                       inputs=base.dynamics.inputs, nominal=base.nominal)
+    return make_system(
+        name="pendulum-h2",
+        f=base.dynamics.f,
+        g=base.dynamics.g,
+        b=b,
+        h=h,
+        domain=base.dynamics.domain,
+        inputs=base.dynamics.inputs,
+        nominal=base.nominal,
+    )
 
 
 @pytest.mark.statistical

@@ -37,9 +37,19 @@ def collect_log(exp, system: System) -> TransitionLog:
     """The experiment's trajectory log (``data.source`` ``rollouts`` or ``log``), truncated to ``data.transitions``."""
     d = exp.data
     if d.source == "rollouts":
-        return collect_rollouts(system, RolloutConfig(episodes=d.episodes, episode_horizon=d.episode_horizon, dt=exp.dt,
-                                                      policy=d.policy, exploration=d.exploration, h_min=d.h_min,
-                                                      transitions=d.transitions, seed=exp.seed))
+        return collect_rollouts(
+            system,
+            RolloutConfig(
+                episodes=d.episodes,
+                episode_horizon=d.episode_horizon,
+                dt=exp.dt,
+                policy=d.policy,
+                exploration=d.exploration,
+                h_min=d.h_min,
+                transitions=d.transitions,
+                seed=exp.seed,
+            ),
+        )
     if d.source == "log":
         log = load_log(d.log, system)
         return log.truncate(d.transitions) if d.transitions else log
@@ -59,24 +69,51 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         cells_x, cpd = sm.cells["x"], sm.cells["cells_per_dim"]
     elif g.target == "sigma":
         if d.source == "algorithm1":
-            cfg = CollectConfig(points=d.points, draws=d.draws, dt=exp.dt, design=d.design, h_min=d.h_min, memory_mb=d.memory_mb, seed=exp.seed)
+            cfg = CollectConfig(
+                points=d.points,
+                draws=d.draws,
+                dt=exp.dt,
+                design=d.design,
+                h_min=d.h_min,
+                memory_mb=d.memory_mb,
+                seed=exp.seed,
+            )
             cells = sigma_cells_replicates(system, cfg, structure=g.noise_structure)
         else:
             data = collect_log(exp, system)
             cells = sigma_cells(data, system, cells_per_dim=d.cells_per_dim, structure=g.noise_structure)
-        sm = fit_sigma(cells, system_spec=system.spec(), kernel=g.kernel, restarts=g.restarts, noise=g.noise_model, seed=exp.seed)
+        sm = fit_sigma(
+            cells,
+            system_spec=system.spec(),
+            kernel=g.kernel,
+            restarts=g.restarts,
+            noise=g.noise_model,
+            seed=exp.seed,
+        )
         learner = sm.for_barrier(system.barrier)
         info["fit"] = sm.fit_info
         cells_x, cpd = cells.x, cells.cells_per_dim
     else:
         data = collect_log(exp, system)
         cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim)
-        learner = fit_delta_cells(cells, kernel=g.kernel, restarts=g.restarts, noise=g.noise_model, seed=exp.seed)
+        learner = fit_delta_cells(
+            cells, kernel=g.kernel, restarts=g.restarts, noise=g.noise_model, seed=exp.seed
+        )
         info["fit"] = learner.fit_info
         cells_x, cpd = cells.x, cells.cells_per_dim
     grid = system.barrier.dense_points(4000, seed=exp.seed)
-    margin = compute_margin(g.margin, learner, grid=grid, domain=system.dynamics.domain, delta=g.delta, beta=g.beta, epsilon=g.epsilon)
-    info["reach"] = data_reach(learner, grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd)
+    margin = compute_margin(
+        g.margin,
+        learner,
+        grid=grid,
+        domain=system.dynamics.domain,
+        delta=g.delta,
+        beta=g.beta,
+        epsilon=g.epsilon,
+    )
+    info["reach"] = data_reach(
+        learner, grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd
+    )
     if data is not None:
         info["transitions"] = data.num_transitions
         info["episodes"] = data.episodes
@@ -101,8 +138,17 @@ def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
     noise_seed = exp.seed + 1000  # common random numbers, as in run_experiment
     for method in methods:
         t = time.perf_counter()
-        filt = make_filter(method, system, nominal, exp.filter, model=learner, margin=margin if method == "ddscbf-gp" else None)
-        results[method] = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record)
+        filt = make_filter(
+            method,
+            system,
+            nominal,
+            exp.filter,
+            model=learner,
+            margin=margin if method == "ddscbf-gp" else None,
+        )
+        results[method] = rollout(
+            system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record
+        )
         timings[f"mc:{method}"] = time.perf_counter() - t
     run = ExperimentRun(exp, system, data, learner, margin, None, x0, results, timings)
     run.logged_info = {**info, "skipped_methods": [m for m in exp.methods if m not in methods]}

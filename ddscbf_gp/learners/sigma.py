@@ -79,8 +79,10 @@ def entries_for(n: int, structure=None) -> list[tuple[int, int]]:
     """Unique entries ``(k, l), k ≤ l`` of Σ among the rows ``structure`` of b that may be non-zero (all if None)."""
     rows = list(range(n)) if structure is None else sorted({int(r) for r in structure})
     if not rows or any(r < 0 or r >= n for r in rows):
-        raise ConfigError(f"noise_structure: got {structure!r}; give the rows of b (0..{n - 1}) that may be non-zero, e.g. [0]")
-    return [(k, l) for i, k in enumerate(rows) for l in rows[i:]]
+        raise ConfigError(
+            f"noise_structure: got {structure!r}; give the rows of b (0..{n - 1}) that may be non-zero, e.g. [0]"
+        )
+    return [(k, m) for i, k in enumerate(rows) for m in rows[i:]]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,15 +119,21 @@ def _cell_index(x: Tensor, low: Tensor, width: Tensor, per_dim: int) -> Tensor:
 def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, entries: list) -> CellData:
     """Bin ``x (M, n)`` with ``targets (M, E)`` into cells of X (or exact duplicates when ``cells_per_dim`` is None)."""
     if x.ndim != 2 or targets.ndim != 2 or targets.shape[0] != x.shape[0]:
-        raise ShapeError(f"aggregate: got x {tuple(x.shape)} and targets {tuple(targets.shape)}, expected (M, n) and (M, E)")
+        raise ShapeError(
+            f"aggregate: got x {tuple(x.shape)} and targets {tuple(targets.shape)}, expected (M, n) and (M, E)"
+        )
     M = x.shape[0]
     if M == 0:
-        raise DataError("transitions: none start in C ∩ X; collect more episodes or check the log against the system")
+        raise DataError(
+            "transitions: none start in C ∩ X; collect more episodes or check the log against the system"
+        )
     if cells_per_dim is None:
         _, inv = torch.unique(x, dim=0, return_inverse=True)
     else:
         if not isinstance(cells_per_dim, int) or cells_per_dim < 1:
-            raise ConfigError(f"cells_per_dim: got {cells_per_dim!r}, need an integer >= 1 (or None for exact replicates)")
+            raise ConfigError(
+                f"cells_per_dim: got {cells_per_dim!r}, need an integer >= 1 (or None for exact replicates)"
+            )
         low, high = domain.tensors(dtype=x.dtype)
         key = _cell_index(x, low, high - low, cells_per_dim)
         _, inv = torch.unique(key, return_inverse=True)
@@ -135,9 +143,19 @@ def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, 
     xbar = torch.zeros(C, x.shape[1], dtype=x.dtype).index_add_(0, inv, x) / cnt
     mean = torch.zeros(C, targets.shape[1], dtype=x.dtype).index_add_(0, inv, targets) / cnt
     sumsq = torch.zeros(C, targets.shape[1], dtype=x.dtype).index_add_(0, inv, targets * targets)
-    spread = torch.zeros(C, dtype=x.dtype).index_add_(0, inv, ((x - xbar[inv]) ** 2).sum(-1)) / count.to(x.dtype)
-    return CellData(x=xbar, count=count, mean=mean, sumsq=sumsq, spread=spread, entries=list(entries),
-                    cells_per_dim=cells_per_dim, transitions=M)
+    spread = torch.zeros(C, dtype=x.dtype).index_add_(0, inv, ((x - xbar[inv]) ** 2).sum(-1)) / count.to(
+        x.dtype
+    )
+    return CellData(
+        x=xbar,
+        count=count,
+        mean=mean,
+        sumsq=sumsq,
+        spread=spread,
+        entries=list(entries),
+        cells_per_dim=cells_per_dim,
+        transitions=M,
+    )
 
 
 def _sigma_targets(e: Tensor, dt: Tensor, entries: list) -> Tensor:
@@ -151,7 +169,13 @@ def sigma_cells(log, system, *, cells_per_dim: int | None = 24, structure=None) 
     tr = log.transitions(system)
     e = tr.innovations(system)
     ent = entries_for(system.n, structure)
-    cd = aggregate(tr.x, _sigma_targets(e, tr.dt, ent), domain=system.dynamics.domain, cells_per_dim=cells_per_dim, entries=ent)
+    cd = aggregate(
+        tr.x,
+        _sigma_targets(e, tr.dt, ent),
+        domain=system.dynamics.domain,
+        cells_per_dim=cells_per_dim,
+        entries=ent,
+    )
     return cd
 
 
@@ -164,7 +188,13 @@ def delta_cells(log, system, *, cells_per_dim: int | None = 24) -> CellData:
     ev = torch.linalg.eigvalsh(0.5 * (H + H.transpose(1, 2)))
     tol = 1e-12 * ev.abs().max().clamp_min(1e-300)
     semidef = bool((ev <= tol).all() or (ev >= -tol).all())
-    cd = aggregate(tr.x, q.unsqueeze(-1), domain=system.dynamics.domain, cells_per_dim=cells_per_dim, entries=[("q", "q")])
+    cd = aggregate(
+        tr.x,
+        q.unsqueeze(-1),
+        domain=system.dynamics.domain,
+        cells_per_dim=cells_per_dim,
+        entries=[("q", "q")],
+    )
     return CellData(**{**cd.__dict__, "hess_semidefinite": semidef})
 
 
@@ -196,8 +226,17 @@ def sigma_cells_replicates(system, config, *, structure=None) -> CellData:
         s1 += t.sum(1)
         s2 += (t * t).sum(1)
     count = torch.full((N,), m, dtype=torch.long)
-    return CellData(x=x, count=count, mean=s1 / m, sumsq=s2, spread=torch.zeros(N, dtype=x.dtype), entries=ent,
-                    cells_per_dim=None, transitions=N * m, meta={"source": "algorithm1", "points": N, "draws": m})
+    return CellData(
+        x=x,
+        count=count,
+        mean=s1 / m,
+        sumsq=s2,
+        spread=torch.zeros(N, dtype=x.dtype),
+        entries=ent,
+        cells_per_dim=None,
+        transitions=N * m,
+        meta={"source": "algorithm1", "points": N, "draws": m},
+    )
 
 
 # -- the model -------------------------------------------------------------------------------------
@@ -205,13 +244,28 @@ def sigma_cells_replicates(system, config, *, structure=None) -> CellData:
 
 def _gp_to_dict(gp: GPModel) -> dict:
     d = gp._base_dict("ddscbf_gp.GPModel")
-    d.update({"Z": gp._post.Z.clone(), "y": gp._post.y.clone(), "noise": gp._post.noise.clone(), "jitter": gp._post.jitter})
+    d.update(
+        {
+            "Z": gp._post.Z.clone(),
+            "y": gp._post.y.clone(),
+            "noise": gp._post.noise.clone(),
+            "jitter": gp._post.jitter,
+        }
+    )
     return d
 
 
 def _gp_from_dict(d: dict) -> GPModel:
-    post = _ExactPosterior(d["kernel_name"], d["Z"], d["y"], d["noise"], d["lengthscale"], d["outputscale"], d["constant"],
-                           jitter=float(d["jitter"]))
+    post = _ExactPosterior(
+        d["kernel_name"],
+        d["Z"],
+        d["y"],
+        d["noise"],
+        d["lengthscale"],
+        d["outputscale"],
+        d["constant"],
+        jitter=float(d["jitter"]),
+    )
     return GPModel._from_saved(d, post)
 
 
@@ -222,7 +276,9 @@ class SigmaModel:
     ``for_barrier(barrier)`` → a Δ̂_h learner (:class:`SigmaDelta`). It carries no barrier.
     """
 
-    def __init__(self, *, n: int, d: int | None, domain: dict, entries: list, models: list, fit_info: dict, cells: dict):
+    def __init__(
+        self, *, n: int, d: int | None, domain: dict, entries: list, models: list, fit_info: dict, cells: dict
+    ):
         self.n, self.d, self.domain = int(n), d, {"low": list(domain["low"]), "high": list(domain["high"])}
         self.entries = [tuple(int(v) for v in e) for e in entries]
         self.models = models
@@ -245,7 +301,10 @@ class SigmaModel:
 
     def entry_means(self, x: Tensor) -> Tensor:
         """Differentiable entry means ``(B, E)``."""
-        cols = [self.models[i].mean(x) if self.models[i] is not None else torch.zeros(x.shape[0], dtype=x.dtype) for i in range(len(self.entries))]
+        cols = [
+            self.models[i].mean(x) if self.models[i] is not None else torch.zeros(x.shape[0], dtype=x.dtype)
+            for i in range(len(self.entries))
+        ]
         return torch.stack(cols, -1)
 
     def matrix(self, x: Tensor) -> Tensor:
@@ -260,12 +319,23 @@ class SigmaModel:
     def check_compatible(self, system) -> None:
         """Raise :class:`ModelError` unless ``system`` has the same n and state box X (and d when known)."""
         if system.n != self.n:
-            raise ModelError(f"model: fitted for n={self.n} states, system {system.name} has n={system.n}; fit a Σ model for this system")
+            raise ModelError(
+                f"model: fitted for n={self.n} states, system {system.name} has n={system.n}; fit a Σ model for this system"
+            )
         dom = system.dynamics.domain.to_dict()
-        if any(abs(a - b) > 1e-12 * max(1.0, abs(b)) for a, b in zip(list(dom["low"]) + list(dom["high"]), self.domain["low"] + self.domain["high"], strict=True)):
-            raise ModelError(f"model: fitted on the state box X={self.domain}, system {system.name} has X={dom}; the Σ model is valid only on its own X — refit")
+        if any(
+            abs(a - b) > 1e-12 * max(1.0, abs(b))
+            for a, b in zip(
+                list(dom["low"]) + list(dom["high"]), self.domain["low"] + self.domain["high"], strict=True
+            )
+        ):
+            raise ModelError(
+                f"model: fitted on the state box X={self.domain}, system {system.name} has X={dom}; the Σ model is valid only on its own X — refit"
+            )
         if self.d is not None and system.d != self.d:
-            raise ModelError(f"model: fitted for d={self.d} noise channels, system {system.name} has d={system.d}; refit")
+            raise ModelError(
+                f"model: fitted for d={self.d} noise channels, system {system.name} has d={system.d}; refit"
+            )
 
     def for_barrier(self, barrier) -> SigmaDelta:
         if barrier.n != self.n:
@@ -274,9 +344,15 @@ class SigmaModel:
 
     def save(self, path) -> Path:
         d = {
-            "format": SIGMA_FORMAT, "version": SIGMA_VERSION, "n": self.n, "d": self.d, "domain": self.domain,
-            "entries": [list(e) for e in self.entries], "models": [None if m is None else _gp_to_dict(m) for m in self.models],
-            "fit_info": _plain(self.fit_info), "cells": _plain(self.cells),
+            "format": SIGMA_FORMAT,
+            "version": SIGMA_VERSION,
+            "n": self.n,
+            "d": self.d,
+            "domain": self.domain,
+            "entries": [list(e) for e in self.entries],
+            "models": [None if m is None else _gp_to_dict(m) for m in self.models],
+            "fit_info": _plain(self.fit_info),
+            "cells": _plain(self.cells),
         }
         path = Path(path)
         buf = io.BytesIO()
@@ -290,18 +366,33 @@ class SigmaModel:
     def load(cls, path) -> SigmaModel:
         path = Path(path)
         if not path.is_file():
-            raise ModelError(f"model: {str(path)!r} does not exist; fit one with `ddscbf-gp fit LOG --target sigma --out {path}`")
+            raise ModelError(
+                f"model: {str(path)!r} does not exist; fit one with `ddscbf-gp fit LOG --target sigma --out {path}`"
+            )
         try:
             d = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # noqa: BLE001
-            raise ModelError(f"model: {str(path)!r} is not a ddscbf-gp model file ({type(exc).__name__}: {exc})") from exc
+            raise ModelError(
+                f"model: {str(path)!r} is not a ddscbf-gp model file ({type(exc).__name__}: {exc})"
+            ) from exc
         if not isinstance(d, dict) or d.get("format") != SIGMA_FORMAT:
             fmt = d.get("format") if isinstance(d, dict) else None
-            raise ModelError(f"model: {str(path)!r} holds {fmt!r}, expected a Σ model ({SIGMA_FORMAT}); fit one with --target sigma")
+            raise ModelError(
+                f"model: {str(path)!r} holds {fmt!r}, expected a Σ model ({SIGMA_FORMAT}); fit one with --target sigma"
+            )
         if d.get("version") != SIGMA_VERSION:
-            raise ModelError(f"model: {str(path)!r} has version {d.get('version')}, this library reads {SIGMA_VERSION}")
-        return cls(n=d["n"], d=d["d"], domain=d["domain"], entries=d["entries"],
-                   models=[None if m is None else _gp_from_dict(m) for m in d["models"]], fit_info=d["fit_info"], cells=d["cells"])
+            raise ModelError(
+                f"model: {str(path)!r} has version {d.get('version')}, this library reads {SIGMA_VERSION}"
+            )
+        return cls(
+            n=d["n"],
+            d=d["d"],
+            domain=d["domain"],
+            entries=d["entries"],
+            models=[None if m is None else _gp_from_dict(m) for m in d["models"]],
+            fit_info=d["fit_info"],
+            cells=d["cells"],
+        )
 
 
 def _plain(obj):
@@ -379,20 +470,26 @@ def fit_sigma(
     diag = [i for i, (k, l_) in enumerate(ent) if k == l_]
     scale = float(mean[:, diag].abs().max()) if diag else 0.0
     if not scale > 0:
-        raise DataError("targets: every diagonal target e_k²/dt is zero; the log shows no noise at all (check dt and the drift)")
+        raise DataError(
+            "targets: every diagonal target e_k²/dt is zero; the log shows no noise at all (check dt and the drift)"
+        )
     absmax = (cells.sumsq / cnt.unsqueeze(-1)).sqrt().max(0).values  # RMS-max per entry
     zero_diag = {ent[i][0] for i in diag if float(absmax[i]) <= zero_tol * scale}
     zero = [i for i, (k, l_) in enumerate(ent) if k in zero_diag or l_ in zero_diag]
     learn = [i for i in range(len(ent)) if i not in zero]
     emp = cells.empirical_var()
-    pooled = ((cells.sumsq.sum(0) / cnt.sum()) - ((mean * cnt.unsqueeze(-1)).sum(0) / cnt.sum()) ** 2).clamp_min(1e-300)
+    pooled = (
+        (cells.sumsq.sum(0) / cnt.sum()) - ((mean * cnt.unsqueeze(-1)).sum(0) / cnt.sum()) ** 2
+    ).clamp_min(1e-300)
     models: list = [None] * len(ent)
     history = []
 
     def fit_all(var: Tensor, it: int) -> None:
         for i in learn:
             v = var[:, i].clamp_min(VAR_FLOOR * float(var[:, i].max()) + 1e-300)
-            models[i] = _fit_entry(X, mean[:, i], (v / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed + 97 * i)
+            models[i] = _fit_entry(
+                X, mean[:, i], (v / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed + 97 * i
+            )
         history.append({"iteration": it, "neg_mll": [models[i].fit_info.get("best_neg_mll") for i in learn]})
 
     if noise == "empirical":
@@ -428,11 +525,26 @@ def fit_sigma(
         "fit_seconds": time.perf_counter() - t0,
         **cells.meta,
     }
-    return SigmaModel(n=n, d=system_spec.get("d"), domain=system_spec["domain"], entries=ent, models=models, fit_info=info,
-                      cells={"x": X.clone(), "count": cells.count.clone(), "cells_per_dim": cells.cells_per_dim})
+    return SigmaModel(
+        n=n,
+        d=system_spec.get("d"),
+        domain=system_spec["domain"],
+        entries=ent,
+        models=models,
+        fit_info=info,
+        cells={"x": X.clone(), "count": cells.count.clone(), "cells_per_dim": cells.cells_per_dim},
+    )
 
 
-def fit_delta_cells(cells: CellData, *, kernel: str = "rbf", restarts: int = 2, noise: str = "plugin", plugin_iters: int = 1, seed: int = 0) -> GPModel:
+def fit_delta_cells(
+    cells: CellData,
+    *,
+    kernel: str = "rbf",
+    restarts: int = 2,
+    noise: str = "plugin",
+    plugin_iters: int = 1,
+    seed: int = 0,
+) -> GPModel:
     """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt``.
 
     Plug-in variance of one q: ``½ tr((∇²hΣ)²) ≤ 2Δ²`` when ∇²h is semi-definite (eigenvalues of
@@ -447,15 +559,41 @@ def fit_delta_cells(cells: CellData, *, kernel: str = "rbf", restarts: int = 2, 
     used = noise if (noise == "empirical" or cells.hess_semidefinite) else "empirical (indefinite Hessian)"
     if used.startswith("empirical"):
         var = emp
-        gp = fit_gp(cells.x, y, (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False)
+        gp = fit_gp(
+            cells.x,
+            y,
+            (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(),
+            kernel=kernel,
+            restarts=restarts,
+            seed=seed,
+            sparse=False,
+        )
     else:
-        pooled = ((cells.sumsq[:, 0].sum() / cnt.sum()) - ((y * cnt).sum() / cnt.sum()) ** 2).clamp_min(1e-300)
+        pooled = ((cells.sumsq[:, 0].sum() / cnt.sum()) - ((y * cnt).sum() / cnt.sum()) ** 2).clamp_min(
+            1e-300
+        )
         var = pooled.expand_as(y)
         for _ in range(plugin_iters + 1):
-            gp = fit_gp(cells.x, y, (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False)
+            gp = fit_gp(
+                cells.x,
+                y,
+                (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(),
+                kernel=kernel,
+                restarts=restarts,
+                seed=seed,
+                sparse=False,
+            )
             var = 2.0 * gp.predict(cells.x).mean.to(torch.float64) ** 2
-    gp.fit_info.update({"target": "delta", "noise": used, "cells": int(cells.x.shape[0]), "transitions": int(cells.transitions),
-                        "cells_per_dim": cells.cells_per_dim, "max_cell_spread": float(cells.spread.max())})
+    gp.fit_info.update(
+        {
+            "target": "delta",
+            "noise": used,
+            "cells": int(cells.x.shape[0]),
+            "transitions": int(cells.transitions),
+            "cells_per_dim": cells.cells_per_dim,
+            "max_cell_spread": float(cells.spread.max()),
+        }
+    )
     return gp
 
 
@@ -500,11 +638,26 @@ class SigmaMargin:
     def to_dict(self) -> dict:
         from ..margins import _jsonable
 
-        return {"kind": getattr(self.kind, "value", self.kind), "global_value": self.global_value, "heuristic": self.heuristic,
-                "offset": None, "sd_coefficient": None, "breakdown": _jsonable(self.breakdown)}
+        return {
+            "kind": getattr(self.kind, "value", self.kind),
+            "global_value": self.global_value,
+            "heuristic": self.heuristic,
+            "offset": None,
+            "sd_coefficient": None,
+            "breakdown": _jsonable(self.breakdown),
+        }
 
 
-def sigma_margin(kind, model: SigmaDelta, *, grid: Tensor, domain, delta: float = 0.05, beta: float = 2.0, epsilon: float = 0.0):
+def sigma_margin(
+    kind,
+    model: SigmaDelta,
+    *,
+    grid: Tensor,
+    domain,
+    delta: float = 0.05,
+    beta: float = 2.0,
+    epsilon: float = 0.0,
+):
     """The margin of Δ̂_h from a Σ model (called by :func:`ddscbf_gp.margins.compute_margin`).
 
     ``lederer``: per learned entry the Lederer et al. Thm 3.1 bound at δ/E (union bound over the
@@ -517,27 +670,69 @@ def sigma_margin(kind, model: SigmaDelta, *, grid: Tensor, domain, delta: float 
     kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
     sig = model.sigma
     if kind is MarginKind.NONE:
-        return Margin(kind=kind, global_value=epsilon, heuristic=False, offset=epsilon, sd_coefficient=0.0,
-                      breakdown={"epsilon": epsilon, "total": epsilon, "note": "no learning-error margin"}, model=model)
+        return Margin(
+            kind=kind,
+            global_value=epsilon,
+            heuristic=False,
+            offset=epsilon,
+            sd_coefficient=0.0,
+            breakdown={"epsilon": epsilon, "total": epsilon, "note": "no learning-error margin"},
+            model=model,
+        )
     if kind is MarginKind.PAPER:
-        raise ModelError("paper margin: not defined for a Σ model (it bounds one Δ fit); use kind='lederer', 'beta' or 'none'")
+        raise ModelError(
+            "paper margin: not defined for a Σ model (it bounds one Δ fit); use kind='lederer', 'beta' or 'none'"
+        )
     grid = torch.as_tensor(grid, dtype=torch.float64)
     E = len(sig.entries)
     if kind is MarginKind.BETA:
-        mm = SigmaMargin(kind=kind, global_value=0.0, breakdown={}, heuristic=True, model=model, beta=float(beta), epsilon=epsilon)
+        mm = SigmaMargin(
+            kind=kind,
+            global_value=0.0,
+            breakdown={},
+            heuristic=True,
+            model=model,
+            beta=float(beta),
+            epsilon=epsilon,
+        )
         g = float(mm.pointwise(grid).max())
-        return SigmaMargin(kind=kind, global_value=g, heuristic=True, model=model, beta=float(beta), epsilon=epsilon,
-                           breakdown={"beta": beta, "epsilon": epsilon, "total": g, "note": "heuristic, no guarantee: beta * sd(Delta_h)"})
+        return SigmaMargin(
+            kind=kind,
+            global_value=g,
+            heuristic=True,
+            model=model,
+            beta=float(beta),
+            epsilon=epsilon,
+            breakdown={
+                "beta": beta,
+                "epsilon": epsilon,
+                "total": g,
+                "note": "heuristic, no guarantee: beta * sd(Delta_h)",
+            },
+        )
     learned = sig.learned
     d_e = delta / max(1, len(learned))
     offsets, coefs, per = [0.0] * E, [0.0] * E, {}
     for i in learned:
         mi = compute_margin("lederer", sig.models[i], grid=grid, domain=domain, delta=d_e)
         offsets[i], coefs[i] = float(mi.offset), float(mi.sd_coefficient)
-        per[str(tuple(sig.entries[i]))] = {"offset": offsets[i], "sqrt_beta": coefs[i], "global": mi.global_value,
-                                            "tau": mi.breakdown["tau"], "gamma": mi.breakdown["gamma"]}
-    mm = SigmaMargin(kind=kind, global_value=0.0, breakdown={}, heuristic=False, model=model, offsets=tuple(offsets),
-                     coefs=tuple(coefs), epsilon=epsilon)
+        per[str(tuple(sig.entries[i]))] = {
+            "offset": offsets[i],
+            "sqrt_beta": coefs[i],
+            "global": mi.global_value,
+            "tau": mi.breakdown["tau"],
+            "gamma": mi.breakdown["gamma"],
+        }
+    mm = SigmaMargin(
+        kind=kind,
+        global_value=0.0,
+        breakdown={},
+        heuristic=False,
+        model=model,
+        offsets=tuple(offsets),
+        coefs=tuple(coefs),
+        epsilon=epsilon,
+    )
     g = float(mm.pointwise(grid).max())
     breakdown = {
         "entries": per,
@@ -550,11 +745,21 @@ def sigma_margin(kind, model: SigmaDelta, *, grid: Tensor, domain, delta: float 
         "total": g,
         "sd_max": float(model.predict(grid).sd.max()),
     }
-    return SigmaMargin(kind=kind, global_value=g, breakdown=breakdown, heuristic=False, model=model, offsets=tuple(offsets),
-                       coefs=tuple(coefs), epsilon=epsilon)
+    return SigmaMargin(
+        kind=kind,
+        global_value=g,
+        breakdown=breakdown,
+        heuristic=False,
+        model=model,
+        offsets=tuple(offsets),
+        coefs=tuple(coefs),
+        epsilon=epsilon,
+    )
 
 
-def data_reach(model, grid: Tensor, *, domain, cells_x: Tensor, cells_per_dim: int | None, sd_ratio: float = 0.5) -> dict:
+def data_reach(
+    model, grid: Tensor, *, domain, cells_x: Tensor, cells_per_dim: int | None, sd_ratio: float = 0.5
+) -> dict:
     """Fraction of the grid of C within the data's reach: (a) grid points whose cell holds a transition,
     (b) points where every learned GP's posterior SD is ≤ ``sd_ratio`` × its prior SD."""
     grid = torch.as_tensor(grid, dtype=torch.float64)
@@ -568,5 +773,7 @@ def data_reach(model, grid: Tensor, *, domain, cells_x: Tensor, cells_per_dim: i
         low, high = domain.tensors(dtype=torch.float64)
         occupied = set(_cell_index(cells_x, low, high - low, cells_per_dim).tolist())
         gk = _cell_index(grid, low, high - low, cells_per_dim)
-        out["fraction_in_occupied_cells"] = float(torch.tensor([int(k) in occupied for k in gk.tolist()]).double().mean())
+        out["fraction_in_occupied_cells"] = float(
+            torch.tensor([int(k) in occupied for k in gk.tolist()]).double().mean()
+        )
     return out
