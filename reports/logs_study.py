@@ -23,7 +23,8 @@ import torch
 DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "logs_study.json"
 
 
-def _second_barrier(noise_scale: float):
+def second_barrier_system(noise_scale: float):
+    """The pendulum with a barrier written after the data: a tilted ellipse with an off-diagonal Hessian."""
     from ddscbf_gp.systems import make_system
     from ddscbf_gp.systems.pendulum import pendulum
 
@@ -160,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             atomic_write_json(args.out, {**out, "provenance": provenance()})
     if sigma_for_h2 is not None:
-        s2 = _second_barrier(base.noise_scale)
+        s2 = second_barrier_system(base.noise_scale)
         x2 = s2.barrier.sample(args.trajectories, torch.Generator().manual_seed(base.seed + 17), h_min=0.06)
         learner = sigma_for_h2.for_barrier(s2.barrier)
         g2 = s2.barrier.dense_points(4000)

@@ -21,8 +21,9 @@ from ddscbf_gp.learners.sigma import (
 )
 from ddscbf_gp.logs import RolloutConfig, collect_rollouts
 from ddscbf_gp.margins import compute_margin, evaluate
-from ddscbf_gp.systems import load_system, make_system
+from ddscbf_gp.systems import load_system
 from ddscbf_gp.systems.pendulum import pendulum
+from reports.logs_study import second_barrier_system
 
 
 def _log(system, M, seed, **kw):
@@ -154,31 +155,6 @@ def test_sd_and_margin_grow_away_from_the_data():
     assert ev["max_excess"] <= 0.0, ev
 
 
-def _second_barrier_system(noise_scale=10.0):
-    """The pendulum with a barrier written after the data: a tilted ellipse with an off-diagonal Hessian."""
-    base = pendulum(noise_scale)
-    s = 0.1 * noise_scale
-
-    def b(x):
-        out = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
-        out[:, 0, 0] = s * x[:, 0]
-        return out
-
-    def h(x):
-        return 0.12 - 1.5 * x[:, 0] ** 2 - 0.8 * x[:, 0] * x[:, 1] - x[:, 1] ** 2
-
-    return make_system(
-        name="pendulum-h2",
-        f=base.dynamics.f,
-        g=base.dynamics.g,
-        b=b,
-        h=h,
-        domain=base.dynamics.domain,
-        inputs=base.dynamics.inputs,
-        nominal=base.nominal,
-    )
-
-
 @pytest.mark.statistical
 def test_one_sigma_model_serves_a_second_barrier(pend10, tmp_path):
     """Fitted once for the pendulum (h₁), saved, loaded and used for h₂ (not seen at fit time): the margin
@@ -189,7 +165,7 @@ def test_one_sigma_model_serves_a_second_barrier(pend10, tmp_path):
     x = system.barrier.dense_points(500)
     for a, b in zip(back.predict(x), sm.predict(x), strict=True):
         assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
-    s2 = _second_barrier_system()
+    s2 = second_barrier_system(10.0)
     back.check_compatible(s2)
     learner = back.for_barrier(s2.barrier)
     grid = s2.barrier.dense_points(4000)

@@ -26,8 +26,9 @@ of the number of transitions; binning is O(M).
 and stable in thin cells. The alternative ``noise="empirical"`` uses each cell's sample variance
 of the targets (pooled where a cell has < 2 transitions); with few transitions per cell (the
 exploration-log case) those variances are themselves χ²-noisy, often far too small, which makes
-the GP overconfident exactly where the data are thin — the test suite and
-``reports/bench.py`` measure both on the same data. (Fitting the Gaussian likelihood of e itself
+the GP overconfident exactly where the data are thin — ``tests/test_sigma.py``
+(``test_plugin_noise_model_vs_empirical``) measures both on the same data: at 10⁴ pendulum ×10
+transitions the empirical model's uniform margin is exceeded (max excess > 0), the plug-in's is not. (Fitting the Gaussian likelihood of e itself
 would need a non-Gaussian-likelihood GP per entry and is not done.)
 
 Margin (:func:`sigma_margin`): per-entry Lederer et al. (2019) bounds, each at confidence
@@ -104,10 +105,8 @@ class CellData:
     def empirical_var(self) -> Tensor:
         """Per-transition sample variance ``(C, E)`` (pooled over all transitions where count < 2)."""
         c = self.count.to(torch.float64).unsqueeze(-1)
-        tot = (self.mean * c).sum(0) / c.sum()
-        pooled = (self.sumsq.sum(0) / c.sum() - tot**2).clamp_min(0.0) * c.sum() / (c.sum() - 1).clamp_min(1)
         var = (self.sumsq - c * self.mean**2).clamp_min(0.0) / (c - 1).clamp_min(1)
-        return torch.where(c >= 2, var, pooled.expand_as(var))
+        return torch.where(c >= 2, var, _pooled_var(self).expand_as(var))
 
 
 def _cell_index(x: Tensor, low: Tensor, width: Tensor, per_dim: int) -> Tensor:
@@ -440,8 +439,17 @@ class SigmaDelta:
         return self.predict(x)
 
 
-def _fit_entry(x, y, se, *, kernel, restarts, seed):
-    return fit_gp(x, y, se, kernel=kernel, restarts=restarts, seed=seed, sparse=False)
+def _pooled_var(cells: CellData) -> Tensor:
+    """Pooled per-transition variance ``(E,)`` of the targets over all transitions."""
+    c = cells.count.to(torch.float64).unsqueeze(-1)
+    tot = (cells.mean * c).sum(0) / c.sum()
+    return (cells.sumsq.sum(0) / c.sum() - tot**2).clamp_min(1e-300) * c.sum() / (c.sum() - 1).clamp_min(1)
+
+
+def _fit_cells(x, y, var, count, *, kernel, restarts, seed) -> GPModel:
+    """Exact GP on cell means ``y (C,)`` with noise variances ``var/count`` (per-transition ``var`` floored)."""
+    v = var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300)
+    return fit_gp(x, y, (v / count).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False)
 
 
 def fit_sigma(
@@ -478,24 +486,20 @@ def fit_sigma(
     zero = [i for i, (k, l_) in enumerate(ent) if k in zero_diag or l_ in zero_diag]
     learn = [i for i in range(len(ent)) if i not in zero]
     emp = cells.empirical_var()
-    pooled = (
-        (cells.sumsq.sum(0) / cnt.sum()) - ((mean * cnt.unsqueeze(-1)).sum(0) / cnt.sum()) ** 2
-    ).clamp_min(1e-300)
     models: list = [None] * len(ent)
     history = []
 
     def fit_all(var: Tensor, it: int) -> None:
         for i in learn:
-            v = var[:, i].clamp_min(VAR_FLOOR * float(var[:, i].max()) + 1e-300)
-            models[i] = _fit_entry(
-                X, mean[:, i], (v / cnt).sqrt(), kernel=kernel, restarts=restarts, seed=seed + 97 * i
+            models[i] = _fit_cells(
+                X, mean[:, i], var[:, i], cnt, kernel=kernel, restarts=restarts, seed=seed + 97 * i
             )
         history.append({"iteration": it, "neg_mll": [models[i].fit_info.get("best_neg_mll") for i in learn]})
 
     if noise == "empirical":
         fit_all(emp, 0)
     else:
-        fit_all(pooled.expand_as(mean).clone(), 0)
+        fit_all(_pooled_var(cells).expand_as(mean).clone(), 0)
         for it in range(1, plugin_iters + 1):
             S = torch.zeros(X.shape[0], n, n, dtype=torch.float64)
             for i in learn:
@@ -558,31 +562,11 @@ def fit_delta_cells(
     emp = cells.empirical_var()[:, 0]
     used = noise if (noise == "empirical" or cells.hess_semidefinite) else "empirical (indefinite Hessian)"
     if used.startswith("empirical"):
-        var = emp
-        gp = fit_gp(
-            cells.x,
-            y,
-            (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(),
-            kernel=kernel,
-            restarts=restarts,
-            seed=seed,
-            sparse=False,
-        )
+        gp = _fit_cells(cells.x, y, emp, cnt, kernel=kernel, restarts=restarts, seed=seed)
     else:
-        pooled = ((cells.sumsq[:, 0].sum() / cnt.sum()) - ((y * cnt).sum() / cnt.sum()) ** 2).clamp_min(
-            1e-300
-        )
-        var = pooled.expand_as(y)
+        var = _pooled_var(cells)[0].expand_as(y)
         for _ in range(plugin_iters + 1):
-            gp = fit_gp(
-                cells.x,
-                y,
-                (var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300) / cnt).sqrt(),
-                kernel=kernel,
-                restarts=restarts,
-                seed=seed,
-                sparse=False,
-            )
+            gp = _fit_cells(cells.x, y, var, cnt, kernel=kernel, restarts=restarts, seed=seed)
             var = 2.0 * gp.predict(cells.x).mean.to(torch.float64) ** 2
     gp.fit_info.update(
         {
