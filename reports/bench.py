@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "bench.json"
-TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "latency", "machine", "targets", "provenance")
+TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "latency", "sigma", "machine", "targets", "provenance")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -98,6 +98,10 @@ class Sizes:
     latency_states: int = 2_000  # distinct states cycled through by the B = 1 loops
     latency_old_states: int = 500  # the old per-state dispatch is slower: fewer states per timed call
     latency_batch: int = 1_000
+    # 7. Σ-mode from trajectory logs (reports/bench_sigma.py)
+    sigma_M: tuple[int, ...] = (100_000, 1_000_000)
+    sigma_cells_per_dim: int = 24
+    sigma_restarts: int = 2
 
     @classmethod
     def full(cls) -> Sizes:
@@ -133,6 +137,9 @@ class Sizes:
             latency_states=200,
             latency_old_states=50,
             latency_batch=200,
+            sigma_M=(2_000, 5_000),
+            sigma_cells_per_dim=8,
+            sigma_restarts=1,
         )
 
 
@@ -666,6 +673,11 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
     for n, p, sec in zip(sd["n"], sd["p"], sd["seconds"], strict=True):
         rows.append(("scaling", f"benchmark_nd n={n} p={p} CBF, K={sd['trajectories']} (s)", _fmt(sec), "", ""))
     rows.append(("scaling", "exponent in n", f"{sd['exponent']['slope']:.2f} ± {sd['exponent']['stderr']:.2f}", "", ""))
+    sg = result.get("sigma")
+    if sg:
+        for M, st in sg["fit_seconds"].items():
+            rows.append(("sigma", f"Σ-mode fit, {int(M):,} log transitions ({sg['cells'][M]} cells) (s)", _fmt(st["median"]), "", ""))
+        rows.append(("sigma", f"Σ-mode predict Δ̂_h+SD, {sg['predict_points']} states (ms)", _fmt(1e3 * sg["predict_seconds"]["median"]), "", ""))
     return rows
 
 
@@ -717,6 +729,10 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         result["scaling"] = bench_scaling(sz, system, gp, margin)
         log("latency")
         result["latency"] = bench_latency(sz, system, gp, margin)
+        log("sigma")
+        from reports.bench_sigma import bench_sigma
+
+        result["sigma"] = bench_sigma(sz, system, timed)
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     machine["note"] = "timings are wall-clock medians; the machine may be shared (see loadavg)"
     result["machine"] = machine
