@@ -340,6 +340,49 @@ def verify(
         console.print(f"recording → {record}")
 
 
+@app.command()
+def sweep(
+    sweep_file: Path = typer.Argument(..., help="a sweep TOML: base experiment(s), [overrides], [axes], [[cases]], replicates, keep"),
+    out: Path = typer.Option(..., "--out", help="folder for sweep.json, results/<key>.json, failures.json, index.json"),
+    scheduler: str | None = typer.Option(None, help="address of a running Dask scheduler, e.g. tcp://host:8786"),
+    cluster: str | None = typer.Option(None, help="FILE.py:factory returning a Dask cluster object (e.g. dask_jobqueue.SLURMCluster)"),
+    workers: int | None = typer.Option(None, min=1, help="worker processes of the local cluster (default: cores)"),
+    resume: bool = typer.Option(False, "--resume", help="continue a sweep in --out: finished points are not recomputed"),
+) -> None:
+    """Run a grid of experiments as Dask tasks (LocalCluster by default); resumable, failures reported."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .sweeps import load_sweep, run_sweep
+
+    try:
+        spec = load_sweep(sweep_file)
+        with Progress(TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      TextColumn("{task.fields[note]}"), console=console, transient=False) as prog:
+            bar = {}
+
+            def start(dash, pending, total):
+                console.print(f"[bold]{spec.name}[/]: {total} points, {total - pending} already done, {pending} to run"
+                              + (f" · dashboard {dash}" if dash else ""))
+                bar["id"] = prog.add_task("sweep", total=total, completed=total - pending, note="")
+
+            def done(res):
+                prog.advance(bar["id"])
+                if not res["ok"]:
+                    prog.console.print(f"[red]failed[/] {res['point']}: {escape(res['error'])}")
+
+            outcome = run_sweep(spec, out, scheduler=scheduler, cluster=cluster, workers=workers, resume=resume,
+                                on_start=start, on_done=done)
+    except DDSCBFError as exc:
+        _fail(exc)
+    except KeyboardInterrupt:
+        console.print(f"[yellow]interrupted[/]: finished points are in {out}/results; re-run with --resume to continue")
+        raise typer.Exit(code=130) from None
+    console.print(f"{outcome.total} points: {outcome.cached} cached, {outcome.computed} computed, {outcome.failed} failed "
+                  f"in {outcome.seconds:.1f} s → {out}" + (f" (failures: {out / 'failures.json'})" if outcome.failed else ""))
+    if outcome.failed:
+        raise typer.Exit(code=1)
+
+
 def main() -> None:  # pragma: no cover
     app()
 

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import platform
 import subprocess
 import tempfile
+from functools import cache
 from importlib import metadata
 from pathlib import Path
 
-PACKAGES = ("ddscbf-gp", "torch", "gpytorch", "numpy", "scipy", "cvxpy", "piqp", "rerun-sdk")
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("ddscbf-gp", "torch", "gpytorch", "numpy", "scipy", "cvxpy", "piqp", "rerun-sdk", "dask", "distributed")
 
 
 def versions() -> dict[str, str]:
@@ -35,6 +38,28 @@ def git_revision() -> str:
         return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def source_hash(entries: tuple[str, ...], root: str | os.PathLike = ROOT) -> str:
+    """sha256 over the source files (``*.py``, ``*.toml``) of ``entries`` (folders or files under ``root``), in path order.
+
+    The code version in cache keys (report units, sweep tasks): any edit of those files changes it.
+    """
+    root = Path(root)
+    h = hashlib.sha256()
+    files = []
+    for entry in entries:
+        p = root / entry
+        files += [p] if p.is_file() else [f for f in p.rglob("*") if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts]
+    for f in sorted(files):
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+@cache
+def package_source_hash() -> str:
+    """The code version of the library itself (:func:`source_hash` of ``ddscbf_gp/``)."""
+    return source_hash(("ddscbf_gp",))
 
 
 def provenance() -> dict:

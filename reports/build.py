@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
 import signal
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from rich.console import Console
@@ -86,9 +84,19 @@ def cost(spec: dict) -> float:
 
 # -- running --------------------------------------------------------------------------------------
 
-def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int) -> tuple[dict, dict]:
-    """Run (or reuse) every unit; returns ``({"stage/id": payload}, build log)``. Progress bar per stage."""
-    from .stages import init_worker, run_unit
+def _unit_task_star(item: tuple[dict, str]) -> dict:
+    from .stages import unit_task
+
+    return unit_task(*item)
+
+
+def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int, scheduler: str | None = None) -> tuple[dict, dict]:
+    """Run (or reuse) every unit; returns ``({"stage/id": payload}, build log)``. Progress bar per stage.
+
+    ``jobs`` > 1 runs the units as tasks on a Dask LocalCluster of ``jobs`` workers (or on the cluster
+    at ``scheduler``); ``jobs == 1`` runs them inline. Both give the same payloads (timings aside).
+    """
+    from .stages import init_worker, unit_task
 
     t0 = time.perf_counter()
     units = {f"{s['stage']}/{s['id']}": Unit(cache_dir, s) for s in specs}
@@ -142,32 +150,24 @@ def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int) -> tu
         for s in stages:
             if left[s] == 0:
                 stage_summary(s)
-        if pending and (jobs <= 1 or len(pending) == 1):
+        if pending and not scheduler and (jobs <= 1 or len(pending) == 1):
             init_worker()
             for key in pending:
-                try:
-                    finished(key, run_unit(units[key].spec, str(cache_dir)))
-                except Exception as exc:  # noqa: BLE001 - reported, the build fails at the end
-                    finished(key, error=f"{type(exc).__name__}: {exc}")
+                res = unit_task(units[key].spec, str(cache_dir))
+                finished(key, res.get("payload"), res.get("error"))
         elif pending:
-            ctx = multiprocessing.get_context("spawn")
-            pool = ProcessPoolExecutor(max_workers=min(jobs, len(pending)), mp_context=ctx, initializer=init_worker)
-            try:
-                futures = {pool.submit(run_unit, units[k].spec, str(cache_dir)): k for k in pending}
-                for fut in as_completed(futures):
-                    key = futures[fut]
-                    try:
-                        finished(key, fut.result())
-                    except Exception as exc:  # noqa: BLE001
-                        finished(key, error=f"{type(exc).__name__}: {exc}")
-            except KeyboardInterrupt:
-                # Units write their files atomically (JSON last), so stopping the workers mid-unit is safe.
-                workers = list((pool._processes or {}).values())
-                pool.shutdown(wait=False, cancel_futures=True)
-                for proc in workers:
-                    proc.terminate()
-                raise
-            pool.shutdown()
+            # The same path as `ddscbf-gp sweep`: a Dask LocalCluster (one process and one torch thread
+            # per worker) or the cluster at --scheduler. Units write their files atomically (JSON last),
+            # so an interrupted build loses no finished unit.
+            from ddscbf_gp.sweeps import dashboard_link, dask_client, map_unordered
+
+            with dask_client(scheduler=scheduler, workers=min(jobs, len(pending))) as client:
+                dash = dashboard_link(client)
+                if dash:
+                    prog.console.print(f"[dim]dask dashboard {dash}[/]")
+                items = [(units[k].spec, str(cache_dir)) for k in pending]
+                for i, res in map_unordered(client, _unit_task_star, items, [f"unit-{units[k].key}-{k}" for k in pending]):
+                    finished(pending[i], res.get("payload"), res.get("error"))
     log["compute_wall_seconds"] = time.perf_counter() - t0
     log["errors"] = errors
     return payloads, log
@@ -290,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", choices=tuple(SIZES), default="full")
     ap.add_argument("--only", choices=ONLY, default="report", help="build only this stage (and what it needs)")
     ap.add_argument("--out", type=Path, default=HERE / "out")
-    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes (1 thread each)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="Dask workers of the local cluster (1 process, 1 thread each); 1 = inline")
+    ap.add_argument("--scheduler", default=None, help="run the units on the Dask scheduler at this address instead")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     out = args.out.resolve()
@@ -302,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"code={code_version()} → {out}")
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        payloads, log = execute(specs, cache_dir, fresh=args.fresh, jobs=args.jobs)
+        payloads, log = execute(specs, cache_dir, fresh=args.fresh, jobs=args.jobs, scheduler=args.scheduler)
     except KeyboardInterrupt:
         done = sum(Unit(cache_dir, s).done() for s in specs)
         console.print(f"[yellow]interrupted[/]: {done} of {len(specs)} units are finished and cached; run again to resume")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ddscbf_gp.provenance import atomic_write_bytes, atomic_write_json
+from ddscbf_gp.provenance import atomic_write_bytes, atomic_write_json, source_hash
 
 ROOT = Path(__file__).resolve().parent.parent
 # The code whose output the cache holds: the library, the verification checks, and this builder's
@@ -27,14 +27,7 @@ CODE = ("ddscbf_gp", "verification", "reports/stages.py")
 @cache
 def code_version() -> str:
     """sha256 over the source files (``*.py``, ``*.toml``) of :data:`CODE`, in path order."""
-    h = hashlib.sha256()
-    files = []
-    for entry in CODE:
-        p = ROOT / entry
-        files += [p] if p.is_file() else [f for f in p.rglob("*") if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts]
-    for f in sorted(files):
-        h.update(str(f.relative_to(ROOT)).encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
+    return source_hash(CODE, ROOT)
 
 
 def unit_key(spec: dict) -> str:

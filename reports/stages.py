@@ -236,6 +236,15 @@ def init_worker(threads: int = 1) -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 
+def unit_task(spec: dict, cache_dir: str) -> dict:
+    """:func:`run_unit` as a task that never raises: ``{"payload": ...}`` or ``{"error": "Type: message"}``."""
+    init_worker()
+    try:
+        return {"payload": run_unit(spec, cache_dir)}
+    except Exception as exc:  # noqa: BLE001 - reported, the build fails at the end
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
 def run_unit(spec: dict, cache_dir: str) -> dict:
     """Compute one unit and write its cache entry (arrays and recording first, the JSON last)."""
     unit = Unit(cache_dir, spec)
