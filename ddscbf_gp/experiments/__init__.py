@@ -238,7 +238,7 @@ class ExperimentRun:
 
     experiment: Experiment
     system: System
-    dataset: Dataset
+    dataset: Dataset | None
     gp: object
     margin: object
     mlp: object
@@ -312,16 +312,17 @@ def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False) 
     t = time.perf_counter()
     system = load_system(exp.system, noise_scale=exp.noise_scale)
     d = exp.data
+    learned = [m for m in exp.methods if m in ("ddscbf-gp", "ddscbf-nn")]
     ds = collect(
         system,
         CollectConfig(points=d.points, draws=d.draws, dt=exp.dt, design=d.design, h_min=d.h_min, memory_mb=d.memory_mb, seed=exp.seed),
         estimator=d.estimator,
         progress=progress,
-    )
+    ) if learned else None  # the CBF and the oracle SCBF learn nothing
     timings["collect"] = time.perf_counter() - t
     t = time.perf_counter()
-    need_models = any(m.startswith("ddscbf") for m in exp.methods)
-    gp, margin, mlp = fit_models(exp, system, ds) if need_models else (None, None, None)
+    gp, margin = fit_gp_model(exp, system, ds) if "ddscbf-gp" in exp.methods else (None, None)
+    mlp = fit_mlp_model(exp, ds) if "ddscbf-nn" in exp.methods else None
     timings["fit"] = time.perf_counter() - t
     t = time.perf_counter()
     nominal = nominal_controller(exp, system)
