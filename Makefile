@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.stamp-setup
 PYTEST_ARGS ?=
 
-.PHONY: setup test test-fast lint report record bench clean
+.PHONY: setup test test-fast lint report record bench study clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,13 @@ report: setup
 
 record: setup
 	$(BIN)/python -m reports.build --only record
+
+# The data-efficiency study: a resumable Dask sweep (STUDY=quick for the reduced grid; SCHEDULER=tcp://host:8786
+# or WORKERS=N to choose the cluster), then the report, which reads reports/out/study.
+STUDY_FILE = reports/sweeps/data-efficiency$(if $(filter quick,$(STUDY)),-quick,).toml
+study: setup
+	$(BIN)/ddscbf-gp sweep $(STUDY_FILE) --out reports/out/study --resume $(if $(SCHEDULER),--scheduler $(SCHEDULER),) $(if $(WORKERS),--workers $(WORKERS),)
+	$(BIN)/python -m reports.build $(if $(REPORT_SIZE),--size $(REPORT_SIZE),)
 
 bench: setup
 	$(BIN)/python -m reports.bench

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import math
 import os
 import platform
@@ -40,7 +41,7 @@ from pathlib import Path
 import torch
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "bench.json"
-TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "machine", "targets", "provenance")
+TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "sweep", "machine", "targets", "provenance")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -84,6 +85,10 @@ class Sizes:
     scale_dims: tuple[int, ...] = (2, 4, 8)
     scale_dim_K: int = 1_000
     scale_steps: int = 200
+    # 6. sweeps on Dask
+    sweep_points: int = 8
+    sweep_trajectories: int = 500
+    sweep_workers: tuple[int, ...] = (1, 2)
 
     @classmethod
     def full(cls) -> Sizes:
@@ -114,6 +119,8 @@ class Sizes:
             scale_K=(20, 50, 100),
             scale_dim_K=50,
             scale_steps=10,
+            sweep_points=4,
+            sweep_trajectories=20,
         )
 
 
@@ -428,6 +435,32 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
+def bench_sweep(sz: Sizes) -> dict:
+    """Stage 6: wall time of one sweep (``sweep_points`` pendulum CBF/SCBF runs) on a LocalCluster of 1 and 2
+    workers, cluster start-up and shutdown included; ``speedup`` = wall(1 worker) / wall(2 workers)."""
+    import tempfile
+
+    from ddscbf_gp.sweeps import run_sweep, sweep_from_dict
+
+    sweep = sweep_from_dict({"name": "bench", "experiment": "pendulum", "replicates": sz.sweep_points, "keep": ["methods"],
+                             "overrides": {"trajectories": sz.sweep_trajectories, "horizon": 2.0, "methods": ["cbf", "scbf"]}})
+    out = {"points": sz.sweep_points, "trajectories": sz.sweep_trajectories, "horizon_steps": 200, "workers": {}}
+    for w in sz.sweep_workers:
+        with tempfile.TemporaryDirectory() as tmp:
+            ready = []
+            t = time.perf_counter()
+            res = run_sweep(sweep, tmp, workers=w, on_start=lambda *a, r=ready: r.append(time.perf_counter()))
+            end = time.perf_counter()
+            wall = end - t
+            task_seconds = sum(json.loads(p.read_text())["seconds"] for p in (Path(tmp) / "results").glob("*.json"))
+        out["workers"][str(w)] = {"wall_seconds": wall, "cluster_start_seconds": ready[0] - t, "task_seconds": task_seconds,
+                                  "computed": res.computed}
+    w1, w2 = (out["workers"][str(w)]["wall_seconds"] for w in sz.sweep_workers[:2])
+    out["speedup"] = w1 / w2
+    out["note"] = "wall includes starting and closing the LocalCluster (cluster_start_seconds is the start alone)"
+    return out
+
+
 def targets(result: dict, sz: Sizes) -> dict:
     fit = result["gp"]["fit_seconds"]
     at = "5000" if "5000" in fit else str(next((n for n in sz.fit_N if n > sz.sparse_threshold), sz.fit_N[-1]))
@@ -523,6 +556,10 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
     for n, p, sec in zip(sd["n"], sd["p"], sd["seconds"], strict=True):
         rows.append(("scaling", f"benchmark_nd n={n} p={p} CBF, K={sd['trajectories']} (s)", _fmt(sec), "", ""))
     rows.append(("scaling", "exponent in n", f"{sd['exponent']['slope']:.2f} ± {sd['exponent']['stderr']:.2f}", "", ""))
+    sw = result["sweep"]
+    for w, row in sw["workers"].items():
+        rows.append(("sweep", f"{sw['points']} runs, LocalCluster {w} worker(s), wall (s)", _fmt(row["wall_seconds"]), "", ""))
+    rows.append(("sweep", "speedup 1 → 2 workers", _fmt(sw["speedup"]), "", ""))
     return rows
 
 
@@ -572,6 +609,8 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         result["closed_loop"] = bench_closed_loop(sz, system, gp, margin)
         log("scaling")
         result["scaling"] = bench_scaling(sz, system, gp, margin)
+        log("sweep")
+        result["sweep"] = bench_sweep(sz)
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     machine["note"] = "timings are wall-clock medians; the machine may be shared (see loadavg)"
     result["machine"] = machine

@@ -250,7 +250,17 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     K = sz["trajectories"] or max(e["trajectories"] for e in exps.values())
     arrays = {f"pinned/{s['id']}": Unit(cache_dir, s).arrays() for s in specs if s["stage"] == "pinned" and f"pinned/{s['id']}" in payloads}
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)
+    study_dir = cache_dir.parent / "study"
+    study: dict = {"folder": str(study_dir)}
+    if (study_dir / "sweep.json").is_file():
+        from . import study as study_mod
+
+        manifest = json.loads((study_dir / "sweep.json").read_text())
+        results = study_mod.load(study_dir)
+        study.update({"name": manifest["sweep"]["name"], "tasks": len(manifest["tasks"]), "results": len(results),
+                      "code": manifest["code"], "summary": study_mod.summarise(results)})
     return {
+        "study": study,
         "units": {k: payloads[k] for k in (f"{s['stage']}/{s['id']}" for s in sorted(specs, key=lambda s: STAGES.index(s["stage"])))
                   if k in payloads},
         "arrays": arrays, "experiments": exps, "systems": systems, "code_version": code_version(), "seed": SEED,

@@ -88,6 +88,12 @@ def test_quick_bench_writes_complete_json(tmp_path):
             _positive_finite(v, f"scaling.{part}.seconds[{i}]")
         assert math.isfinite(s["exponent"]["slope"]) and math.isfinite(s["exponent"]["stderr"])
 
+    sw = d["sweep"]
+    assert set(sw["workers"]) == {"1", "2"} and all(w["computed"] == sw["points"] for w in sw["workers"].values())
+    for w in sw["workers"].values():
+        _positive_finite(w["wall_seconds"], "sweep.wall_seconds")
+    _positive_finite(sw["speedup"], "sweep.speedup")
+
     m = d["machine"]
     for k in ("cpu_count", "torch_threads", "platform", "blas_env"):
         assert k in m

@@ -16,7 +16,7 @@ import pytest
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parent.parent
-SECTIONS = ("Set-up", "Figures 1 and 2", "Figure 3", "Tables I and II", "Noise sweep", "Estimators", "Verification", "Timings")
+SECTIONS = ("Set-up", "Figures 1 and 2", "Figure 3", "Tables I and II", "Noise sweep", "Data efficiency", "Estimators", "Verification", "Timings")
 TABLES = ("table-settings", "table-1", "table-2", "table-sweep", "table-estimators", "table-estimator-effect", "table-2x2",
           "table-verification", "table-stage-times", "table-unit-times", "table-environment")
 FIGURES = ("fig1_pendulum_learning", "fig2_polynomial-s010_learning", "fig3_phase_portraits", "noise_sweep")

@@ -270,3 +270,35 @@ def test_report_units_on_dask_equal_the_serial_run(tmp_path):
         }
 
     assert {k: strip(v) for k, v in serial.items()} == {k: strip(v) for k, v in dask.items()}
+
+
+def _result(exp, seed_gap, *, N=100, n=10, est="quadratic_variation", margin="lederer", noise=10.0, K=500):
+    scbf = 0.8
+    return {"experiment": exp, "point": {"noise_scale": noise, "data.estimator": est, "gp.margin": margin},
+            "config": {"data": {"points": N, "draws": n}},
+            "outputs": {"methods.scbf": {"safe_rate": scbf, "trajectories": K},
+                        "methods.ddscbf-gp": {"safe_rate": scbf + seed_gap, "trajectories": K}}}
+
+
+def test_study_summary_t_interval_and_smallest_budget():
+    """Seeds are the unit: mean gap ± t(0.975, S−1)·sd/√S; 'within x pp' = lower end ≥ −x pp."""
+    from scipy import stats as sps
+
+    from reports.render import Report
+    from reports.study import summarise
+
+    gaps = {1000: [-0.10, -0.06, -0.08], 10_000: [-0.02, -0.01, -0.015], 100_000: [0.0, -0.002, 0.001]}
+    res = [_result("pendulum", g, n=b // 100) for b, gs in gaps.items() for g in gs]
+    s = summarise(res)
+    row = next(r for r in s["rows"] if r["budget"] == 10_000)
+    want = sps.t.ppf(0.975, 2) * float(__import__("numpy").std(gaps[10_000], ddof=1)) / 3**0.5
+    assert abs(row["gap"] + 0.015) < 1e-12 and abs((row["hi"] - row["lo"]) / 2 - want) < 1e-12
+    (b,) = s["budgets"]
+    assert b["within_1pp"] == 100_000 and b["within_3pp"] == 10_000
+    # a defect that pools the wrong way (e.g. the best seed only) would put 1 pp at 10⁴: it is not
+    assert row["lo"] < -0.01
+    rep = Report({"units": {}, "study": {"name": "t", "tasks": 9, "results": 9, "code": "x", "summary": s}})
+    rep.data_efficiency()
+    sec = rep.sections[-1]
+    assert sec["title"] == "Data efficiency" and "data_efficiency" in rep.figures
+    assert [blk["id"] for blk in sec["blocks"] if blk["kind"] == "table"] == ["table-data-efficiency-budget", "table-data-efficiency"]
