@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.stamp-setup
 PYTEST_ARGS ?=
 
-.PHONY: setup test test-fast lint report record bench clean
+.PHONY: setup test test-fast lint report record bench study clean
 
 setup: $(STAMP)
 
@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e ".[dev,gym]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,gym,sweep]"
 	-$(BIN)/rerun analytics disable >/dev/null 2>&1
 	touch $(STAMP)
 
@@ -31,6 +31,13 @@ report: setup
 
 record: setup
 	$(BIN)/python -m reports.build --only record
+
+# The data-efficiency study: a resumable Dask sweep (STUDY=quick for the reduced grid; SCHEDULER=tcp://host:8786
+# or WORKERS=N to choose the cluster), then the report, which reads reports/out/study.
+STUDY_FILE = reports/sweeps/data-efficiency$(if $(filter quick,$(STUDY)),-quick,).toml
+study: setup
+	$(BIN)/ddscbf-gp sweep $(STUDY_FILE) --out reports/out/study --resume $(if $(SCHEDULER),--scheduler $(SCHEDULER),) $(if $(WORKERS),--workers $(WORKERS),)
+	$(BIN)/python -m reports.build $(if $(REPORT_SIZE),--size $(REPORT_SIZE),)
 
 bench: setup
 	$(BIN)/python -m reports.bench

@@ -97,6 +97,11 @@ def test_quick_bench_writes_complete_json(tmp_path):
     sg = d["sigma"]
     assert list(sg["fit_seconds"]) == [str(M) for M in sg["transitions"]] and sg["predict_points"] == 1000
     assert all(0 < sg["cells"][M] <= 8**2 for M in sg["cells"])
+    sw = d["sweep"]
+    assert set(sw["workers"]) == {"1", "2"} and all(w["computed"] == sw["points"] for w in sw["workers"].values())
+    for w in sw["workers"].values():
+        _positive_finite(w["wall_seconds"], "sweep.wall_seconds")
+    _positive_finite(sw["speedup"], "sweep.speedup")
 
     m = d["machine"]
     for k in ("cpu_count", "torch_threads", "platform", "blas_env"):

@@ -264,7 +264,7 @@ class ExperimentRun:
 
     experiment: Experiment
     system: System
-    dataset: Dataset
+    dataset: Dataset | None
     gp: object
     margin: object
     mlp: object
@@ -375,16 +375,17 @@ def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False, 
     t = time.perf_counter()
     system = load_system(exp.system, noise_scale=exp.noise_scale)
     d = exp.data
+    learned = [m for m in exp.methods if m in ("ddscbf-gp", "ddscbf-nn")]
     ds = collect(
         system,
         CollectConfig(points=d.points, draws=d.draws, dt=exp.dt, design=d.design, h_min=d.h_min, memory_mb=d.memory_mb, seed=exp.seed),
         estimator=d.estimator,
         progress=progress,
-    )
+    ) if learned else None  # the CBF and the oracle SCBF learn nothing
     timings["collect"] = time.perf_counter() - t
     t = time.perf_counter()
-    need_models = any(m.startswith("ddscbf") for m in exp.methods)
-    gp, margin, mlp = fit_models(exp, system, ds) if need_models else (None, None, None)
+    gp, margin = fit_gp_model(exp, system, ds) if "ddscbf-gp" in exp.methods else (None, None)
+    mlp = fit_mlp_model(exp, ds) if "ddscbf-nn" in exp.methods else None
     timings["fit"] = time.perf_counter() - t
     t = time.perf_counter()
     nominal = nominal_controller(exp, system)
@@ -394,8 +395,8 @@ def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False, 
     noise_seed = exp.seed + 1000  # the same Brownian paths for every method (common random numbers)
     for method in exp.methods:
         t = time.perf_counter()
-        model = mlp if method == "ddscbf-nn" else gp
-        filt = make_filter(method, system, nominal, exp.filter, model=model, margin=margin if method == "ddscbf-gp" else None)
+        learner = mlp if method == "ddscbf-nn" else gp
+        filt = make_filter(method, system, nominal, exp.filter, model=learner, margin=margin if method == "ddscbf-gp" else None)
         results[method] = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record)
         timings[f"mc:{method}"] = time.perf_counter() - t
     return ExperimentRun(exp, system, ds, gp, margin, mlp, x0, results, timings)
