@@ -134,7 +134,7 @@ def fit_log_command(
         model = fit_delta_cells(cells, kernel=kernel, noise=noise_model, seed=seed)
         fit_seconds = time.perf_counter() - t0
         model.save(out)
-    grid = system.barrier.dense_points(10_000)
+    grid = system.margin_grid(seed=seed)
     m = compute_margin(margin, model, grid=grid, domain=system.dynamics.domain, delta=delta, beta=beta)
     reach = data_reach(
         model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells_per_dim

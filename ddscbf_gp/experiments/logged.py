@@ -101,7 +101,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         )
         info["fit"] = learner.fit_info
         cells_x, cpd = cells.x, cells.cells_per_dim
-    grid = system.barrier.dense_points(4000, seed=exp.seed)
+    grid = system.margin_grid(seed=exp.seed)
     margin = compute_margin(
         g.margin,
         learner,
