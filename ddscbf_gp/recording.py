@@ -808,9 +808,10 @@ def record_run(run, path, *, max_trajectories: int | None = None) -> Path:
     box = system.dynamics.domain
     with Recorder(path, recording_id=rid, name=exp.name) as rec:
         rec.safe_set(system.barrier.boundary_lines(), domain_box=(np.array(box.low[:2]), np.array(box.high[:2])))
-        rec.training_points(run.dataset.points.numpy(), run.dataset.estimates.numpy())
+        if run.dataset is not None:  # runs of the CBF/SCBF alone collect no data
+            rec.training_points(run.dataset.points.numpy(), run.dataset.estimates.numpy())
         if run.gp is not None and system.n == 2:
-            grid = system.barrier.dense_points(4000)
+            grid = system.margin_grid(seed=exp.seed)
             pred = run.gp.predict(grid)
             band = run.margin.pointwise(grid) if run.margin is not None else torch.zeros_like(pred.mean)
             true = system.oracle.delta(grid, system.barrier) if system.oracle is not None else None

@@ -274,7 +274,7 @@ class ExperimentRun:
 
     def __repr__(self) -> str:
         rates = ", ".join(f"{m}={100 * float(r.safe.mean()):.1f}%" for m, r in self.results.items())
-        return (f"ExperimentRun({self.experiment.name!r}, system={self.system.name!r}, N={self.dataset.N}, "
+        return (f"ExperimentRun({self.experiment.name!r}, system={self.system.name!r}, N={self.dataset.N if self.dataset is not None else 0}, "
                 f"K={self.x0.shape[0]}, safe: {rates})")
 
     def summary(self) -> dict:
