@@ -6,7 +6,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from scipy.stats import qmc
 
 from ._checks import as_state, check_finite, check_shape
 from .box import Box
@@ -159,6 +158,8 @@ class Barrier:
         sobol = None
         if method == "sobol":
             seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+            from scipy.stats import qmc  # lazy: scipy.stats costs ~0.5 s at CLI start-up
+
             sobol = qmc.Sobol(d=self.n, scramble=True, seed=seed)
         for _ in range(max_rounds):
             if sobol is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 import warnings
 from pathlib import Path
@@ -23,6 +24,22 @@ console = Console(width=None if __import__("sys").stdout.isatty() else 150)
 def _fail(exc: Exception) -> None:
     console.print(f"[bold red]error:[/] {escape(' '.join(str(exc).split()))}", soft_wrap=True)
     raise typer.Exit(code=2)
+
+
+def _interruptible(fn):
+    """Ctrl-C (SIGINT) during a command: one line on the console and exit code 130, no traceback. Outputs are
+    written atomically (temp file + rename), so an interrupted command leaves existing files as they were."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            console.print(f"[bold red]error:[/] interrupted (Ctrl-C) during `{fn.__name__}`; nothing was written "
+                          "(files it was writing were discarded, existing files are unchanged)", soft_wrap=True)
+            raise typer.Exit(code=130) from None
+
+    return wrapper
 
 
 @contextlib.contextmanager
@@ -53,6 +70,7 @@ def _check_outputs(**paths) -> None:
 
 
 @app.command()
+@_interruptible
 def systems() -> None:
     """List the built-in systems with n, p, d, domain and sup_C h."""
     from .systems import BUILTIN
@@ -76,6 +94,7 @@ def _box(box) -> str:
 
 
 @app.command()
+@_interruptible
 def simulate(
     system: str = typer.Argument(..., help="built-in name or file.py:factory"),
     controller: str = typer.Option("nominal", help="zero | nominal"),
@@ -166,6 +185,7 @@ def _true_error(ds, system):
 
 
 @app.command()
+@_interruptible
 def collect(
     system: str = typer.Argument(..., help="built-in name or file.py:factory"),
     points: int = typer.Option(200, help="N sample points in C"),
@@ -209,6 +229,7 @@ def collect(
 
 
 @app.command()
+@_interruptible
 def inspect(
     data: Path = typer.Argument(..., help="dataset .npz"),
     system: str | None = typer.Option(None, "--system", help=SYSTEM_OPTION_HELP),
@@ -252,6 +273,7 @@ def inspect(
 
 
 @app.command()
+@_interruptible
 def fit(
     data: Path = typer.Argument(..., help="dataset .npz from `collect`"),
     learner: str = typer.Option("gp", help="gp | gp-sparse | mlp"),
@@ -352,6 +374,7 @@ def print_run_table(summary: dict, title: str) -> None:
 
 
 @app.command()
+@_interruptible
 def run(
     experiment: str = typer.Argument(..., help="pinned name (pendulum, polynomial-s010, polynomial-s015) or a TOML file"),
     trajectories: int | None = typer.Option(None, help="K (default: the experiment's)"),
@@ -392,6 +415,7 @@ def run(
 
 
 @app.command()
+@_interruptible
 def verify(
     experiment: str = typer.Argument("pendulum", help="pinned name or TOML file"),
     check: list[str] = typer.Option([], "--check", help="run only these checks (repeatable)"),

@@ -6,7 +6,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats as sps
 
 
 @dataclass(frozen=True)
@@ -29,12 +28,16 @@ class Proportion:
 
 def wilson(k: int, n: int, confidence: float = 0.95) -> Proportion:
     """Wilson score interval for a binomial proportion (scipy ``binomtest(...).proportion_ci``)."""
+    from scipy import stats as sps  # lazy: scipy.stats costs ~0.5 s at CLI start-up
+
     ci = sps.binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
     return Proportion(int(k), int(n), float(ci.low), float(ci.high), confidence)
 
 
 def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> Proportion:
     """Exact (Clopper–Pearson) interval."""
+    from scipy import stats as sps
+
     ci = sps.binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="exact")
     return Proportion(int(k), int(n), float(ci.low), float(ci.high), confidence)
 
@@ -80,5 +83,7 @@ class Slope:
 
 def loglog_slope(x, y) -> Slope:
     """Slope of ``log y`` against ``log x`` (``scipy.stats.linregress``)."""
+    from scipy import stats as sps
+
     res = sps.linregress(np.log(np.asarray(x, float)), np.log(np.asarray(y, float)))
     return Slope(float(res.slope), float(res.intercept), float(res.stderr), float(res.rvalue))
