@@ -13,11 +13,41 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from .errors import DDSCBFError
+from .errors import ConfigError, DDSCBFError
 
 warnings.filterwarnings("ignore", message=".*torch.jit.script.*is deprecated", category=DeprecationWarning)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Data-driven stochastic CBFs with GP-learned diffusion.")
+class _App(typer.Typer):
+    """The Typer app, whose usage errors (wrong types, out-of-range numbers, unknown options) print one line."""
+
+    def __call__(self, *args, **kwargs):
+        import sys
+
+        try:
+            import click
+        except ImportError:  # typer >= 0.2x vendors click
+            from typer import _click as click
+
+        aborts = tuple(t for t in (getattr(click.exceptions, "Abort", None), getattr(typer, "Abort", None)) if t)
+        if kwargs.get("standalone_mode", True) is not True:
+            return super().__call__(*args, **kwargs)
+        try:
+            rv = super().__call__(*args, **{**kwargs, "standalone_mode": False})
+        except click.exceptions.ClickException as exc:
+            if type(exc).__name__ == "NoArgsIsHelpError":  # `ddscbf-gp` / `ddscbf-gp CMD` alone: the help
+                exc.show()
+                sys.exit(exc.exit_code)
+            ctx = getattr(exc, "ctx", None)
+            where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+            console.print(f"[bold red]error:[/] {escape(' '.join(exc.format_message().split()))}{where}", soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except aborts:
+            console.print("[bold red]error:[/] aborted", soft_wrap=True)
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+app = _App(add_completion=False, no_args_is_help=True, help="Data-driven stochastic CBFs with GP-learned diffusion.")
 console = Console(width=None if __import__("sys").stdout.isatty() else 150)
 
 
@@ -431,6 +461,11 @@ def verify(
 
     try:
         _check_outputs(json=json_path, record=record)
+        from verification import REGISTRY
+
+        unknown = [c for c in check if c not in REGISTRY]
+        if unknown:  # before the (slow) context is built
+            raise ConfigError(f"--check: unknown {unknown}; valid checks are {', '.join(REGISTRY)}")
         ctx = Context.build(experiment, quick=quick, seed=seed)
         results = run_checks(check, context=ctx, progress=lambda name: console.print(f"[dim]running {name}…[/]"))
     except DDSCBFError as exc:

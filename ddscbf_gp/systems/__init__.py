@@ -6,6 +6,7 @@ import dataclasses
 import importlib
 import importlib.util
 import inspect
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -77,6 +78,8 @@ def load_system(spec: str, *, noise_scale: float = 1.0) -> System:
     The factory may accept ``noise_scale``; it must return a :class:`System` (build it with
     :func:`make_system`, which validates every callable on a dummy batch).
     """
+    if not isinstance(noise_scale, int | float) or not math.isfinite(noise_scale) or noise_scale < 0:
+        raise SystemLoadError(f"noise_scale: got {noise_scale!r}, need a finite scale >= 0 (it multiplies the system's noise)")
     if not isinstance(spec, str) or not spec:
         raise SystemLoadError(f"system: got {spec!r}, expected a built-in name ({', '.join(BUILTIN)}) or 'file.py:factory'")
     if spec in BUILTIN:
