@@ -328,6 +328,9 @@ def fit(
         _fail(DDSCBFError(f"learner: got {learner!r}, expected gp, gp-sparse or mlp"))
     try:
         _check_outputs(out=out, json=json_path)
+        from .margins import check_margin_options
+
+        check_margin_options(margin, delta=delta, beta=beta)  # before the (slow) fit
         ds = Dataset.load(data)
         if estimator:
             ds = ds.with_estimator(estimator)

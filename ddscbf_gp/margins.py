@@ -276,6 +276,21 @@ def _as_vector(t, N: int, name: str) -> Tensor:
     return t
 
 
+def check_margin_options(kind, *, delta: float = 0.05, beta: float = 2.0, epsilon: float = 0.0) -> MarginKind:
+    """Validate a margin's kind and numbers (before any fit); returns the :class:`MarginKind`."""
+    try:
+        kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
+    except ValueError:
+        raise ConfigError(f"kind: got {kind!r}, choose one of {[k.value for k in MarginKind]}") from None
+    if not (isinstance(delta, (int, float)) and 0.0 < float(delta) < 1.0):
+        raise ConfigError(f"delta: got {delta!r}, need 0 < delta < 1 (a failure probability)")
+    if not (isinstance(beta, (int, float)) and float(beta) > 0.0 and math.isfinite(beta)):
+        raise ConfigError(f"beta: got {beta!r}, need a finite beta > 0")
+    if not (isinstance(epsilon, (int, float)) and float(epsilon) >= 0.0 and math.isfinite(epsilon)):
+        raise ConfigError(f"epsilon: got {epsilon!r}, need a finite epsilon >= 0")
+    return kind
+
+
 def compute_margin(
     kind: MarginKind | str,
     model,
@@ -307,16 +322,7 @@ def compute_margin(
     tau_at_grid_edge (True when the best τ is an end of the τ grid),
     epsilon, total.
     """
-    try:
-        kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
-    except ValueError:
-        raise ConfigError(f"kind: got {kind!r}, choose one of {[k.value for k in MarginKind]}") from None
-    if not (isinstance(delta, (int, float)) and 0.0 < float(delta) < 1.0):
-        raise ConfigError(f"delta: got {delta!r}, need 0 < delta < 1 (a failure probability)")
-    if not (isinstance(beta, (int, float)) and float(beta) > 0.0 and math.isfinite(beta)):
-        raise ConfigError(f"beta: got {beta!r}, need a finite beta > 0")
-    if not (isinstance(epsilon, (int, float)) and float(epsilon) >= 0.0 and math.isfinite(epsilon)):
-        raise ConfigError(f"epsilon: got {epsilon!r}, need a finite epsilon >= 0")
+    kind = check_margin_options(kind, delta=delta, beta=beta, epsilon=epsilon)
     if lipschitz_delta is not None and not (float(lipschitz_delta) >= 0.0 and math.isfinite(lipschitz_delta)):
         raise ConfigError(f"lipschitz_delta: got {lipschitz_delta!r}, need a finite value >= 0")
     delta, beta, epsilon = float(delta), float(beta), float(epsilon)

@@ -164,16 +164,37 @@ def _check_keys(given: dict, cls, where: str) -> None:
             )
 
 
+_SCALAR_TYPES = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
+
+
+def _check_types(given: dict, cls, where: str) -> None:
+    """A value whose type differs from its field's default (e.g. ``trajectories = "many"``): one error naming the key."""
+    for f in dataclasses.fields(cls):
+        if f.name not in given or f.default is dataclasses.MISSING or f.default is None:
+            continue
+        want = _SCALAR_TYPES.get(type(f.default))
+        val = given[f.name]
+        if want is None or val is None:
+            continue
+        if not isinstance(val, want) or (bool not in want and isinstance(val, bool)):
+            raise ConfigError(
+                f"{where}: {f.name} = {val!r} is a {type(val).__name__}, expected a {type(f.default).__name__} "
+                f"(e.g. {f.name} = {f.default!r})"
+            )
+
+
 def experiment_from_dict(raw: dict, *, source: str = "<dict>") -> Experiment:
     """Build and validate an :class:`Experiment` from a parsed TOML table."""
     raw = dict(raw)
     _check_keys(raw, Experiment, source)
+    _check_types(raw, Experiment, source)
     kw = {}
     for key, val in raw.items():
         if key in _SECTIONS:
             if not isinstance(val, dict):
                 raise ConfigError(f"{source}: [{key}] must be a table")
             _check_keys(val, _SECTIONS[key], f"{source} [{key}]")
+            _check_types(val, _SECTIONS[key], f"{source} [{key}]")
             val = {k: (tuple(tuple(r) if isinstance(r, list) else r for r in v) if isinstance(v, list) else v) for k, v in val.items()}
             kw[key] = _SECTIONS[key](**val)
         elif key == "methods":
