@@ -245,6 +245,16 @@ def _run(d: Path, argv: list[str]) -> dict:
     return {"rc": p.returncode, "out": p.stdout + p.stderr}
 
 
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+STARTUP_CPU_S = (
+    4.0  # imports cost ~2 s of CPU; past 4 s the command is at work (CPU time, not wall: CI may be loaded)
+)
+
+
 def _run_sigint(d: Path, argv: list[str]) -> dict:
     p = subprocess.Popen(
         CMD + argv,
@@ -255,7 +265,9 @@ def _run_sigint(d: Path, argv: list[str]) -> dict:
         env=_env(),
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # a background shell ignores SIGINT
-    time.sleep(5.0)  # start-up (imports) and into the work: collect is sampling, run is collecting
+    t0 = time.monotonic()
+    while p.poll() is None and _cpu_seconds(p.pid) < STARTUP_CPU_S and time.monotonic() - t0 < 300:
+        time.sleep(0.1)
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=120)
     return {"rc": p.returncode, "out": out}
@@ -270,7 +282,8 @@ def sweep(tmp_path_factory):
         futs = {cid: pool.submit(_run, d, argv) for cid, argv, _ in CASES}
         results = {cid: f.result() for cid, f in futs.items()}
     for cid, argv in SIGINT_CASES:  # one at a time, after the others (the interrupt must land mid-work)
-        results[cid] = _run_sigint(d, argv)
+        if Path("/proc/self/stat").exists():
+            results[cid] = _run_sigint(d, argv)
     after = _snapshot(d)
     return {"results": results, "before": before, "after": after}
 
@@ -297,6 +310,8 @@ def test_bad_input(sweep, cid, argv, expected):
 
 @pytest.mark.parametrize("cid, argv", SIGINT_CASES, ids=[c[0] for c in SIGINT_CASES])
 def test_ctrl_c(sweep, cid, argv):
+    if cid not in sweep["results"]:
+        pytest.skip("needs /proc to see when the command is under way")
     r = sweep["results"][cid]
     line = _one_error_line(r["out"])
     assert r["rc"] == 130 and "interrupted (Ctrl-C)" in line, r
