@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 import warnings
 from pathlib import Path
@@ -12,17 +13,63 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from .errors import DDSCBFError
+from .errors import ConfigError, DDSCBFError
 
 warnings.filterwarnings("ignore", message=".*torch.jit.script.*is deprecated", category=DeprecationWarning)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Data-driven stochastic CBFs with GP-learned diffusion.")
+class _App(typer.Typer):
+    """The Typer app, whose usage errors (wrong types, out-of-range numbers, unknown options) print one line."""
+
+    def __call__(self, *args, **kwargs):
+        import sys
+
+        try:
+            import click
+        except ImportError:  # typer >= 0.2x vendors click
+            from typer import _click as click
+
+        aborts = tuple(t for t in (getattr(click.exceptions, "Abort", None), getattr(typer, "Abort", None)) if t)
+        if kwargs.get("standalone_mode", True) is not True:
+            return super().__call__(*args, **kwargs)
+        try:
+            rv = super().__call__(*args, **{**kwargs, "standalone_mode": False})
+        except click.exceptions.ClickException as exc:
+            if type(exc).__name__ == "NoArgsIsHelpError":  # `ddscbf-gp` / `ddscbf-gp CMD` alone: the help
+                exc.show()
+                sys.exit(exc.exit_code)
+            ctx = getattr(exc, "ctx", None)
+            where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+            console.print(f"[bold red]error:[/] {escape(' '.join(exc.format_message().split()))}{where}", soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except aborts:
+            console.print("[bold red]error:[/] aborted", soft_wrap=True)
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+app = _App(add_completion=False, no_args_is_help=True, help="Data-driven stochastic CBFs with GP-learned diffusion.")
 console = Console(width=None if __import__("sys").stdout.isatty() else 150)
 
 
 def _fail(exc: Exception) -> None:
     console.print(f"[bold red]error:[/] {escape(' '.join(str(exc).split()))}", soft_wrap=True)
     raise typer.Exit(code=2)
+
+
+def _interruptible(fn):
+    """Ctrl-C (SIGINT) during a command: one line on the console and exit code 130, no traceback. Outputs are
+    written atomically (temp file + rename), so an interrupted command leaves existing files as they were."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            console.print(f"[bold red]error:[/] interrupted (Ctrl-C) during `{fn.__name__}`; nothing was written "
+                          "(files it was writing were discarded, existing files are unchanged)", soft_wrap=True)
+            raise typer.Exit(code=130) from None
+
+    return wrapper
 
 
 @contextlib.contextmanager
@@ -53,6 +100,7 @@ def _check_outputs(**paths) -> None:
 
 
 @app.command()
+@_interruptible
 def systems() -> None:
     """List the built-in systems with n, p, d, domain and sup_C h."""
     from .systems import BUILTIN
@@ -76,6 +124,7 @@ def _box(box) -> str:
 
 
 @app.command()
+@_interruptible
 def simulate(
     system: str = typer.Argument(..., help="built-in name or file.py:factory"),
     controller: str = typer.Option("nominal", help="zero | nominal"),
@@ -166,6 +215,7 @@ def _true_error(ds, system):
 
 
 @app.command()
+@_interruptible
 def collect(
     system: str = typer.Argument(..., help="built-in name or file.py:factory"),
     points: int = typer.Option(200, help="N sample points in C"),
@@ -226,6 +276,7 @@ def collect(
 
 
 @app.command()
+@_interruptible
 def inspect(
     data: Path = typer.Argument(..., help="dataset .npz"),
     system: str | None = typer.Option(None, "--system", help=SYSTEM_OPTION_HELP),
@@ -269,6 +320,7 @@ def inspect(
 
 
 @app.command()
+@_interruptible
 def fit(
     data: Path = typer.Argument(..., help="dataset .npz from `collect`"),
     learner: str = typer.Option("gp", help="gp | gp-sparse | mlp"),
@@ -309,6 +361,9 @@ def fit(
         _fail(DDSCBFError(f"learner: got {learner!r}, expected gp, gp-sparse or mlp"))
     try:
         _check_outputs(out=out, json=json_path)
+        from .margins import check_margin_options
+
+        check_margin_options(margin, delta=delta, beta=beta)  # before the (slow) fit
         ds = Dataset.load(data)
         if estimator:
             ds = ds.with_estimator(estimator)
@@ -398,6 +453,7 @@ def print_run_table(summary: dict, title: str) -> None:
 
 
 @app.command()
+@_interruptible
 def run(
     experiment: str = typer.Argument(..., help="pinned name (pendulum, polynomial-s010, polynomial-s015) or a TOML file"),
     trajectories: int | None = typer.Option(None, help="K (default: the experiment's)"),
@@ -439,6 +495,7 @@ def run(
 
 
 @app.command()
+@_interruptible
 def verify(
     experiment: str = typer.Argument("pendulum", help="pinned name or TOML file"),
     check: list[str] = typer.Option([], "--check", help="run only these checks (repeatable)"),
@@ -454,6 +511,11 @@ def verify(
 
     try:
         _check_outputs(json=json_path, record=record)
+        from verification import REGISTRY
+
+        unknown = [c for c in check if c not in REGISTRY]
+        if unknown:  # before the (slow) context is built
+            raise ConfigError(f"--check: unknown {unknown}; valid checks are {', '.join(REGISTRY)}")
         ctx = Context.build(experiment, quick=quick, seed=seed)
         results = run_checks(check, context=ctx, progress=lambda name: console.print(f"[dim]running {name}…[/]"))
     except DDSCBFError as exc:
