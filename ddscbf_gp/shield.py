@@ -13,9 +13,9 @@ output has the layout and type of ``x``. Computation is float64.
 
 The single-state path (B = 1) is a hot path for control loops: the system's f, g, h, ∇h are called once on
 a ``(1, n)`` tensor, the exact GP posterior is evaluated from precomputed numpy factors (``α = K̃⁻¹(y − c)``
-and ``L⁻¹``) and the one-constraint, one-input QP is solved in closed form in float arithmetic. It gives the
-batched path's outputs to rounding (a test compares them on many random states); batches (B > 1), several
-inputs (p > 1), ``qp="piqp"`` and learners other than the exact GP take the batched path.
+and ``L⁻¹``) and the one-constraint QP is solved in closed form in float arithmetic (any p, diagonal R). It gives the
+batched path's outputs to rounding (a test compares them on many random states); batches (B > 1) and
+``qp="piqp"`` take the batched path; learners other than the exact GP give Δ̂ through their torch ``predict``.
 """
 
 from __future__ import annotations
@@ -168,8 +168,9 @@ class Shield:
     # -- set-up of the single-state path ---------------------------------------------------------
     def _setup_fast_path(self) -> None:
         cfg, dyn, bar = self.config, self.system.dynamics, self.system.barrier
-        self._fast = cfg.qp == "exact" and self.p == 1
-        self._lo, self._hi = dyn.inputs.low[0], dyn.inputs.high[0]
+        self._fast = cfg.qp == "exact"  # the exact backend's R is diagonal (checked when it was built)
+        self._lo, self._hi = list(dyn.inputs.low), list(dyn.inputs.high)
+        self._rdiag = self._filter.solver.spec.R.diagonal().tolist()
         self._f, self._g, self._h, self._grad = dyn.f, dyn.g, bar.value, bar.gradient
         self._relaxed = cfg.mode == "relaxed"
         self._alpha, self._eps = float(cfg.alpha), float(cfg.epsilon)
@@ -188,20 +189,23 @@ class Shield:
             else:
                 self._delta_fn = self._filter.delta_fn
 
-    def _one(self, x1: torch.Tensor, xs: np.ndarray, u_nom: float) -> tuple:
+    def _one(self, x1: torch.Tensor, xs: np.ndarray, u_nom: list[float]) -> tuple:
         """The single-state QP in float arithmetic: ``(u, status, constraint, margin, delta, h, fallback)``.
 
-        ``x1 (1, n)`` float64 tensor and ``xs (n,)`` the same state as a numpy view.
+        ``x1 (1, n)`` float64 tensor, ``xs (n,)`` the same state as a numpy view, ``u_nom`` p floats; ``u`` is a
+        list of p floats. The arithmetic is that of :class:`~ddscbf_gp.qp.ExactSolver` for one state.
         """
         fx = self._f(x1).tolist()[0]
         gx = self._g(x1).tolist()[0]
         gr = self._grad(x1).tolist()[0]
         hx = self._h(x1).item()
         lf = 0.0
-        lg = 0.0
-        for gi, fi, row in zip(gr, fx, gx, strict=True):
+        for gi, fi in zip(gr, fx, strict=True):
             lf += gi * fi
-            lg += gi * row[0]
+        lg = [0.0] * self.p
+        for gi, row in zip(gr, gx, strict=True):
+            for j, gij in enumerate(row):
+                lg[j] += gi * gij
         if self._gp is not None:
             delta, sd = self._gp(xs, self._coef != 0.0)
             margin = self._offset + self._coef * sd if self._coef != 0.0 else self._offset
@@ -212,47 +216,57 @@ class Shield:
             delta = margin = 0.0
         a = (lf + delta - margin + self._alpha * hx) if self._relaxed else (lf + delta - margin - self._eps)
         lo, hi = self._lo, self._hi
-        u0 = min(max(u_nom, lo), hi)  # the nominal input is clipped to U first
-        if a + max(lg * lo, lg * hi) < 0:  # negative on the whole box: most-safe input
-            u = hi if lg > 0 else (lo if lg < 0 else min(max(0.0, lo), hi))
-            return u, _INFEASIBLE, a + lg * u, margin, delta, hx, True
-        phi0 = a + lg * u0
-        u = min(max(u0 - phi0 / lg, lo), hi) if phi0 < 0 else u0
-        return u, _SOLVED, a + lg * u, margin, delta, hx, False
+        box_max = a
+        for c, low, high in zip(lg, lo, hi, strict=True):
+            box_max += max(c * low, c * high)
+        if box_max < 0:  # negative on the whole box: the most-safe input (qp._most_safe, k = 1)
+            u = [
+                high if c > 0 else (low if c < 0 else min(max(0.0, low), high))
+                for c, low, high in zip(lg, lo, hi, strict=True)
+            ]
+            return u, _INFEASIBLE, _value(a, lg, u), margin, delta, hx, True
+        u0 = [
+            min(max(v, low), high) for v, low, high in zip(u_nom, lo, hi, strict=True)
+        ]  # u_nom clipped to U
+        if self.p == 1:  # ExactSolver._solve_scalar
+            c = lg[0]
+            phi0 = a + c * u0[0]
+            u = [min(max(u0[0] - phi0 / c, lo[0]), hi[0])] if phi0 < 0 else u0
+        else:
+            u = _vector_qp(a, lg, u0, self._rdiag, lo, hi)  # the filter's u_nom is the clipped one
+        return u, _SOLVED, _value(a, lg, u), margin, delta, hx, False
 
     def _single(self, x, u_nom):
-        """``(x1 (1, n) tensor, xs (n,) numpy, u_nom float)`` for one float state and p = 1, else ``None``.
+        """``(x1 (1, n) tensor, xs (n,) numpy, u_nom list)`` for one float64 state, else ``None``.
 
-        Cheap checks for the hot path (numpy or torch ``(n,)`` / ``(1, n)`` float64 and a finite state); anything
-        else returns ``None`` and goes through the general validation.
+        Cheap checks for the hot path (numpy or torch ``(n,)`` / ``(1, n)`` float64, finite, a matching
+        ``u_nom``); anything else returns ``None`` and goes through the general validation.
         """
+        n = self.n
         if type(x) is np.ndarray:
-            if x.dtype != np.float64 or x.shape[-1:] != (self.n,) or x.ndim > 2 or x.size != self.n:
+            if x.dtype != np.float64 or x.ndim > 2 or x.shape[-1:] != (n,) or x.size != n:
                 return None
-            xs = x.reshape(self.n)
-            x1 = torch.from_numpy(xs).reshape(1, self.n)
+            xs = x.reshape(n)
+            x1 = torch.from_numpy(xs).reshape(1, n)
         elif isinstance(x, torch.Tensor):
             if (
                 x.dtype != torch.float64
-                or x.numel() != self.n
                 or x.ndim > 2
-                or x.shape[-1] != self.n
+                or x.numel() != n
+                or x.shape[-1] != n
                 or x.requires_grad
             ):
                 return None
-            x1 = x.reshape(1, self.n)
+            x1 = x.reshape(1, n)
             xs = x1.numpy()[0]
         else:
             return None
-        if not math.isfinite(xs.sum()):
+        if not (type(u_nom) is np.ndarray or isinstance(u_nom, torch.Tensor)) or u_nom.shape != x.shape[
+            :-1
+        ] + (self.p,):
             return None
-        if type(u_nom) is np.ndarray or isinstance(u_nom, torch.Tensor):
-            if u_nom.shape != x.shape[:-1] + (1,):
-                return None
-            un = float(u_nom.reshape(()) if u_nom.ndim == 0 else u_nom.reshape(1)[0])
-        else:
-            return None
-        if not math.isfinite(un):
+        un = u_nom.reshape(self.p).tolist()
+        if not math.isfinite(xs.sum() + sum(un)):
             return None
         return x1, xs, un
 
@@ -264,8 +278,8 @@ class Shield:
             if one is not None:
                 u = self._one(*one)[0]
                 if type(x) is np.ndarray:
-                    return np.array([u]) if x.ndim == 1 else np.array([[u]])
-                return torch.tensor([u] if x.ndim == 1 else [[u]], dtype=torch.float64)
+                    return np.array(u) if x.ndim == 1 else np.array([u])
+                return torch.tensor(u if x.ndim == 1 else [u], dtype=torch.float64)
         return self.filter(x, u_nom).u
 
     def filter(self, x, u_nom) -> ShieldOutput:
@@ -274,8 +288,8 @@ class Shield:
         B = xt.shape[0]
         un = as_inputs_like(u_nom, B, self.p, single)
         if self._fast and B == 1:
-            u, status, con, margin, delta, hx, fb = self._one(xt, xt.numpy()[0], float(un[0, 0]))
-            u_t = torch.tensor([[u]], dtype=torch.float64)
+            u, status, con, margin, delta, hx, fb = self._one(xt, xt.numpy()[0], un[0].tolist())
+            u_t = torch.tensor([u], dtype=torch.float64)
             if single:
                 return ShieldOutput(_out(u_t, x, True), status, con, margin, delta, hx, fb)
             vals = [_out(torch.tensor([v], dtype=torch.float64), x, False) for v in (con, margin, delta, hx)]
@@ -306,6 +320,48 @@ class Shield:
             f"Shield({self.method}, system={self.system.name}, alpha={c.alpha:g}, mode={c.mode}, qp={c.qp}"
             f"{'' if self.learned is None else ', margin=' + self.learned.margin.kind.value + ' ' + c.margin_scope})"
         )
+
+
+def _value(a: float, c: list[float], u: list[float]) -> float:
+    """The constraint value ``a + cᵀu``."""
+    for cj, uj in zip(c, u, strict=True):
+        a += cj * uj
+    return a
+
+
+def _vector_qp(a: float, c: list[float], u_nom: list[float], d, lo, hi) -> list[float]:
+    """:meth:`ExactSolver._solve_vector` for one feasible state (p >= 2), in float arithmetic.
+
+    ``u(λ) = clip(u_nom + λ R⁻¹c)``; the breakpoints of ``φ(λ) = a + cᵀu(λ)`` sorted, φ interpolated on the
+    segment where it crosses 0.
+    """
+    phi0 = _value(a, c, u_nom)  # u_nom is inside U, so u0 = clip(u_nom) = u_nom
+    if not phi0 < 0:
+        return u_nom
+    w = [cj / dj for cj, dj in zip(c, d, strict=True)]
+    starts, stops = [], []
+    for cj, wj, un, low, high in zip(c, w, u_nom, lo, hi, strict=True):
+        inv = 0.0 if wj == 0 else 1.0 / wj
+        start = low if wj > 0 else high
+        s = cj * wj
+        starts.append((max((start - un) * inv, 0.0), s))
+        stops.append((max((low + high - start - un) * inv, 0.0), -s))
+    ev = sorted(
+        starts + stops, key=lambda e: e[0]
+    )  # ties: see ExactSolver (the chosen segment ends a tie group)
+    slope, cum = [], 0.0
+    for _, ds in ev:
+        cum += ds
+        slope.append(cum if cum > 0 else 0.0)
+    phi, rise = [phi0], 0.0
+    for k in range(len(ev) - 1):
+        rise += slope[k] * (ev[k + 1][0] - ev[k][0])
+        phi.append(phi0 + rise)
+    m = next((i for i, v in enumerate(phi) if v >= 0), len(phi))  # searchsorted(phi, 0), left
+    m = min(max(m, 1), len(phi) - 1) - 1
+    rate = slope[m]
+    lam = ev[m][0] - phi[m] / (rate if rate > 0 else 1.0)
+    return [min(max(un + lam * wj, low), high) for un, wj, low, high in zip(u_nom, w, lo, hi, strict=True)]
 
 
 def _out(t: torch.Tensor, x, single: bool):

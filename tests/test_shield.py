@@ -320,3 +320,22 @@ def test_single_state_path_matern_kernel(pendulum):
             abs(one.margin - float(batch.margin[i])) <= 1e-9
             and abs(one.delta - float(batch.delta[i])) <= 1e-9
         )
+
+
+@pytest.mark.parametrize("R", [None, ((2.0, 0.0), (0.0, 0.5))])
+def test_single_state_path_several_inputs(R):
+    """p = 2 (the examples/ system): the float vector QP equals the batched exact solver."""
+    system = load_system(UNICYCLE)
+    ld = learn(system, points=40, draws=1_000, seed=0, restarts=1)
+    for lrn, kw in ((None, {}), (ld, {}), (None, {"mode": "strict", "epsilon": 1.0})):
+        shield = Shield(system, lrn, R=R, **kw)
+        x, u = _states(system, 300, seed=12)
+        batch = shield.filter(x, u)
+        active = 0
+        for i in range(300):
+            one = shield.filter(x[i].numpy(), u[i].numpy())
+            assert np.abs(one.u - batch.u[i].numpy()).max() <= 1e-9
+            assert torch.equal(torch.as_tensor(shield(x[i], u[i])), torch.as_tensor(one.u))
+            assert abs(one.constraint - float(batch.constraint[i])) <= 1e-9 and one.status == batch.status[i]
+            active += (not one.fallback) and abs(one.constraint) < 1e-9
+        assert active > 10  # the constraint is active at many states: the breakpoint search is exercised
