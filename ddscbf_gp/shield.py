@@ -284,6 +284,12 @@ class Shield:
 
     def filter(self, x, u_nom) -> ShieldOutput:
         """The filtered input with the QP status, constraint value, margin, Δ̂, h and the fallback flag."""
+        if self._fast and getattr(x, "ndim", 0) == 1:
+            one = self._single(x, u_nom)
+            if one is not None:
+                u, status, con, margin, delta, hx, fb = self._one(*one)
+                u_out = np.array(u) if type(x) is np.ndarray else torch.tensor(u, dtype=torch.float64)
+                return ShieldOutput(u_out, status, con, margin, delta, hx, fb)
         xt, single = as_state_or_batch(x, self.n, "x")
         B = xt.shape[0]
         un = as_inputs_like(u_nom, B, self.p, single)
