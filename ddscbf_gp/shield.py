@@ -27,7 +27,6 @@ import numpy as np
 import torch
 
 from ._checks import as_inputs_like, as_state_or_batch
-from .controllers import zero
 from .errors import ConfigError
 from .filters import FilterConfig, SafetyFilter, learned_delta, zero_delta
 from .learned import LearnedDelta, _parts
@@ -162,7 +161,7 @@ class Shield:
             )
         self.system, self.learned, self.config, self.method = system, learned, config, name
         self.n, self.p = dyn.n, dyn.p
-        self._filter = SafetyFilter(system, zero(dyn.p), fn, config, name=name)
+        self._filter = SafetyFilter(system, _no_nominal, fn, config, name=name)  # u_nom comes with each call
         self._setup_fast_path()
 
     # -- set-up of the single-state path ---------------------------------------------------------
@@ -326,6 +325,10 @@ class Shield:
             f"Shield({self.method}, system={self.system.name}, alpha={c.alpha:g}, mode={c.mode}, qp={c.qp}"
             f"{'' if self.learned is None else ', margin=' + self.learned.margin.kind.value + ' ' + c.margin_scope})"
         )
+
+
+def _no_nominal(x: torch.Tensor) -> torch.Tensor:
+    raise ConfigError("Shield: the nominal input comes with each call, shield(x, u_nom); the filter has none")
 
 
 def _value(a: float, c: list[float], u: list[float]) -> float:

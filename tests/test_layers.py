@@ -62,3 +62,54 @@ def test_one_nominal_controller_factory():
         make_nominal(system, "pid")
     with pytest.raises(ConfigError, match="K: a linear nominal controller needs K"):
         make_nominal(system, "linear")
+
+
+#: The house's layers, lowest first (DESIGN.md §7, "no arrow runs up this list"), as far as these modules go.
+LAYERS = [
+    "errors",
+    "_checks",
+    "_threads",
+    "provenance",
+    "box",
+    "stats",
+    "barrier",
+    "sde",
+    "systems",
+    "estimators",
+    "data",
+    "learners",
+    "margins",
+    "qp",
+    "filters",
+    "learned",
+    "shield",
+    "colors",
+    "controllers",
+    "montecarlo",
+    "experiments",
+    "gym",
+    "recording",
+    "cli",
+]
+
+
+def _imports(path: Path) -> set[str]:
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):  # top-level and function-level (lazy) imports alike
+        if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+            out.add(node.module.split(".")[0])
+        elif (
+            isinstance(node, ast.ImportFrom) and node.level == 2 and node.module
+        ):  # from ..x inside a package
+            out.add(node.module.split(".")[0])
+    return out
+
+
+def test_the_loop_api_imports_no_higher_layer():
+    pkg = ROOT / "ddscbf_gp"
+    for mod in ("learned", "shield", "gym", "colors"):
+        rank = LAYERS.index(mod)
+        for dep in _imports(pkg / f"{mod}.py"):
+            assert LAYERS.index(dep) < rank, f"ddscbf_gp.{mod} imports the higher layer {dep}"
