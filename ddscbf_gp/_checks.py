@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
-from .errors import DomainError, ShapeError
+from .errors import ConfigError, DomainError, ShapeError
+
+#: A batched controller ``(B, n) -> (B, p)``.
+Controller = Callable[[torch.Tensor], torch.Tensor]
 
 
 def as_state(x, n: int, name: str = "x", *, dtype=torch.float64) -> torch.Tensor:
@@ -68,3 +73,17 @@ def as_inputs_like(u, B: int, p: int, single: bool, name: str = "u_nom") -> torc
     t = t.to(torch.float64).reshape(B, p)
     check_finite(t, name)
     return t
+
+
+def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
+    """Wrap a user controller so a wrong shape or a NaN raises an error naming it."""
+
+    def wrapped(x: torch.Tensor) -> torch.Tensor:
+        u = ctrl(x)
+        if not isinstance(u, torch.Tensor):
+            raise ConfigError(f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})")
+        check_shape(u, (x.shape[0], p), f"{name} output u")
+        check_finite(u, f"{name} output u")
+        return u
+
+    return wrapped

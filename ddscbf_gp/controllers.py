@@ -6,11 +6,9 @@ from collections.abc import Callable
 
 import torch
 
-from ._checks import check_finite, check_shape
+from ._checks import Controller, checked
 from .box import Box
 from .errors import ConfigError
-
-Controller = Callable[[torch.Tensor], torch.Tensor]
 
 
 def zero(p: int) -> Controller:
@@ -66,20 +64,6 @@ def clf_qp(
         return solver.solve(u_nom, a, c).u
 
     return ctrl
-
-
-def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
-    """Wrap a user controller so a wrong shape or a NaN raises an error naming it."""
-
-    def wrapped(x: torch.Tensor) -> torch.Tensor:
-        u = ctrl(x)
-        if not isinstance(u, torch.Tensor):
-            raise ConfigError(f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})")
-        check_shape(u, (x.shape[0], p), f"{name} output u")
-        check_finite(u, f"{name} output u")
-        return u
-
-    return wrapped
 
 
 NOMINAL_KINDS = ("system", "zero", "linear", "clf")

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .controllers import Controller, checked
+from ._checks import Controller, checked
 from .errors import ConfigError
 from .qp import QPResult, make_solver
 from .systems.base import System

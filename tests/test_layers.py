@@ -109,7 +109,7 @@ def _imports(path: Path) -> set[str]:
 
 def test_the_loop_api_imports_no_higher_layer():
     pkg = ROOT / "ddscbf_gp"
-    for mod in ("learned", "shield", "gym", "colors"):
+    for mod in ("filters", "learned", "shield", "gym", "colors"):
         rank = LAYERS.index(mod)
         for dep in _imports(pkg / f"{mod}.py"):
             assert LAYERS.index(dep) < rank, f"ddscbf_gp.{mod} imports the higher layer {dep}"
