@@ -11,7 +11,6 @@ torch or numpy, in the layout given.
 from __future__ import annotations
 
 import hashlib
-import math
 import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -236,7 +235,6 @@ class LearnedDelta:
     # -- the bundle ----------------------------------------------------------------------------
     def save(self, path) -> Path:
         """Write the deployable bundle (``torch.save`` of plain tensors and primitives; atomic)."""
-        from .learners.gp import _plain
         from .provenance import atomic_write_bytes
 
         with tempfile.TemporaryDirectory() as tmp:  # the learner's own file format, embedded as a dict
@@ -255,12 +253,12 @@ class LearnedDelta:
                     "heuristic": bool(m.heuristic),
                     "offset": float(m.offset),
                     "sd_coefficient": float(m.sd_coefficient),
-                    "breakdown": _plain(_finite_or_str(m.breakdown)),
+                    "breakdown": m.to_dict()["breakdown"],  # JSON-ready: plain numbers, lists and strings
                 },
-                "fingerprint": _plain(self.fingerprint),
-                "config": _plain(self.config),
-                "data": _plain(self.data),
-                "versions": _plain(self.versions),
+                "fingerprint": self.fingerprint,  # primitives and the probe tensors
+                "config": self.config,
+                "data": self.data,
+                "versions": self.versions,
             }
             out = Path(tmp) / "bundle.pt"
             torch.save(bundle, out)
@@ -320,16 +318,6 @@ class LearnedDelta:
         if system is not None:
             out.check_system(system)
         return out
-
-
-def _finite_or_str(obj):
-    if isinstance(obj, dict):
-        return {k: _finite_or_str(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_str(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    return obj
 
 
 def _like(t: torch.Tensor, x, single: bool):
