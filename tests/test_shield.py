@@ -80,15 +80,18 @@ def test_shield_batched_path_is_the_filter_of_the_experiments(pendulum, learned)
         assert torch.equal(got, ref.u)
 
 
-def test_single_state_path_other_learners(pendulum):
+def test_single_state_path_other_learners(pendulum, tmp_path):
     """A non-exact-GP learner (here the MLP) takes the torch Δ̂ at B = 1 and still equals the batched path."""
     ld = learn(pendulum, points=40, draws=1_000, seed=1, learner="mlp", margin="none")
+    back = LearnedDelta.load(ld.save(tmp_path / "mlp.pt"), system=pendulum)
+    assert back.learner == "mlp" and back.margin.model is back.model
     shield = Shield(pendulum, ld)
     assert shield.method == "ddscbf-nn" and shield._gp is None
     x, u = _states(pendulum, 50, seed=6)
     batch = shield.filter(x, u)
     for i in range(50):
         assert abs(float(shield(x[i], u[i])[0]) - float(batch.u[i, 0])) <= 1e-9
+    assert torch.equal(Shield(pendulum, back)(x, u), batch.u)
 
 
 # -- layouts, types, errors ----------------------------------------------------------------------
