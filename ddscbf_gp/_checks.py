@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from .errors import ConfigError, DomainError, ShapeError
@@ -48,7 +49,7 @@ def as_state_or_batch(x, n: int, name: str = "x") -> tuple[torch.Tensor, bool]:
 
     Returns the tensor and whether ``x`` was a single ``(n,)`` state; raise :class:`ShapeError` naming ``name``.
     """
-    t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(x)
+    t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(np.array(x, copy=True))
     if t.ndim == 1 and t.shape[0] == n:
         single, t = True, t.reshape(1, n)
     elif t.ndim == 2 and t.shape[1] == n:
@@ -65,7 +66,7 @@ def as_state_or_batch(x, n: int, name: str = "x") -> tuple[torch.Tensor, bool]:
 
 def as_inputs_like(u, B: int, p: int, single: bool, name: str = "u_nom") -> torch.Tensor:
     """``u (p,)`` (when ``single``) or ``(B, p)`` as a finite float64 ``(B, p)`` tensor, or raise naming ``name``."""
-    t = u if isinstance(u, torch.Tensor) else torch.as_tensor(u)
+    t = u.detach() if isinstance(u, torch.Tensor) else torch.as_tensor(np.array(u, copy=True))
     expected = (p,) if single else (B, p)
     if tuple(t.shape) != expected:
         exp = f"({p},)" if single else f"(B, p) = ({B}, {p})"

@@ -87,10 +87,10 @@ class _FastGP:
         self._q2 = np.empty(L.shape[0])
         self._d = np.empty(L.shape[0])
 
-    def __call__(self, x: np.ndarray, need_sd: bool) -> tuple[float, float]:
+    def __call__(self, x: list[float], need_sd: bool) -> tuple[float, float]:
         q2, d = self._q2, self._d
         for i, (xi, lo, w, ls, Zi) in enumerate(
-            zip(x.tolist(), self.x_low, self.x_width, self.ls, self.Zs, strict=True)
+            zip(x, self.x_low, self.x_width, self.ls, self.Zs, strict=True)
         ):
             np.subtract((xi - lo) / w / ls, Zi, out=d if i else q2)
             if i:
@@ -188,10 +188,10 @@ class Shield:
             else:
                 self._delta_fn = self._filter.delta_fn
 
-    def _one(self, x1: torch.Tensor, xs: np.ndarray, u_nom: list[float]) -> tuple:
+    def _one(self, x1: torch.Tensor, xs: list[float], u_nom: list[float]) -> tuple:
         """The single-state QP in float arithmetic: ``(u, status, constraint, margin, delta, h, fallback)``.
 
-        ``x1 (1, n)`` float64 tensor, ``xs (n,)`` the same state as a numpy view, ``u_nom`` p floats; ``u`` is a
+        ``x1 (1, n)`` float64 tensor, ``xs`` the same state as n floats, ``u_nom`` p floats; ``u`` is a
         list of p floats. The arithmetic is that of :class:`~ddscbf_gp.qp.ExactSolver` for one state.
         """
         fx = self._f(x1).tolist()[0]
@@ -236,7 +236,7 @@ class Shield:
         return u, _SOLVED, _value(a, lg, u), margin, delta, hx, False
 
     def _single(self, x, u_nom):
-        """``(x1 (1, n) tensor, xs (n,) numpy, u_nom list)`` for one float64 state, else ``None``.
+        """``(x1 (1, n) tensor, xs list, u_nom list)`` for one float64 state, else ``None``.
 
         Cheap checks for the hot path (numpy or torch ``(n,)`` / ``(1, n)`` float64, finite, a matching
         ``u_nom``); anything else returns ``None`` and goes through the general validation.
@@ -245,8 +245,10 @@ class Shield:
         if type(x) is np.ndarray:
             if x.dtype != np.float64 or x.ndim > 2 or x.shape[-1:] != (n,) or x.size != n:
                 return None
-            xs = x.reshape(n)
-            x1 = torch.from_numpy(xs).reshape(1, n)
+            if not x.flags.writeable:  # torch.from_numpy warns on read-only arrays
+                x = x.copy()
+            x1 = torch.from_numpy(x if x.ndim == 2 else x[None])
+            xs = x.ravel().tolist()
         elif isinstance(x, torch.Tensor):
             if (
                 x.dtype != torch.float64
@@ -257,7 +259,7 @@ class Shield:
             ):
                 return None
             x1 = x.reshape(1, n)
-            xs = x1.numpy()[0]
+            xs = x1.tolist()[0]
         else:
             return None
         if not (type(u_nom) is np.ndarray or isinstance(u_nom, torch.Tensor)) or u_nom.shape != x.shape[
@@ -265,7 +267,7 @@ class Shield:
         ] + (self.p,):
             return None
         un = u_nom.reshape(self.p).tolist()
-        if not math.isfinite(xs.sum() + sum(un)):
+        if not math.isfinite(sum(xs) + sum(un)):
             return None
         return x1, xs, un
 
@@ -293,7 +295,7 @@ class Shield:
         B = xt.shape[0]
         un = as_inputs_like(u_nom, B, self.p, single)
         if self._fast and B == 1:
-            u, status, con, margin, delta, hx, fb = self._one(xt, xt.numpy()[0], un[0].tolist())
+            u, status, con, margin, delta, hx, fb = self._one(xt, xt.tolist()[0], un[0].tolist())
             u_t = torch.tensor([u], dtype=torch.float64)
             if single:
                 return ShieldOutput(_out(u_t, x, True), status, con, margin, delta, hx, fb)
