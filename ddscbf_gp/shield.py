@@ -36,6 +36,7 @@ from .systems.base import System
 __all__ = ["Shield", "ShieldOutput"]
 
 _SOLVED, _INFEASIBLE = QPStatus.SOLVED.value, QPStatus.INFEASIBLE.value
+_STATUS_NAMES = {s.code: s.value for s in QPStatus}
 
 
 @dataclass(frozen=True)
@@ -281,7 +282,11 @@ class Shield:
                 if type(x) is np.ndarray:
                     return np.array(u) if x.ndim == 1 else np.array([u])
                 return torch.tensor(u if x.ndim == 1 else [u], dtype=torch.float64)
-        return self.filter(x, u_nom).u
+        xt, single = as_state_or_batch(x, self.n, "x")
+        if self._fast and xt.shape[0] == 1:
+            return self.filter(x, u_nom).u
+        res, _ = self._filter.solve(xt, as_inputs_like(u_nom, xt.shape[0], self.p, single))
+        return _out(res.u, x, single)
 
     def filter(self, x, u_nom) -> ShieldOutput:
         """The filtered input with the QP status, constraint value, margin, Δ̂, h and the fallback flag."""
@@ -303,7 +308,7 @@ class Shield:
             return ShieldOutput(_out(u_t, x, False), (status,), *vals, _out(torch.tensor([fb]), x, False))
         res, t = self._filter.solve(xt, un)
         values = res.batch.values(res.u)[:, 0]
-        status = tuple(s.value for s in res.statuses())
+        status = tuple(_STATUS_NAMES[c] for c in res.code.tolist())
         if single:
             return ShieldOutput(
                 _out(res.u, x, True),
