@@ -94,6 +94,7 @@ class Sizes:
     latency_states: int = 2_000  # distinct states cycled through by the B = 1 loops
     latency_old_states: int = 500  # the old per-state dispatch is slower: fewer states per timed call
     latency_batch: int = 1_000
+    latency_batch_calls: int = 20  # batched calls per timed repeat (one 1 000-state call is ~1 ms: too short alone)
 
     @classmethod
     def full(cls) -> Sizes:
@@ -127,6 +128,7 @@ class Sizes:
             latency_states=200,
             latency_old_states=50,
             latency_batch=200,
+            latency_batch_calls=3,
         )
 
 
@@ -450,8 +452,10 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
     u_nom = system.dynamics.inputs.clip(system.nominal(x))
     xs, us = list(x[:S].numpy()), list(u_nom[:S].numpy())
     xo = [x[i : i + 1] for i in range(sz.latency_old_states)]
-    out: dict = {"system": system.name, "states_b1": S, "batch": Bb, "old_states_b1": sz.latency_old_states}
+    out: dict = {"system": system.name, "states_b1": S, "batch": Bb, "old_states_b1": sz.latency_old_states,
+                 "batch_calls_per_repeat": sz.latency_batch_calls}
     timing: dict = {}
+    xb, ub, R = x[:Bb], u_nom[:Bb], sz.latency_batch_calls
     for key, method, lrn, kw in (("cbf", "cbf", None, {}),
                                  ("ddscbf_gp", "ddscbf-gp", learned, {"model": model, "margin": margin})):
         shield = Shield(system, lrn)
@@ -467,14 +471,23 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
 
         t_new, _ = timed(loop_new, repeats=sz.repeats, warmup=sz.warmup)
         t_old, _ = timed(loop_old, repeats=sz.repeats, warmup=sz.warmup)
-        t_nb, res = timed(lambda shield=shield: shield(x[:Bb], u_nom[:Bb]), repeats=sz.repeats, warmup=sz.warmup)
-        t_ob, _ = timed(lambda old=old: old(x[:Bb]), repeats=sz.repeats, warmup=sz.warmup)
+        def batch_new(shield=shield):
+            for _ in range(R):
+                out = shield(xb, ub)
+            return out
+
+        def batch_old(old=old):
+            for _ in range(R):
+                old(xb)
+
+        t_nb, res = timed(batch_new, repeats=sz.repeats, warmup=sz.warmup)
+        t_ob, _ = timed(batch_old, repeats=sz.repeats, warmup=sz.warmup)
         one = torch.as_tensor(np.stack([shield(xi, ui) for xi, ui in zip(xs, us, strict=True)]))
         agree = float((one - res[:S]).abs().max()) if S <= Bb else float((one[:Bb] - res).abs().max())
         out[f"{key}_b1_us"] = t_new["median"] / S * 1e6
-        out[f"{key}_b{Bb}_us_per_state"] = t_nb["median"] / Bb * 1e6
+        out[f"{key}_b{Bb}_us_per_state"] = t_nb["median"] / (R * Bb) * 1e6
         out[f"old_{key}_b1_us"] = t_old["median"] / sz.latency_old_states * 1e6
-        out[f"old_{key}_b{Bb}_us_per_state"] = t_ob["median"] / Bb * 1e6
+        out[f"old_{key}_b{Bb}_us_per_state"] = t_ob["median"] / (R * Bb) * 1e6
         out[f"{key}_b1_speedup_vs_old"] = out[f"old_{key}_b1_us"] / out[f"{key}_b1_us"]
         out[f"{key}_max_abs_u_difference_b1_vs_batched"] = agree
         timing.update({f"{key}_b1": t_new, f"old_{key}_b1": t_old, f"{key}_b{Bb}": t_nb, f"old_{key}_b{Bb}": t_ob})
@@ -485,7 +498,8 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
         "new: ddscbf_gp.Shield(x, u_nom) with numpy x (n,), u_nom (p,) (the single-state float path), one call per "
         "state over distinct states of C, and the same Shield at a (B, n) batch; old: the experiments' "
         "make_filter(method, ...)(x) (nominal inside) called with x of shape (1, n) per state (per-call dispatch) "
-        "and at the batch; every figure is the median of the timed repeats divided by the calls or states"
+        "and at the batch (batch_calls_per_repeat calls per timed repeat); every figure is the median of the timed "
+        "repeats divided by the calls or states"
     )
     out["timing"] = timing
     return out
