@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numpy as np
 import torch
 
-from .errors import DomainError, ShapeError
+from .errors import ConfigError, DomainError, ShapeError
+
+#: A batched controller ``(B, n) -> (B, p)``.
+Controller = Callable[[torch.Tensor], torch.Tensor]
 
 
 def as_state(x, n: int, name: str = "x", *, dtype=torch.float64) -> torch.Tensor:
@@ -43,7 +49,7 @@ def as_state_or_batch(x, n: int, name: str = "x") -> tuple[torch.Tensor, bool]:
 
     Returns the tensor and whether ``x`` was a single ``(n,)`` state; raise :class:`ShapeError` naming ``name``.
     """
-    t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(x)
+    t = x.detach() if isinstance(x, torch.Tensor) else torch.as_tensor(np.array(x, copy=True))
     if t.ndim == 1 and t.shape[0] == n:
         single, t = True, t.reshape(1, n)
     elif t.ndim == 2 and t.shape[1] == n:
@@ -60,7 +66,7 @@ def as_state_or_batch(x, n: int, name: str = "x") -> tuple[torch.Tensor, bool]:
 
 def as_inputs_like(u, B: int, p: int, single: bool, name: str = "u_nom") -> torch.Tensor:
     """``u (p,)`` (when ``single``) or ``(B, p)`` as a finite float64 ``(B, p)`` tensor, or raise naming ``name``."""
-    t = u if isinstance(u, torch.Tensor) else torch.as_tensor(u)
+    t = u.detach() if isinstance(u, torch.Tensor) else torch.as_tensor(np.array(u, copy=True))
     expected = (p,) if single else (B, p)
     if tuple(t.shape) != expected:
         exp = f"({p},)" if single else f"(B, p) = ({B}, {p})"
@@ -68,3 +74,19 @@ def as_inputs_like(u, B: int, p: int, single: bool, name: str = "u_nom") -> torc
     t = t.to(torch.float64).reshape(B, p)
     check_finite(t, name)
     return t
+
+
+def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
+    """Wrap a user controller so a wrong shape or a NaN raises an error naming it."""
+
+    def wrapped(x: torch.Tensor) -> torch.Tensor:
+        u = ctrl(x)
+        if not isinstance(u, torch.Tensor):
+            raise ConfigError(f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})")
+        check_shape(u, (x.shape[0], p), f"{name} output u")
+        check_finite(u, f"{name} output u")
+        wrapped.last_fallback = getattr(ctrl, "last_fallback", None)  # the nominal controller's own fallbacks
+        return u
+
+    wrapped.last_fallback = None
+    return wrapped

@@ -6,11 +6,9 @@ from collections.abc import Callable
 
 import torch
 
-from ._checks import check_finite, check_shape
+from ._checks import Controller, checked
 from .box import Box
 from .errors import ConfigError
-
-Controller = Callable[[torch.Tensor], torch.Tensor]
 
 
 def zero(p: int) -> Controller:
@@ -77,22 +75,6 @@ def last_fallback(ctrl) -> torch.Tensor | None:
     nominal-controller fallback), for controllers that report it (CLF-QP, the polynomial's CLF law); else None."""
     fb = getattr(ctrl, "last_fallback", None)
     return fb if isinstance(fb, torch.Tensor) else None
-
-
-def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
-    """Wrap a user controller so a wrong shape or a NaN raises an error naming it."""
-
-    def wrapped(x: torch.Tensor) -> torch.Tensor:
-        u = ctrl(x)
-        if not isinstance(u, torch.Tensor):
-            raise ConfigError(f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})")
-        check_shape(u, (x.shape[0], p), f"{name} output u")
-        check_finite(u, f"{name} output u")
-        wrapped.last_fallback = last_fallback(ctrl)
-        return u
-
-    wrapped.last_fallback = None
-    return wrapped
 
 
 NOMINAL_KINDS = ("system", "zero", "linear", "clf")

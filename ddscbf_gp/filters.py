@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .controllers import Controller, checked, last_fallback
+from ._checks import Controller, checked
+from .controllers import last_fallback
 from .errors import ConfigError
 from .qp import QPResult, make_solver
 from .systems.base import System

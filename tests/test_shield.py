@@ -80,15 +80,18 @@ def test_shield_batched_path_is_the_filter_of_the_experiments(pendulum, learned)
         assert torch.equal(got, ref.u)
 
 
-def test_single_state_path_other_learners(pendulum):
+def test_single_state_path_other_learners(pendulum, tmp_path):
     """A non-exact-GP learner (here the MLP) takes the torch Δ̂ at B = 1 and still equals the batched path."""
     ld = learn(pendulum, points=40, draws=1_000, seed=1, learner="mlp", margin="none")
+    back = LearnedDelta.load(ld.save(tmp_path / "mlp.pt"), system=pendulum)
+    assert back.learner == "mlp" and back.margin.model is back.model
     shield = Shield(pendulum, ld)
     assert shield.method == "ddscbf-nn" and shield._gp is None
     x, u = _states(pendulum, 50, seed=6)
     batch = shield.filter(x, u)
     for i in range(50):
         assert abs(float(shield(x[i], u[i])[0]) - float(batch.u[i, 0])) <= 1e-9
+    assert torch.equal(Shield(pendulum, back)(x, u), batch.u)
 
 
 # -- layouts, types, errors ----------------------------------------------------------------------
@@ -320,3 +323,22 @@ def test_single_state_path_matern_kernel(pendulum):
             abs(one.margin - float(batch.margin[i])) <= 1e-9
             and abs(one.delta - float(batch.delta[i])) <= 1e-9
         )
+
+
+@pytest.mark.parametrize("R", [None, ((2.0, 0.0), (0.0, 0.5))])
+def test_single_state_path_several_inputs(R):
+    """p = 2 (the examples/ system): the float vector QP equals the batched exact solver."""
+    system = load_system(UNICYCLE)
+    ld = learn(system, points=40, draws=1_000, seed=0, restarts=1)
+    for lrn, kw in ((None, {}), (ld, {}), (None, {"mode": "strict", "epsilon": 1.0})):
+        shield = Shield(system, lrn, R=R, **kw)
+        x, u = _states(system, 300, seed=12)
+        batch = shield.filter(x, u)
+        active = 0
+        for i in range(300):
+            one = shield.filter(x[i].numpy(), u[i].numpy())
+            assert np.abs(one.u - batch.u[i].numpy()).max() <= 1e-9
+            assert torch.equal(torch.as_tensor(shield(x[i], u[i])), torch.as_tensor(one.u))
+            assert abs(one.constraint - float(batch.constraint[i])) <= 1e-9 and one.status == batch.status[i]
+            active += (not one.fallback) and abs(one.constraint) < 1e-9
+        assert active > 10  # the constraint is active at many states: the breakpoint search is exercised
