@@ -285,14 +285,17 @@ def fit(
 
 def _is_log(path: Path, fmt: str) -> bool:
     """True when ``path`` is a trajectory log (.csv, or .npz whose metadata names ``fmt``)."""
+    import json
     import zipfile
+
+    import numpy as np
 
     if path.suffix.lower() == ".csv":
         return True
     try:
-        with zipfile.ZipFile(path) as z, z.open("metadata.npy") as f:
-            return f'"format": "{fmt}"' in f.read().decode("utf-8", "ignore")
-    except (OSError, KeyError, zipfile.BadZipFile):
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["metadata"])).get("format") == fmt
+    except (OSError, KeyError, ValueError, AttributeError, zipfile.BadZipFile):
         return False
 
 

@@ -92,6 +92,11 @@ def test_user_system_csv_logs_through_collect_fit_run(tmp_path, monkeypatch):
         "(0, 1)",
         "(1, 1)",
     }  # full Σ learned
+    # the same log without --target: the Δ-mode GP for the system's barrier (a log is detected as such)
+    res = runner.invoke(app, ["fit", "log.npz", "--out", "delta.pt", "--json", "fd.json"])
+    assert res.exit_code == 0, res.output
+    fd = json.loads((tmp_path / "fd.json").read_text())
+    assert fd["target"] == "delta" and fd["evaluation"]["max_excess"] <= 0.0
     res = runner.invoke(
         app, ["run", "exp.toml", "--model", "sigma.pt", "--trajectories", "100", "--json", "r.json"]
     )
