@@ -126,3 +126,26 @@ def test_irregular_dt_and_truncate(pend):
     assert torch.allclose(tr.dt, torch.tensor([0.01, 0.03, 0.5], dtype=torch.float64))
     t2 = lg.truncate(2)
     assert t2.num_transitions == 2 and t2.rows == 3
+
+
+def test_experiment_data_keys_and_relative_log(pend, log, tmp_path):
+    from ddscbf_gp.experiments import experiment_from_dict, load_experiment
+    from ddscbf_gp.experiments.logged import collect_log
+
+    log.to_csv(tmp_path / "robot.csv")
+    (tmp_path / "e.toml").write_text(
+        'name = "e"\nsystem = "pendulum"\nnoise_scale = 10.0\n[data]\nsource = "log"\nlog = "robot.csv"\ntransitions = 500\n'
+        '[gp]\ntarget = "sigma"\nnoise_structure = [0]\n'
+    )
+    exp = load_experiment(tmp_path / "e.toml")
+    assert exp.data.log == str(tmp_path / "robot.csv") and exp.gp.noise_structure == (0,)
+    got = collect_log(exp, pend)
+    assert got.num_transitions == 500 and torch.equal(got.x[:10], log.x[:10])
+    roll = collect_log(exp.with_overrides(**{"data.source": "rollouts", "data.episodes": 30}), pend)
+    assert roll.source == "rollouts" and roll.num_transitions == 500
+    with pytest.raises(ConfigError, match="data.log"):
+        experiment_from_dict({"name": "e", "system": "pendulum", "data": {"source": "log"}})
+    with pytest.raises(ConfigError, match="data.source"):
+        experiment_from_dict({"name": "e", "system": "pendulum", "data": {"source": "robot"}})
+    with pytest.raises(ConfigError, match="gp.target"):
+        experiment_from_dict({"name": "e", "system": "pendulum", "gp": {"target": "sd"}})
