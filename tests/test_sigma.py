@@ -207,3 +207,15 @@ def test_replicates_give_the_delta_mode_answer():
     z = (a.mean - b.mean).abs() / (a.sd**2 + b.sd**2).sqrt()
     assert float(z.max()) < 4.0, float(z.max())
     assert sm.fit_info["cells_per_dim"] is None and sm.fit_info["transitions"] == 160_000
+
+
+def test_filter_step_cache_is_not_stale(pend10):
+    """The Σ-model learner caches one prediction per x object (one GP pass per filter step); an in-place change
+    of x must not return the old prediction."""
+    system, _, (sm, _) = pend10
+    learner = sm.for_barrier(system.barrier)
+    x = system.barrier.dense_points(50)
+    a = learner.predict(x).mean.clone()
+    x.mul_(0.5)
+    b = learner.predict(x).mean
+    assert not torch.allclose(a, b) and torch.allclose(b, learner.predict(x.clone()).mean)

@@ -420,11 +420,11 @@ class SigmaDelta:
 
     def entry_prediction(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(w, mean, sd)``, each ``(B, E)``; cached for the last ``x`` object (one GP pass per filter step)."""
-        if self._cache is not None and self._cache[0] is x:
-            return self._cache[1]
+        if self._cache is not None and self._cache[0] is x and self._cache[1] == x._version:
+            return self._cache[2]
         mean, sd = self.sigma.predict(x)
         out = (self.weights(x), mean, sd)
-        self._cache = (x, out)
+        self._cache = (x, x._version, out)  # an in-place change of x bumps _version: no stale reuse
         return out
 
     def predict(self, x: Tensor) -> Prediction:
