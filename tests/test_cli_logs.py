@@ -123,3 +123,19 @@ def test_fit_sigma_needs_a_log(tmp_path):
         app, ["fit", str(tmp_path / "x.csv"), "--target", "sigma", "--out", str(tmp_path / "s.pt")]
     )
     assert res.exit_code == 2 and "does not exist" in res.output
+
+
+def test_collect_rollouts_command(tmp_path):
+    runner = CliRunner()
+    out, js = tmp_path / "log.npz", tmp_path / "c.json"
+    args = ["collect", "pendulum", "--source", "rollouts", "--episodes", "30", "--episode-horizon", "0.5"]
+    res = runner.invoke(
+        app, [*args, "--exploration", "0.5", "--transitions", "400", "--out", str(out), "--json", str(js)]
+    )
+    assert res.exit_code == 0, res.output
+    c = json.loads(js.read_text())
+    assert c["transitions"] == c["transitions_in_C"] == 400 and c["config"]["exploration"] == 0.5
+    res = runner.invoke(app, ["collect", "pendulum", "--source", "resets", "--out", str(out)])
+    assert res.exit_code == 2 and "source" in res.output
+    res = runner.invoke(app, [*args, "--policy", "lqr", "--out", str(out)])
+    assert res.exit_code == 2 and "policy" in res.output
