@@ -16,8 +16,13 @@ variances (the mean is sufficient for a common mean under equal Gaussian noise).
 an approximation: the cell mean estimates the average of Σ over the cell's start states, which
 equals Σ(x̄_c) exactly when Σ is affine in x and differs by ≤ ½ sup‖∇²Σ_kl‖ · s_c² otherwise, with
 ``s_c² = mean ‖x − x̄_c‖²`` the cell's spread (reported as ``max_cell_spread`` in ``fit_info``; it
-shrinks like the squared cell width). The fit then costs O(C³) for C occupied cells, independent
-of the number of transitions; binning is O(M).
+shrinks like the squared cell width). Small in absolute terms, that bias is many standard errors
+where Σ → 0 (the noise ∝ Σ vanishes there, e.g. the pendulum at θ = 0), which made the posterior SD
+overconfident on logs (2-sd coverage ≈ 0.5, against ≈ 0.96 on replicates); so each plug-in
+iteration also corrects the targets by the pilot GP's cell average minus its centroid value
+(:meth:`CellData.correction`, ``cell_correction=True``), leaving a second-order residual. The fit
+then costs O(C³) for C occupied cells, independent of the number of transitions; binning and the
+correction are O(M·C).
 
 **Noise model (which and why).** ``noise="plugin"`` (default): the exact per-transition variance
 ``v_kl = Σ_kk Σ_ll + Σ_kl²`` evaluated at a pilot estimate Σ̂ — iteration 0 fits with a pooled
@@ -101,6 +106,28 @@ class CellData:
     transitions: int
     hess_semidefinite: bool | None = None  # Δ-mode: ∇²h semi-definite on every transition (plug-in 2Δ̂² valid)
     meta: dict = field(default_factory=dict)
+    starts: Tensor | None = field(default=None, repr=False)  # (M, n) transition starts (cells only)
+    inv: Tensor | None = field(default=None, repr=False)  # (M,) cell of each transition
+
+    def correction(self, gp) -> Tensor:
+        """Plug-in cell-average correction ``(C,)``: mean over a cell's starts of μ(x_i) minus μ(x̄_c).
+
+        The cell mean target estimates the cell average of Σ_kl (not Σ_kl at the centroid); subtracting
+        this difference under a pilot GP μ makes it a target for the centroid, up to the cell average of
+        (Σ − μ) minus its centroid value (second order in the pilot's error). Zero for exact replicates.
+        """
+        if self.starts is None or self.inv is None:
+            return torch.zeros(self.x.shape[0], dtype=torch.float64)
+        mu = torch.cat(
+            [
+                gp.predict(self.starts[s : s + 65536]).mean.to(torch.float64)
+                for s in range(0, self.starts.shape[0], 65536)
+            ]
+        )
+        avg = torch.zeros(self.x.shape[0], dtype=torch.float64).index_add_(0, self.inv, mu) / self.count.to(
+            torch.float64
+        )
+        return avg - gp.predict(self.x).mean.to(torch.float64)
 
     def empirical_var(self) -> Tensor:
         """Per-transition sample variance ``(C, E)`` (pooled over all transitions where count < 2)."""
@@ -154,6 +181,8 @@ def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, 
         entries=list(entries),
         cells_per_dim=cells_per_dim,
         transitions=M,
+        starts=None if cells_per_dim is None else x,
+        inv=None if cells_per_dim is None else inv,
     )
 
 
@@ -461,6 +490,7 @@ def fit_sigma(
     noise: str = "plugin",
     plugin_iters: int = 1,
     zero_tol: float = 1e-16,
+    cell_correction: bool = True,
     seed: int = 0,
 ) -> SigmaModel:
     """Fit one exact heteroscedastic GP per entry of Σ to aggregated targets (see the module docstring).
@@ -489,12 +519,26 @@ def fit_sigma(
     models: list = [None] * len(ent)
     history = []
 
+    shift = torch.zeros_like(mean)  # plug-in cell-average corrections (CellData.correction)
+
     def fit_all(var: Tensor, it: int) -> None:
         for i in learn:
             models[i] = _fit_cells(
-                X, mean[:, i], var[:, i], cnt, kernel=kernel, restarts=restarts, seed=seed + 97 * i
+                X,
+                mean[:, i] - shift[:, i],
+                var[:, i],
+                cnt,
+                kernel=kernel,
+                restarts=restarts,
+                seed=seed + 97 * i,
             )
-        history.append({"iteration": it, "neg_mll": [models[i].fit_info.get("best_neg_mll") for i in learn]})
+        history.append(
+            {
+                "iteration": it,
+                "neg_mll": [models[i].fit_info.get("best_neg_mll") for i in learn],
+                "max_abs_cell_correction": float(shift.abs().max()),
+            }
+        )
 
     if noise == "empirical":
         fit_all(emp, 0)
@@ -510,6 +554,9 @@ def fit_sigma(
                 S[:, k, l_] = mu
                 S[:, l_, k] = mu
             var = torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
+            if cell_correction:
+                for i in learn:
+                    shift[:, i] = cells.correction(models[i])
             fit_all(var, it)
     info = {
         "target": "sigma",
@@ -518,6 +565,7 @@ def fit_sigma(
         "structural_zero_entries": [list(ent[i]) for i in zero],
         "noise": noise,
         "plugin_iters": plugin_iters if noise == "plugin" else 0,
+        "cell_correction": bool(cell_correction and noise == "plugin" and cells.starts is not None),
         "cells": int(X.shape[0]),
         "cells_per_dim": cells.cells_per_dim,
         "transitions": int(cells.transitions),
@@ -547,6 +595,7 @@ def fit_delta_cells(
     restarts: int = 2,
     noise: str = "plugin",
     plugin_iters: int = 1,
+    cell_correction: bool = True,
     seed: int = 0,
 ) -> GPModel:
     """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt``.
@@ -565,13 +614,19 @@ def fit_delta_cells(
         gp = _fit_cells(cells.x, y, emp, cnt, kernel=kernel, restarts=restarts, seed=seed)
     else:
         var = _pooled_var(cells)[0].expand_as(y)
-        for _ in range(plugin_iters + 1):
-            gp = _fit_cells(cells.x, y, var, cnt, kernel=kernel, restarts=restarts, seed=seed)
+        shift = torch.zeros_like(y)
+        for it in range(plugin_iters + 1):
+            gp = _fit_cells(cells.x, y - shift, var, cnt, kernel=kernel, restarts=restarts, seed=seed)
             var = 2.0 * gp.predict(cells.x).mean.to(torch.float64) ** 2
+            if cell_correction and it < plugin_iters:
+                shift = cells.correction(gp)
     gp.fit_info.update(
         {
             "target": "delta",
             "noise": used,
+            "cell_correction": bool(
+                cell_correction and not used.startswith("empirical") and cells.starts is not None
+            ),
             "cells": int(cells.x.shape[0]),
             "transitions": int(cells.transitions),
             "cells_per_dim": cells.cells_per_dim,
