@@ -316,10 +316,6 @@ def compute_margin(
         raise ConfigError(f"lipschitz_delta: got {lipschitz_delta!r}, need a finite value >= 0")
     delta, beta, epsilon = float(delta), float(beta), float(epsilon)
     n = getattr(model, "n", None)
-    if getattr(model, "is_sigma_delta", False):  # Δ̂_h of a Σ model: per-entry bounds (learners/sigma.py)
-        from .learners.sigma import sigma_margin
-
-        return sigma_margin(kind, model, grid=_as_points(grid, n, "grid"), domain=domain, delta=delta, beta=beta, epsilon=epsilon)
 
     if kind is MarginKind.NONE:
         return Margin(
@@ -331,6 +327,10 @@ def compute_margin(
             breakdown={"epsilon": epsilon, "total": epsilon, "note": "no learning-error margin"},
             model=model,
         )
+    if getattr(model, "is_sigma_delta", False):  # Δ̂_h of a Σ model: per-entry bounds (learners/sigma.py)
+        from .learners.sigma import sigma_margin
+
+        return sigma_margin(kind, model, grid=_as_points(grid, n, "grid"), domain=domain, delta=delta, beta=beta, epsilon=epsilon)
 
     grid = _as_points(grid, n, "grid")
     if domain is not None:

@@ -704,20 +704,12 @@ def sigma_margin(
     constant), combined as ½ Σ_kl |∇²h_kl| m_kl(x); structural zeros contribute 0.
     ``beta``: β·sd(Δ̂_h) (heuristic). ``none``: ε.
     """
-    from ..margins import Margin, MarginKind, compute_margin
+    from ..margins import MarginKind, compute_margin
 
     kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
     sig = model.sigma
     if kind is MarginKind.NONE:
-        return Margin(
-            kind=kind,
-            global_value=epsilon,
-            heuristic=False,
-            offset=epsilon,
-            sd_coefficient=0.0,
-            breakdown={"epsilon": epsilon, "total": epsilon, "note": "no learning-error margin"},
-            model=model,
-        )
+        return compute_margin(kind, model, grid=grid, domain=domain, epsilon=epsilon)
     if kind is MarginKind.PAPER:
         raise ModelError(
             "paper margin: not defined for a Σ model (it bounds one Δ fit); use kind='lederer', 'beta' or 'none'"
