@@ -1,6 +1,6 @@
 """Issue 14 report section (Markdown) from the JSON that the studies wrote: ``python -m reports.logs_section``.
 
-Reads ``reports/out/{logs_study_1e4,logs_study_table,replicates_study,replicates_study_x10,bench_sigma}.json``
+Reads ``reports/out/{logs_study_1e4,logs_study_table,logs_study_1e6,replicates_study,replicates_study_x10,bench_sigma}.json``
 (whichever exist) and writes ``reports/out/logs_section.md``; every number comes from those files.
 """
 
@@ -24,7 +24,7 @@ def _load(name: str):
 def render() -> str:
     lines = ["## Trajectory logs and Σ models (issue 14)", ""]
     runs, base = [], None
-    for name in ("logs_study_1e4", "logs_study_table"):
+    for name in ("logs_study_1e4", "logs_study_table", "logs_study_1e6"):
         d = _load(name)
         if d:
             runs += d["runs"]
