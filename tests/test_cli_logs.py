@@ -92,6 +92,11 @@ def test_user_system_csv_logs_through_collect_fit_run(tmp_path, monkeypatch):
         "(0, 1)",
         "(1, 1)",
     }  # full Σ learned
+    # the same log without --target: the Δ-mode GP for the system's barrier (a log is detected as such)
+    res = runner.invoke(app, ["fit", "log.npz", "--out", "delta.pt", "--json", "fd.json"])
+    assert res.exit_code == 0, res.output
+    fd = json.loads((tmp_path / "fd.json").read_text())
+    assert fd["target"] == "delta" and fd["evaluation"]["max_excess"] <= 0.0
     res = runner.invoke(
         app, ["run", "exp.toml", "--model", "sigma.pt", "--trajectories", "100", "--json", "r.json"]
     )
@@ -118,3 +123,19 @@ def test_fit_sigma_needs_a_log(tmp_path):
         app, ["fit", str(tmp_path / "x.csv"), "--target", "sigma", "--out", str(tmp_path / "s.pt")]
     )
     assert res.exit_code == 2 and "does not exist" in res.output
+
+
+def test_collect_rollouts_command(tmp_path):
+    runner = CliRunner()
+    out, js = tmp_path / "log.npz", tmp_path / "c.json"
+    args = ["collect", "pendulum", "--source", "rollouts", "--episodes", "30", "--episode-horizon", "0.5"]
+    res = runner.invoke(
+        app, [*args, "--exploration", "0.5", "--transitions", "400", "--out", str(out), "--json", str(js)]
+    )
+    assert res.exit_code == 0, res.output
+    c = json.loads(js.read_text())
+    assert c["transitions"] == c["transitions_in_C"] == 400 and c["config"]["exploration"] == 0.5
+    res = runner.invoke(app, ["collect", "pendulum", "--source", "resets", "--out", str(out)])
+    assert res.exit_code == 2 and "source" in res.output
+    res = runner.invoke(app, [*args, "--policy", "lqr", "--out", str(out)])
+    assert res.exit_code == 2 and "policy" in res.output
