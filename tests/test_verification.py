@@ -100,29 +100,24 @@ def test_sup_error_mutation(quick_ctx):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["prob_bound_strict", "prob_bound_finite"])
 def test_certificate_mutation(quick_ctx, name):
-    """At noise ×10 on the pendulum the DDSCBF-GP filter meets the certificate and the plain CBF (Δ̂ ≡ 0,
-    no margin) does not. False failure ≤ 3e-3 if the certificate holds (one-sided 99.9% Wilson bounds
-    over 3 levels); the CBF's shortfall was measured at ≥ 0.05 below its certificate at the worst level
-    (Wilson upper bound minus certificate), i.e. ≥ 1.5 SE at K = 200 — the least certain assertion here.
-    DDSCBF-GP without its margin is reported, not asserted: its margin is ~1e-4 against Δ ~ 0.1, so
-    that control does not fail and the check is honestly inconclusive (asserted)."""
+    """At noise ×10 on the pendulum the plain CBF (Δ̂ ≡ 0, no margin) falls below the certificate (its
+    shortfall, Wilson upper bound minus certificate at the worst level, was measured at −0.05 to −0.11
+    at K = 200 and 500 — the least certain assertion here, ≈ 1.5 SE at K = 200); the relaxed-mode
+    DDSCBF-GP meets the finite-time certificate (false failure ≤ 3e-3 if it holds: one-sided 99.9%
+    Wilson over 3 levels). DDSCBF-GP without its margin is reported, not asserted: its margin is
+    ~1e-4–1e-2 against Δ ~ 0.1, so that control does not fail and the finite-time check is honestly
+    inconclusive. The strict check is gated: Proposition 1's hypothesis fails at the maximiser of h
+    (∇h = 0, Δ̂ ≈ 0 < σ), so it must be inconclusive with that reason, whatever the rates."""
     (res,) = run_checks([name], context=quick_ctx)
-    assert res.passed, _brief(res)
     by = {c.name: c for c in res.negative_controls}
     assert not by["cbf (noise ×10)"].passed, _brief(res)
     assert "pinned_noise" in res.details and "exits_via_box" in res.details
+    if name == "prob_bound_strict":
+        assert res.verdict == "inconclusive" and "maximiser of h" in res.gate_reason, _brief(res)
+        return
+    assert res.passed, _brief(res)
     if by["ddscbf-gp without margin (noise ×10)"].passed:
         assert res.verdict == "inconclusive" and "ddscbf-gp without margin" in res.reason
-
-
-@pytest.mark.statistical
-@pytest.mark.slow
-def test_strict_gate_polynomial(quick_poly):
-    """Proposition 1's hypothesis fails on ~20–30% of C of the polynomial system and almost every step
-    falls back: the strict check must be inconclusive with that reason (deterministic given the fit:
-    the measured fractions are 20× the 1% gate)."""
-    (res,) = run_checks(["prob_bound_strict"], context=quick_poly)
-    assert res.verdict == "inconclusive" and "Proposition 1's hypothesis" in res.gate_reason, _brief(res)
 
 
 def test_verdict_mapping():
@@ -137,6 +132,11 @@ def test_verdict_mapping():
         == "inconclusive"
     )
     assert CheckResult(**{**real, "passed": False}, negative_controls=(fails,)).verdict == "fail"
+    # a failed hypothesis gate: the bound is not claimed, so even a shortfall is inconclusive, not a failure
+    assert (
+        CheckResult(**{**real, "passed": False}, negative_controls=(fails,), gate_reason="h").verdict
+        == "inconclusive"
+    )
     d = CheckResult(**real, negative_controls=(fails, holds)).to_dict()
     assert d["conclusive"] is False and d["verdict"] == "inconclusive" and "d" in d["reason"]
     assert d["negative_controls"][0] == {

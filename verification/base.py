@@ -82,8 +82,9 @@ class CheckResult:
 
     ``negative_controls``: planted defects run under the same settings, judged by the same rule; the
     check is ``conclusive`` only when every control fails (and its gate, if any, holds — ``reason``
-    says why not). Verdict: ``fail`` when the real thing fails; ``pass`` when it passes and the check
-    is conclusive; otherwise ``inconclusive`` (never ``pass``).
+    says why not). Verdict: ``inconclusive`` when a gate fails (the theorem's hypothesis does not
+    hold, so its bound is not claimed); else ``fail`` when the real thing fails; ``pass`` when it
+    passes and the check is conclusive; otherwise ``inconclusive`` (never ``pass``).
     """
 
     name: str
@@ -120,6 +121,8 @@ class CheckResult:
 
     @property
     def verdict(self) -> str:
+        if self.gate_reason:  # the theorem's hypothesis does not hold: neither a pass nor a contradiction
+            return Verdict.INCONCLUSIVE
         if not self.passed:
             return Verdict.FAIL
         return Verdict.PASS if self.conclusive else Verdict.INCONCLUSIVE

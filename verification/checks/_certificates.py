@@ -16,7 +16,11 @@ from ._common import control, fitted, grid_of_C, level_set_states, nominal
 DISCRIMINATING_NOISE = (
     10.0  # the sweep's largest scale (DESIGN.md §4): on the pendulum the CBF falls below the certificates
 )
-GATE_INFEASIBLE = 0.01  # Proposition 1's hypothesis may fail on at most this fraction of the grid of C …
+GATE_INFEASIBLE = (
+    0.0  # Proposition 1 needs its hypothesis at every x ∈ C: failing at any grid point (the maximiser of h
+)
+# included, where ∇h = 0 on the pendulum) makes the strict check inconclusive (a full run with a 1% tolerance judged the
+# pendulum's level 0.95, whose states start next to that maximiser, as a failure of the certificate) …
 GATE_FALLBACK = 0.01  # … and at most this share of the simulated steps may fall back, else the strict check is inconclusive
 CONTROLS = ("cbf", "ddscbf-gp without margin")
 

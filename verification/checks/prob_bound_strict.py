@@ -3,8 +3,9 @@
 Judged at the noise scale ×10 (where the plain CBF can fall below the certificate), with the
 plain CBF (Δ̂ ≡ 0, no margin) and DDSCBF-GP without its margin as negative controls on the same
 states and Brownian paths; the pinned-noise run is reported beside it. Proposition 1's hypothesis
-(sup_{u∈U} Âh ≥ σ + ε on C) is a gate: where it fails on more than 1% of C, or more than 1% of the
-simulated steps fall back to the most-safe input, the check is inconclusive with that reason.
+(sup_{u∈U} Âh ≥ σ + ε at every x ∈ C) is a gate: where it fails at any point of the grid of C, or more
+than 1% of the simulated steps fall back to the most-safe input, the check is inconclusive with that
+reason (the theorem does not apply, so a shortfall is no contradiction).
 """
 
 from __future__ import annotations
@@ -32,9 +33,10 @@ def _gate(eps):
         share = sum(r["fallbacks"] for r in rows) / max(sum(r["steps"] for r in rows), 1)
         why = []
         if hyp["fraction_infeasible"] > GATE_INFEASIBLE:
+            where = " (including the maximiser of h, where ∇h = 0)" if hyp["infeasible_at_argmax_h"] else ""
             why.append(
-                f"Proposition 1's hypothesis sup_u Âh ≥ σ + ε fails on {100 * hyp['fraction_infeasible']:.1f}% "
-                f"of C (> {100 * GATE_INFEASIBLE:g}%)"
+                f"Proposition 1's hypothesis sup_u Âh ≥ σ + ε fails on {100 * hyp['fraction_infeasible']:.2f}% of C{where}; "
+                "it must hold at every x ∈ C"
             )
         if share > GATE_FALLBACK:
             why.append(
