@@ -23,10 +23,10 @@ class _App(typer.Typer):
     def __call__(self, *args, **kwargs):
         import sys
 
-        try:
-            import click
-        except ImportError:  # typer >= 0.2x vendors click
+        try:  # typer >= 0.2x vendors click: its exceptions, not those of a separately installed click
             from typer import _click as click
+        except ImportError:
+            import click
 
         aborts = tuple(t for t in (getattr(click.exceptions, "Abort", None), getattr(typer, "Abort", None)) if t)
         if kwargs.get("standalone_mode", True) is not True:

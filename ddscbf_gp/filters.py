@@ -28,7 +28,7 @@ import torch
 
 from ._checks import Controller, checked
 from .controllers import last_fallback
-from .errors import ConfigError
+from .errors import ConfigError, DomainError
 from .qp import QPResult, make_solver
 from .systems.base import System
 
@@ -136,7 +136,13 @@ class SafetyFilter:
         """h, L_f h, L_g h, Δ̂ and m at ``x (B, n)`` (one learner call)."""
         dyn, bar = self.system.dynamics, self.system.barrier
         grad = bar.gradient(x)
-        lf, lg = bar.lie(dyn.f(x), dyn.g(x), grad)
+        f, g = dyn.f(x), dyn.g(x)
+        bad = ~(torch.isfinite(f).all(-1) & torch.isfinite(g).flatten(1).all(-1))
+        if bool(bad.any()):
+            first = [round(v, 6) for v in x[bad][0].tolist()]
+            raise DomainError(f"f/g: the drift f(x), g(x) is NaN/inf at {int(bad.sum())} of {x.shape[0]} states of the "
+                              f"closed loop (first at x = {first}); the system's f and g must be finite on C")
+        lf, lg = bar.lie(f, g, grad)
         delta, margin = self.delta_fn(x)
         return ConstraintTerms(h=bar.value(x), lf=lf, lg=lg, delta=delta, margin=margin)
 
