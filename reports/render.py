@@ -437,7 +437,8 @@ class Report:
                 f"Sweep `{st['name']}` ({st['results']} of {st['tasks']} points finished, code {st['code']}): the safe-rate gap "
                 "DDSCBF-GP − SCBF against the number of one-step transitions N·n (the paper uses 10⁷). Each seed draws its own "
                 f"data, GP and Monte Carlo on common random numbers; the interval is a 95% Student-t interval over the {seeds} "
-                "seeds of the per-seed paired gaps. 'Within x pp' = the interval's lower end ≥ −x pp (non-inferiority).")},
+                "seeds of the per-seed paired gaps. 'Within x pp' = the whole interval inside ±x pp (equivalence; a large "
+                "positive gap is conservatism, not a match).")},
             self.figure("data_efficiency", study.figure(summ),
                         "DDSCBF-GP − SCBF (pp) against N·n, the better N/n split per budget, 95% t-intervals over seeds."),
             {"kind": "table", "id": "table-data-efficiency-budget", "caption": "Smallest budget N·n within 1 pp and 3 pp of SCBF",

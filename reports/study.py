@@ -6,8 +6,9 @@ runs K trajectories on common random numbers for both methods, so its paired gap
 ``d_s = rate(ddscbf-gp) − rate(scbf)`` is one draw of the gap over data realisations. Per (system,
 noise, estimator, margin, N, n) the table gives the mean of the d_s and a 95% Student-t interval over
 the seeds (the within-seed Wilson/paired intervals are narrower: they ignore the data's randomness).
-"Within x pp of SCBF" means non-inferiority at margin x: the interval's lower end is ≥ −x pp (a gap
-above zero — DDSCBF-GP safer than SCBF, e.g. through its margin — counts as within).
+"Within x pp of SCBF" is two-sided equivalence at margin x: the whole interval lies in [−x, +x] pp. A
+large positive gap (DDSCBF-GP much safer than the oracle, e.g. through a wide margin or a biased
+estimator) is conservatism, not a match, and does not count.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def summarise(results: list[dict]) -> dict:
         mine = [r for r in rows if tuple(r["group"].values()) == g]
         entry = {"group": dict(zip(GROUP, g, strict=True))}
         for x in (1, 3):
-            ok = [r["budget"] for r in mine if r["seeds"] > 1 and r["lo"] >= -x / 100]
+            ok = [r["budget"] for r in mine if r["seeds"] > 1 and r["lo"] >= -x / 100 and r["hi"] <= x / 100]
             entry[f"within_{x}pp"] = min(ok) if ok else None
         budgets.append(entry)
     return {"rows": rows, "budgets": budgets}

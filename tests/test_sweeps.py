@@ -281,13 +281,14 @@ def _result(exp, seed_gap, *, N=100, n=10, est="quadratic_variation", margin="le
 
 
 def test_study_summary_t_interval_and_smallest_budget():
-    """Seeds are the unit: mean gap ± t(0.975, S−1)·sd/√S; 'within x pp' = lower end ≥ −x pp."""
+    """Seeds are the unit: mean gap ± t(0.975, S−1)·sd/√S; 'within x pp' = the interval inside ±x pp."""
     from scipy import stats as sps
 
     from reports.render import Report
     from reports.study import summarise
 
-    gaps = {1000: [-0.10, -0.06, -0.08], 10_000: [-0.02, -0.01, -0.015], 100_000: [0.0, -0.002, 0.001]}
+    # 10³: far safer than SCBF (a conservative margin), which a one-sided rule would count as "within"
+    gaps = {1000: [0.20, 0.22, 0.21], 10_000: [-0.02, -0.01, -0.015], 100_000: [0.0, -0.002, 0.001]}
     res = [_result("pendulum", g, n=b // 100) for b, gs in gaps.items() for g in gs]
     s = summarise(res)
     row = next(r for r in s["rows"] if r["budget"] == 10_000)
@@ -295,6 +296,7 @@ def test_study_summary_t_interval_and_smallest_budget():
     assert abs(row["gap"] + 0.015) < 1e-12 and abs((row["hi"] - row["lo"]) / 2 - want) < 1e-12
     (b,) = s["budgets"]
     assert b["within_1pp"] == 100_000 and b["within_3pp"] == 10_000
+    assert next(r for r in s["rows"] if r["budget"] == 1000)["lo"] > 0.03  # counted out by the upper bound
     # a defect that pools the wrong way (e.g. the best seed only) would put 1 pp at 10⁴: it is not
     assert row["lo"] < -0.01
     rep = Report({"units": {}, "study": {"name": "t", "tasks": 9, "results": 9, "code": "x", "summary": s}})
