@@ -76,6 +76,13 @@ def as_inputs_like(u, B: int, p: int, single: bool, name: str = "u_nom") -> torc
     return t
 
 
+def last_fallback(ctrl) -> torch.Tensor | None:
+    """The ``(B,)`` mask of states where ``ctrl``'s last call could not meet its own specification (a
+    nominal-controller fallback), for controllers that report it (CLF-QP, the polynomial's CLF law); else None."""
+    fb = getattr(ctrl, "last_fallback", None)
+    return fb if isinstance(fb, torch.Tensor) else None
+
+
 def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
     """Wrap a user controller so a wrong shape or a NaN raises an error naming it."""
 
@@ -85,7 +92,7 @@ def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
             raise ConfigError(f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})")
         check_shape(u, (x.shape[0], p), f"{name} output u")
         check_finite(u, f"{name} output u")
-        wrapped.last_fallback = getattr(ctrl, "last_fallback", None)  # the nominal controller's own fallbacks
+        wrapped.last_fallback = last_fallback(ctrl)  # the nominal controller's own fallbacks
         return u
 
     wrapped.last_fallback = None

@@ -70,13 +70,6 @@ def clf_qp(
     return ctrl
 
 
-def last_fallback(ctrl) -> torch.Tensor | None:
-    """The ``(B,)`` mask of states where ``ctrl``'s last call could not meet its own specification (a
-    nominal-controller fallback), for controllers that report it (CLF-QP, the polynomial's CLF law); else None."""
-    fb = getattr(ctrl, "last_fallback", None)
-    return fb if isinstance(fb, torch.Tensor) else None
-
-
 NOMINAL_KINDS = ("system", "zero", "linear", "clf")
 
 

@@ -26,8 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import Controller, checked
-from .controllers import last_fallback
+from ._checks import Controller, checked, last_fallback
 from .errors import ConfigError, DomainError
 from .qp import QPResult, make_solver
 from .systems.base import System

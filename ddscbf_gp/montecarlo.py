@@ -213,7 +213,7 @@ def nominal_policy(system: System, controller: str = "nominal") -> Policy:
         return make_nominal(system, "zero")
     if system.nominal is None:
         raise ConfigError(f"controller: system {system.name} has no nominal controller; use 'zero' or give one")
-    from .controllers import last_fallback
+    from ._checks import last_fallback
 
     ctrl = make_nominal(system, "system")
     return lambda x: Action(u=system.dynamics.inputs.clip(ctrl(x)), nominal_fallback=last_fallback(ctrl))
