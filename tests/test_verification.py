@@ -120,6 +120,16 @@ def test_certificate_mutation(quick_ctx, name):
         assert res.verdict == "inconclusive" and "ddscbf-gp without margin" in res.reason
 
 
+@pytest.mark.statistical
+@pytest.mark.slow
+def test_strict_gate_polynomial(quick_poly):
+    """Proposition 1's hypothesis fails on ~20–30% of C of the polynomial system and almost every step
+    falls back: the strict check must be inconclusive with that reason (deterministic given the fit;
+    measured 20.6–30.2% of C and 98% of steps)."""
+    (res,) = run_checks(["prob_bound_strict"], context=quick_poly)
+    assert res.verdict == "inconclusive" and "Proposition 1's hypothesis" in res.gate_reason, _brief(res)
+
+
 def test_verdict_mapping():
     """pass needs the real thing to pass and every control to fail; a holding control or a gate → inconclusive."""
     real = dict(name="x", statistic=0.0, bound=1.0, passed=True)
