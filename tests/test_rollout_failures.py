@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from ddscbf_gp import Box, make_system
-from ddscbf_gp.controllers import clf_qp, last_fallback
+from ddscbf_gp._checks import last_fallback
+from ddscbf_gp.controllers import clf_qp
 from ddscbf_gp.montecarlo import Action, nominal_policy, rollout
 from ddscbf_gp.systems import load_system
 from ddscbf_gp.systems.polynomial import CLFNominal
