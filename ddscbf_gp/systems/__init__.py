@@ -12,6 +12,7 @@ from pathlib import Path
 from ..errors import SystemLoadError
 from .base import ControlAffineDynamics, DiffusionOracle, EulerMaruyamaSampler, System, make_system
 from .benchmark import benchmark_nd
+from .obstacles import obstacles
 from .pendulum import pendulum
 from .polynomial import clf_nominal, polynomial
 
@@ -21,6 +22,7 @@ BUILTIN: dict[str, Callable[..., System]] = {
     "benchmark2d": lambda noise_scale=1.0: benchmark_nd(2, noise_scale),
     "benchmark4d": lambda noise_scale=1.0: benchmark_nd(4, noise_scale),
     "benchmark8d": lambda noise_scale=1.0: benchmark_nd(8, noise_scale),
+    "obstacles": obstacles,
 }
 
 __all__ = [
@@ -33,6 +35,7 @@ __all__ = [
     "clf_nominal",
     "load_system",
     "make_system",
+    "obstacles",
     "pendulum",
     "polynomial",
 ]

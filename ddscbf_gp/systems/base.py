@@ -133,6 +133,9 @@ class System:
     nominal: TensorFn | None = None
     description: str = ""
     params: dict = field(default_factory=dict)
+    #: the barriers of a multi-barrier system (``barrier`` is then their composite ``min_j h_j``); empty
+    #: for a single-barrier system. See :mod:`ddscbf_gp.multibarrier`.
+    barriers: tuple = ()
 
     @property
     def n(self) -> int:
@@ -182,7 +185,7 @@ def make_system(
     name: str,
     f: TensorFn,
     g: TensorFn,
-    h: TensorFn,
+    h: TensorFn | None = None,
     domain: Box | tuple,
     inputs: Box | tuple,
     b: TensorFn | None = None,
@@ -193,6 +196,7 @@ def make_system(
     sup_h: float | None = None,
     description: str = "",
     params: dict | None = None,
+    barriers: list | tuple | None = None,
 ) -> System:
     """Build and validate a :class:`System` from plain batched torch callables.
 
@@ -200,6 +204,9 @@ def make_system(
     ``h: (B, n) -> (B,)``, ``nominal: (B, n) -> (B, p)``. ``domain``/``inputs`` are boxes
     (a :class:`Box` or a ``(low, high)`` pair). Every callable is probed on a dummy batch of X;
     a wrong shape, a non-finite output or a missing piece raises an error naming the function.
+
+    ``barriers``: instead of ``h``, several :class:`~ddscbf_gp.multibarrier.BarrierSpec` (safe where every
+    ``h_j >= 0``); each is probed like ``h`` and ``System.barrier`` becomes their composite ``min_j h_j``.
     """
     domain = domain if isinstance(domain, Box) else Box(low=domain[0], high=domain[1])
     inputs = inputs if isinstance(inputs, Box) else Box(low=inputs[0], high=inputs[1])
@@ -222,10 +229,16 @@ def make_system(
         d = int(noise_dim)
     dyn = ControlAffineDynamics(f=f, g=g, domain=domain, inputs=inputs, d=d)
     dyn.validate(probe)
-    _probe(h, probe, ("B",), "h")
     if nominal is not None:
         _probe(nominal, probe, ("B", inputs.dim), "nominal")
-    barrier = Barrier(h, domain=domain, grad=h_grad, hessian=h_hessian, sup_value=sup_h, name=f"{name}.h")
+    specs = _barrier_specs(barriers, h, (h_grad, h_hessian, sup_h), probe, domain.dim)
+    if specs:
+        from ..multibarrier import composite_barrier
+
+        barrier = composite_barrier(specs, domain, name=f"{name}.min")
+    else:
+        _probe(h, probe, ("B",), "h")
+        barrier = Barrier(h, domain=domain, grad=h_grad, hessian=h_hessian, sup_value=sup_h, name=f"{name}.h")
     if not (barrier.value(domain.grid(max(3, int(round(4096 ** (1 / domain.dim)))))) >= 0).any():
         raise ConfigError(f"h: no point of a grid of X has h >= 0; the safe set C of system {name} looks empty")
     oracle = DiffusionOracle(b, n=domain.dim, d=d) if b is not None else None
@@ -237,4 +250,27 @@ def make_system(
         nominal=nominal,
         description=description,
         params=dict(params or {}),
+        barriers=specs,
     )
+
+
+def _barrier_specs(barriers, h, single_extras, probe: torch.Tensor, n: int) -> tuple:
+    """Validate ``barriers`` (or ``()`` for the single-``h`` path); probe every h_j and analytic derivative."""
+    if barriers is None:
+        return ()
+    from ..multibarrier import BarrierSpec
+
+    if h is not None or any(e is not None for e in single_extras):
+        raise ConfigError("barriers: give either h (with h_grad, h_hessian, sup_h) or barriers=[...], not both")
+    specs = tuple(barriers)
+    if not specs:
+        raise ConfigError("barriers: got an empty list; give at least one BarrierSpec or use h=")
+    for j, spec in enumerate(specs):
+        if not isinstance(spec, BarrierSpec):
+            raise ConfigError(f"barriers[{j}]: got {type(spec).__name__}, expected a ddscbf_gp.multibarrier.BarrierSpec")
+        _probe(spec.h, probe, ("B",), f"barrier {spec.name} h")
+        if spec.grad is not None:
+            _probe(spec.grad, probe, ("B", n), f"barrier {spec.name} grad")
+        if spec.hessian is not None:
+            _probe(spec.hessian, probe, ("B", n, n), f"barrier {spec.name} hessian")
+    return specs
