@@ -173,10 +173,16 @@ def ball(center: Sequence[float], radius: float, *, n: int, coords: Sequence[int
     )
 
 
-def box_limits(low: Sequence[float], high: Sequence[float], *, n: int, coords: Sequence[int], name: str, degree: int = 1, **gains) -> list[BarrierSpec]:
-    """One affine barrier per face of the box ``low ≤ x_S ≤ high``: ``x_i − low_i ≥ 0`` and ``high_i − x_i ≥ 0``.
+def box_limits(
+    low: Sequence[float], high: Sequence[float], *, n: int, coords: Sequence[int], name: str, degree: int = 1,
+    quadratic: bool = False, **gains,
+) -> list[BarrierSpec]:
+    """Box limits ``low ≤ x_S ≤ high``.
 
-    Names are ``{name}.{i}.lo`` / ``{name}.{i}.hi`` with ``i`` the state index. ∇²h = 0.
+    Default: one affine barrier per face, ``x_i − low_i ≥ 0`` (``{name}.{i}.lo``) and ``high_i − x_i ≥ 0``
+    (``{name}.{i}.hi``), ``i`` the state index; ∇²h = 0, so these carry no Itô term (Δ ≡ 0).
+    ``quadratic=True``: one concave barrier per coordinate, ``h = (x_i − low_i)(high_i − x_i)`` (``{name}.{i}``),
+    ∇²h = −2 on the diagonal entry, whose Itô term ``−Σ_ii`` the stochastic filters can compensate.
     """
     idx = _coords(coords, n, f"box_limits {name!r}")
     lo, hi = (torch.as_tensor(list(v), dtype=torch.float64) for v in (low, high))
@@ -186,9 +192,32 @@ def box_limits(low: Sequence[float], high: Sequence[float], *, n: int, coords: S
         raise ConfigError(f"box_limits {name!r}: need low < high in every coordinate; got low={lo.tolist()}, high={hi.tolist()}")
     out = []
     for i, l_, h_ in zip(idx.tolist(), lo.tolist(), hi.tolist(), strict=True):
+        if quadratic:
+            out.append(_axis_quadratic(i, l_, h_, n=n, name=f"{name}.{i}", degree=degree, **gains))
+            continue
         out.append(half_space([-1.0], -l_, n=n, coords=[i], name=f"{name}.{i}.lo", degree=degree, **gains))
         out.append(half_space([1.0], h_, n=n, coords=[i], name=f"{name}.{i}.hi", degree=degree, **gains))
     return out
+
+
+def _axis_quadratic(i: int, lo: float, hi: float, *, n: int, name: str, degree: int, **gains) -> BarrierSpec:
+    """``h = (x_i − lo)(hi − x_i)`` with analytic ∇h = (lo + hi − 2x_i) e_i and ∇²h = −2 e_i e_iᵀ."""
+
+    def h(x):
+        return (x[:, i] - lo) * (hi - x[:, i])
+
+    def grad(x):
+        _check_n(x, n, name)
+        out = x.new_zeros(x.shape[0], n)
+        out[:, i] = lo + hi - 2 * x[:, i]
+        return out
+
+    def hess(x):
+        out = x.new_zeros(x.shape[0], n, n)
+        out[:, i, i] = -2.0
+        return out
+
+    return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
 def composite_barrier(specs: Sequence[BarrierSpec], domain: Box, *, name: str = "min") -> Barrier:

@@ -253,7 +253,7 @@ class ElasticPiqpSolver:
             if solver.solve() == piqp.PIQP_SOLVED:
                 x[b], ok[b] = solver.result.x, True
         kw = {"dtype": batch.u_nom.dtype, "device": batch.u_nom.device}
-        u = torch.as_tensor(x[:, :p], **kw)
+        u = torch.as_tensor(x[:, :p], **kw).clamp(batch.lo, batch.hi)  # interior-point iterates sit ~1e-10 outside
         slack = torch.as_tensor(x[:, p:], **kw).clamp_min(0)
         fallback = torch.as_tensor(~ok, device=kw["device"])
         if bool(fallback.any()):

@@ -7,10 +7,9 @@ state-dependent intensities that grow in the corridor between the obstacles,
 
 Barriers (safe where all are ≥ 0):
 - two disc obstacles on the positions, ``h = |p − c|² − r²``, relative degree 2 (``L_g h ≡ 0``);
-- a speed limit ``h = v_max² − |v|²``, relative degree 1 (a disc in velocity; its Itô term
-  ``−tr Σ_vv < 0`` is what separates the CBF from the SCBF);
-- speed limits per axis, ``|v_i| ≤ v_box`` (one affine face each, relative degree 1; linear faces
-  carry no Itô term).
+- speed limits per axis, ``|v_i| ≤ v_box`` as the concave boxes ``h = (v_i + v_box)(v_box − v_i)``,
+  relative degree 1. Their Itô term ``−Σ_vv,ii < 0`` is what separates the CBF from the SCBF (affine
+  faces, ``box_limits(quadratic=False)``, carry none: there CBF and SCBF coincide).
 The nominal controller is a saturated PD law to the goal, ``u = −k_p(p − goal) − k_d v``.
 """
 
@@ -28,21 +27,20 @@ from .base import System, make_system
 START = (0.0, 0.0)
 GOAL = (4.0, 0.0)
 OBSTACLES = (((1.6, 0.45), 0.5), ((2.6, -0.45), 0.5))
-V_MAX = 1.0
-V_BOX = 0.9
+V_BOX = 1.0
 U_MAX = 2.0
 
 
 def obstacles(
     noise_scale: float = 1.0,
     *,
-    s_p: float = 0.02,
+    s_p: float = 0.005,
     s_v: float = 0.12,
     kp: float = 1.0,
     kd: float = 1.5,
-    alpha1: float = 2.0,
-    alpha2: float = 2.0,
-    alpha_speed: float = 1.0,
+    alpha1: float = 1.0,
+    alpha2: float = 1.0,
+    alpha_speed: float = 0.2,
 ) -> System:
     """The ``obstacles`` system at ``noise_scale`` × (s_p, s_v)."""
     if not (math.isfinite(noise_scale) and noise_scale >= 0):
@@ -72,8 +70,7 @@ def obstacles(
         ball(c, r, n=4, coords=[0, 1], name=f"disc{j + 1}", degree=2, alpha1=alpha1, alpha2=alpha2)
         for j, (c, r) in enumerate(OBSTACLES)
     ]
-    barriers.append(ball((0.0, 0.0), V_MAX, n=4, coords=[2, 3], name="speed", inside=True, degree=1, alpha=alpha_speed))
-    barriers += box_limits((-V_BOX, -V_BOX), (V_BOX, V_BOX), n=4, coords=[2, 3], name="vbox", alpha=alpha_speed)
+    barriers += box_limits((-V_BOX, -V_BOX), (V_BOX, V_BOX), n=4, coords=[2, 3], name="speed", quadratic=True, alpha=alpha_speed)
     return make_system(
         name="obstacles",
         f=f,
@@ -83,10 +80,10 @@ def obstacles(
         domain=Box(low=(-1.0, -2.0, -1.5, -1.5), high=(5.5, 2.0, 1.5, 1.5)),
         inputs=Box(low=(-U_MAX, -U_MAX), high=(U_MAX, U_MAX)),
         nominal=nominal,
-        description="planar double integrator, two disc obstacles (degree 2), speed limits (degree 1)",
+        description="planar double integrator, two disc obstacles (degree 2), per-axis speed limits (degree 1)",
         params={"noise_scale": noise_scale, "s_p": s_p, "s_v": s_v, "kp": kp, "kd": kd, "alpha1": alpha1,
                 "alpha2": alpha2, "alpha_speed": alpha_speed, "goal": list(GOAL), "start": list(START),
-                "obstacles": [[list(c), r] for c, r in OBSTACLES], "v_max": V_MAX, "v_box": V_BOX, "u_max": U_MAX},
+                "obstacles": [[list(c), r] for c, r in OBSTACLES], "v_box": V_BOX, "u_max": U_MAX},
     )
 
 
