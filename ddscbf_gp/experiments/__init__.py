@@ -34,15 +34,16 @@ PINNED = ("pendulum", "polynomial-s010", "polynomial-s015")
 @dataclass(frozen=True, kw_only=True)
 class X0Config:
     """Initial states: ``uniform`` in {h ≥ h_min} ∩ X, or ``nominal_unsafe``: uniform in C among the
-    states from which the noise-free nominal controller alone leaves C within ``horizon`` seconds."""
+    states from which the noise-free nominal controller alone leaves C within ``horizon`` seconds, or
+    ``start``: a multi-barrier system's own start distribution (see ``experiments.multi``)."""
 
     kind: str = "uniform"
     h_min: float = 0.0
     horizon: float | None = None
 
     def __post_init__(self):
-        if self.kind not in ("uniform", "nominal_unsafe"):
-            raise ConfigError(f"x0.kind: got {self.kind!r}, expected 'uniform' or 'nominal_unsafe'")
+        if self.kind not in ("uniform", "nominal_unsafe", "start"):
+            raise ConfigError(f"x0.kind: got {self.kind!r}, expected 'uniform', 'nominal_unsafe' or 'start'")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -218,6 +219,8 @@ def initial_states(exp: Experiment, system: System, nominal: Controller) -> torc
     h_min = max(exp.x0.h_min, 1e-9)
     if exp.x0.kind == "uniform":
         return system.barrier.sample(K, gen, h_min=h_min)
+    if exp.x0.kind == "start":
+        raise ConfigError("x0.kind: 'start' needs a multi-barrier system with a start distribution; use 'uniform'")
     horizon = exp.x0.horizon or exp.horizon
     pol = lambda x: system.dynamics.inputs.clip(nominal(x))  # noqa: E731
     kept, have = [], 0
@@ -311,6 +314,10 @@ def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False) 
     timings: dict[str, float] = {}
     t = time.perf_counter()
     system = load_system(exp.system, noise_scale=exp.noise_scale)
+    if system.barriers:  # several barriers: per-barrier models and the m-constraint filter
+        from .multi import run_multi_experiment
+
+        return run_multi_experiment(exp, system=system, record=record, progress=progress)
     d = exp.data
     ds = collect(
         system,

@@ -39,8 +39,8 @@ def obstacles(
     kp: float = 1.0,
     kd: float = 1.5,
     alpha1: float = 1.0,
-    alpha2: float = 1.0,
-    alpha_speed: float = 0.2,
+    alpha2: float = 5.0,
+    alpha_speed: float = 0.05,
 ) -> System:
     """The ``obstacles`` system at ``noise_scale`` × (s_p, s_v)."""
     if not (math.isfinite(noise_scale) and noise_scale >= 0):
