@@ -175,7 +175,7 @@ def ball(center: Sequence[float], radius: float, *, n: int, coords: Sequence[int
 
 def box_limits(
     low: Sequence[float], high: Sequence[float], *, n: int, coords: Sequence[int], name: str, degree: int = 1,
-    quadratic: bool = False, **gains,
+    quadratic: bool = False, sharpness: float | None = None, **gains,
 ) -> list[BarrierSpec]:
     """Box limits ``low ≤ x_S ≤ high``.
 
@@ -183,7 +183,14 @@ def box_limits(
     (``{name}.{i}.hi``), ``i`` the state index; ∇²h = 0, so these carry no Itô term (Δ ≡ 0).
     ``quadratic=True``: one concave barrier per coordinate, ``h = (x_i − low_i)(high_i − x_i)`` (``{name}.{i}``),
     ∇²h = −2 on the diagonal entry, whose Itô term ``−Σ_ii`` the stochastic filters can compensate.
+    ``sharpness=k``: one concave exponential barrier per face, ``h = 1 − exp(k(x_i − high_i))`` and
+    ``h = 1 − exp(k(low_i − x_i))`` (same names as the affine faces): the same safe set, curvature/slope
+    ratio ``k`` at the face, so the Itô term ``−½k²e^{…}Σ_ii`` is large against the slope.
     """
+    if sharpness is not None and quadratic:
+        raise ConfigError(f"box_limits {name!r}: give quadratic=True or sharpness=k, not both")
+    if sharpness is not None and not (isinstance(sharpness, (int, float)) and math.isfinite(sharpness) and sharpness > 0):
+        raise ConfigError(f"box_limits {name!r}: sharpness got {sharpness!r}, expected a finite number > 0")
     idx = _coords(coords, n, f"box_limits {name!r}")
     lo, hi = (torch.as_tensor(list(v), dtype=torch.float64) for v in (low, high))
     if lo.shape != (idx.numel(),) or hi.shape != lo.shape:
@@ -194,6 +201,10 @@ def box_limits(
     for i, l_, h_ in zip(idx.tolist(), lo.tolist(), hi.tolist(), strict=True):
         if quadratic:
             out.append(_axis_quadratic(i, l_, h_, n=n, name=f"{name}.{i}", degree=degree, **gains))
+            continue
+        if sharpness is not None:
+            out.append(_exp_face(i, l_, -1.0, sharpness, n=n, name=f"{name}.{i}.lo", degree=degree, **gains))
+            out.append(_exp_face(i, h_, 1.0, sharpness, n=n, name=f"{name}.{i}.hi", degree=degree, **gains))
             continue
         out.append(half_space([-1.0], -l_, n=n, coords=[i], name=f"{name}.{i}.lo", degree=degree, **gains))
         out.append(half_space([1.0], h_, n=n, coords=[i], name=f"{name}.{i}.hi", degree=degree, **gains))
@@ -215,6 +226,29 @@ def _axis_quadratic(i: int, lo: float, hi: float, *, n: int, name: str, degree: 
     def hess(x):
         out = x.new_zeros(x.shape[0], n, n)
         out[:, i, i] = -2.0
+        return out
+
+    return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
+
+
+def _exp_face(i: int, bound: float, sign: float, k: float, *, n: int, name: str, degree: int, **gains) -> BarrierSpec:
+    """``h = 1 − exp(k·sign·(x_i − bound))``: safe on the side ``sign·(x_i − bound) ≤ 0``; analytic derivatives."""
+
+    def e(x):
+        return torch.exp(k * sign * (x[:, i] - bound))
+
+    def h(x):
+        return 1.0 - e(x)
+
+    def grad(x):
+        _check_n(x, n, name)
+        out = x.new_zeros(x.shape[0], n)
+        out[:, i] = -k * sign * e(x)
+        return out
+
+    def hess(x):
+        out = x.new_zeros(x.shape[0], n, n)
+        out[:, i, i] = -(k**2) * e(x)
         return out
 
     return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)

@@ -1,0 +1,170 @@
+"""Several barriers: factories, make_system(barriers=...), the degree check, the relative-degree-2 filter."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+from ddscbf_gp import Box, make_system
+from ddscbf_gp.barrier import Barrier
+from ddscbf_gp.errors import ConfigError, ShapeError
+from ddscbf_gp.filters import FilterConfig
+from ddscbf_gp.montecarlo import nominal_policy, rollout
+from ddscbf_gp.multibarrier import BarrierSpec, ball, box_limits, ellipsoid, first_violated, half_space
+from ddscbf_gp.multifilter import MultiBarrierFilter, cbf_terms, degree_warning, make_multi_filter, oracle_terms
+from ddscbf_gp.systems.obstacles import obstacles, start_states
+
+DOM = Box(low=(-2.0, -2.0, -1.5, -1.5), high=(3.0, 2.0, 1.5, 1.5))
+
+
+def _specs():
+    Q = torch.tensor([[2.0, 0.3], [0.3, 1.0]], dtype=torch.float64)
+    return [
+        half_space([1.0, -2.0], 0.5, n=4, coords=[0, 3], name="hs"),
+        ellipsoid([0.2, -0.1], Q, n=4, coords=[1, 2], name="ell_out"),
+        ellipsoid([0.2, -0.1], Q, n=4, coords=[0, 1], name="ell_in", inside=True),
+        ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc"),
+        *box_limits([-1.0], [1.0], n=4, coords=[2], name="box"),
+        *box_limits([-1.0, -0.5], [1.0, 0.8], n=4, coords=[2, 3], name="qbox", quadratic=True),
+        *box_limits([-1.0, -0.5], [1.0, 0.8], n=4, coords=[2, 3], name="ebox", sharpness=3.0),
+    ]
+
+
+def test_factories_analytic_derivatives_match_autograd():
+    """Analytic ∇h and ∇²h of every factory equal autograd's at 200 random states (to 1e-12). Catches a
+    dropped factor 2, a sign flip of the keep-in form, or derivatives written into the wrong coordinates."""
+    x = DOM.uniform(200, torch.Generator().manual_seed(0))
+    for spec in _specs():
+        ev = Barrier(spec.h, domain=DOM, name=spec.name).autograd(x)
+        assert torch.allclose(spec.grad(x), ev.grad, atol=1e-12), spec.name
+        assert torch.allclose(spec.hessian(x), ev.hess, atol=1e-12), spec.name
+
+
+def test_factory_values_and_signs():
+    x = torch.tensor([[1.0, 0.5, 0.0, 0.0], [3.0, 0.5, 2.0, 0.0]], dtype=torch.float64)
+    disc = ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="d")
+    assert torch.allclose(disc.h(x), torch.tensor([-0.49, 4 - 0.49], dtype=torch.float64))
+    keep_in = ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="d", inside=True)
+    assert torch.allclose(keep_in.h(x), -disc.h(x))
+    lo, hi = box_limits([-1.0], [1.0], n=4, coords=[2], name="b")
+    assert (lo.name, hi.name) == ("b.2.lo", "b.2.hi")
+    assert torch.allclose(lo.h(x), torch.tensor([1.0, 3.0], dtype=torch.float64))
+    assert torch.allclose(hi.h(x), torch.tensor([1.0, -1.0], dtype=torch.float64))
+
+
+def test_factory_errors_name_the_parameter():
+    with pytest.raises(ShapeError, match="center"):
+        ball([0.0], 1.0, n=4, coords=[0, 1], name="d")
+    with pytest.raises(ConfigError, match="radius"):
+        ball([0.0, 0.0], -1.0, n=4, coords=[0, 1], name="d")
+    with pytest.raises(ConfigError, match="coords"):
+        ball([0.0, 0.0], 1.0, n=4, coords=[0, 7], name="d")
+    with pytest.raises(ConfigError, match="positive definite"):
+        ellipsoid([0.0, 0.0], [[1.0, 0.0], [0.0, -1.0]], n=4, coords=[0, 1], name="e")
+    with pytest.raises(ConfigError, match="degree"):
+        BarrierSpec(h=lambda x: x[:, 0], name="h", degree=3)
+    with pytest.raises(ConfigError, match="alpha1"):
+        BarrierSpec(h=lambda x: x[:, 0], name="h", degree=2, alpha1=0.0)
+    with pytest.raises(ConfigError, match="low < high"):
+        box_limits([1.0], [0.0], n=4, coords=[2], name="b")
+
+
+def _di(barriers=None, h=None, **kw):
+    f = lambda x: torch.cat([x[:, 2:], torch.zeros_like(x[:, 2:])], -1)  # noqa: E731
+    g = lambda x: torch.cat([torch.zeros(x.shape[0], 2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)], 1)  # noqa: E731
+    b = lambda x: 0.1 * torch.eye(4, dtype=x.dtype).expand(x.shape[0], 4, 4)  # noqa: E731
+    return make_system(name="di", f=f, g=g, b=b, h=h, barriers=barriers, domain=DOM, inputs=Box(low=(-1.0, -1.0), high=(1.0, 1.0)), **kw)
+
+
+def test_make_system_with_barriers_composite_safe_set():
+    """C is the intersection: the composite h is min_j h_j, and first_violated names the most violated barrier."""
+    specs = [ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc", degree=2),
+             *box_limits([-1.0], [1.0], n=4, coords=[2], name="vx")]
+    sysm = _di(barriers=specs)
+    assert sysm.barriers == tuple(specs)
+    x = DOM.uniform(500, torch.Generator().manual_seed(1))
+    vals = torch.stack([s.h(x) for s in specs], -1)
+    assert torch.equal(sysm.barrier.value(x), vals.amin(-1))
+    fv = first_violated(specs, x)
+    assert torch.equal(fv >= 0, (vals <= 0).any(-1))
+    assert torch.equal(fv[fv >= 0], vals.argmin(-1)[fv >= 0])
+    assert _di(h=lambda x: 1 - x[:, 0] ** 2).barriers == ()
+
+
+def test_make_system_barrier_errors():
+    spec = ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc")
+    with pytest.raises(ConfigError, match="either h"):
+        _di(barriers=[spec], h=lambda x: x[:, 0])
+    with pytest.raises(ConfigError, match="repeat"):
+        _di(barriers=[spec, spec])
+    with pytest.raises(ShapeError, match="barrier bad h"):
+        _di(barriers=[BarrierSpec(h=lambda x: x[:, :2], name="bad")])
+    with pytest.raises(ConfigError, match="barriers\\[0\\]"):
+        _di(barriers=[lambda x: x[:, 0]])
+
+
+def test_degree_warning_flags_position_barrier_declared_degree_one():
+    """A disc on the positions of a double integrator has L_g h ≡ 0: declared degree 1 it warns, degree 2 it
+    does not, and a velocity limit (L_g h ≠ 0) never does."""
+    disc1 = ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc")
+    disc2 = ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc", degree=2)
+    vx = box_limits([-1.0], [1.0], n=4, coords=[2], name="vx", quadratic=True)
+    sysm = _di(barriers=[disc1, *vx])
+    with pytest.warns(UserWarning, match="disc.*degree=2"):
+        msgs = degree_warning(sysm, sysm.barriers, points=300)
+    assert len(msgs) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert degree_warning(_di(barriers=[disc2, *vx]), [disc2, *vx], points=300) == []
+
+
+def test_oracle_psi_term_matches_full_hessian():
+    """The oracle's ½Σ_k b_kᵀ∇²ψ b_k (Hessian-vector products) equals ½tr(bbᵀ∇²ψ) from ψ's full autograd
+    Hessian, on the obstacles system (ψ contains the true Δ_h, so ∇²ψ involves third derivatives of b's
+    state dependence). Catches a missing column, a missing ½ or HVPs taken along the wrong vectors."""
+    sysm = obstacles(noise_scale=2.0)
+    spec = sysm.barriers[0]
+    filt = MultiBarrierFilter(sysm, sysm.nominal, [spec], [oracle_terms(sysm, spec)], FilterConfig(qp="piqp"), name="scbf", check_degree=False)
+    psi = filt.psi(spec, filt.terms[0])
+    x = sysm.barrier.sample(64, torch.Generator().manual_seed(3))
+    got, _ = filt.terms[0].second(x, psi)
+    H = Barrier(psi, domain=sysm.dynamics.domain, name="psi").autograd(x).hess
+    b = sysm.oracle.b(x)
+    want = 0.5 * torch.einsum("bnd,bnm,bmd->b", b, H, b)
+    assert torch.allclose(got, want, rtol=1e-10, atol=1e-14)
+    assert float(want.abs().max()) > 0
+
+
+@pytest.mark.parametrize("method", ["cbf", "scbf"])
+def test_degree_two_filter_keeps_discs_noise_free(method):
+    """Noise-free (b = 0), the relative-degree-2 filter keeps both discs (and the speed limits) on every one of
+    40 trajectories from the start region for 8 s, while the unfiltered nominal controller hits a disc on a
+    large share of them (so the test can fail: a degree-1 treatment of the discs, L_g h ≡ 0, cannot stop them)."""
+    sysm = obstacles(noise_scale=1.0)
+    x0 = start_states(40, torch.Generator().manual_seed(5))
+    free = rollout(sysm, nominal_policy(sysm), x0, dt=0.01, horizon=8.0, seed=0, noise=False)
+    assert (~free.safe).mean() > 0.3
+    filt = make_multi_filter(method, sysm, sysm.nominal, FilterConfig(qp="piqp"))
+    res = rollout(sysm, filt, x0, dt=0.01, horizon=8.0, seed=0, noise=False)
+    assert bool(res.safe.all())
+    assert float(res.min_h.min()) > 0
+    assert filt.stats["fallback"] == 0
+
+
+def test_per_constraint_fallback_counts():
+    """Two contradicting velocity limits (v_x ≤ −0.5 and v_x ≥ 0.5): every step falls back, and only the
+    constraint still violated at the most-safe input is counted."""
+    lo = half_space([1.0], -0.5, n=4, coords=[2], name="vmax")  # −0.5 − v_x ≥ 0
+    hi = half_space([-1.0], -0.5, n=4, coords=[2], name="vmin")  # v_x − 0.5 ≥ 0
+    far = half_space([1.0], 100.0, n=4, coords=[3], name="far")
+    sysm = _di(barriers=[far], nominal=lambda x: torch.zeros(x.shape[0], 2, dtype=x.dtype))
+    filt = MultiBarrierFilter(sysm, sysm.nominal, [lo, hi, far], [cbf_terms(s) for s in (lo, hi, far)], FilterConfig(qp="piqp", alpha=1.0), name="cbf")
+    x = torch.zeros(7, 4, dtype=torch.float64)
+    act = filt(x)
+    assert bool(act.fallback.all())
+    st = filt.stats_dict()
+    assert st["steps"] == 7 and st["fallback"] == 7
+    assert st["fallback_by_constraint"]["far"] == 0
+    assert st["fallback_by_constraint"]["vmax"] + st["fallback_by_constraint"]["vmin"] >= 7
