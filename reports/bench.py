@@ -40,7 +40,7 @@ from pathlib import Path
 import torch
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "bench.json"
-TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "machine", "targets", "provenance")
+TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "multi_constraint", "machine", "targets", "provenance")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -84,6 +84,9 @@ class Sizes:
     scale_dims: tuple[int, ...] = (2, 4, 8)
     scale_dim_K: int = 1_000
     scale_steps: int = 200
+    # 6. several constraints (bench_multi_constraint)
+    mc_trajectories: int = 1_000
+    mc_steps: int = 20
 
     @classmethod
     def full(cls) -> Sizes:
@@ -114,6 +117,8 @@ class Sizes:
             scale_K=(20, 50, 100),
             scale_dim_K=50,
             scale_steps=10,
+            mc_trajectories=40,
+            mc_steps=2,
         )
 
 
@@ -428,6 +433,37 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
+def bench_multi_constraint(sz: Sizes) -> dict:
+    """Stage 6: closed-loop cost per state of the m-constraint PIQP filter (m = 1, 2, 5) against the exact m = 1 path.
+
+    The ``obstacles`` system with the CBF terms (no learning): m = 1 is disc 1 (relative degree 2), m = 2 both
+    discs, m = 5 both discs and three exponential speed faces; the exact path solves the same m = 1 problem.
+    """
+    import dataclasses
+
+    from ddscbf_gp.filters import FilterConfig
+    from ddscbf_gp.montecarlo import rollout
+    from ddscbf_gp.multibarrier import composite_barrier
+    from ddscbf_gp.multifilter import make_multi_filter
+    from ddscbf_gp.systems.obstacles import obstacles, start_states
+
+    full = obstacles(noise_scale=1.0)
+    K, steps = sz.mc_trajectories, sz.mc_steps
+    x0 = start_states(K, torch.Generator().manual_seed(0))
+    out: dict = {"system": "obstacles", "method": "cbf", "trajectories": K, "steps": steps, "per_state_us": {}, "timing": {}}
+    for label, m, qp in (("exact_m1", 1, "exact"), ("piqp_m1", 1, "piqp"), ("piqp_m2", 2, "piqp"), ("piqp_m5", 5, "piqp")):
+        specs = full.barriers[:m]
+        system = dataclasses.replace(full, barriers=specs, barrier=composite_barrier(specs, full.dynamics.domain))
+        filt = make_multi_filter("cbf", system, system.nominal, FilterConfig(qp=qp), check_degree=False)
+        stats, _ = timed(lambda system=system, filt=filt: rollout(system, filt, x0, dt=0.01, horizon=steps * 0.01, seed=1),
+                         repeats=sz.repeats, warmup=sz.warmup)
+        out["timing"][label] = stats
+        out["per_state_us"][label] = stats["median"] / (K * steps) * 1e6
+    out["ratio_to_exact_m1"] = {k: v / out["per_state_us"]["exact_m1"] for k, v in out["per_state_us"].items()}
+    out["note"] = "per state = one trajectory step (constraints by autograd, the QP, the Euler–Maruyama step)"
+    return out
+
+
 def targets(result: dict, sz: Sizes) -> dict:
     fit = result["gp"]["fit_seconds"]
     at = "5000" if "5000" in fit else str(next((n for n in sz.fit_N if n > sz.sparse_threshold), sz.fit_N[-1]))
@@ -572,6 +608,8 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         result["closed_loop"] = bench_closed_loop(sz, system, gp, margin)
         log("scaling")
         result["scaling"] = bench_scaling(sz, system, gp, margin)
+        log("multi constraint")
+        result["multi_constraint"] = bench_multi_constraint(sz)
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     machine["note"] = "timings are wall-clock medians; the machine may be shared (see loadavg)"
     result["machine"] = machine
