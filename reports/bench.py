@@ -437,22 +437,23 @@ def bench_multi_constraint(sz: Sizes) -> dict:
     """Stage 6: closed-loop cost per state of the m-constraint PIQP filter (m = 1, 2, 5) against the exact m = 1 path.
 
     The ``obstacles`` system with the CBF terms (no learning): m = 1 is disc 1 (relative degree 2), m = 2 both
-    discs, m = 5 both discs and three exponential speed faces; the exact path solves the same m = 1 problem.
+    discs, m = 5 both discs and three affine speed faces |v_i| ≤ 1; the exact path solves the same m = 1 problem.
     """
     import dataclasses
 
     from ddscbf_gp.filters import FilterConfig
     from ddscbf_gp.montecarlo import rollout
-    from ddscbf_gp.multibarrier import composite_barrier
+    from ddscbf_gp.multibarrier import box_limits, composite_barrier
     from ddscbf_gp.multifilter import make_multi_filter
     from ddscbf_gp.systems.obstacles import obstacles, start_states
 
     full = obstacles(noise_scale=1.0)
+    pool = (*full.barriers[:2], *box_limits((-1.0, -1.0), (1.0, 1.0), n=4, coords=[2, 3], name="v"))
     K, steps = sz.mc_trajectories, sz.mc_steps
     x0 = start_states(K, torch.Generator().manual_seed(0))
     out: dict = {"system": "obstacles", "method": "cbf", "trajectories": K, "steps": steps, "per_state_us": {}, "timing": {}}
     for label, m, qp in (("exact_m1", 1, "exact"), ("piqp_m1", 1, "piqp"), ("piqp_m2", 2, "piqp"), ("piqp_m5", 5, "piqp")):
-        specs = full.barriers[:m]
+        specs = pool[:m]
         system = dataclasses.replace(full, barriers=specs, barrier=composite_barrier(specs, full.dynamics.domain))
         filt = make_multi_filter("cbf", system, system.nominal, FilterConfig(qp=qp), check_degree=False)
         stats, _ = timed(lambda system=system, filt=filt: rollout(system, filt, x0, dt=0.01, horizon=steps * 0.01, seed=1),
