@@ -29,7 +29,15 @@ from .errors import ConfigError, ShapeError
 
 TensorFn = Callable[[torch.Tensor], torch.Tensor]
 
-__all__ = ["BarrierSpec", "half_space", "ellipsoid", "ball", "box_limits", "composite_barrier", "first_violated"]
+__all__ = [
+    "BarrierSpec",
+    "half_space",
+    "ellipsoid",
+    "ball",
+    "box_limits",
+    "composite_barrier",
+    "first_violated",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,14 +73,22 @@ class BarrierSpec:
         for key in ("alpha", "alpha1", "alpha2"):
             v = getattr(self, key)
             if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"barrier {self.name!r}: {key} got {v!r}, a class-K gain must be a finite number > 0")
+                raise ConfigError(
+                    f"barrier {self.name!r}: {key} got {v!r}, a class-K gain must be a finite number > 0"
+                )
 
     def barrier(self, domain: Box) -> Barrier:
         """This barrier as a :class:`~ddscbf_gp.barrier.Barrier` on the state box (value, ∇h, ∇²h, sampling)."""
         return Barrier(self.h, domain=domain, grad=self.grad, hessian=self.hessian, name=self.name)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "degree": self.degree, "alpha": self.alpha, "alpha1": self.alpha1, "alpha2": self.alpha2}
+        return {
+            "name": self.name,
+            "degree": self.degree,
+            "alpha": self.alpha,
+            "alpha1": self.alpha1,
+            "alpha2": self.alpha2,
+        }
 
 
 def _coords(coords: Sequence[int], n: int | None, what: str) -> torch.Tensor:
@@ -91,7 +107,16 @@ def _check_n(x: torch.Tensor, n: int, what: str) -> None:
         raise ShapeError(f"{what}: got x of shape {tuple(x.shape)}, expected (B, {n})")
 
 
-def half_space(normal: Sequence[float], offset: float, *, n: int, coords: Sequence[int] | None = None, name: str, degree: int = 1, **gains) -> BarrierSpec:
+def half_space(
+    normal: Sequence[float],
+    offset: float,
+    *,
+    n: int,
+    coords: Sequence[int] | None = None,
+    name: str,
+    degree: int = 1,
+    **gains,
+) -> BarrierSpec:
     """``h = offset − normalᵀ x_S`` (safe on the side ``normalᵀ x_S ≤ offset``); ∇²h = 0.
 
     ``coords``: the state indices S (default all n); ``normal`` has one entry per index of S.
@@ -99,7 +124,9 @@ def half_space(normal: Sequence[float], offset: float, *, n: int, coords: Sequen
     idx = _coords(range(n) if coords is None else coords, n, f"half_space {name!r}")
     a = torch.as_tensor(list(normal), dtype=torch.float64)
     if a.shape != (idx.numel(),):
-        raise ShapeError(f"half_space {name!r}: normal got shape {tuple(a.shape)}, expected ({idx.numel()},), one entry per coordinate")
+        raise ShapeError(
+            f"half_space {name!r}: normal got shape {tuple(a.shape)}, expected ({idx.numel()},), one entry per coordinate"
+        )
     if not (torch.isfinite(a).all() and float(a.abs().max()) > 0):
         raise ConfigError(f"half_space {name!r}: normal must be finite and nonzero; got {a.tolist()}")
     full = torch.zeros(n, dtype=torch.float64)
@@ -119,7 +146,17 @@ def half_space(normal: Sequence[float], offset: float, *, n: int, coords: Sequen
     return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
-def ellipsoid(center: Sequence[float], Q, *, n: int, coords: Sequence[int], name: str, inside: bool = False, degree: int = 1, **gains) -> BarrierSpec:
+def ellipsoid(
+    center: Sequence[float],
+    Q,
+    *,
+    n: int,
+    coords: Sequence[int],
+    name: str,
+    inside: bool = False,
+    degree: int = 1,
+    **gains,
+) -> BarrierSpec:
     """An ellipsoid ``E = {(x_S − c)ᵀQ(x_S − c) ≤ 1}`` on the coordinates S, ``Q`` symmetric positive definite.
 
     ``inside=False`` (an obstacle): ``h = (x_S − c)ᵀQ(x_S − c) − 1``, safe outside E;
@@ -131,11 +168,15 @@ def ellipsoid(center: Sequence[float], Q, *, n: int, coords: Sequence[int], name
     c = torch.as_tensor(list(center), dtype=torch.float64)
     Qt = torch.as_tensor(Q, dtype=torch.float64)
     if c.shape != (k,):
-        raise ShapeError(f"ellipsoid {name!r}: center got shape {tuple(c.shape)}, expected ({k},), one entry per coordinate")
+        raise ShapeError(
+            f"ellipsoid {name!r}: center got shape {tuple(c.shape)}, expected ({k},), one entry per coordinate"
+        )
     if Qt.shape != (k, k):
         raise ShapeError(f"ellipsoid {name!r}: Q got shape {tuple(Qt.shape)}, expected ({k}, {k})")
     if not torch.allclose(Qt, Qt.T, atol=1e-12) or float(torch.linalg.eigvalsh(Qt).min()) <= 0:
-        raise ConfigError(f"ellipsoid {name!r}: Q must be symmetric positive definite (e.g. torch.eye({k}) / r**2)")
+        raise ConfigError(
+            f"ellipsoid {name!r}: Q must be symmetric positive definite (e.g. torch.eye({k}) / r**2)"
+        )
     sign = -1.0 if inside else 1.0
     H = torch.zeros(n, n, dtype=torch.float64)
     H[idx.unsqueeze(-1), idx] = 2 * sign * Qt
@@ -156,7 +197,17 @@ def ellipsoid(center: Sequence[float], Q, *, n: int, coords: Sequence[int], name
     return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
-def ball(center: Sequence[float], radius: float, *, n: int, coords: Sequence[int], name: str, inside: bool = False, degree: int = 1, **gains) -> BarrierSpec:
+def ball(
+    center: Sequence[float],
+    radius: float,
+    *,
+    n: int,
+    coords: Sequence[int],
+    name: str,
+    inside: bool = False,
+    degree: int = 1,
+    **gains,
+) -> BarrierSpec:
     """A disc/ball of ``radius`` around ``center`` on the coordinates S, scaled so that ``h = |x_S − c|² − r²``.
 
     (Keep out for ``inside=False``, keep in for ``inside=True``.) Same shape as :func:`ellipsoid` with
@@ -165,17 +216,39 @@ def ball(center: Sequence[float], radius: float, *, n: int, coords: Sequence[int
     if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
         raise ConfigError(f"ball {name!r}: radius got {radius!r}, expected a finite number > 0")
     k = len(list(coords))
-    base = ellipsoid(center, torch.eye(k, dtype=torch.float64) / radius**2, n=n, coords=coords, name=name, inside=inside, degree=degree, **gains)
+    base = ellipsoid(
+        center,
+        torch.eye(k, dtype=torch.float64) / radius**2,
+        n=n,
+        coords=coords,
+        name=name,
+        inside=inside,
+        degree=degree,
+        **gains,
+    )
     r2 = float(radius) ** 2
     h0, g0, H0 = base.h, base.grad, base.hessian
     return BarrierSpec(
-        h=lambda x: r2 * h0(x), grad=lambda x: r2 * g0(x), hessian=lambda x: r2 * H0(x), name=name, degree=degree, **gains
+        h=lambda x: r2 * h0(x),
+        grad=lambda x: r2 * g0(x),
+        hessian=lambda x: r2 * H0(x),
+        name=name,
+        degree=degree,
+        **gains,
     )
 
 
 def box_limits(
-    low: Sequence[float], high: Sequence[float], *, n: int, coords: Sequence[int], name: str, degree: int = 1,
-    quadratic: bool = False, sharpness: float | None = None, **gains,
+    low: Sequence[float],
+    high: Sequence[float],
+    *,
+    n: int,
+    coords: Sequence[int],
+    name: str,
+    degree: int = 1,
+    quadratic: bool = False,
+    sharpness: float | None = None,
+    **gains,
 ) -> list[BarrierSpec]:
     """Box limits ``low ≤ x_S ≤ high``.
 
@@ -189,14 +262,20 @@ def box_limits(
     """
     if sharpness is not None and quadratic:
         raise ConfigError(f"box_limits {name!r}: give quadratic=True or sharpness=k, not both")
-    if sharpness is not None and not (isinstance(sharpness, (int, float)) and math.isfinite(sharpness) and sharpness > 0):
+    if sharpness is not None and not (
+        isinstance(sharpness, (int, float)) and math.isfinite(sharpness) and sharpness > 0
+    ):
         raise ConfigError(f"box_limits {name!r}: sharpness got {sharpness!r}, expected a finite number > 0")
     idx = _coords(coords, n, f"box_limits {name!r}")
     lo, hi = (torch.as_tensor(list(v), dtype=torch.float64) for v in (low, high))
     if lo.shape != (idx.numel(),) or hi.shape != lo.shape:
-        raise ShapeError(f"box_limits {name!r}: low/high got shapes {tuple(lo.shape)}/{tuple(hi.shape)}, expected ({idx.numel()},)")
+        raise ShapeError(
+            f"box_limits {name!r}: low/high got shapes {tuple(lo.shape)}/{tuple(hi.shape)}, expected ({idx.numel()},)"
+        )
     if not (lo < hi).all():
-        raise ConfigError(f"box_limits {name!r}: need low < high in every coordinate; got low={lo.tolist()}, high={hi.tolist()}")
+        raise ConfigError(
+            f"box_limits {name!r}: need low < high in every coordinate; got low={lo.tolist()}, high={hi.tolist()}"
+        )
     out = []
     for i, l_, h_ in zip(idx.tolist(), lo.tolist(), hi.tolist(), strict=True):
         if quadratic:
@@ -231,7 +310,9 @@ def _axis_quadratic(i: int, lo: float, hi: float, *, n: int, name: str, degree: 
     return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
-def _exp_face(i: int, bound: float, sign: float, k: float, *, n: int, name: str, degree: int, **gains) -> BarrierSpec:
+def _exp_face(
+    i: int, bound: float, sign: float, k: float, *, n: int, name: str, degree: int, **gains
+) -> BarrierSpec:
     """``h = 1 − exp(k·sign·(x_i − bound))``: safe on the side ``sign·(x_i − bound) ≤ 0``; analytic derivatives."""
 
     def e(x):

@@ -103,7 +103,10 @@ def _hess_h(spec: BarrierSpec, x: torch.Tensor) -> torch.Tensor:
     if spec.hessian is not None:
         return spec.hessian(x)
     g = _grad_h(spec, x, create_graph=True)
-    rows = [torch.autograd.grad(g[:, i].sum(), x, create_graph=True, allow_unused=True)[0] for i in range(x.shape[1])]
+    rows = [
+        torch.autograd.grad(g[:, i].sum(), x, create_graph=True, allow_unused=True)[0]
+        for i in range(x.shape[1])
+    ]
     return torch.stack([torch.zeros_like(x) if r is None else r for r in rows], 1)
 
 
@@ -119,7 +122,9 @@ def cbf_terms(spec: BarrierSpec) -> BarrierTerms:
 def oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
     """The oracle SCBF: the true ``½tr(bbᵀ∇²h)`` and ``½tr(bbᵀ∇²ψ)``. Reads b: only the SCBF baseline may use it."""
     if system.oracle is None:
-        raise ConfigError(f"scbf: system {system.name} has no oracle (recorded data only); the SCBF baseline needs the true b")
+        raise ConfigError(
+            f"scbf: system {system.name} has no oracle (recorded data only); the SCBF baseline needs the true b"
+        )
     oracle = system.oracle
 
     def delta_h(x):  # differentiable in x when x requires grad
@@ -151,7 +156,9 @@ def _pair(model, margin, scope: str) -> PairFn:
     return learned_delta(model, margin, scope=scope)
 
 
-def learned_terms(model_h, margin_h=None, model_psi=None, margin_psi=None, *, scope: str = "pointwise") -> BarrierTerms:
+def learned_terms(
+    model_h, margin_h=None, model_psi=None, margin_psi=None, *, scope: str = "pointwise"
+) -> BarrierTerms:
     """A learner's terms: Δ̂_h = ``model_h`` (margin ``margin_h``); for degree 2, ψ uses ``μ_h − m̄_h``
     (``m̄_h`` the global value of ``margin_h``, a constant, so ∇ψ needs only ∇μ_h) and Aψ's diffusion
     term is ``model_psi`` with ``margin_psi``. Both models need a differentiable ``mean(x)``."""
@@ -168,7 +175,9 @@ def learned_terms(model_h, margin_h=None, model_psi=None, margin_psi=None, *, sc
     return BarrierTerms(first=first, psi_delta=psi_delta, second=second)
 
 
-def degree_warning(system: System, specs: Sequence[BarrierSpec], *, points: int = 2000, share: float = 0.25, seed: int = 0) -> list[str]:
+def degree_warning(
+    system: System, specs: Sequence[BarrierSpec], *, points: int = 2000, share: float = 0.25, seed: int = 0
+) -> list[str]:
     """Warn for each barrier declared degree 1 whose ``L_g h`` vanishes on more than ``share`` of C.
 
     ``L_g h ≈ 0`` means ``‖L_g h‖ ≤ 1e-9·(1 + ‖∇h‖·‖g‖_F)``, tested at ``points`` uniform states of C.
@@ -253,7 +262,9 @@ class ElasticPiqpSolver:
             if solver.solve() == piqp.PIQP_SOLVED:
                 x[b], ok[b] = solver.result.x, True
         kw = {"dtype": batch.u_nom.dtype, "device": batch.u_nom.device}
-        u = torch.as_tensor(x[:, :p], **kw).clamp(batch.lo, batch.hi)  # interior-point iterates sit ~1e-10 outside
+        u = torch.as_tensor(x[:, :p], **kw).clamp(
+            batch.lo, batch.hi
+        )  # interior-point iterates sit ~1e-10 outside
         slack = torch.as_tensor(x[:, p:], **kw).clamp_min(0)
         fallback = torch.as_tensor(~ok, device=kw["device"])
         if bool(fallback.any()):
@@ -292,12 +303,18 @@ class MultiBarrierFilter:
         if not self.specs:
             raise ConfigError("specs: got no barriers; give at least one BarrierSpec")
         if len(self.terms) != len(self.specs):
-            raise ConfigError(f"terms: got {len(self.terms)} for {len(self.specs)} barriers; give one BarrierTerms per barrier")
+            raise ConfigError(
+                f"terms: got {len(self.terms)} for {len(self.specs)} barriers; give one BarrierTerms per barrier"
+            )
         if config.mode != Mode.RELAXED.value:
-            raise ConfigError(f"mode: the multi-barrier filter enforces the relaxed form (Ah ≥ −αh); got {config.mode!r}, use 'relaxed'")
+            raise ConfigError(
+                f"mode: the multi-barrier filter enforces the relaxed form (Ah ≥ −αh); got {config.mode!r}, use 'relaxed'"
+            )
         for spec, t in zip(self.specs, self.terms, strict=True):
             if spec.degree == 2 and (t.psi_delta is None or t.second is None):
-                raise ConfigError(f"terms: barrier {spec.name!r} has degree 2 but its terms lack psi_delta/second; learn Δ_ψ too")
+                raise ConfigError(
+                    f"terms: barrier {spec.name!r} has degree 2 but its terms lack psi_delta/second; learn Δ_ψ too"
+                )
         m = len(self.specs)
         inputs = system.dynamics.inputs
         R = None if config.R is None else torch.as_tensor(config.R, dtype=torch.float64)
@@ -305,7 +322,9 @@ class MultiBarrierFilter:
             self.solver = ElasticPiqpSolver(R=R, lo=inputs.low, hi=inputs.high, linear_weight=slack_weight)
         else:
             if config.qp == "exact" and m > 1:
-                raise ConfigError(f"qp: 'exact' solves one constraint, this filter has m = {m}; use qp = 'piqp'")
+                raise ConfigError(
+                    f"qp: 'exact' solves one constraint, this filter has m = {m}; use qp = 'piqp'"
+                )
             self.solver = make_solver(config.qp, R=R, lo=inputs.low, hi=inputs.high)
         self.warnings = degree_warning(system, self.specs) if check_degree else []
         self.reset_stats()
@@ -317,15 +336,25 @@ class MultiBarrierFilter:
     def reset_stats(self) -> None:
         m = self.m
         z = lambda: torch.zeros(m, dtype=torch.long)  # noqa: E731
-        self.stats = {"steps": 0, "fallback": 0, "fallback_by_constraint": z(), "slack_active": z(),
-                      "slack_max": torch.zeros(m, dtype=torch.float64), "infeasible_like": 0}
+        self.stats = {
+            "steps": 0,
+            "fallback": 0,
+            "fallback_by_constraint": z(),
+            "slack_active": z(),
+            "slack_max": torch.zeros(m, dtype=torch.float64),
+            "infeasible_like": 0,
+        }
 
     def psi(self, spec: BarrierSpec, terms: BarrierTerms) -> DiffFn:
         """The differentiable auxiliary ``ψ = ∇h·f + Δ̂_h + α₁h`` of a degree-2 barrier."""
         f = self.system.dynamics.f
 
         def psi(x):
-            return (_grad_h(spec, x, create_graph=True) * f(x)).sum(-1) + terms.psi_delta(x) + spec.alpha1 * spec.h(x)
+            return (
+                (_grad_h(spec, x, create_graph=True) * f(x)).sum(-1)
+                + terms.psi_delta(x)
+                + spec.alpha1 * spec.h(x)
+            )
 
         return psi
 
@@ -395,7 +424,9 @@ class MultiBarrierFilter:
         return out
 
 
-def make_multi_filter(method: str, system: System, nominal: Controller, config: FilterConfig, *, learned=None, **kw) -> MultiBarrierFilter:
+def make_multi_filter(
+    method: str, system: System, nominal: Controller, config: FilterConfig, *, learned=None, **kw
+) -> MultiBarrierFilter:
     """The multi-barrier filter of ``method`` on ``system.barriers``.
 
     ``cbf`` and ``scbf`` need nothing else; ``ddscbf-nn``/``ddscbf-gp`` need ``learned``: one
@@ -403,14 +434,18 @@ def make_multi_filter(method: str, system: System, nominal: Controller, config: 
     """
     specs = system.barriers
     if not specs:
-        raise ConfigError(f"system {system.name}: has no barriers=[...]; use ddscbf_gp.filters.make_filter for a single h")
+        raise ConfigError(
+            f"system {system.name}: has no barriers=[...]; use ddscbf_gp.filters.make_filter for a single h"
+        )
     if method == "cbf":
         terms = [cbf_terms(s) for s in specs]
     elif method == "scbf":
         terms = [oracle_terms(system, s) for s in specs]
     elif method in ("ddscbf-nn", "ddscbf-gp"):
         if learned is None:
-            raise ConfigError(f"{method}: needs learned=[BarrierTerms per barrier] (see multifilter.learned_terms)")
+            raise ConfigError(
+                f"{method}: needs learned=[BarrierTerms per barrier] (see multifilter.learned_terms)"
+            )
         terms = list(learned)
     else:
         raise ConfigError(f"method: got {method!r}, expected one of cbf, scbf, ddscbf-nn, ddscbf-gp")

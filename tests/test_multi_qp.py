@@ -111,4 +111,7 @@ def test_elastic_rejects_bad_weight():
 
 def test_instances_are_reproducible():
     g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
-    assert all(np.array_equal(x.numpy(), y.numpy()) for x, y in zip(_instances(g1, 5, 2, 2), _instances(g2, 5, 2, 2), strict=True))
+    assert all(
+        np.array_equal(x.numpy(), y.numpy())
+        for x, y in zip(_instances(g1, 5, 2, 2), _instances(g2, 5, 2, 2), strict=True)
+    )

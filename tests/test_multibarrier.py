@@ -13,7 +13,13 @@ from ddscbf_gp.errors import ConfigError, ShapeError
 from ddscbf_gp.filters import FilterConfig
 from ddscbf_gp.montecarlo import nominal_policy, rollout
 from ddscbf_gp.multibarrier import BarrierSpec, ball, box_limits, ellipsoid, first_violated, half_space
-from ddscbf_gp.multifilter import MultiBarrierFilter, cbf_terms, degree_warning, make_multi_filter, oracle_terms
+from ddscbf_gp.multifilter import (
+    MultiBarrierFilter,
+    cbf_terms,
+    degree_warning,
+    make_multi_filter,
+    oracle_terms,
+)
 from ddscbf_gp.systems.obstacles import obstacles, start_states
 
 DOM = Box(low=(-2.0, -2.0, -1.5, -1.5), high=(3.0, 2.0, 1.5, 1.5))
@@ -73,15 +79,30 @@ def test_factory_errors_name_the_parameter():
 
 def _di(barriers=None, h=None, **kw):
     f = lambda x: torch.cat([x[:, 2:], torch.zeros_like(x[:, 2:])], -1)  # noqa: E731
-    g = lambda x: torch.cat([torch.zeros(x.shape[0], 2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)], 1)  # noqa: E731
+    g = lambda x: torch.cat(
+        [torch.zeros(x.shape[0], 2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)],
+        1,
+    )  # noqa: E731
     b = lambda x: 0.1 * torch.eye(4, dtype=x.dtype).expand(x.shape[0], 4, 4)  # noqa: E731
-    return make_system(name="di", f=f, g=g, b=b, h=h, barriers=barriers, domain=DOM, inputs=Box(low=(-1.0, -1.0), high=(1.0, 1.0)), **kw)
+    return make_system(
+        name="di",
+        f=f,
+        g=g,
+        b=b,
+        h=h,
+        barriers=barriers,
+        domain=DOM,
+        inputs=Box(low=(-1.0, -1.0), high=(1.0, 1.0)),
+        **kw,
+    )
 
 
 def test_make_system_with_barriers_composite_safe_set():
     """C is the intersection: the composite h is min_j h_j, and first_violated names the most violated barrier."""
-    specs = [ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc", degree=2),
-             *box_limits([-1.0], [1.0], n=4, coords=[2], name="vx")]
+    specs = [
+        ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc", degree=2),
+        *box_limits([-1.0], [1.0], n=4, coords=[2], name="vx"),
+    ]
     sysm = _di(barriers=specs)
     assert sysm.barriers == tuple(specs)
     x = DOM.uniform(500, torch.Generator().manual_seed(1))
@@ -126,7 +147,15 @@ def test_oracle_psi_term_matches_full_hessian():
     state dependence). Catches a missing column, a missing ½ or HVPs taken along the wrong vectors."""
     sysm = obstacles(noise_scale=2.0)
     spec = sysm.barriers[0]
-    filt = MultiBarrierFilter(sysm, sysm.nominal, [spec], [oracle_terms(sysm, spec)], FilterConfig(qp="piqp"), name="scbf", check_degree=False)
+    filt = MultiBarrierFilter(
+        sysm,
+        sysm.nominal,
+        [spec],
+        [oracle_terms(sysm, spec)],
+        FilterConfig(qp="piqp"),
+        name="scbf",
+        check_degree=False,
+    )
     psi = filt.psi(spec, filt.terms[0])
     x = sysm.barrier.sample(64, torch.Generator().manual_seed(3))
     got, _ = filt.terms[0].second(x, psi)
@@ -160,7 +189,14 @@ def test_per_constraint_fallback_counts():
     hi = half_space([-1.0], -0.5, n=4, coords=[2], name="vmin")  # v_x − 0.5 ≥ 0
     far = half_space([1.0], 100.0, n=4, coords=[3], name="far")
     sysm = _di(barriers=[far], nominal=lambda x: torch.zeros(x.shape[0], 2, dtype=x.dtype))
-    filt = MultiBarrierFilter(sysm, sysm.nominal, [lo, hi, far], [cbf_terms(s) for s in (lo, hi, far)], FilterConfig(qp="piqp", alpha=1.0), name="cbf")
+    filt = MultiBarrierFilter(
+        sysm,
+        sysm.nominal,
+        [lo, hi, far],
+        [cbf_terms(s) for s in (lo, hi, far)],
+        FilterConfig(qp="piqp", alpha=1.0),
+        name="cbf",
+    )
     x = torch.zeros(7, 4, dtype=torch.float64)
     act = filt(x)
     assert bool(act.fallback.all())

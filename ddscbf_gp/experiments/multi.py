@@ -87,7 +87,9 @@ def multi_initial_states(exp, system: System) -> torch.Tensor:
         from ..systems.obstacles import start_states
 
         return start_states(exp.trajectories, gen)
-    raise ConfigError(f"x0.kind: {exp.x0.kind!r} is not available for the multi-barrier system {system.name}; use 'uniform'")
+    raise ConfigError(
+        f"x0.kind: {exp.x0.kind!r} is not available for the multi-barrier system {system.name}; use 'uniform'"
+    )
 
 
 def _sub_system(system: System, barrier: Barrier) -> System:
@@ -101,8 +103,18 @@ def _fit(kind: str, exp, X, y, se, grid, domain, delta):
     if kind == "mlp":
         return fit_mlp(X, y, epochs=exp.mlp.epochs, lr=exp.mlp.lr, seed=exp.seed), None
     gp = fit_gp(X, y, se, kernel=exp.gp.kernel, mean=exp.gp.mean, restarts=exp.gp.restarts, seed=exp.seed)
-    margin = compute_margin(exp.gp.margin, gp, X=X, y=y, se=se, grid=grid, domain=domain, delta=delta,
-                            beta=exp.gp.beta, epsilon=exp.gp.epsilon)
+    margin = compute_margin(
+        exp.gp.margin,
+        gp,
+        X=X,
+        y=y,
+        se=se,
+        grid=grid,
+        domain=domain,
+        delta=delta,
+        beta=exp.gp.beta,
+        epsilon=exp.gp.epsilon,
+    )
     return gp, margin
 
 
@@ -118,10 +130,14 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
         return out
     n_gp = len(specs) + sum(s.degree == 2 for s in specs)
     delta = exp.gp.delta / n_gp  # union bound over the M = n_gp uniform GP bounds
-    cfg = CollectConfig(points=d.points, draws=d.draws, dt=exp.dt, design=d.design, memory_mb=d.memory_mb, seed=exp.seed)
+    cfg = CollectConfig(
+        points=d.points, draws=d.draws, dt=exp.dt, design=d.design, memory_mb=d.memory_mb, seed=exp.seed
+    )
     X = system.barrier.sample(d.points, make_generator(exp.seed), h_min=d.h_min, method=d.design)
     grid = system.barrier.dense_points(2000, seed=exp.seed)
-    datasets = [collect(_sub_system(system, s.barrier(domain)), cfg, estimator=d.estimator, points=X) for s in specs]
+    datasets = [
+        collect(_sub_system(system, s.barrier(domain)), cfg, estimator=d.estimator, points=X) for s in specs
+    ]
     for kind in kinds:
         method = "ddscbf-gp" if kind == "gp" else "ddscbf-nn"
         est = d.estimator if kind == "gp" else exp.mlp.estimator
@@ -138,7 +154,11 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
                 def psi(x, spec=spec, model_h=model_h, mbar=mbar, f=f):
                     with torch.enable_grad():
                         xr = x if x.requires_grad else x.detach().clone().requires_grad_(True)
-                        grad = spec.grad(xr) if spec.grad is not None else torch.autograd.grad(spec.h(xr).sum(), xr, create_graph=True)[0]
+                        grad = (
+                            spec.grad(xr)
+                            if spec.grad is not None
+                            else torch.autograd.grad(spec.h(xr).sum(), xr, create_graph=True)[0]
+                        )
                         out = (grad * f(xr)).sum(-1) + model_h.mean(xr) - mbar + spec.alpha1 * spec.h(xr)
                     return out if x.requires_grad else out.detach()
 
@@ -149,21 +169,32 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
                 yp, sep = ds_psi.estimate(est)
                 gridp = grid[psi(grid) >= 0]
                 model_psi, margin_psi = _fit(kind, exp, Xp, yp, sep, gridp, domain, delta)
-                info.update({"psi_points": int(keep.sum()), "margin_psi": None if margin_psi is None else margin_psi.global_value})
-            terms.append(learned_terms(model_h, margin_h, model_psi, margin_psi, scope=exp.filter.margin_scope))
+                info.update(
+                    {
+                        "psi_points": int(keep.sum()),
+                        "margin_psi": None if margin_psi is None else margin_psi.global_value,
+                    }
+                )
+            terms.append(
+                learned_terms(model_h, margin_h, model_psi, margin_psi, scope=exp.filter.margin_scope)
+            )
             out["summary"][f"{method}:{spec.name}"] = info
         out[method] = terms
     out["summary"]["confidence_delta_each"] = delta
     return out
 
 
-def run_multi_experiment(exp, *, system: System | None = None, record: int = 0, progress: bool = False, elastic: bool = False) -> MultiExperimentRun:
+def run_multi_experiment(
+    exp, *, system: System | None = None, record: int = 0, progress: bool = False, elastic: bool = False
+) -> MultiExperimentRun:
     """collect → fit per barrier → closed-loop Monte Carlo of every method (common random numbers)."""
     from ..systems import load_system
     from . import nominal_controller
 
     if record:
-        raise ConfigError("record: rerun recordings of multi-barrier experiments are not implemented; run without --record")
+        raise ConfigError(
+            "record: rerun recordings of multi-barrier experiments are not implemented; run without --record"
+        )
     timings: dict[str, float] = {}
     t = time.perf_counter()
     system = system or load_system(exp.system, noise_scale=exp.noise_scale)
@@ -177,7 +208,9 @@ def run_multi_experiment(exp, *, system: System | None = None, record: int = 0, 
     noise_seed = exp.seed + 1000
     for method in exp.methods:
         t = time.perf_counter()
-        filt = make_multi_filter(method, system, nominal, exp.filter, learned=models.get(method), elastic=elastic)
+        filt = make_multi_filter(
+            method, system, nominal, exp.filter, learned=models.get(method), elastic=elastic
+        )
         results[method] = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed)
         filters[method] = filt
         timings[f"mc:{method}"] = time.perf_counter() - t

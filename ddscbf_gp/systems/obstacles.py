@@ -74,7 +74,15 @@ def obstacles(
         ball(c, r, n=4, coords=[0, 1], name=f"disc{j + 1}", degree=2, alpha1=alpha1, alpha2=alpha2)
         for j, (c, r) in enumerate(OBSTACLES)
     ]
-    barriers += box_limits((-V_BOX, -V_BOX), (V_BOX, V_BOX), n=4, coords=[2, 3], name="speed", sharpness=sharpness, alpha=alpha_speed)
+    barriers += box_limits(
+        (-V_BOX, -V_BOX),
+        (V_BOX, V_BOX),
+        n=4,
+        coords=[2, 3],
+        name="speed",
+        sharpness=sharpness,
+        alpha=alpha_speed,
+    )
     return make_system(
         name="obstacles",
         f=f,
@@ -85,13 +93,28 @@ def obstacles(
         inputs=Box(low=(-U_MAX, -U_MAX), high=(U_MAX, U_MAX)),
         nominal=nominal,
         description="planar double integrator, two disc obstacles (degree 2), per-axis speed limits (degree 1)",
-        params={"noise_scale": noise_scale, "s_p": s_p, "s_v": s_v, "kp": kp, "kd": kd, "alpha1": alpha1,
-                "alpha2": alpha2, "alpha_speed": alpha_speed, "sharpness": sharpness, "goal": list(GOAL), "start": list(START),
-                "obstacles": [[list(c), r] for c, r in OBSTACLES], "v_box": V_BOX, "u_max": U_MAX},
+        params={
+            "noise_scale": noise_scale,
+            "s_p": s_p,
+            "s_v": s_v,
+            "kp": kp,
+            "kd": kd,
+            "alpha1": alpha1,
+            "alpha2": alpha2,
+            "alpha_speed": alpha_speed,
+            "sharpness": sharpness,
+            "goal": list(GOAL),
+            "start": list(START),
+            "obstacles": [[list(c), r] for c, r in OBSTACLES],
+            "v_box": V_BOX,
+            "u_max": U_MAX,
+        },
     )
 
 
 def start_states(count: int, generator: torch.Generator, *, spread: float = 0.4) -> torch.Tensor:
     """``(count, 4)`` starts near START at rest: positions uniform in a square of half-width ``spread``."""
-    pos = torch.tensor(START, dtype=torch.float64) + spread * (2 * torch.rand(count, 2, generator=generator, dtype=torch.float64) - 1)
+    pos = torch.tensor(START, dtype=torch.float64) + spread * (
+        2 * torch.rand(count, 2, generator=generator, dtype=torch.float64) - 1
+    )
     return torch.cat([pos, torch.zeros(count, 2, dtype=torch.float64)], -1)
