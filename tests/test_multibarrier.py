@@ -79,10 +79,11 @@ def test_factory_errors_name_the_parameter():
 
 def _di(barriers=None, h=None, **kw):
     f = lambda x: torch.cat([x[:, 2:], torch.zeros_like(x[:, 2:])], -1)  # noqa: E731
-    g = lambda x: torch.cat(
-        [torch.zeros(x.shape[0], 2, 2, dtype=x.dtype), torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)],
-        1,
-    )  # noqa: E731
+
+    def g(x):
+        eye = torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)
+        return torch.cat([torch.zeros(x.shape[0], 2, 2, dtype=x.dtype), eye], 1)
+
     b = lambda x: 0.1 * torch.eye(4, dtype=x.dtype).expand(x.shape[0], 4, 4)  # noqa: E731
     return make_system(
         name="di",
