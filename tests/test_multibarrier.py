@@ -205,3 +205,27 @@ def test_per_constraint_fallback_counts():
     assert st["steps"] == 7 and st["fallback"] == 7
     assert st["fallback_by_constraint"]["far"] == 0
     assert st["fallback_by_constraint"]["vmax"] + st["fallback_by_constraint"]["vmin"] >= 7
+
+
+def test_obstacles_experiment_summary_reports_per_barrier_outcomes():
+    """The pinned TOML loads; a short CBF/SCBF run of it reports, per method, which barrier was hit first
+    (the counts add up to the unsafe trajectories) and the per-constraint filter diagnostics."""
+    from ddscbf_gp.experiments import PINNED, load_experiment
+    from ddscbf_gp.experiments.multi import run_multi_experiment
+
+    exp = load_experiment("obstacles").with_overrides(
+        trajectories=12, horizon=3.0, methods=("cbf", "scbf"), noise_scale=4.0
+    )
+    assert "obstacles" not in PINNED  # the report build does not handle multi-barrier runs yet
+    s = run_multi_experiment(exp).summary()
+    names = [b["name"] for b in s["barriers"]]
+    assert names == ["disc1", "disc2", "speed.2.lo", "speed.2.hi", "speed.3.lo", "speed.3.hi"]
+    for m in ("cbf", "scbf"):
+        rec = s["methods"][m]
+        unsafe = round((1 - rec["safe_rate"]) * 12)
+        assert sum(rec["first_violated"].values()) == unsafe
+        assert set(rec["filter"]["fallback_by_constraint"]) == set(names)
+        assert rec["filter"]["steps"] > 0
+    assert (
+        s["methods"]["cbf"]["safe_rate"] < 1.0
+    )  # noise ×4 breaks some trajectories, so the counts are exercised
