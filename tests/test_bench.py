@@ -88,6 +88,12 @@ def test_quick_bench_writes_complete_json(tmp_path):
             _positive_finite(v, f"scaling.{part}.seconds[{i}]")
         assert math.isfinite(s["exponent"]["slope"]) and math.isfinite(s["exponent"]["stderr"])
 
+    mc = d["multi_constraint"]
+    assert set(mc["per_state_us"]) == {"exact_m1", "piqp_m1", "piqp_m2", "piqp_m5"}
+    for k, v in mc["per_state_us"].items():
+        _positive_finite(v, f"multi_constraint.per_state_us.{k}")
+    assert mc["ratio_to_exact_m1"]["exact_m1"] == 1.0
+
     m = d["machine"]
     for k in ("cpu_count", "torch_threads", "platform", "blas_env"):
         assert k in m
