@@ -102,6 +102,11 @@ def test_quick_bench_writes_complete_json(tmp_path):
     for w in sw["workers"].values():
         _positive_finite(w["wall_seconds"], "sweep.wall_seconds")
     _positive_finite(sw["speedup"], "sweep.speedup")
+    mc = d["multi_constraint"]
+    assert set(mc["per_state_us"]) == {"exact_m1", "piqp_m1", "piqp_m2", "piqp_m5"}
+    for k, v in mc["per_state_us"].items():
+        _positive_finite(v, f"multi_constraint.per_state_us.{k}")
+    assert mc["ratio_to_exact_m1"]["exact_m1"] == 1.0
 
     m = d["machine"]
     for k in ("cpu_count", "torch_threads", "platform", "blas_env"):
