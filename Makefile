@@ -24,7 +24,9 @@ test-fast: setup
 	$(BIN)/python -m pytest -q -m "not statistical and not slow" $(PYTEST_ARGS)
 
 lint: setup
+	$(BIN)/ruff format --check ddscbf_gp verification reports tests examples
 	$(BIN)/ruff check ddscbf_gp verification reports tests examples
+	$(BIN)/mypy
 
 report: setup
 	$(BIN)/python -m reports.build $(if $(FRESH),--fresh,) $(if $(REPORT_SIZE),--size $(REPORT_SIZE),)

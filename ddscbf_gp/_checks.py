@@ -29,7 +29,9 @@ def as_state(x, n: int, name: str = "x", *, dtype=torch.float64) -> torch.Tensor
 def check_shape(t: torch.Tensor, expected: tuple, name: str) -> torch.Tensor:
     """Raise :class:`ShapeError` unless ``t.shape == expected`` (``None`` entries match anything)."""
     shape = tuple(t.shape)
-    ok = len(shape) == len(expected) and all(e is None or e == s for e, s in zip(expected, shape, strict=True))
+    ok = len(shape) == len(expected) and all(
+        e is None or e == s for e, s in zip(expected, shape, strict=True)
+    )
     if not ok:
         exp = "(" + ", ".join("B" if e is None else str(e) for e in expected) + ")"
         raise ShapeError(f"{name}: got shape {shape}, expected {exp}")
@@ -57,7 +59,10 @@ def as_state_or_batch(x, n: int, name: str = "x") -> tuple[torch.Tensor, bool]:
     else:
         raise ShapeError(f"{name}: got shape {tuple(t.shape)}, expected ({n},) or (B, {n})")
     if t.dtype != torch.float64:
-        if not (t.is_floating_point() or t.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
+        if not (
+            t.is_floating_point()
+            or t.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+        ):
             raise ShapeError(f"{name}: got dtype {t.dtype}, expected real numbers")
         t = t.to(torch.float64)
     check_finite(t, name)
@@ -89,7 +94,9 @@ def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
     def wrapped(x: torch.Tensor) -> torch.Tensor:
         u = ctrl(x)
         if not isinstance(u, torch.Tensor):
-            raise ConfigError(f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})")
+            raise ConfigError(
+                f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})"
+            )
         check_shape(u, (x.shape[0], p), f"{name} output u")
         check_finite(u, f"{name} output u")
         wrapped.last_fallback = last_fallback(ctrl)  # the nominal controller's own fallbacks

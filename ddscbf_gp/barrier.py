@@ -53,7 +53,9 @@ class Barrier:
         probe = domain.grid(3)
         val = h(probe)
         if not isinstance(val, torch.Tensor):
-            raise ConfigError(f"barrier {name}: h returned {type(val).__name__}, expected a torch.Tensor of shape (B,)")
+            raise ConfigError(
+                f"barrier {name}: h returned {type(val).__name__}, expected a torch.Tensor of shape (B,)"
+            )
         check_shape(val, (probe.shape[0],), f"barrier {name}: h(x) for x of shape {tuple(probe.shape)}")
 
     # -- calculus -----------------------------------------------------------------------------
@@ -116,7 +118,11 @@ class Barrier:
         if getattr(self, "_quadratic", None) is None:
             x = self.domain.grid(5)
             lo, hi = self.domain.tensors()
-            v = 0.37 * (hi - lo) * torch.cos(torch.arange(x.shape[0] * self.n, dtype=x.dtype).reshape(x.shape) * 1.7)
+            v = (
+                0.37
+                * (hi - lo)
+                * torch.cos(torch.arange(x.shape[0] * self.n, dtype=x.dtype).reshape(x.shape) * 1.7)
+            )
             ev = self.autograd(x)
             taylor = ev.value + (ev.grad * v).sum(-1) + 0.5 * torch.einsum("bn,bnm,bm->b", v, ev.hess, v)
             actual = self.h(x + v)
@@ -139,7 +145,9 @@ class Barrier:
         inside = self.domain.contains(x, tol=1e-12)
         if not inside.all():
             bad = int((~inside).sum())
-            raise DomainError(f"{name}: {bad} states lie outside the state box X={self.domain.to_dict()}; clip or drop them")
+            raise DomainError(
+                f"{name}: {bad} states lie outside the state box X={self.domain.to_dict()}; clip or drop them"
+            )
         hv = self.h(x)
         if (hv < 0).any():
             raise DomainError(
@@ -243,6 +251,12 @@ class Barrier:
             (gr,) = torch.autograd.grad(val, t)
             return -float(val.detach()), -gr.reshape(-1).numpy()
 
-        res = minimize(neg, start.numpy(), jac=True, method="L-BFGS-B", bounds=list(zip(self.domain.low, self.domain.high, strict=True)))
+        res = minimize(
+            neg,
+            start.numpy(),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=list(zip(self.domain.low, self.domain.high, strict=True)),
+        )
         best = torch.as_tensor(res.x, dtype=torch.float64)
         return best if -float(res.fun) >= float(hv.max()) else start

@@ -23,7 +23,9 @@ class Box:
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
         if len(low) != len(high) or not low:
-            raise ConfigError(f"Box: low has {len(low)} entries and high {len(high)}; give one pair per dimension")
+            raise ConfigError(
+                f"Box: low has {len(low)} entries and high {len(high)}; give one pair per dimension"
+            )
         for i, (lo, hi) in enumerate(zip(low, high, strict=True)):
             if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
                 raise ConfigError(f"Box: dimension {i} has low={lo}, high={hi}; need finite low < high")
@@ -42,7 +44,9 @@ class Box:
     def widths(self) -> tuple[float, ...]:
         return tuple(hi - lo for lo, hi in zip(self.low, self.high, strict=True))
 
-    def tensors(self, like: torch.Tensor | None = None, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+    def tensors(
+        self, like: torch.Tensor | None = None, dtype=torch.float64
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(low, high)`` as ``(dim,)`` tensors with the dtype/device of ``like``."""
         kw = {"dtype": like.dtype, "device": like.device} if like is not None else {"dtype": dtype}
         return torch.tensor(self.low, **kw), torch.tensor(self.high, **kw)
@@ -63,7 +67,9 @@ class Box:
 
     def grid(self, per_dim: int, dtype=torch.float64) -> torch.Tensor:
         """``(per_dim**dim, dim)`` tensor-product grid including the faces."""
-        axes = [torch.linspace(lo, hi, per_dim, dtype=dtype) for lo, hi in zip(self.low, self.high, strict=True)]
+        axes = [
+            torch.linspace(lo, hi, per_dim, dtype=dtype) for lo, hi in zip(self.low, self.high, strict=True)
+        ]
         mesh = torch.meshgrid(*axes, indexing="ij")
         return torch.stack([m.reshape(-1) for m in mesh], dim=-1)
 

@@ -17,6 +17,7 @@ from .errors import ConfigError, DDSCBFError
 
 warnings.filterwarnings("ignore", message=".*torch.jit.script.*is deprecated", category=DeprecationWarning)
 
+
 class _App(typer.Typer):
     """The Typer app, whose usage errors (wrong types, out-of-range numbers, unknown options) print one line."""
 
@@ -28,7 +29,9 @@ class _App(typer.Typer):
         except ImportError:
             import click
 
-        aborts = tuple(t for t in (getattr(click.exceptions, "Abort", None), getattr(typer, "Abort", None)) if t)
+        aborts = tuple(
+            t for t in (getattr(click.exceptions, "Abort", None), getattr(typer, "Abort", None)) if t
+        )
         if kwargs.get("standalone_mode", True) is not True:
             return super().__call__(*args, **kwargs)
         try:
@@ -39,7 +42,9 @@ class _App(typer.Typer):
                 sys.exit(exc.exit_code)
             ctx = getattr(exc, "ctx", None)
             where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
-            console.print(f"[bold red]error:[/] {escape(' '.join(exc.format_message().split()))}{where}", soft_wrap=True)
+            console.print(
+                f"[bold red]error:[/] {escape(' '.join(exc.format_message().split()))}{where}", soft_wrap=True
+            )
             sys.exit(exc.exit_code)
         except aborts:
             console.print("[bold red]error:[/] aborted", soft_wrap=True)
@@ -47,7 +52,9 @@ class _App(typer.Typer):
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
-app = _App(add_completion=False, no_args_is_help=True, help="Data-driven stochastic CBFs with GP-learned diffusion.")
+app = _App(
+    add_completion=False, no_args_is_help=True, help="Data-driven stochastic CBFs with GP-learned diffusion."
+)
 console = Console(width=None if __import__("sys").stdout.isatty() else 150)
 
 
@@ -65,8 +72,11 @@ def _interruptible(fn):
         try:
             return fn(*args, **kwargs)
         except KeyboardInterrupt:
-            console.print(f"[bold red]error:[/] interrupted (Ctrl-C) during `{fn.__name__}`; nothing was written "
-                          "(files it was writing were discarded, existing files are unchanged)", soft_wrap=True)
+            console.print(
+                f"[bold red]error:[/] interrupted (Ctrl-C) during `{fn.__name__}`; nothing was written "
+                "(files it was writing were discarded, existing files are unchanged)",
+                soft_wrap=True,
+            )
             raise typer.Exit(code=130) from None
 
     return wrapper
@@ -111,7 +121,13 @@ def systems() -> None:
     for name, factory in BUILTIN.items():
         s = factory()
         table.add_row(
-            name, str(s.n), str(s.p), str(s.d), _box(s.dynamics.domain), _box(s.dynamics.inputs), f"{s.barrier.sup():.4g}"
+            name,
+            str(s.n),
+            str(s.p),
+            str(s.d),
+            _box(s.dynamics.domain),
+            _box(s.dynamics.inputs),
+            f"{s.barrier.sup():.4g}",
         )
     console.print(table)
     for name, factory in BUILTIN.items():
@@ -120,7 +136,11 @@ def systems() -> None:
 
 def _box(box) -> str:
     pairs = [f"[{lo:g}, {hi:g}]" for lo, hi in zip(box.low, box.high, strict=True)]
-    return escape(pairs[0] + (f"^{len(pairs)}" if len(pairs) > 1 else "")) if len(set(pairs)) == 1 else escape(" × ".join(pairs))
+    return (
+        escape(pairs[0] + (f"^{len(pairs)}" if len(pairs) > 1 else ""))
+        if len(set(pairs)) == 1
+        else escape(" × ".join(pairs))
+    )
 
 
 @app.command()
@@ -157,22 +177,44 @@ def simulate(
         f"{sys_.name} · controller={controller} · K={trajectories} · T={horizon:g}s: safe rate "
         f"[bold]{100 * summ['safe_rate']:.1f}%[/] (95% CI {100 * summ['ci95'][0]:.1f}–{100 * summ['ci95'][1]:.1f}%) "
         f"in {secs:.2f}s"
-        + (f"; {summ['numerical_failures']} numerical failures (NaN/inf states)" if summ["numerical_failures"] else "")
+        + (
+            f"; {summ['numerical_failures']} numerical failures (NaN/inf states)"
+            if summ["numerical_failures"]
+            else ""
+        )
         + (f"; {summ['nominal_fallbacks']} nominal-controller fallbacks" if summ["nominal_fallbacks"] else "")
     )
     if json_path:
-        atomic_write_json(json_path, {
-            "system": sys_.name, "safe_rate": summ["safe_rate"], "ci95": summ["ci95"], "trajectories": trajectories,
-            "seed": seed, "controller": controller, "horizon": horizon, "dt": dt, "noise_scale": noise_scale,
-            "h_min": h_min, "seconds": secs, "numerical_failures": summ["numerical_failures"],
-            "nominal_fallbacks": summ["nominal_fallbacks"], "left_domain": summ["left_domain"], "provenance": provenance(),
-        })
+        atomic_write_json(
+            json_path,
+            {
+                "system": sys_.name,
+                "safe_rate": summ["safe_rate"],
+                "ci95": summ["ci95"],
+                "trajectories": trajectories,
+                "seed": seed,
+                "controller": controller,
+                "horizon": horizon,
+                "dt": dt,
+                "noise_scale": noise_scale,
+                "h_min": h_min,
+                "seconds": secs,
+                "numerical_failures": summ["numerical_failures"],
+                "nominal_fallbacks": summ["nominal_fallbacks"],
+                "left_domain": summ["left_domain"],
+                "provenance": provenance(),
+            },
+        )
 
 
-SYSTEM_OPTION_HELP = "the data's system (built-in name or file.py:factory); default: the spec the file records"
+SYSTEM_OPTION_HELP = (
+    "the data's system (built-in name or file.py:factory); default: the spec the file records"
+)
 
 
-def resolve_system(recorded: dict, override: str | None, *, source: str, n: int | None = None, p: int | None = None):
+def resolve_system(
+    recorded: dict, override: str | None, *, source: str, n: int | None = None, p: int | None = None
+):
     """The system a data/model file belongs to: ``override`` (``--system``) if given, else the load spec the
     file records, else its name when that is a built-in. An unresolvable system raises ``SystemLoadError``
     saying so and showing ``--system``; a system whose n/p differ from the file's raises too."""
@@ -181,7 +223,11 @@ def resolve_system(recorded: dict, override: str | None, *, source: str, n: int 
 
     recorded = recorded if isinstance(recorded, dict) else {}
     scale = recorded.get("noise_scale", recorded.get("params", {}).get("noise_scale", 1.0))
-    spec = override or recorded.get("spec") or (recorded.get("name") if recorded.get("name") in BUILTIN else None)
+    spec = (
+        override
+        or recorded.get("spec")
+        or (recorded.get("name") if recorded.get("name") in BUILTIN else None)
+    )
     if spec is None:
         raise SystemLoadError(
             f"{source}: its system {recorded.get('name', '?')!r} cannot be resolved: the file records no load spec and "
@@ -229,9 +275,13 @@ def collect(
     out: Path = typer.Option(..., help="output .npz"),
     json_path: Path | None = typer.Option(None, "--json"),
     source: str = typer.Option("algorithm1", help="algorithm1 | rollouts (trajectory log; see --policy)"),
-    from_log: Path | None = typer.Option(None, "--from-log", help="validate a CSV/.npz log (episode,t,x0..,u0..) → log .npz"),
+    from_log: Path | None = typer.Option(
+        None, "--from-log", help="validate a CSV/.npz log (episode,t,x0..,u0..) → log .npz"
+    ),
     policy: str = typer.Option("nominal", help="rollouts: nominal | zero | file.py:function"),
-    exploration: float = typer.Option(0.0, help="rollouts: SD of the Gaussian noise added to u (clipped to U)"),
+    exploration: float = typer.Option(
+        0.0, help="rollouts: SD of the Gaussian noise added to u (clipped to U)"
+    ),
     episodes: int = typer.Option(100, help="rollouts: K episodes started uniformly in C"),
     episode_horizon: float = typer.Option(1.0, help="rollouts: seconds per episode at most"),
     transitions: int | None = typer.Option(None, help="rollouts/--from-log: keep the first M transitions"),
@@ -241,9 +291,22 @@ def collect(
         from .cli_logs import collect_log_command
 
         try:
-            collect_log_command(console, system=system, source=source, from_log=from_log, policy=policy, exploration=exploration,
-                                episodes=episodes, episode_horizon=episode_horizon, transitions=transitions, dt=dt, seed=seed,
-                                noise_scale=noise_scale, out=out, json_path=json_path)
+            collect_log_command(
+                console,
+                system=system,
+                source=source,
+                from_log=from_log,
+                policy=policy,
+                exploration=exploration,
+                episodes=episodes,
+                episode_horizon=episode_horizon,
+                transitions=transitions,
+                dt=dt,
+                seed=seed,
+                noise_scale=noise_scale,
+                out=out,
+                json_path=json_path,
+            )
         except DDSCBFError as exc:
             _fail(exc)
         return
@@ -264,15 +327,29 @@ def collect(
     except DDSCBFError as exc:
         _fail(exc)
     med_se = float(ds.se.median())
-    console.print(f"collected {points}×{draws} transitions ({estimator}) in {secs:.2f}s → {out}; median SE {med_se:.3g}")
+    console.print(
+        f"collected {points}×{draws} transitions ({estimator}) in {secs:.2f}s → {out}; median SE {med_se:.3g}"
+    )
     if err:
         console.print(f"error vs true Δ: median {err['median']:.3g}, max {err['max']:.3g}")
     if json_path:
-        atomic_write_json(json_path, {
-            "points": points, "draws": draws, "estimator": estimator, "seconds": secs, "median_se": med_se,
-            "true_error": err, "seed": seed, "system": system, "noise_scale": noise_scale, "out": str(out),
-            "config": cfg.to_dict(), "provenance": provenance(),
-        })
+        atomic_write_json(
+            json_path,
+            {
+                "points": points,
+                "draws": draws,
+                "estimator": estimator,
+                "seconds": secs,
+                "median_se": med_se,
+                "true_error": err,
+                "seed": seed,
+                "system": system,
+                "noise_scale": noise_scale,
+                "out": str(out),
+                "config": cfg.to_dict(),
+                "provenance": provenance(),
+            },
+        )
 
 
 @app.command()
@@ -292,7 +369,9 @@ def inspect(
     try:
         _check_outputs(json=json_path)
         ds = Dataset.load(data)
-        sys_ = resolve_system(ds.system, system, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1]))
+        sys_ = resolve_system(
+            ds.system, system, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1])
+        )
     except DDSCBFError as exc:
         _fail(exc)
     table = Table(title=f"{data} · N={ds.N} · n={ds.draws} · dt={ds.dt:g} · current estimator {ds.estimator}")
@@ -305,18 +384,41 @@ def inspect(
         snr = (val.abs() / se.clamp(min=1e-300)).numpy()
         err, _ = _true_error(d2, sys_)
         rows[est] = {
-            "median_estimate": float(val.median()), "median_se": float(se.median()),
-            "se": se.numpy().tolist(), "snr_median": float(np.median(snr)), "true_error": err,
+            "median_estimate": float(val.median()),
+            "median_se": float(se.median()),
+            "se": se.numpy().tolist(),
+            "snr_median": float(np.median(snr)),
+            "true_error": err,
         }
-        table.add_row(est, f"{rows[est]['median_estimate']:.3g}", f"{rows[est]['median_se']:.3g}", f"{rows[est]['snr_median']:.3g}",
-                      f"{err['median']:.3g}" if err else "–", f"{err['max']:.3g}" if err else "–")
+        table.add_row(
+            est,
+            f"{rows[est]['median_estimate']:.3g}",
+            f"{rows[est]['median_se']:.3g}",
+            f"{rows[est]['snr_median']:.3g}",
+            f"{err['median']:.3g}" if err else "–",
+            f"{err['max']:.3g}" if err else "–",
+        )
     console.print(table)
     if sys_.oracle is None:
-        console.print(f"note: system {escape(sys_.name)!s} has no oracle (no b): the error against the true Δ is skipped")
+        console.print(
+            f"note: system {escape(sys_.name)!s} has no oracle (no b): the error against the true Δ is skipped"
+        )
     if json_path:
-        atomic_write_json(json_path, {"data": str(data), "N": ds.N, "draws": ds.draws, "dt": ds.dt, "estimator": ds.estimator,
-                                      "system": ds.system, "seed": ds.seed, "config": ds.config, "estimators": rows,
-                                      "provenance": provenance()})
+        atomic_write_json(
+            json_path,
+            {
+                "data": str(data),
+                "N": ds.N,
+                "draws": ds.draws,
+                "dt": ds.dt,
+                "estimator": ds.estimator,
+                "system": ds.system,
+                "seed": ds.seed,
+                "config": ds.config,
+                "estimators": rows,
+                "provenance": provenance(),
+            },
+        )
 
 
 @app.command()
@@ -334,7 +436,9 @@ def fit(
     system_spec: str | None = typer.Option(None, "--system", help=SYSTEM_OPTION_HELP),
     out: Path = typer.Option(..., help="model file (.pt)"),
     json_path: Path | None = typer.Option(None, "--json"),
-    target: str = typer.Option("delta", help="delta | sigma (Σ = b bᵀ, any barrier; needs a trajectory log or --source data)"),
+    target: str = typer.Option(
+        "delta", help="delta | sigma (Σ = b bᵀ, any barrier; needs a trajectory log or --source data)"
+    ),
     cells_per_dim: int = typer.Option(24, help="logs: aggregation cells per axis of X"),
     noise_model: str = typer.Option("plugin", help="logs/Σ: plugin | empirical"),
 ) -> None:
@@ -347,8 +451,20 @@ def fit(
         from .cli_logs import fit_log_command
 
         try:
-            fit_log_command(console, data=data, target=target, kernel=kernel, margin=margin, beta=beta, delta=delta, seed=seed,
-                            out=out, json_path=json_path, cells_per_dim=cells_per_dim, noise_model=noise_model)
+            fit_log_command(
+                console,
+                data=data,
+                target=target,
+                kernel=kernel,
+                margin=margin,
+                beta=beta,
+                delta=delta,
+                seed=seed,
+                out=out,
+                json_path=json_path,
+                cells_per_dim=cells_per_dim,
+                noise_model=noise_model,
+            )
         except DDSCBFError as exc:
             _fail(exc)
         return
@@ -367,55 +483,108 @@ def fit(
         ds = Dataset.load(data)
         if estimator:
             ds = ds.with_estimator(estimator)
-        system = resolve_system(ds.system, system_spec, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1]))
+        system = resolve_system(
+            ds.system, system_spec, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1])
+        )
         y, se = ds.estimate()
         t0 = time.perf_counter()
         if learner == "mlp":
             model = fit_mlp(ds.points, y, seed=seed)
         else:
             with _warnings_to_console():
-                model = fit_gp(ds.points, y, se, kernel=kernel, seed=seed, sparse=True if learner == "gp-sparse" else None,
-                               optimizer=optimizer)
+                model = fit_gp(
+                    ds.points,
+                    y,
+                    se,
+                    kernel=kernel,
+                    seed=seed,
+                    sparse=True if learner == "gp-sparse" else None,
+                    optimizer=optimizer,
+                )
         fit_seconds = time.perf_counter() - t0
         grid = system.margin_grid(seed=seed)
-        m = compute_margin(margin, model, X=ds.points, y=y, se=se, bias_fn=ds.bias_function(system), grid=grid,
-                           domain=system.dynamics.domain, delta=delta, beta=beta)
+        m = compute_margin(
+            margin,
+            model,
+            X=ds.points,
+            y=y,
+            se=se,
+            bias_fn=ds.bias_function(system),
+            grid=grid,
+            domain=system.dynamics.domain,
+            delta=delta,
+            beta=beta,
+        )
         model.fit_info["system"] = system.spec()
-        model.fit_info["data"] = {"path": str(data), "hash": ds.hash(), "source": ds.source, "estimator": ds.estimator}
+        model.fit_info["data"] = {
+            "path": str(data),
+            "hash": ds.hash(),
+            "source": ds.source,
+            "estimator": ds.estimator,
+        }
         model.save(out)
-        ev = evaluate(model, m, grid, system.oracle.delta(grid, system.barrier)) if system.oracle is not None else None
+        ev = (
+            evaluate(model, m, grid, system.oracle.delta(grid, system.barrier))
+            if system.oracle is not None
+            else None
+        )
     except DDSCBFError as exc:
         _fail(exc)
-    console.print(f"{learner} ({kernel if learner != 'mlp' else '100-30'}) on {ds.N} points of {ds.estimator} data in "
-                  f"{fit_seconds:.2f}s → {out}; {margin} margin: global {m.global_value:.3g}"
-                  + (" [heuristic]" if m.heuristic else ""))
+    console.print(
+        f"{learner} ({kernel if learner != 'mlp' else '100-30'}) on {ds.N} points of {ds.estimator} data in "
+        f"{fit_seconds:.2f}s → {out}; {margin} margin: global {m.global_value:.3g}"
+        + (" [heuristic]" if m.heuristic else "")
+    )
     from .experiments import fit_report
 
     conv = fit_report(model) if learner != "mlp" else None
     if conv:
-        console.print(f"hyper-parameters ({conv['optimizer']}): {'converged' if conv['converged'] else 'NOT converged'} after "
-                      f"{conv['iterations']} iterations, {conv['failed_restarts']} of {conv['restarts']} restarts failed")
+        console.print(
+            f"hyper-parameters ({conv['optimizer']}): {'converged' if conv['converged'] else 'NOT converged'} after "
+            f"{conv['iterations']} iterations, {conv['failed_restarts']} of {conv['restarts']} restarts failed"
+        )
     if ev is None:
-        console.print(f"note: system {escape(system.name)} has no oracle (no b): the evaluation against the true Δ is skipped")
+        console.print(
+            f"note: system {escape(system.name)} has no oracle (no b): the evaluation against the true Δ is skipped"
+        )
     if ev:
         cov = ev["coverage"]
-        console.print(f"on {grid.shape[0]} grid points of C: sup|Δ−μ| {ev['sup_error']:.3g} "
-                      f"({100 * ev['sup_error'] / ev['sup_abs_delta']:.1f}% of sup|Δ| = {ev['sup_abs_delta']:.3g}), "
-                      f"rmse {ev['rmse']:.3g}, coverage of |Δ−μ| ≤ m(x): {100 * cov['margin']:.1f}%")
+        console.print(
+            f"on {grid.shape[0]} grid points of C: sup|Δ−μ| {ev['sup_error']:.3g} "
+            f"({100 * ev['sup_error'] / ev['sup_abs_delta']:.1f}% of sup|Δ| = {ev['sup_abs_delta']:.3g}), "
+            f"rmse {ev['rmse']:.3g}, coverage of |Δ−μ| ≤ m(x): {100 * cov['margin']:.1f}%"
+        )
     if json_path:
-        atomic_write_json(json_path, {
-            "learner": learner, "margin": margin, "global_margin": m.global_value,
-            "sup_error": ev["sup_error"] if ev else None, "rmse": ev["rmse"] if ev else None,
-            "sup_abs_delta": ev["sup_abs_delta"] if ev else None,
-            "coverage": {k: ev["coverage"].get(k) for k in ("margin", "1sd", "2sd", "3sd")} if ev else None,
-            "fit_seconds": fit_seconds, "jitter_escalations": int(getattr(model, "jitter_escalations", 0)),
-            "optimizer": optimizer if learner != "mlp" else None,
-            "converged": conv["converged"] if conv else None, "iterations": conv["iterations"] if conv else None,
-            "failed_restarts": conv["failed_restarts"] if conv else None,
-            "neg_mll_per_point": conv["neg_mll_per_point"] if conv else None, "fit": conv,
-            "estimator": ds.estimator, "kernel": kernel, "delta": delta, "beta": beta, "seed": seed,
-            "margin_breakdown": m.to_dict(), "data": str(data), "provenance": provenance(),
-        })
+        atomic_write_json(
+            json_path,
+            {
+                "learner": learner,
+                "margin": margin,
+                "global_margin": m.global_value,
+                "sup_error": ev["sup_error"] if ev else None,
+                "rmse": ev["rmse"] if ev else None,
+                "sup_abs_delta": ev["sup_abs_delta"] if ev else None,
+                "coverage": {k: ev["coverage"].get(k) for k in ("margin", "1sd", "2sd", "3sd")}
+                if ev
+                else None,
+                "fit_seconds": fit_seconds,
+                "jitter_escalations": int(getattr(model, "jitter_escalations", 0)),
+                "optimizer": optimizer if learner != "mlp" else None,
+                "converged": conv["converged"] if conv else None,
+                "iterations": conv["iterations"] if conv else None,
+                "failed_restarts": conv["failed_restarts"] if conv else None,
+                "neg_mll_per_point": conv["neg_mll_per_point"] if conv else None,
+                "fit": conv,
+                "estimator": ds.estimator,
+                "kernel": kernel,
+                "delta": delta,
+                "beta": beta,
+                "seed": seed,
+                "margin_breakdown": m.to_dict(),
+                "data": str(data),
+                "provenance": provenance(),
+            },
+        )
 
 
 def _is_log(path: Path, fmt: str) -> bool:
@@ -443,14 +612,21 @@ def print_run_table(summary: dict, title: str) -> None:
         paper = summary["paper"].get(name)
         d = m.get("diff_vs_scbf")
         table.add_row(
-            name, f"{100 * m['safe_rate']:.1f}%", f"{100 * m['ci95'][0]:.1f}–{100 * m['ci95'][1]:.1f}%",
+            name,
+            f"{100 * m['safe_rate']:.1f}%",
+            f"{100 * m['ci95'][0]:.1f}–{100 * m['ci95'][1]:.1f}%",
             "–" if paper is None else f"{paper:g}%",
             "–" if d is None else f"{100 * d[0]:+.1f} pp [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]",
-            str(m["fallbacks"]), f"{m['mean_abs_u']:.3g}",
+            str(m["fallbacks"]),
+            f"{m['mean_abs_u']:.3g}",
         )
     console.print(table)
-    extra = [f"{name}: {m.get('nominal_fallbacks', 0)} nominal-controller fallbacks, {m.get('numerical_failures', 0)} numerical "
-             "failures" for name, m in summary["methods"].items() if m.get("nominal_fallbacks") or m.get("numerical_failures")]
+    extra = [
+        f"{name}: {m.get('nominal_fallbacks', 0)} nominal-controller fallbacks, {m.get('numerical_failures', 0)} numerical "
+        "failures"
+        for name, m in summary["methods"].items()
+        if m.get("nominal_fallbacks") or m.get("numerical_failures")
+    ]
     if extra:
         console.print("; ".join(extra), soft_wrap=True)
 
@@ -458,17 +634,23 @@ def print_run_table(summary: dict, title: str) -> None:
 @app.command()
 @_interruptible
 def run(
-    experiment: str = typer.Argument(..., help="pinned name (pendulum, polynomial-s010, polynomial-s015) or a TOML file"),
+    experiment: str = typer.Argument(
+        ..., help="pinned name (pendulum, polynomial-s010, polynomial-s015) or a TOML file"
+    ),
     trajectories: int | None = typer.Option(None, help="K (default: the experiment's)"),
     seed: int | None = typer.Option(None, min=0),
     noise_scale: float | None = typer.Option(None, help="multiplies the system's noise (sweeps)"),
     estimator: str | None = typer.Option(None, help="estimator of the GP's training data"),
     qp: str | None = typer.Option(None, help="exact | piqp | cvxpy"),
-    system: str | None = typer.Option(None, "--system", help="override the experiment's system (built-in name or file.py:factory)"),
+    system: str | None = typer.Option(
+        None, "--system", help="override the experiment's system (built-in name or file.py:factory)"
+    ),
     json_path: Path | None = typer.Option(None, "--json"),
     record: Path | None = typer.Option(None, "--record", help="write a rerun recording (.rrd)"),
     record_trajectories: int = typer.Option(20, help="trajectories per method in the recording"),
-    model: Path | None = typer.Option(None, "--model", help="a saved Σ model (fit --target sigma): skips collection and fitting"),
+    model: Path | None = typer.Option(
+        None, "--model", help="a saved Σ model (fit --target sigma): skips collection and fitting"
+    ),
 ) -> None:
     """collect → fit (GP and MLP) → closed-loop Monte Carlo of cbf, scbf, ddscbf-nn, ddscbf-gp; prints the table."""
     from .experiments import load_experiment, run_experiment
@@ -478,16 +660,24 @@ def run(
         _check_outputs(json=json_path, record=record)
         exp = load_experiment(experiment)
         exp = exp.with_overrides(
-            trajectories=trajectories, seed=seed, noise_scale=noise_scale, system=system,
+            trajectories=trajectories,
+            seed=seed,
+            noise_scale=noise_scale,
+            system=system,
             **{"data.estimator": estimator, "filter.qp": qp},
         )
         with _warnings_to_console():
-            result = run_experiment(exp, record=record_trajectories if record else 0, progress=True, model=model)
+            result = run_experiment(
+                exp, record=record_trajectories if record else 0, progress=True, model=model
+            )
     except DDSCBFError as exc:
         _fail(exc)
     summary = result.summary()
-    print_run_table(summary, f"{exp.name} · noise ×{exp.noise_scale:g} · K={exp.trajectories} · seed {exp.seed} · "
-                             f"{exp.data.estimator} · qp={exp.filter.qp} · {summary['seconds']:.1f}s")
+    print_run_table(
+        summary,
+        f"{exp.name} · noise ×{exp.noise_scale:g} · K={exp.trajectories} · seed {exp.seed} · "
+        f"{exp.data.estimator} · qp={exp.filter.qp} · {summary['seconds']:.1f}s",
+    )
     if json_path:
         atomic_write_json(json_path, summary)
     if record:
@@ -505,7 +695,9 @@ def verify(
     quick: bool = typer.Option(False, "--quick", help="small sizes (the test-suite form)"),
     seed: int = typer.Option(0, min=0),
     json_path: Path | None = typer.Option(None, "--json"),
-    record: Path | None = typer.Option(None, "--record", help="write the verification curves to a rerun recording"),
+    record: Path | None = typer.Option(
+        None, "--record", help="write the verification curves to a rerun recording"
+    ),
 ) -> None:
     """Empirical checks of the theory (LLN L1 rate, estimator bias, GP coverage, E sup error ≤ σ, certificates)."""
     from verification import Context, run_checks
@@ -520,42 +712,74 @@ def verify(
         if unknown:  # before the (slow) context is built
             raise ConfigError(f"--check: unknown {unknown}; valid checks are {', '.join(REGISTRY)}")
         ctx = Context.build(experiment, quick=quick, seed=seed)
-        results = run_checks(check, context=ctx, progress=lambda name: console.print(f"[dim]running {name}…[/]"))
+        results = run_checks(
+            check, context=ctx, progress=lambda name: console.print(f"[dim]running {name}…[/]")
+        )
     except DDSCBFError as exc:
         _fail(exc)
-    table = Table(title=f"verification · {ctx.experiment.name} · {'quick' if quick else 'full'} · seed {seed}")
+    table = Table(
+        title=f"verification · {ctx.experiment.name} · {'quick' if quick else 'full'} · seed {seed}"
+    )
     for col in ("check", "statistic", "bound", "passed", "controls failed", "verdict", "seconds"):
         table.add_column(col)
     colour = {"pass": "green", "fail": "red", "inconclusive": "yellow"}
     for r in results:
         failed = sum(not c.passed for c in r.negative_controls)
-        table.add_row(r.name, f"{r.statistic:.4g}", f"{r.bound:.4g}", "[green]yes[/]" if r.passed else "[red]no[/]",
-                      f"{failed}/{len(r.negative_controls)}", f"[{colour[r.verdict]}]{r.verdict}[/]", f"{r.seconds:.1f}")
+        table.add_row(
+            r.name,
+            f"{r.statistic:.4g}",
+            f"{r.bound:.4g}",
+            "[green]yes[/]" if r.passed else "[red]no[/]",
+            f"{failed}/{len(r.negative_controls)}",
+            f"[{colour[r.verdict]}]{r.verdict}[/]",
+            f"{r.seconds:.1f}",
+        )
     console.print(table)
     counts = {v: sum(r.verdict == v for r in results) for v in ("pass", "fail", "inconclusive")}
     console.print(", ".join(f"{k} {v}" for k, v in counts.items()))
     for r in results:
         if r.verdict == "inconclusive":
             console.print(f"[yellow]{r.name}[/] inconclusive: {r.reason}")
-    payload = {"checks": [r.to_dict() for r in results], "seed": seed, "quick": quick, "experiment": ctx.experiment.name,
-               "provenance": provenance()}
+    payload = {
+        "checks": [r.to_dict() for r in results],
+        "seed": seed,
+        "quick": quick,
+        "experiment": ctx.experiment.name,
+        "provenance": provenance(),
+    }
     if json_path:
         atomic_write_json(json_path, payload)
     if record:
         from .recording import record_checks
 
-        record_checks(results, record, recording_id=f"verify-{ctx.experiment.name}-seed{seed}-{'quick' if quick else 'full'}")
+        record_checks(
+            results,
+            record,
+            recording_id=f"verify-{ctx.experiment.name}-seed{seed}-{'quick' if quick else 'full'}",
+        )
         console.print(f"recording → {record}")
 
 
 @app.command()
 def sweep(
-    sweep_file: Path = typer.Argument(..., help="a sweep TOML: base experiment(s), [overrides], [axes], [[cases]], replicates, keep"),
-    out: Path = typer.Option(..., "--out", help="folder for sweep.json, results/<key>.json, failures.json, index.json"),
-    scheduler: str | None = typer.Option(None, help="address of a running Dask scheduler, e.g. tcp://host:8786"),
-    cluster: str | None = typer.Option(None, help="FILE.py:factory returning a Dask cluster object (e.g. dask_jobqueue.SLURMCluster)"),
-    workers: int | None = typer.Option(None, min=1, help="worker processes of the local cluster (default: cores)"),
-    resume: bool = typer.Option(False, "--resume", help="continue a sweep in --out: finished points are not recomputed"),
+    sweep_file: Path = typer.Argument(
+        ..., help="a sweep TOML: base experiment(s), [overrides], [axes], [[cases]], replicates, keep"
+    ),
+    out: Path = typer.Option(
+        ..., "--out", help="folder for sweep.json, results/<key>.json, failures.json, index.json"
+    ),
+    scheduler: str | None = typer.Option(
+        None, help="address of a running Dask scheduler, e.g. tcp://host:8786"
+    ),
+    cluster: str | None = typer.Option(
+        None, help="FILE.py:factory returning a Dask cluster object (e.g. dask_jobqueue.SLURMCluster)"
+    ),
+    workers: int | None = typer.Option(
+        None, min=1, help="worker processes of the local cluster (default: cores)"
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="continue a sweep in --out: finished points are not recomputed"
+    ),
 ) -> None:
     """Run a grid of experiments as Dask tasks (LocalCluster by default); resumable, failures reported."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -564,13 +788,22 @@ def sweep(
 
     try:
         spec = load_sweep(sweep_file)
-        with Progress(TextColumn("sweep"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      TextColumn("{task.fields[note]}"), console=console, transient=False) as prog:
+        with Progress(
+            TextColumn("sweep"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[note]}"),
+            console=console,
+            transient=False,
+        ) as prog:
             bar = {}
 
             def start(dash, pending, total):
-                console.print(f"[bold]{spec.name}[/]: {total} points, {total - pending} already done, {pending} to run"
-                              + (f" · dashboard {dash}" if dash else ""))
+                console.print(
+                    f"[bold]{spec.name}[/]: {total} points, {total - pending} already done, {pending} to run"
+                    + (f" · dashboard {dash}" if dash else "")
+                )
                 bar["id"] = prog.add_task("sweep", total=total, completed=total - pending, note="")
 
             def done(res):
@@ -578,15 +811,28 @@ def sweep(
                 if not res["ok"]:
                     prog.console.print(f"[red]failed[/] {res['point']}: {escape(res['error'])}")
 
-            outcome = run_sweep(spec, out, scheduler=scheduler, cluster=cluster, workers=workers, resume=resume,
-                                on_start=start, on_done=done)
+            outcome = run_sweep(
+                spec,
+                out,
+                scheduler=scheduler,
+                cluster=cluster,
+                workers=workers,
+                resume=resume,
+                on_start=start,
+                on_done=done,
+            )
     except DDSCBFError as exc:
         _fail(exc)
     except KeyboardInterrupt:
-        console.print(f"[yellow]interrupted[/]: finished points are in {out}/results; re-run with --resume to continue")
+        console.print(
+            f"[yellow]interrupted[/]: finished points are in {out}/results; re-run with --resume to continue"
+        )
         raise typer.Exit(code=130) from None
-    console.print(f"{outcome.total} points: {outcome.cached} cached, {outcome.computed} computed, {outcome.failed} failed "
-                  f"in {outcome.seconds:.1f} s → {out}" + (f" (failures: {out / 'failures.json'})" if outcome.failed else ""))
+    console.print(
+        f"{outcome.total} points: {outcome.cached} cached, {outcome.computed} computed, {outcome.failed} failed "
+        f"in {outcome.seconds:.1f} s → {out}"
+        + (f" (failures: {out / 'failures.json'})" if outcome.failed else "")
+    )
     if outcome.failed:
         raise typer.Exit(code=1)
 

@@ -48,7 +48,9 @@ class CollectConfig:
         if self.points < 1:
             raise ConfigError(f"points: got {self.points}, need N >= 1 sample points")
         if self.draws < 2:
-            raise ConfigError(f"draws: got {self.draws}, need n >= 2 draws per point (the standard error needs two)")
+            raise ConfigError(
+                f"draws: got {self.draws}, need n >= 2 draws per point (the standard error needs two)"
+            )
         check_dt(self.dt)
         if self.design not in ("uniform", "sobol"):
             raise ConfigError(f"design: got {self.design!r}, expected 'uniform' or 'sobol'")
@@ -56,7 +58,9 @@ class CollectConfig:
             raise ConfigError(f"memory_mb: got {self.memory_mb}, expected a positive budget in MiB")
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("points", "draws", "dt", "design", "h_min", "memory_mb", "seed")}
+        return {
+            k: getattr(self, k) for k in ("points", "draws", "dt", "design", "h_min", "memory_mb", "seed")
+        }
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,8 +83,10 @@ class Dataset:
 
     def __repr__(self) -> str:
         sysname = self.system.get("spec") or self.system.get("name") or "?"
-        return (f"Dataset(N={self.N}, n={int(self.points.shape[1])}, p={int(self.inputs.shape[1])}, draws={self.draws}, "
-                f"dt={self.dt:g}, estimator={self.estimator!r}, source={self.source!r}, system={sysname!r})")
+        return (
+            f"Dataset(N={self.N}, n={int(self.points.shape[1])}, p={int(self.inputs.shape[1])}, draws={self.draws}, "
+            f"dt={self.dt:g}, estimator={self.estimator!r}, source={self.source!r}, system={sysname!r})"
+        )
 
     def __post_init__(self) -> None:
         Estimator.parse(self.estimator)
@@ -92,8 +98,12 @@ class Dataset:
             ("sumsq", self.sumsq, (N, len(ESTIMATORS))),
             ("bias_paper", self.bias_paper, (N,)),
         ):
-            if arr.ndim != len(shape) or any(e is not None and e != s for e, s in zip(shape, arr.shape, strict=False)):
-                raise DataError(f"dataset: {name} has shape {tuple(arr.shape)}, expected {shape} for N={N} points")
+            if arr.ndim != len(shape) or any(
+                e is not None and e != s for e, s in zip(shape, arr.shape, strict=False)
+            ):
+                raise DataError(
+                    f"dataset: {name} has shape {tuple(arr.shape)}, expected {shape} for N={N} points"
+                )
 
     # -- derived --------------------------------------------------------------------------------
     @property
@@ -148,8 +158,10 @@ class Dataset:
             return lambda x: torch.zeros(x.shape[0], dtype=torch.float64)
         u0 = self.inputs[:1].to(torch.float64)
         if not bool((self.inputs == self.inputs[:1]).all()):
-            raise ConfigError("inputs: the paper estimator's bias ½FᵀHF·dt depends on u; a bias function over C needs "
-                              "data taken at one common input (default 0)")
+            raise ConfigError(
+                "inputs: the paper estimator's bias ½FᵀHF·dt depends on u; a bias function over C needs "
+                "data taken at one common input (default 0)"
+            )
         dt = self.dt
 
         def bias(x: torch.Tensor) -> torch.Tensor:
@@ -208,7 +220,9 @@ class Dataset:
         """Read a dataset written by :meth:`save`; a corrupt, truncated or mismatched file raises :class:`DataError`."""
         path = Path(path)
         if not path.is_file():
-            raise DataError(f"dataset: {str(path)!r} does not exist; create it with `ddscbf-gp collect ... --out {path}`")
+            raise DataError(
+                f"dataset: {str(path)!r} does not exist; create it with `ddscbf-gp collect ... --out {path}`"
+            )
         try:
             with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
                 files = set(z.files)
@@ -219,13 +233,17 @@ class Dataset:
                     )
                 meta = json.loads(str(z["metadata"]))
                 if not isinstance(meta, dict):
-                    raise DataError(f"dataset: {str(path)!r} has metadata of type {type(meta).__name__}, not a ddscbf-gp dataset")
+                    raise DataError(
+                        f"dataset: {str(path)!r} has metadata of type {type(meta).__name__}, not a ddscbf-gp dataset"
+                    )
                 _check_format(path, meta, files)
                 arrays = {k: z[k] for k in _ARRAYS}
         except DDSCBFError:
             raise
         except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError) as exc:
-            raise DataError(f"dataset: {str(path)!r} is corrupt or truncated ({type(exc).__name__}: {exc}); collect it again") from exc
+            raise DataError(
+                f"dataset: {str(path)!r} is corrupt or truncated ({type(exc).__name__}: {exc}); collect it again"
+            ) from exc
         if list(meta.get("estimators", [])) != list(ESTIMATORS):
             raise FormatError(
                 f"dataset: {str(path)!r} (written by ddscbf-gp {meta.get('ddscbf_gp_version', '?')}) stores estimators "
@@ -237,7 +255,20 @@ class Dataset:
         for k, v in arrays.items():
             if k != "counts" and not np.isfinite(v).all():
                 raise DataError(f"dataset: {k} holds non-finite values; the file is corrupt")
-        known = {"format_version", "ddscbf_gp_version", "estimator", "dt", "N", "n", "p", "estimators", "system", "source", "seed", "config"}
+        known = {
+            "format_version",
+            "ddscbf_gp_version",
+            "estimator",
+            "dt",
+            "N",
+            "n",
+            "p",
+            "estimators",
+            "system",
+            "source",
+            "seed",
+            "config",
+        }
         return cls(
             **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
             dt=float(meta["dt"]),
@@ -372,7 +403,9 @@ def load_transitions(path: str | Path) -> dict[str, np.ndarray]:
         raise DataError(f"transitions: {str(path)!r} is not a readable .npz ({exc})") from exc
     missing = [k for k in RECORDED_KEYS if k not in arrays]
     if missing:
-        raise DataError(f"transitions: {str(path)!r} lacks {missing}; it needs arrays x (M,n), x_next (M,n), u (M,p) and scalar dt")
+        raise DataError(
+            f"transitions: {str(path)!r} lacks {missing}; it needs arrays x (M,n), x_next (M,n), u (M,p) and scalar dt"
+        )
     return arrays
 
 
@@ -398,9 +431,13 @@ def from_transitions(
     n, p = system.n, system.p
     for name, arr, shape in (("x", x, (M, n)), ("x_next", x_next, (M, n)), ("u", u, (M, p))):
         if tuple(arr.shape) != shape:
-            raise DataError(f"transitions: {name} has shape {tuple(arr.shape)}, expected {shape} (M={M} transitions of x)")
+            raise DataError(
+                f"transitions: {name} has shape {tuple(arr.shape)}, expected {shape} (M={M} transitions of x)"
+            )
         if not torch.isfinite(arr).all():
-            raise DataError(f"transitions: {name} holds {int((~torch.isfinite(arr)).sum())} NaN/inf entries; drop those transitions")
+            raise DataError(
+                f"transitions: {name} holds {int((~torch.isfinite(arr)).sum())} NaN/inf entries; drop those transitions"
+            )
     if group is None:
         _, inv = np.unique(x.numpy(), axis=0, return_inverse=True)
         group = inv.reshape(-1)
@@ -410,7 +447,9 @@ def from_transitions(
     G = int(group.max()) + 1
     counts = torch.bincount(group, minlength=G)
     if (counts < 2).any():
-        raise DataError(f"transitions: {int((counts < 2).sum())} sample points have fewer than 2 transitions; need n >= 2 per point")
+        raise DataError(
+            f"transitions: {int((counts < 2).sum())} sample points have fewer than 2 transitions; need n >= 2 per point"
+        )
     first = torch.full((G,), M, dtype=torch.long).scatter_reduce(0, group, torch.arange(M), reduce="amin")
     pts = x[first]
     system.barrier.check_in_safe_set(pts, "transitions x")

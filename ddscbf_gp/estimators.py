@@ -58,7 +58,9 @@ def point_terms(system: System, x: torch.Tensor, u: torch.Tensor, dt: float) -> 
     }
 
 
-def draw_terms(system: System, pt: dict[str, torch.Tensor], x: torch.Tensor, x_next: torch.Tensor, dt: float) -> dict[str, torch.Tensor]:
+def draw_terms(
+    system: System, pt: dict[str, torch.Tensor], x: torch.Tensor, x_next: torch.Tensor, dt: float
+) -> dict[str, torch.Tensor]:
     """Per-draw terms of every estimator for ``x (B, n)`` and draws ``x_next (B, m, n)`` → ``(B, m)`` each."""
     a, q = raw_terms(system, pt, x, x_next, dt)
     return {
@@ -69,7 +71,12 @@ def draw_terms(system: System, pt: dict[str, torch.Tensor], x: torch.Tensor, x_n
 
 
 def raw_terms(
-    system: System, pt: dict[str, torch.Tensor], x: torch.Tensor, x_next: torch.Tensor, dt: float, e: torch.Tensor | None = None
+    system: System,
+    pt: dict[str, torch.Tensor],
+    x: torch.Tensor,
+    x_next: torch.Tensor,
+    dt: float,
+    e: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The two raw per-draw quantities ``a = h(x') − h(x)`` and ``q = ½ eᵀ∇²h e / dt``: ``(B, m)`` each.
 
@@ -83,7 +90,9 @@ def raw_terms(
     return a, q
 
 
-def stats_from_raw(pt: dict[str, torch.Tensor], raw: torch.Tensor, count: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+def stats_from_raw(
+    pt: dict[str, torch.Tensor], raw: torch.Tensor, count: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-estimator sums and sums of squares ``(N, E)`` from the raw sums ``raw (N, 4) = [Σa, Σa², Σq, Σq²]``.
 
     Every estimator's term is an affine map of a raw quantity (paper: a/dt − lie, drift-shifted:
@@ -100,7 +109,9 @@ def stats_from_raw(pt: dict[str, torch.Tensor], raw: torch.Tensor, count: torch.
     return torch.stack(sums, -1), torch.stack(sumsq, -1)
 
 
-def estimate(sums: torch.Tensor, sumsq: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def estimate(
+    sums: torch.Tensor, sumsq: torch.Tensor, count: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean and standard error (sample SD with ddof=1, over √count) from per-point sums: ``(N,)`` each."""
     count = count.to(sums.dtype)
     mean = sums / count

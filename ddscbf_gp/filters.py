@@ -46,6 +46,7 @@ __all__ = [
     "zero_delta",
 ]
 
+
 @dataclass(frozen=True)
 class Action:
     """A policy's output: inputs ``u (K, p)``, which states fell back to the most-safe input ``(K,)``, and
@@ -121,7 +122,9 @@ class FilterConfig:
 class SafetyFilter:
     """The QP safety filter around ``nominal`` for one method; callable as a Monte-Carlo policy."""
 
-    def __init__(self, system: System, nominal: Controller, delta_fn: DeltaFn, config: FilterConfig, *, name: str) -> None:
+    def __init__(
+        self, system: System, nominal: Controller, delta_fn: DeltaFn, config: FilterConfig, *, name: str
+    ) -> None:
         self.system = system
         self.nominal = checked(nominal, system.p, "nominal controller")
         self.delta_fn = delta_fn
@@ -139,8 +142,10 @@ class SafetyFilter:
         bad = ~(torch.isfinite(f).all(-1) & torch.isfinite(g).flatten(1).all(-1))
         if bool(bad.any()):
             first = [round(v, 6) for v in x[bad][0].tolist()]
-            raise DomainError(f"f/g: the drift f(x), g(x) is NaN/inf at {int(bad.sum())} of {x.shape[0]} states of the "
-                              f"closed loop (first at x = {first}); the system's f and g must be finite on C")
+            raise DomainError(
+                f"f/g: the drift f(x), g(x) is NaN/inf at {int(bad.sum())} of {x.shape[0]} states of the "
+                f"closed loop (first at x = {first}); the system's f and g must be finite on C"
+            )
         lf, lg = bar.lie(f, g, grad)
         delta, margin = self.delta_fn(x)
         return ConstraintTerms(h=bar.value(x), lf=lf, lg=lg, delta=delta, margin=margin)
@@ -171,7 +176,9 @@ class SafetyFilter:
 def oracle_delta(system: System) -> DeltaFn:
     """The true Δ (SCBF baseline). Reads the hidden diffusion: only the oracle baseline may call this."""
     if system.oracle is None:
-        raise ConfigError(f"scbf: system {system.name} has no oracle (recorded data only); the SCBF baseline needs the true b")
+        raise ConfigError(
+            f"scbf: system {system.name} has no oracle (recorded data only); the SCBF baseline needs the true b"
+        )
     oracle, barrier = system.oracle, system.barrier
 
     def fn(x):

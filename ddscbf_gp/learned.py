@@ -15,6 +15,7 @@ import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -150,11 +151,12 @@ class LearnedDelta:
                 "margin: was computed for another model than the one given; a margin is valid only for the "
                 "model it was computed for — build the pair with ddscbf_gp.learn(...)"
             )
-        if getattr(model, "n", fingerprint["n"]) != fingerprint["n"]:
+        n_model = getattr(model, "n", fingerprint["n"])
+        if n_model != fingerprint["n"]:
             raise ModelError(
-                f"model: has n={model.n} inputs, the system fingerprint has n={fingerprint['n']}"
+                f"model: has n={n_model} inputs, the system fingerprint has n={fingerprint['n']}"
             )
-        self.model = model
+        self.model: Any = model
         self.margin = margin
         self.fingerprint = fingerprint
         self._info = _Info(learner=learner, config=dict(config), data=dict(data), versions=dict(versions))
@@ -402,6 +404,7 @@ def learn(
         if system.n != ds.points.shape[1]:
             raise ConfigError(f"system: has n={system.n}, the dataset's points have n={ds.points.shape[1]}")
     y, se = ds.estimate()
+    model: Any
     if learner == "mlp":
         model = fit_mlp(ds.points, y, seed=seed)
     else:

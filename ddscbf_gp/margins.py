@@ -119,8 +119,10 @@ class Margin:
 
     def __repr__(self) -> str:
         tag = ", heuristic" if self.heuristic else ""
-        return (f"Margin(kind={self.kind.value!r}, global={self.global_value:.4g}, offset={self.offset:.4g}, "
-                f"sd_coefficient={self.sd_coefficient:.4g}{tag})")
+        return (
+            f"Margin(kind={self.kind.value!r}, global={self.global_value:.4g}, offset={self.offset:.4g}, "
+            f"sd_coefficient={self.sd_coefficient:.4g}{tag})"
+        )
 
     def pointwise(self, x: Tensor) -> Tensor:
         """m(x) ``(B,)`` at ``x (B, n)``; a constant for ``paper``/``none``."""
@@ -346,7 +348,15 @@ def compute_margin(
     if getattr(model, "is_sigma_delta", False):  # Δ̂_h of a Σ model: per-entry bounds (learners/sigma.py)
         from .learners.sigma import sigma_margin
 
-        return sigma_margin(kind, model, grid=_as_points(grid, n, "grid"), domain=domain, delta=delta, beta=beta, epsilon=epsilon)
+        return sigma_margin(
+            kind,
+            model,
+            grid=_as_points(grid, n, "grid"),
+            domain=domain,
+            delta=delta,
+            beta=beta,
+            epsilon=epsilon,
+        )
 
     grid = _as_points(grid, n, "grid")
     if domain is not None:

@@ -44,12 +44,16 @@ class RolloutResult:
     u_paths: np.ndarray | None = None  # (R, T, p)
     fallback_paths: np.ndarray | None = None  # (R, T) bool: QP fallback at that step
     final_state: np.ndarray | None = None  # (K, n)
-    numerical_failure: np.ndarray | None = None  # (K,) bool: the state became NaN/inf (unsafe, but not "left C")
+    numerical_failure: np.ndarray | None = (
+        None  # (K,) bool: the state became NaN/inf (unsafe, but not "left C")
+    )
     nominal_fallbacks: np.ndarray | None = None  # (K,) int: steps where the nominal controller fell back
 
     def __repr__(self) -> str:
-        return (f"RolloutResult(K={self.trajectories}, safe={int(self.safe.sum())}/{self.trajectories}, "
-                f"fallbacks={int(self.fallbacks.sum())}, T={self.horizon:g}s, dt={self.dt:g}, seed={self.seed})")
+        return (
+            f"RolloutResult(K={self.trajectories}, safe={int(self.safe.sum())}/{self.trajectories}, "
+            f"fallbacks={int(self.fallbacks.sum())}, T={self.horizon:g}s, dt={self.dt:g}, seed={self.seed})"
+        )
 
     @property
     def trajectories(self) -> int:
@@ -66,9 +70,15 @@ class RolloutResult:
             "trajectories_with_fallback": int((self.fallbacks > 0).sum()),
             "mean_abs_u": float(self.mean_abs_u.mean()),
             "left_domain": int(self.left_domain.sum()),
-            "numerical_failures": int(self.numerical_failure.sum()) if self.numerical_failure is not None else 0,
-            "nominal_fallbacks": int(self.nominal_fallbacks.sum()) if self.nominal_fallbacks is not None else 0,
-            "trajectories_with_nominal_fallback": int((self.nominal_fallbacks > 0).sum()) if self.nominal_fallbacks is not None else 0,
+            "numerical_failures": int(self.numerical_failure.sum())
+            if self.numerical_failure is not None
+            else 0,
+            "nominal_fallbacks": int(self.nominal_fallbacks.sum())
+            if self.nominal_fallbacks is not None
+            else 0,
+            "trajectories_with_nominal_fallback": int((self.nominal_fallbacks > 0).sum())
+            if self.nominal_fallbacks is not None
+            else 0,
             "mean_min_h": float(self.min_h.mean()),
             "safe_flags": np.packbits(self.safe.astype(np.uint8)).tobytes().hex(),
         }
@@ -212,7 +222,9 @@ def nominal_policy(system: System, controller: str = "nominal") -> Policy:
     if controller == "zero":
         return make_nominal(system, "zero")
     if system.nominal is None:
-        raise ConfigError(f"controller: system {system.name} has no nominal controller; use 'zero' or give one")
+        raise ConfigError(
+            f"controller: system {system.name} has no nominal controller; use 'zero' or give one"
+        )
     from ._checks import last_fallback
 
     ctrl = make_nominal(system, "system")

@@ -13,7 +13,18 @@ from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("ddscbf-gp", "torch", "gpytorch", "numpy", "scipy", "cvxpy", "piqp", "rerun-sdk", "dask", "distributed")
+PACKAGES = (
+    "ddscbf-gp",
+    "torch",
+    "gpytorch",
+    "numpy",
+    "scipy",
+    "cvxpy",
+    "piqp",
+    "rerun-sdk",
+    "dask",
+    "distributed",
+)
 
 
 def versions() -> dict[str, str]:
@@ -31,10 +42,18 @@ def git_revision() -> str:
     """The git revision of the source tree (``+dirty`` if modified), or ``unknown``."""
     root = Path(__file__).resolve().parent.parent
     try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5)
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5
+        )
         if rev.returncode != 0:
             return "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
         return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -50,7 +69,11 @@ def source_hash(entries: tuple[str, ...], root: str | os.PathLike = ROOT) -> str
     files = []
     for entry in entries:
         p = root / entry
-        files += [p] if p.is_file() else [f for f in p.rglob("*") if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts]
+        files += (
+            [p]
+            if p.is_file()
+            else [f for f in p.rglob("*") if f.suffix in (".py", ".toml") and "__pycache__" not in f.parts]
+        )
     for f in sorted(files):
         h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
     return h.hexdigest()[:16]
@@ -63,7 +86,12 @@ def package_source_hash() -> str:
 
 
 def provenance() -> dict:
-    return {"versions": versions(), "git": git_revision(), "machine": platform.machine(), "cpus": os.cpu_count()}
+    return {
+        "versions": versions(),
+        "git": git_revision(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+    }
 
 
 def current_umask() -> int:
@@ -110,19 +138,27 @@ def check_writable(path: str | os.PathLike, option: str) -> Path:
     p = Path(path)
     try:
         if p.is_dir():
-            raise ConfigError(f"{option}: {str(p)!r} is a folder; give a file path such as {str(p / 'out')!r}")
+            raise ConfigError(
+                f"{option}: {str(p)!r} is a folder; give a file path such as {str(p / 'out')!r}"
+            )
         anc = p.parent
         while not anc.exists() and anc != anc.parent:
             anc = anc.parent
         if not anc.is_dir():
-            raise ConfigError(f"{option}: cannot write {str(p)!r}: {str(anc)!r} is a file, not a folder; choose another path")
+            raise ConfigError(
+                f"{option}: cannot write {str(p)!r}: {str(anc)!r} is a file, not a folder; choose another path"
+            )
         fd, tmp = tempfile.mkstemp(prefix=".ddscbf-write-check.", dir=anc)
         os.close(fd)
         os.unlink(tmp)
         if p.exists() and not os.access(p, os.W_OK):
-            raise ConfigError(f"{option}: {str(p)!r} exists and is not writable; choose another path or fix its permissions")
+            raise ConfigError(
+                f"{option}: {str(p)!r} exists and is not writable; choose another path or fix its permissions"
+            )
     except OSError as exc:
-        raise ConfigError(f"{option}: cannot write {str(p)!r} ({exc.strerror or exc}); choose a writable location") from exc
+        raise ConfigError(
+            f"{option}: cannot write {str(p)!r} ({exc.strerror or exc}); choose a writable location"
+        ) from exc
     return p
 
 
@@ -144,7 +180,9 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 
 
 def atomic_write_json(path: str | os.PathLike, obj) -> Path:
-    return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False, default=_default) + "\n").encode())
+    return atomic_write_bytes(
+        path, (json.dumps(obj, indent=2, sort_keys=False, default=_default) + "\n").encode()
+    )
 
 
 def _default(o):

@@ -448,7 +448,9 @@ class QPResult:
 
 @runtime_checkable
 class QPSolver(Protocol):
-    """A batched filter-QP solver (see :func:`make_solver`)."""
+    """A batched filter-QP solver (see :func:`make_solver`): its fixed :class:`QPSpec` and a batched ``solve``."""
+
+    spec: QPSpec
 
     def solve(self, u_nom: Tensor, a: Tensor, c: Tensor) -> QPResult:
         """Solve ``B`` QPs: ``u_nom (B, p)``, ``a (B, k)``, ``c (B, k, p)`` → :class:`QPResult`."""

@@ -16,7 +16,9 @@ def check_dt(dt: float) -> float:
     return float(dt)
 
 
-def em_step(x: torch.Tensor, drift: torch.Tensor, diffusion: torch.Tensor, dt: float, xi: torch.Tensor) -> torch.Tensor:
+def em_step(
+    x: torch.Tensor, drift: torch.Tensor, diffusion: torch.Tensor, dt: float, xi: torch.Tensor
+) -> torch.Tensor:
     """One Euler–Maruyama step ``x + F dt + b √dt ξ``.
 
     ``x, drift (B, n)``, ``diffusion (B, n, d)``, ``xi (B, d)`` standard normals → ``(B, n)``.
@@ -29,7 +31,9 @@ def rows_for_budget(bytes_per_row: int, budget_bytes: int, minimum: int = 16) ->
     return max(minimum, int(budget_bytes // max(bytes_per_row, 1)))
 
 
-def brownian_increments(shape: tuple[int, ...], generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
+def brownian_increments(
+    shape: tuple[int, ...], generator: torch.Generator, dtype=torch.float64
+) -> torch.Tensor:
     """Standard normals ``ξ`` of the given shape from an explicit generator."""
     return torch.randn(shape, generator=generator, dtype=dtype)
 
@@ -45,5 +49,7 @@ def make_generator(seed: int) -> torch.Generator:
 
 def child_generator(generator: torch.Generator, *, stream: int = 0) -> torch.Generator:
     """A child stream derived deterministically from ``generator`` (advances it by one draw)."""
-    seed = int(torch.randint(0, 2**62, (1,), generator=generator)) ^ (0x9E3779B97F4A7C15 * (stream + 1) % 2**62)
+    seed = int(torch.randint(0, 2**62, (1,), generator=generator)) ^ (
+        0x9E3779B97F4A7C15 * (stream + 1) % 2**62
+    )
     return make_generator(seed)

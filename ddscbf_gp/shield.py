@@ -28,7 +28,7 @@ import torch
 
 from ._checks import as_inputs_like, as_state_or_batch
 from .errors import ConfigError
-from .filters import FilterConfig, SafetyFilter, learned_delta, zero_delta
+from .filters import DeltaFn, FilterConfig, SafetyFilter, learned_delta, zero_delta
 from .learned import LearnedDelta, _parts
 from .qp import QPStatus
 from .systems.base import System
@@ -148,6 +148,7 @@ class Shield:
         if qp not in ("exact", "piqp"):
             raise ConfigError(f"qp: got {qp!r}, expected 'exact' or 'piqp'")
         config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
+        fn: DeltaFn
         if learned is None:
             fn, name = zero_delta, "cbf"
         elif isinstance(learned, LearnedDelta):
@@ -170,7 +171,8 @@ class Shield:
         cfg, dyn, bar = self.config, self.system.dynamics, self.system.barrier
         self._fast = cfg.qp == "exact"  # the exact backend's R is diagonal (checked when it was built)
         self._lo, self._hi = list(dyn.inputs.low), list(dyn.inputs.high)
-        self._rdiag = self._filter.solver.spec.R.diagonal().tolist()
+        R = self._filter.solver.spec.R  # QPSpec fills None with the identity when it is built
+        self._rdiag = (torch.ones(self.p) if R is None else R.diagonal()).tolist()
         self._f, self._g, self._h, self._grad = dyn.f, dyn.g, bar.value, bar.gradient
         self._relaxed = cfg.mode == "relaxed"
         self._alpha, self._eps = float(cfg.alpha), float(cfg.epsilon)
@@ -304,8 +306,18 @@ class Shield:
             u_t = torch.tensor([u], dtype=torch.float64)
             if single:
                 return ShieldOutput(_out(u_t, x, True), status, con, margin, delta, hx, fb)
-            vals = [_out(torch.tensor([v], dtype=torch.float64), x, False) for v in (con, margin, delta, hx)]
-            return ShieldOutput(_out(u_t, x, False), (status,), *vals, _out(torch.tensor([fb]), x, False))
+            con_b, margin_b, delta_b, h_b = (
+                _out(torch.tensor([v], dtype=torch.float64), x, False) for v in (con, margin, delta, hx)
+            )
+            return ShieldOutput(
+                _out(u_t, x, False),
+                (status,),
+                con_b,
+                margin_b,
+                delta_b,
+                h_b,
+                _out(torch.tensor([fb]), x, False),
+            )
         res, t = self._filter.solve(xt, un)
         values = res.batch.values(res.u)[:, 0]
         status = tuple(_STATUS_NAMES[c] for c in res.code.tolist())
@@ -319,11 +331,9 @@ class Shield:
                 float(t.h[0]),
                 bool(res.fallback[0]),
             )
+        con_b, margin_b, delta_b, h_b = (_out(v, x, False) for v in (values, t.margin, t.delta, t.h))
         return ShieldOutput(
-            _out(res.u, x, False),
-            status,
-            *(_out(v, x, False) for v in (values, t.margin, t.delta, t.h)),
-            _out(res.fallback, x, False),
+            _out(res.u, x, False), status, con_b, margin_b, delta_b, h_b, _out(res.fallback, x, False)
         )
 
     def __repr__(self) -> str:

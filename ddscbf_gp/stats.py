@@ -23,7 +23,13 @@ class Proportion:
         return self.k / self.n if self.n else float("nan")
 
     def to_dict(self) -> dict:
-        return {"rate": self.rate, "k": self.k, "n": self.n, "ci": [self.lo, self.hi], "confidence": self.confidence}
+        return {
+            "rate": self.rate,
+            "k": self.k,
+            "n": self.n,
+            "ci": [self.lo, self.hi],
+            "confidence": self.confidence,
+        }
 
 
 def wilson(k: int, n: int, confidence: float = 0.95) -> Proportion:
@@ -53,7 +59,9 @@ def paired_difference(a: np.ndarray, b: np.ndarray, confidence: float = 0.95) ->
     b = np.asarray(b, dtype=bool)
     n = a.size
     if n == 0 or b.size != n:
-        raise ValueError(f"paired_difference: got {a.size} and {b.size} outcomes; need the same non-zero count")
+        raise ValueError(
+            f"paired_difference: got {a.size} and {b.size} outcomes; need the same non-zero count"
+        )
     n11 = int((a & b).sum())
     n10 = int((a & ~b).sum())
     n01 = int((~a & b).sum())
@@ -63,8 +71,12 @@ def paired_difference(a: np.ndarray, b: np.ndarray, confidence: float = 0.95) ->
     den = (n11 + n10) * (n01 + n00) * (n11 + n01) * (n10 + n00)
     phi = (n11 * n00 - n10 * n01) / math.sqrt(den) if den > 0 else 0.0
     d = p1 - p2
-    lo = d - math.sqrt(max((p1 - w1.lo) ** 2 - 2 * phi * (p1 - w1.lo) * (w2.hi - p2) + (w2.hi - p2) ** 2, 0.0))
-    hi = d + math.sqrt(max((w1.hi - p1) ** 2 - 2 * phi * (w1.hi - p1) * (p2 - w2.lo) + (p2 - w2.lo) ** 2, 0.0))
+    lo = d - math.sqrt(
+        max((p1 - w1.lo) ** 2 - 2 * phi * (p1 - w1.lo) * (w2.hi - p2) + (w2.hi - p2) ** 2, 0.0)
+    )
+    hi = d + math.sqrt(
+        max((w1.hi - p1) ** 2 - 2 * phi * (w1.hi - p1) * (p2 - w2.lo) + (p2 - w2.lo) ** 2, 0.0)
+    )
     return float(d), float(max(lo, -1.0)), float(min(hi, 1.0))
 
 

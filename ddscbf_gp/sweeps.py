@@ -54,6 +54,7 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -360,7 +361,7 @@ def dask_client(
         raise ConfigError("--scheduler and --cluster: give one of them")
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise ConfigError(f"--workers: got {workers!r}, need an integer >= 1")
-    owned = None
+    owned: Any = None
     if scheduler:
         try:
             client = distributed.Client(scheduler, timeout="10s")

@@ -49,8 +49,20 @@ import numpy as np
 import torch
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "bench.json"
-TOP_LEVEL_KEYS = ("collect", "gp", "qp", "closed_loop", "scaling", "latency", "sigma", "sweep", "multi_constraint",
-                  "machine", "targets", "provenance")
+TOP_LEVEL_KEYS = (
+    "collect",
+    "gp",
+    "qp",
+    "closed_loop",
+    "scaling",
+    "latency",
+    "sigma",
+    "sweep",
+    "multi_constraint",
+    "machine",
+    "targets",
+    "provenance",
+)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -75,7 +87,10 @@ class Sizes:
     fit_single_repeat_from: int = 5_000  # N at and above which one timed fit is accepted (say so in the JSON)
     sparse_threshold: int = 2_000
     fit_options: dict = field(default_factory=dict)  # extra fit_gp keyword arguments (quick mode only)
-    compare_N: tuple[int, ...] = (200, 1_000)  # exact fits timed with both optimisers (old Adam vs new L-BFGS)
+    compare_N: tuple[int, ...] = (
+        200,
+        1_000,
+    )  # exact fits timed with both optimisers (old Adam vs new L-BFGS)
     compare_single_repeat_from: int = 1_000  # N at and above which one timed Adam fit is accepted
     predict_points: int = 1_000
     predict_repeats: int = 200
@@ -100,7 +115,9 @@ class Sizes:
     latency_states: int = 2_000  # distinct states cycled through by the B = 1 loops
     latency_old_states: int = 500  # the old per-state dispatch is slower: fewer states per timed call
     latency_batch: int = 1_000
-    latency_batch_calls: int = 20  # batched calls per timed repeat (one 1 000-state call is ~1 ms: too short alone)
+    latency_batch_calls: int = (
+        20  # batched calls per timed repeat (one 1 000-state call is ~1 ms: too short alone)
+    )
     # 7. Σ-mode from trajectory logs (reports/bench_sigma.py)
     sigma_M: tuple[int, ...] = (100_000, 1_000_000)
     sigma_cells_per_dim: int = 24
@@ -214,7 +231,9 @@ def bench_collect(sz: Sizes, system) -> tuple[dict, object]:
     point_block = max(1, min(N, budget // (per_draw * draw_block)))
     h, sdt = system.barrier.value, math.sqrt(cfg.dt)
     if d != 1 and d != n:
-        raise ValueError(f"baseline: needs d == 1 or d == n to broadcast the noise onto the state, got d={d}, n={n}")
+        raise ValueError(
+            f"baseline: needs d == 1 or d == n to broadcast the noise onto the state, got d={d}, n={n}"
+        )
 
     def baseline():
         gen = make_generator(cfg.seed)
@@ -277,7 +296,8 @@ def bench_gp(sz: Sizes, system, ds) -> tuple[dict, object]:
             warnings.simplefilter("always", FitWarning)
             stats, model = timed(
                 lambda X=X, y=y, se=se: fit_gp(X, y, se, sparse_threshold=sz.sparse_threshold, **opts),
-                repeats=reps, warmup=warm,
+                repeats=reps,
+                warmup=warm,
             )
         caught_fit_warnings += [f"N={N}: {w.message}" for w in wlog if issubclass(w.category, FitWarning)]
         fit[str(N)] = stats["median"]
@@ -287,32 +307,55 @@ def bench_gp(sz: Sizes, system, ds) -> tuple[dict, object]:
             "path": "sparse" if model.is_sparse else "exact",
             "draws_per_point": data.draws,
             "repeats": reps,
-            "warmup": warm if N == sz.fit_N[0] else (
-                "none: the exact path was warmed by the first N" if not sparse
-                else "one tiny sparse fit before the first sparse N (warms the sparse path)"),
+            "warmup": warm
+            if N == sz.fit_N[0]
+            else (
+                "none: the exact path was warmed by the first N"
+                if not sparse
+                else "one tiny sparse fit before the first sparse N (warms the sparse path)"
+            ),
             "single_repeat": reps == 1,
             "fit_seconds_reported_by_model": model.fit_seconds,
             "timing": stats,
         }
         if N in sz.compare_N and not sparse:
-            details[str(N)]["optimizers"] = _compare_optimizers(sz, X, y, se, opts, stats, model, caught_fit_warnings, N)
+            details[str(N)]["optimizers"] = _compare_optimizers(
+                sz, X, y, se, opts, stats, model, caught_fit_warnings, N
+            )
         if N == sz.fit_N[0]:
             model_small = model
     xq = system.barrier.sample(sz.predict_points, torch.Generator().manual_seed(7))
     pstats, pred = timed(lambda: model_small.predict(xq), repeats=sz.predict_repeats, warmup=5)
     if pred.sd is None:
         raise RuntimeError("predict returned no SD")
-    comp = {opt: {"fit_seconds": {N: details[N]["optimizers"][opt]["seconds"] for N in details if "optimizers" in details[N]},
-                  "fit_mll": {N: details[N]["optimizers"][opt]["mll_per_point"] for N in details if "optimizers" in details[N]},
-                  "converged": {N: details[N]["optimizers"][opt]["converged"] for N in details if "optimizers" in details[N]}}
-            for opt in ("adam", "lbfgs")}
+    comp = {
+        opt: {
+            "fit_seconds": {
+                N: details[N]["optimizers"][opt]["seconds"] for N in details if "optimizers" in details[N]
+            },
+            "fit_mll": {
+                N: details[N]["optimizers"][opt]["mll_per_point"]
+                for N in details
+                if "optimizers" in details[N]
+            },
+            "converged": {
+                N: details[N]["optimizers"][opt]["converged"] for N in details if "optimizers" in details[N]
+            },
+        }
+        for opt in ("adam", "lbfgs")
+    }
     out = {
         "fit_seconds": fit,
         "fit_mll": mll,
         "optimizers": comp,
         "fit_warnings": caught_fit_warnings,
         "predict_ms_1000": pstats["median"] * 1e3,
-        "predict": {"points": sz.predict_points, "N": sz.fit_N[0], "outputs": "mean and SD", "timing": pstats},
+        "predict": {
+            "points": sz.predict_points,
+            "N": sz.fit_N[0],
+            "outputs": "mean and SD",
+            "timing": pstats,
+        },
         "fit": details,
         "sparse_threshold": sz.sparse_threshold,
         "fit_options": opts or "fit_gp defaults",
@@ -329,7 +372,9 @@ def bench_gp(sz: Sizes, system, ds) -> tuple[dict, object]:
     return out, model_small
 
 
-def _compare_optimizers(sz: Sizes, X, y, se, opts: dict, lbfgs_stats: dict, lbfgs_model, log: list, N: int) -> dict:
+def _compare_optimizers(
+    sz: Sizes, X, y, se, opts: dict, lbfgs_stats: dict, lbfgs_model, log: list, N: int
+) -> dict:
     """The exact fit at one N with the old optimiser (Adam) beside the default (L-BFGS, timed by the caller)."""
     from ddscbf_gp.errors import FitWarning
     from ddscbf_gp.learners.gp import fit_gp
@@ -337,14 +382,22 @@ def _compare_optimizers(sz: Sizes, X, y, se, opts: dict, lbfgs_stats: dict, lbfg
     reps = 1 if N >= sz.compare_single_repeat_from else sz.repeats
     with warnings.catch_warnings(record=True) as wlog:
         warnings.simplefilter("always", FitWarning)
-        stats, model = timed(lambda: fit_gp(X, y, se, sparse=False, optimizer="adam", **opts), repeats=reps, warmup=0)
+        stats, model = timed(
+            lambda: fit_gp(X, y, se, sparse=False, optimizer="adam", **opts), repeats=reps, warmup=0
+        )
     log += [f"N={N} adam: {w.message}" for w in wlog if issubclass(w.category, FitWarning)]
     out = {}
     for opt, st, m in (("adam", stats, model), ("lbfgs", lbfgs_stats, lbfgs_model)):
         fi = m.fit_info
-        out[opt] = {"seconds": st["median"], "mll_per_point": -fi["best_neg_mll"], "converged": fi["converged"],
-                    "iterations": fi["iterations"], "total_iterations": fi["total_iterations"],
-                    "failed_restarts": fi["failed_restarts"], "single_repeat": st["repeats"] == 1}
+        out[opt] = {
+            "seconds": st["median"],
+            "mll_per_point": -fi["best_neg_mll"],
+            "converged": fi["converged"],
+            "iterations": fi["iterations"],
+            "total_iterations": fi["total_iterations"],
+            "failed_restarts": fi["failed_restarts"],
+            "single_repeat": st["repeats"] == 1,
+        }
         if opt == "adam":
             out[opt]["timing"] = st
     out["mll_lbfgs_minus_adam"] = out["lbfgs"]["mll_per_point"] - out["adam"]["mll_per_point"]
@@ -371,10 +424,16 @@ def bench_qp(sz: Sizes, system, model, margin) -> dict:
     solvers = {name: make_solver(name, lo=inputs.low, hi=inputs.high) for name in ("exact", "piqp", "cvxpy")}
     sl, slc = slice(0, sz.qp_states), slice(0, sz.qp_cvxpy_states)
 
-    ex, res_ex = timed(lambda: solvers["exact"].solve(u_nom[sl], a[sl], c[sl]), repeats=sz.qp_exact_repeats, warmup=3)
+    ex, res_ex = timed(
+        lambda: solvers["exact"].solve(u_nom[sl], a[sl], c[sl]), repeats=sz.qp_exact_repeats, warmup=3
+    )
     exL, _ = timed(lambda: solvers["exact"].solve(u_nom, a, c), repeats=sz.qp_exact_repeats, warmup=3)
-    pq, res_pq = timed(lambda: solvers["piqp"].solve(u_nom[sl], a[sl], c[sl]), repeats=sz.repeats, warmup=sz.warmup)
-    cv, res_cv = timed(lambda: solvers["cvxpy"].solve(u_nom[slc], a[slc], c[slc]), repeats=sz.repeats, warmup=sz.warmup)
+    pq, res_pq = timed(
+        lambda: solvers["piqp"].solve(u_nom[sl], a[sl], c[sl]), repeats=sz.repeats, warmup=sz.warmup
+    )
+    cv, res_cv = timed(
+        lambda: solvers["cvxpy"].solve(u_nom[slc], a[slc], c[slc]), repeats=sz.repeats, warmup=sz.warmup
+    )
     # The bare PIQP loop (update + solve per state, no torch conversion or validation) for reference.
     ws = solvers["piqp"].workspace(1)
     q, G, hh = res_pq.batch.solver_form()
@@ -402,8 +461,11 @@ def bench_qp(sz: Sizes, system, model, margin) -> dict:
         "problem": "pendulum DDSCBF-GP constraint (Lederer pointwise margin, alpha 0.1) at uniform states of C, "
         "u_nom = the nominal controller clipped to U; one constraint, p = 1, box |u| <= 5",
         "active_fraction": float(res_ex.active[:, 0].float().mean()),
-        "fallbacks": {"exact": int(res_ex.fallback.sum()), "piqp": int(res_pq.fallback.sum()),
-                      "cvxpy": int(res_cv.fallback.sum())},
+        "fallbacks": {
+            "exact": int(res_ex.fallback.sum()),
+            "piqp": int(res_pq.fallback.sum()),
+            "cvxpy": int(res_cv.fallback.sum()),
+        },
         "max_abs_u_difference": {"exact_vs_piqp": agree, "exact_vs_cvxpy": agree_cv},
         "timing": {"exact": ex, "exact_large_batch": exL, "piqp": pq, "piqp_bare_loop": raw, "cvxpy": cv},
     }
@@ -446,13 +508,24 @@ def bench_closed_loop(sz: Sizes, system, model, margin) -> dict:
         "safe_rate": float(res.safe.mean()),
         "fallbacks": int(res.fallbacks.sum()),
         "baselines": {
-            "piqp": {"steps_timed": sz.cl_piqp_steps, "seconds_timed": pq["median"], "seconds_scaled": pq_scaled},
-            "cvxpy": {"steps_timed": sz.cl_cvxpy_steps, "seconds_timed": cv["median"], "seconds_scaled": cv_scaled},
+            "piqp": {
+                "steps_timed": sz.cl_piqp_steps,
+                "seconds_timed": pq["median"],
+                "seconds_scaled": pq_scaled,
+            },
+            "cvxpy": {
+                "steps_timed": sz.cl_cvxpy_steps,
+                "seconds_timed": cv["median"],
+                "seconds_scaled": cv_scaled,
+            },
             "note": f"the per-state PIQP / cvxpy loops are timed on the first {sz.cl_piqp_steps} / "
             f"{sz.cl_cvxpy_steps} steps and scaled linearly to {steps} steps (every step filters all K states, "
             "frozen trajectories included, so the per-step work is constant)",
-            "exact_same_steps_as_piqp": {"steps_timed": sz.cl_piqp_steps, "seconds_timed": ex_sub["median"],
-                                         "seconds_scaled": ex_sub["median"] / sz.cl_piqp_steps * steps},
+            "exact_same_steps_as_piqp": {
+                "steps_timed": sz.cl_piqp_steps,
+                "seconds_timed": ex_sub["median"],
+                "seconds_scaled": ex_sub["median"] / sz.cl_piqp_steps * steps,
+            },
         },
         "timing": {"exact": ex, "exact_first_steps": ex_sub, "piqp": pq, "cvxpy": cv},
     }
@@ -471,8 +544,11 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
     k_timing = {}
     for K in sz.scale_K:
         x0 = _x0(system, K, 31, 0.1)
-        st, _ = timed(lambda x0=x0: rollout(system, filt, x0, dt=dt, horizon=steps * dt, seed=4),
-                      repeats=sz.repeats, warmup=sz.warmup)
+        st, _ = timed(
+            lambda x0=x0: rollout(system, filt, x0, dt=dt, horizon=steps * dt, seed=4),
+            repeats=sz.repeats,
+            warmup=sz.warmup,
+        )
         k_secs.append(st["median"])
         k_timing[str(K)] = st
     d_secs, d_timing, ps = [], {}, []
@@ -482,23 +558,39 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
         ps.append(sysn.p)
         fn = make_filter("cbf", sysn, sysn.nominal, FilterConfig(qp="exact"))
         x0 = _x0(sysn, K, 41, 0.1)
-        st, _ = timed(lambda sysn=sysn, fn=fn, x0=x0: rollout(sysn, fn, x0, dt=dt, horizon=steps * dt, seed=5),
-                      repeats=sz.repeats, warmup=sz.warmup)
+        st, _ = timed(
+            lambda sysn=sysn, fn=fn, x0=x0: rollout(sysn, fn, x0, dt=dt, horizon=steps * dt, seed=5),
+            repeats=sz.repeats,
+            warmup=sz.warmup,
+        )
         d_secs.append(st["median"])
         d_timing[str(n)] = st
     return {
         "trajectories": {
-            "system": system.name, "method": "ddscbf-gp", "margin": f"{margin.kind.value} (pointwise)", "qp": "exact",
-            "steps": steps, "K": list(sz.scale_K), "seconds": k_secs,
-            "us_per_trajectory_step": [s / (k * steps) * 1e6 for s, k in zip(k_secs, sz.scale_K, strict=True)],
+            "system": system.name,
+            "method": "ddscbf-gp",
+            "margin": f"{margin.kind.value} (pointwise)",
+            "qp": "exact",
+            "steps": steps,
+            "K": list(sz.scale_K),
+            "seconds": k_secs,
+            "us_per_trajectory_step": [
+                s / (k * steps) * 1e6 for s, k in zip(k_secs, sz.scale_K, strict=True)
+            ],
             "exponent": loglog_slope(sz.scale_K, k_secs).to_dict(),
             "timing": k_timing,
         },
         "dimension": {
-            "system": "benchmark_nd", "method": "cbf", "qp": "exact (diagonal R = I; vector path for p > 1)",
+            "system": "benchmark_nd",
+            "method": "cbf",
+            "qp": "exact (diagonal R = I; vector path for p > 1)",
             "why_cbf": "isolates the cost of the dynamics, barrier and the p-dimensional exact QP from the GP, "
             "whose cost grows with N, not n (its n-dependence is one kernel term per dimension)",
-            "trajectories": K, "steps": steps, "n": list(sz.scale_dims), "p": ps, "seconds": d_secs,
+            "trajectories": K,
+            "steps": steps,
+            "n": list(sz.scale_dims),
+            "p": ps,
+            "seconds": d_secs,
             "us_per_trajectory_step": [s / (K * steps) * 1e6 for s in d_secs],
             "exponent": loglog_slope(sz.scale_dims, d_secs).to_dict(),
             "timing": d_timing,
@@ -512,20 +604,34 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
     from ddscbf_gp.filters import FilterConfig, make_filter
     from ddscbf_gp.learned import system_fingerprint
 
-    learned = LearnedDelta(model=model, margin=margin, fingerprint=system_fingerprint(system), learner="gp",
-                           config={"note": "the bench's GP and margin"}, data={"N": model.N}, versions={})
+    learned = LearnedDelta(
+        model=model,
+        margin=margin,
+        fingerprint=system_fingerprint(system),
+        learner="gp",
+        config={"note": "the bench's GP and margin"},
+        data={"N": model.N},
+        versions={},
+    )
     gen = torch.Generator().manual_seed(51)
     S, Bb = sz.latency_states, sz.latency_batch
     x = system.barrier.sample(max(S, Bb), gen)
     u_nom = system.dynamics.inputs.clip(system.nominal(x))
     xs, us = list(x[:S].numpy()), list(u_nom[:S].numpy())
     xo = [x[i : i + 1] for i in range(sz.latency_old_states)]
-    out: dict = {"system": system.name, "states_b1": S, "batch": Bb, "old_states_b1": sz.latency_old_states,
-                 "batch_calls_per_repeat": sz.latency_batch_calls}
+    out: dict = {
+        "system": system.name,
+        "states_b1": S,
+        "batch": Bb,
+        "old_states_b1": sz.latency_old_states,
+        "batch_calls_per_repeat": sz.latency_batch_calls,
+    }
     timing: dict = {}
     xb, ub, R = x[:Bb], u_nom[:Bb], sz.latency_batch_calls
-    for key, method, lrn, kw in (("cbf", "cbf", None, {}),
-                                 ("ddscbf_gp", "ddscbf-gp", learned, {"model": model, "margin": margin})):
+    for key, method, lrn, kw in (
+        ("cbf", "cbf", None, {}),
+        ("ddscbf_gp", "ddscbf-gp", learned, {"model": model, "margin": margin}),
+    ):
         shield = Shield(system, lrn)
         old = make_filter(method, system, system.nominal, FilterConfig(qp="exact"), **kw)
 
@@ -539,6 +645,7 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
 
         t_new, _ = timed(loop_new, repeats=sz.repeats, warmup=sz.warmup)
         t_old, _ = timed(loop_old, repeats=sz.repeats, warmup=sz.warmup)
+
         def batch_new(shield=shield):
             for _ in range(R):
                 out = shield(xb, ub)
@@ -558,7 +665,9 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
         out[f"old_{key}_b{Bb}_us_per_state"] = t_ob["median"] / (R * Bb) * 1e6
         out[f"{key}_b1_speedup_vs_old"] = out[f"old_{key}_b1_us"] / out[f"{key}_b1_us"]
         out[f"{key}_max_abs_u_difference_b1_vs_batched"] = agree
-        timing.update({f"{key}_b1": t_new, f"old_{key}_b1": t_old, f"{key}_b{Bb}": t_nb, f"old_{key}_b{Bb}": t_ob})
+        timing.update(
+            {f"{key}_b1": t_new, f"old_{key}_b1": t_old, f"{key}_b{Bb}": t_nb, f"old_{key}_b{Bb}": t_ob}
+        )
     if Bb != 1_000:  # the documented keys are the B = 1 000 ones; quick sizes say which B they used
         for key in ("cbf", "ddscbf_gp"):
             out[f"{key}_b1000_us_per_state"] = out[f"{key}_b{Bb}_us_per_state"]
@@ -585,9 +694,21 @@ def bench_sweep(sz: Sizes) -> dict:
 
     from ddscbf_gp.sweeps import run_sweep, sweep_from_dict
 
-    sweep = sweep_from_dict({"name": "bench", "experiment": "pendulum", "replicates": sz.sweep_points, "keep": ["methods"],
-                             "overrides": {"trajectories": sz.sweep_trajectories, "horizon": 2.0, "methods": ["cbf", "scbf"]}})
-    out = {"points": sz.sweep_points, "trajectories": sz.sweep_trajectories, "horizon_steps": 200, "workers": {}}
+    sweep = sweep_from_dict(
+        {
+            "name": "bench",
+            "experiment": "pendulum",
+            "replicates": sz.sweep_points,
+            "keep": ["methods"],
+            "overrides": {"trajectories": sz.sweep_trajectories, "horizon": 2.0, "methods": ["cbf", "scbf"]},
+        }
+    )
+    out = {
+        "points": sz.sweep_points,
+        "trajectories": sz.sweep_trajectories,
+        "horizon_steps": 200,
+        "workers": {},
+    }
     for w in sz.sweep_workers:
         with tempfile.TemporaryDirectory() as tmp:
             ready = []
@@ -595,12 +716,20 @@ def bench_sweep(sz: Sizes) -> dict:
             res = run_sweep(sweep, tmp, workers=w, on_start=lambda *a, r=ready: r.append(time.perf_counter()))
             end = time.perf_counter()
             wall = end - t
-            task_seconds = sum(json.loads(p.read_text())["seconds"] for p in (Path(tmp) / "results").glob("*.json"))
-        out["workers"][str(w)] = {"wall_seconds": wall, "cluster_start_seconds": ready[0] - t, "task_seconds": task_seconds,
-                                  "computed": res.computed}
+            task_seconds = sum(
+                json.loads(p.read_text())["seconds"] for p in (Path(tmp) / "results").glob("*.json")
+            )
+        out["workers"][str(w)] = {
+            "wall_seconds": wall,
+            "cluster_start_seconds": ready[0] - t,
+            "task_seconds": task_seconds,
+            "computed": res.computed,
+        }
     w1, w2 = (out["workers"][str(w)]["wall_seconds"] for w in sz.sweep_workers[:2])
     out["speedup"] = w1 / w2
-    out["note"] = "wall includes starting and closing the LocalCluster (cluster_start_seconds is the start alone)"
+    out["note"] = (
+        "wall includes starting and closing the LocalCluster (cluster_start_seconds is the start alone)"
+    )
     return out
 
 
@@ -622,45 +751,112 @@ def bench_multi_constraint(sz: Sizes) -> dict:
     pool = (*full.barriers[:2], *box_limits((-1.0, -1.0), (1.0, 1.0), n=4, coords=[2, 3], name="v"))
     K, steps = sz.mc_trajectories, sz.mc_steps
     x0 = start_states(K, torch.Generator().manual_seed(0))
-    out: dict = {"system": "obstacles", "method": "cbf", "trajectories": K, "steps": steps, "per_state_us": {}, "timing": {}}
-    for label, m, qp in (("exact_m1", 1, "exact"), ("piqp_m1", 1, "piqp"), ("piqp_m2", 2, "piqp"), ("piqp_m5", 5, "piqp")):
+    out: dict = {
+        "system": "obstacles",
+        "method": "cbf",
+        "trajectories": K,
+        "steps": steps,
+        "per_state_us": {},
+        "timing": {},
+    }
+    for label, m, qp in (
+        ("exact_m1", 1, "exact"),
+        ("piqp_m1", 1, "piqp"),
+        ("piqp_m2", 2, "piqp"),
+        ("piqp_m5", 5, "piqp"),
+    ):
         specs = pool[:m]
-        system = dataclasses.replace(full, barriers=specs, barrier=composite_barrier(specs, full.dynamics.domain))
+        system = dataclasses.replace(
+            full, barriers=specs, barrier=composite_barrier(specs, full.dynamics.domain)
+        )
         filt = make_multi_filter("cbf", system, system.nominal, FilterConfig(qp=qp), check_degree=False)
-        stats, _ = timed(lambda system=system, filt=filt: rollout(system, filt, x0, dt=0.01, horizon=steps * 0.01, seed=1),
-                         repeats=sz.repeats, warmup=sz.warmup)
+        stats, _ = timed(
+            lambda system=system, filt=filt: rollout(system, filt, x0, dt=0.01, horizon=steps * 0.01, seed=1),
+            repeats=sz.repeats,
+            warmup=sz.warmup,
+        )
         out["timing"][label] = stats
         out["per_state_us"][label] = stats["median"] / (K * steps) * 1e6
-    out["ratio_to_exact_m1"] = {k: v / out["per_state_us"]["exact_m1"] for k, v in out["per_state_us"].items()}
+    out["ratio_to_exact_m1"] = {
+        k: v / out["per_state_us"]["exact_m1"] for k, v in out["per_state_us"].items()
+    }
     out["note"] = "per state = one trajectory step (constraints by autograd, the QP, the Euler–Maruyama step)"
     return out
 
 
 def targets(result: dict, sz: Sizes) -> dict:
     fit = result["gp"]["fit_seconds"]
-    at = "5000" if "5000" in fit else str(next((n for n in sz.fit_N if n > sz.sparse_threshold), sz.fit_N[-1]))
+    at = (
+        "5000" if "5000" in fit else str(next((n for n in sz.fit_N if n > sz.sparse_threshold), sz.fit_N[-1]))
+    )
     comp = result["gp"]["optimizers"]
     n_small, n_mid = (str(n) for n in sz.compare_N[:2])
     rows = {
         "collect.ratio": ("collect", "collect / baseline", result["collect"]["ratio"], "<=", 2.0),
-        f"gp.fit_seconds_{n_small}": ("gp", f"exact fit N={n_small}, lbfgs (s)", comp["lbfgs"]["fit_seconds"][n_small], "<=", 0.5),
-        f"gp.fit_seconds_{n_mid}": ("gp", f"exact fit N={n_mid}, lbfgs (s)", comp["lbfgs"]["fit_seconds"][n_mid], "<=", 5.0),
-        "gp.fit_mll_gain": ("gp", "min over N of MLL/N lbfgs − adam", min(
-            comp["lbfgs"]["fit_mll"][n] - comp["adam"]["fit_mll"][n] for n in comp["lbfgs"]["fit_mll"]), ">=", 0.0),
+        f"gp.fit_seconds_{n_small}": (
+            "gp",
+            f"exact fit N={n_small}, lbfgs (s)",
+            comp["lbfgs"]["fit_seconds"][n_small],
+            "<=",
+            0.5,
+        ),
+        f"gp.fit_seconds_{n_mid}": (
+            "gp",
+            f"exact fit N={n_mid}, lbfgs (s)",
+            comp["lbfgs"]["fit_seconds"][n_mid],
+            "<=",
+            5.0,
+        ),
+        "gp.fit_mll_gain": (
+            "gp",
+            "min over N of MLL/N lbfgs − adam",
+            min(comp["lbfgs"]["fit_mll"][n] - comp["adam"]["fit_mll"][n] for n in comp["lbfgs"]["fit_mll"]),
+            ">=",
+            0.0,
+        ),
         "gp.fit_seconds_5000": ("gp", f"fit N={at} (s)", fit[at], "<=", 60.0),
         "gp.predict_ms_1000": ("gp", "predict 1000 pts (ms)", result["gp"]["predict_ms_1000"], "<=", 5.0),
-        "closed_loop.seconds": ("closed_loop", f"K={sz.cl_trajectories} x {sz.cl_steps} steps (s)",
-                                result["closed_loop"]["seconds"], "<=", 5.0),
-        "closed_loop.vs_piqp": ("closed_loop", "per-state PIQP / exact", result["closed_loop"]["vs_piqp"], ">=", 5.0),
-        "closed_loop.vs_cvxpy": ("closed_loop", "per-state cvxpy / exact", result["closed_loop"]["vs_cvxpy"], ">=", 100.0),
-        "latency.ddscbf_gp_b1_us": ("latency", "Shield B=1, DDSCBF-GP (us)", result["latency"]["ddscbf_gp_b1_us"], "<=", 50.0),
+        "closed_loop.seconds": (
+            "closed_loop",
+            f"K={sz.cl_trajectories} x {sz.cl_steps} steps (s)",
+            result["closed_loop"]["seconds"],
+            "<=",
+            5.0,
+        ),
+        "closed_loop.vs_piqp": (
+            "closed_loop",
+            "per-state PIQP / exact",
+            result["closed_loop"]["vs_piqp"],
+            ">=",
+            5.0,
+        ),
+        "closed_loop.vs_cvxpy": (
+            "closed_loop",
+            "per-state cvxpy / exact",
+            result["closed_loop"]["vs_cvxpy"],
+            ">=",
+            100.0,
+        ),
+        "latency.ddscbf_gp_b1_us": (
+            "latency",
+            "Shield B=1, DDSCBF-GP (us)",
+            result["latency"]["ddscbf_gp_b1_us"],
+            "<=",
+            50.0,
+        ),
         "latency.cbf_b1_us": ("latency", "Shield B=1, CBF (us)", result["latency"]["cbf_b1_us"], "<=", 50.0),
     }
     out = {}
     for key, (stage, figure, value, op, thr) in rows.items():
         met = value <= thr if op == "<=" else value >= thr
-        out[key] = {"stage": stage, "figure": figure, "value": value, "target": f"{op} {thr:g}", "threshold": thr,
-                    "met": bool(met)}
+        out[key] = {
+            "stage": stage,
+            "figure": figure,
+            "value": value,
+            "target": f"{op} {thr:g}",
+            "threshold": thr,
+            "met": bool(met),
+        }
         if key == "gp.fit_mll_gain":
             out[key]["note"] = "same-or-better marginal likelihood of the new optimiser (0 = equal)"
         if key == "gp.fit_seconds_5000":
@@ -725,10 +921,26 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
             o = g["optimizers"][opt]
             key = f"gp.fit_seconds_{N}"
             row = tgt(key) if opt == "lbfgs" and key in t else ("", "")
-            rows.append(("gp", f"exact fit N={N}, {opt}: s (MLL/N {o['fit_mll'][N]:.5g}, "
-                               f"{'conv' if o['converged'][N] else 'NOT conv'})", _fmt(o["fit_seconds"][N]), *row))
-    rows.append(("gp", "MLL/N lbfgs − adam (min over N)", f"{t['gp.fit_mll_gain']['value']:.3g}", *tgt("gp.fit_mll_gain")))
-    rows.append(("gp", "predict 1000 pts, mean+SD (ms)", _fmt(g["predict_ms_1000"]), *tgt("gp.predict_ms_1000")))
+            rows.append(
+                (
+                    "gp",
+                    f"exact fit N={N}, {opt}: s (MLL/N {o['fit_mll'][N]:.5g}, "
+                    f"{'conv' if o['converged'][N] else 'NOT conv'})",
+                    _fmt(o["fit_seconds"][N]),
+                    *row,
+                )
+            )
+    rows.append(
+        (
+            "gp",
+            "MLL/N lbfgs − adam (min over N)",
+            f"{t['gp.fit_mll_gain']['value']:.3g}",
+            *tgt("gp.fit_mll_gain"),
+        )
+    )
+    rows.append(
+        ("gp", "predict 1000 pts, mean+SD (ms)", _fmt(g["predict_ms_1000"]), *tgt("gp.predict_ms_1000"))
+    )
     st = q["states"]
     rows += [
         ("qp", f"exact, B={st['exact']} (us/state)", _fmt(q["exact_us_per_state"]), "", ""),
@@ -736,36 +948,102 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
         ("qp", f"cvxpy, B={st['cvxpy']} (us/state)", _fmt(q["cvxpy_us_per_state"]), "", ""),
         ("qp", "piqp / exact", _fmt(q["ratios"]["piqp_over_exact"]), "", ""),
         ("qp", "cvxpy / piqp", _fmt(q["ratios"]["cvxpy_over_piqp"]), "", ""),
-        ("closed_loop", f"K={cl['trajectories']} x {cl['steps']} steps (s)", _fmt(cl["seconds"]), *tgt("closed_loop.seconds")),
-        ("closed_loop", f"vs per-state PIQP ({cl['baselines']['piqp']['steps_timed']} steps, scaled)", _fmt(cl["vs_piqp"]),
-         *tgt("closed_loop.vs_piqp")),
-        ("closed_loop", f"vs per-state cvxpy ({cl['baselines']['cvxpy']['steps_timed']} steps, scaled)", _fmt(cl["vs_cvxpy"]),
-         *tgt("closed_loop.vs_cvxpy")),
+        (
+            "closed_loop",
+            f"K={cl['trajectories']} x {cl['steps']} steps (s)",
+            _fmt(cl["seconds"]),
+            *tgt("closed_loop.seconds"),
+        ),
+        (
+            "closed_loop",
+            f"vs per-state PIQP ({cl['baselines']['piqp']['steps_timed']} steps, scaled)",
+            _fmt(cl["vs_piqp"]),
+            *tgt("closed_loop.vs_piqp"),
+        ),
+        (
+            "closed_loop",
+            f"vs per-state cvxpy ({cl['baselines']['cvxpy']['steps_timed']} steps, scaled)",
+            _fmt(cl["vs_cvxpy"]),
+            *tgt("closed_loop.vs_cvxpy"),
+        ),
     ]
     lat = result["latency"]
     B = lat["batch"]
     for key, name in (("cbf", "CBF"), ("ddscbf_gp", "DDSCBF-GP")):
         rows += [
-            ("latency", f"Shield B=1, {name} (us/call)", _fmt(lat[f"{key}_b1_us"]), *tgt(f"latency.{key}_b1_us")),
+            (
+                "latency",
+                f"Shield B=1, {name} (us/call)",
+                _fmt(lat[f"{key}_b1_us"]),
+                *tgt(f"latency.{key}_b1_us"),
+            ),
             ("latency", f"old filter B=1, {name} (us/call)", _fmt(lat[f"old_{key}_b1_us"]), "", ""),
             ("latency", f"Shield B={B}, {name} (us/state)", _fmt(lat[f"{key}_b{B}_us_per_state"]), "", ""),
-            ("latency", f"old filter B={B}, {name} (us/state)", _fmt(lat[f"old_{key}_b{B}_us_per_state"]), "", ""),
+            (
+                "latency",
+                f"old filter B={B}, {name} (us/state)",
+                _fmt(lat[f"old_{key}_b{B}_us_per_state"]),
+                "",
+                "",
+            ),
         ]
     sk, sd = s["trajectories"], s["dimension"]
     for K, sec in zip(sk["K"], sk["seconds"], strict=True):
         rows.append(("scaling", f"pendulum GP, K={K}, {sk['steps']} steps (s)", _fmt(sec), "", ""))
-    rows.append(("scaling", "exponent in K", f"{sk['exponent']['slope']:.2f} ± {sk['exponent']['stderr']:.2f}", "", ""))
+    rows.append(
+        (
+            "scaling",
+            "exponent in K",
+            f"{sk['exponent']['slope']:.2f} ± {sk['exponent']['stderr']:.2f}",
+            "",
+            "",
+        )
+    )
     for n, p, sec in zip(sd["n"], sd["p"], sd["seconds"], strict=True):
-        rows.append(("scaling", f"benchmark_nd n={n} p={p} CBF, K={sd['trajectories']} (s)", _fmt(sec), "", ""))
-    rows.append(("scaling", "exponent in n", f"{sd['exponent']['slope']:.2f} ± {sd['exponent']['stderr']:.2f}", "", ""))
+        rows.append(
+            ("scaling", f"benchmark_nd n={n} p={p} CBF, K={sd['trajectories']} (s)", _fmt(sec), "", "")
+        )
+    rows.append(
+        (
+            "scaling",
+            "exponent in n",
+            f"{sd['exponent']['slope']:.2f} ± {sd['exponent']['stderr']:.2f}",
+            "",
+            "",
+        )
+    )
     sg = result.get("sigma")
     if sg:
         for M, st in sg["fit_seconds"].items():
-            rows.append(("sigma", f"Σ-mode fit, {int(M):,} log transitions ({sg['cells'][M]} cells) (s)", _fmt(st["median"]), "", ""))
-        rows.append(("sigma", f"Σ-mode predict Δ̂_h+SD, {sg['predict_points']} states (ms)", _fmt(1e3 * sg["predict_seconds"]["median"]), "", ""))
+            rows.append(
+                (
+                    "sigma",
+                    f"Σ-mode fit, {int(M):,} log transitions ({sg['cells'][M]} cells) (s)",
+                    _fmt(st["median"]),
+                    "",
+                    "",
+                )
+            )
+        rows.append(
+            (
+                "sigma",
+                f"Σ-mode predict Δ̂_h+SD, {sg['predict_points']} states (ms)",
+                _fmt(1e3 * sg["predict_seconds"]["median"]),
+                "",
+                "",
+            )
+        )
     sw = result["sweep"]
     for w, row in sw["workers"].items():
-        rows.append(("sweep", f"{sw['points']} runs, LocalCluster {w} worker(s), wall (s)", _fmt(row["wall_seconds"]), "", ""))
+        rows.append(
+            (
+                "sweep",
+                f"{sw['points']} runs, LocalCluster {w} worker(s), wall (s)",
+                _fmt(row["wall_seconds"]),
+                "",
+                "",
+            )
+        )
     rows.append(("sweep", "speedup 1 → 2 workers", _fmt(sw["speedup"]), "", ""))
     return rows
 
@@ -776,9 +1054,17 @@ def print_table(result: dict, out: Path) -> None:
 
     quick = result["provenance"]["bench"]["quick"]
     m = result["machine"]
-    table = Table(title=f"ddscbf-gp bench{' (QUICK sizes)' if quick else ''} — {m['torch_threads']} torch thread(s), "
-                        f"{m['cpu_count']} CPUs")
-    for col, just in (("stage", "left"), ("figure", "left"), ("value", "right"), ("target", "right"), ("met", "center")):
+    table = Table(
+        title=f"ddscbf-gp bench{' (QUICK sizes)' if quick else ''} — {m['torch_threads']} torch thread(s), "
+        f"{m['cpu_count']} CPUs"
+    )
+    for col, just in (
+        ("stage", "left"),
+        ("figure", "left"),
+        ("value", "right"),
+        ("target", "right"),
+        ("met", "center"),
+    ):
         table.add_column(col, justify=just)
     for stage, fig, val, tgt, met in table_rows(result):
         style = "bold red" if met == "NO" else ("green" if met == "yes" else None)
@@ -830,8 +1116,11 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
     machine["note"] = "timings are wall-clock medians; the machine may be shared (see loadavg)"
     result["machine"] = machine
     result["targets"] = targets(result, sz)
-    counts = Counter(f"{w.category.__name__}: {str(w.message)[:160]}" for w in caught
-                     if not issubclass(w.category, DeprecationWarning))
+    counts = Counter(
+        f"{w.category.__name__}: {str(w.message)[:160]}"
+        for w in caught
+        if not issubclass(w.category, DeprecationWarning)
+    )
     result["provenance"] = {
         **provenance(),
         "bench": {
@@ -841,7 +1130,9 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "total_seconds": time.perf_counter() - t_start,
             "statistic": "median over `repeats` timed calls after `warmup` untimed ones (see each `timing`)",
-            "gp_margin_for_qp_and_closed_loop": margin.to_dict() if hasattr(margin, "to_dict") else str(margin),
+            "gp_margin_for_qp_and_closed_loop": margin.to_dict()
+            if hasattr(margin, "to_dict")
+            else str(margin),
             "warnings": dict(counts),
         },
     }
@@ -852,11 +1143,17 @@ def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.provenance import atomic_write_json
 
     ap = argparse.ArgumentParser(prog="python -m reports.bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="shrink every size (for the test); recorded in the JSON")
+    ap.add_argument(
+        "--quick", action="store_true", help="shrink every size (for the test); recorded in the JSON"
+    )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output JSON (default {DEFAULT_OUT})")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch intra-op threads for every stage (default 1: torch with 2 threads is erratic on "
-                    "the small tensors of the QP and closed-loop stages, DESIGN.md §5)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads for every stage (default 1: torch with 2 threads is erratic on "
+        "the small tensors of the QP and closed-loop stages, DESIGN.md §5)",
+    )
     args = ap.parse_args(argv)
     if args.threads < 1:
         ap.error("--threads: need >= 1")

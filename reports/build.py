@@ -37,16 +37,30 @@ VERIFY = ("pendulum", "polynomial-s010")
 RRD_TRAJECTORIES = 20
 SIZES = {
     "full": {"trajectories": None, "overrides": {}, "sweep_trajectories": None, "verify_quick": False},
-    "quick": {"trajectories": 100, "overrides": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
-              "sweep_trajectories": 100, "verify_quick": True},
+    "quick": {
+        "trajectories": 100,
+        "overrides": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
+        "sweep_trajectories": 100,
+        "verify_quick": True,
+    },
 }
 # Rough compute seconds per unit (one thread, full size): the longest are started first.
-COST = {"verify/sup_error_vs_sigma": 45, "verify/prob_bound_strict": 40, "verify/prob_bound_finite": 45, "verify/gp_coverage": 25, "pinned": 25, "sweep": 15, "estimators": 15, "verify": 10}
+COST = {
+    "verify/sup_error_vs_sigma": 45,
+    "verify/prob_bound_strict": 40,
+    "verify/prob_bound_finite": 45,
+    "verify/gp_coverage": 25,
+    "pinned": 25,
+    "sweep": 15,
+    "estimators": 15,
+    "verify": 10,
+}
 
 console = Console(stderr=True, highlight=False)
 
 
 # -- the plan -------------------------------------------------------------------------------------
+
 
 def plan(size: str) -> list[dict]:
     """The units of a report of this size (specs: JSON-able, hashed into the cache keys)."""
@@ -65,13 +79,35 @@ def plan(size: str) -> list[dict]:
     for name in PINNED:
         base = load_experiment(name)
         over = {"trajectories": sz["trajectories"] or base.trajectories, **sz["overrides"]}
-        add("pinned", name, name, over, learning_axis=LEARNING_AXIS.get(name), portrait=name in PORTRAIT, rrd=RRD_TRAJECTORIES)
+        add(
+            "pinned",
+            name,
+            name,
+            over,
+            learning_axis=LEARNING_AXIS.get(name),
+            portrait=name in PORTRAIT,
+            rrd=RRD_TRAJECTORIES,
+        )
         for scale in SWEEP.get(name, ()):
             K = sz["sweep_trajectories"] or base.trajectories
-            add("sweep", f"{name}-x{scale:g}", name, {**over, "trajectories": K, "noise_scale": base.noise_scale * scale})
+            add(
+                "sweep",
+                f"{name}-x{scale:g}",
+                name,
+                {**over, "trajectories": K, "noise_scale": base.noise_scale * scale},
+            )
         if name in ESTIMATOR_RUNS:
-            add("estimators", name, name, {**over, "data.estimator": "paper", "mlp.estimator": "quadratic_variation",
-                                           "methods": ["scbf", "ddscbf-nn", "ddscbf-gp"]})
+            add(
+                "estimators",
+                name,
+                name,
+                {
+                    **over,
+                    "data.estimator": "paper",
+                    "mlp.estimator": "quadratic_variation",
+                    "methods": ["scbf", "ddscbf-nn", "ddscbf-gp"],
+                },
+            )
     for name in VERIFY:
         for check in REGISTRY:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
@@ -84,13 +120,16 @@ def cost(spec: dict) -> float:
 
 # -- running --------------------------------------------------------------------------------------
 
+
 def _unit_task_star(item: tuple[dict, str]) -> dict:
     from .stages import unit_task
 
     return unit_task(*item)
 
 
-def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int, scheduler: str | None = None) -> tuple[dict, dict]:
+def execute(
+    specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int, scheduler: str | None = None
+) -> tuple[dict, dict]:
     """Run (or reuse) every unit; returns ``({"stage/id": payload}, build log)``. Progress bar per stage.
 
     ``jobs`` > 1 runs the units as tasks on a Dask LocalCluster of ``jobs`` workers (or on the cluster
@@ -111,8 +150,14 @@ def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int, sched
     pending.sort(key=lambda k: -cost(units[k].spec))
     stages = [s for s in STAGES if any(u.stage == s for u in units.values())]
     errors = {}
-    with Progress(TextColumn("{task.description:<11}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.fields[note]}"), console=console) as prog:
+    with Progress(
+        TextColumn("{task.description:<11}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[note]}"),
+        console=console,
+    ) as prog:
         tasks, left, start = {}, {}, {}
         for s in stages:
             n = sum(u.stage == s for u in units.values())
@@ -140,9 +185,11 @@ def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int, sched
             computed = [k for k in done if not log["units"][k] == "cached"]
             comp = sum(payloads[k]["seconds"] for k in computed)
             wall = time.perf_counter() - start[s] if computed else 0.0
-            line = (f"{s}: {len(keys)} units, {len(keys) - len(computed) - len([k for k in keys if k in errors])} cached, "
-                    f"{len(computed)} computed ({comp:.1f} s of compute, {wall:.1f} s wall)"
-                    + (f", {sum(k in errors for k in keys)} FAILED" if any(k in errors for k in keys) else ""))
+            line = (
+                f"{s}: {len(keys)} units, {len(keys) - len(computed) - len([k for k in keys if k in errors])} cached, "
+                f"{len(computed)} computed ({comp:.1f} s of compute, {wall:.1f} s wall)"
+                + (f", {sum(k in errors for k in keys)} FAILED" if any(k in errors for k in keys) else "")
+            )
             log["stages"][s] = line
             prog.update(tasks[s], note="done")
             prog.console.print(f"[bold]stage[/] {line}")
@@ -166,7 +213,9 @@ def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int, sched
                 if dash:
                     prog.console.print(f"[dim]dask dashboard {dash}[/]")
                 items = [(units[k].spec, str(cache_dir)) for k in pending]
-                for i, res in map_unordered(client, _unit_task_star, items, [f"unit-{units[k].key}-{k}" for k in pending]):
+                for i, res in map_unordered(
+                    client, _unit_task_star, items, [f"unit-{units[k].key}-{k}" for k in pending]
+                ):
                     finished(pending[i], res.get("payload"), res.get("error"))
     log["compute_wall_seconds"] = time.perf_counter() - t0
     log["errors"] = errors
@@ -174,6 +223,7 @@ def execute(specs: list[dict], cache_dir: Path, *, fresh: bool, jobs: int, sched
 
 
 # -- outputs --------------------------------------------------------------------------------------
+
 
 def write_if_changed(path: Path, data: bytes) -> None:
     from ddscbf_gp.provenance import atomic_write_bytes
@@ -189,9 +239,18 @@ def write_results(out: Path, specs: list[dict], payloads: dict, size: str) -> No
     for key in keys:
         data = (json.dumps(payloads[key], indent=2, default=str) + "\n").encode()
         write_if_changed(out / "results" / f"{key.replace('/', '-', 1)}.json", data)
-    index = {"size": size, "code_version": code_version(),
-             "units": {k: {"file": f"{k.replace('/', '-', 1)}.json", "key": payloads[k]["key"], "seconds": payloads[k]["seconds"]}
-                       for k in keys}}
+    index = {
+        "size": size,
+        "code_version": code_version(),
+        "units": {
+            k: {
+                "file": f"{k.replace('/', '-', 1)}.json",
+                "key": payloads[k]["key"],
+                "seconds": payloads[k]["seconds"],
+            }
+            for k in keys
+        },
+    }
     atomic_write_json(out / "results" / "index.json", index)
 
 
@@ -213,7 +272,9 @@ def write_recordings(out: Path, cache_dir: Path, specs: list[dict], payloads: di
         if s["stage"] == "verify" and f"verify/{s['id']}" in payloads:
             by_exp.setdefault(s["experiment"], []).append(payloads[f"verify/{s['id']}"])
     for name, checks in by_exp.items():
-        rec = Unit(cache_dir, {"stage": "record", "id": f"verification-{name}", "checks": [c["key"] for c in checks]})
+        rec = Unit(
+            cache_dir, {"stage": "record", "id": f"verification-{name}", "checks": [c["key"] for c in checks]}
+        )
         if not rec.done():
             results = []
             for c in (p["check"] for p in checks):
@@ -235,15 +296,32 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     for name in PINNED:
         e = load_experiment(name)
         s = load_system(e.system, noise_scale=e.noise_scale)
-        doc = (getattr(s.nominal, "__doc__", None) or "").strip().split("\n")[0].split(": ``(")[0].replace("``", "")
+        doc = (
+            (getattr(s.nominal, "__doc__", None) or "")
+            .strip()
+            .split("\n")[0]
+            .split(": ``(")[0]
+            .replace("``", "")
+        )
         gain = s.params.get("gain")
         nominal = f"u = −{gain:g}·m·g·l·θ" if gain is not None else (doc.rstrip(".") or "the system's own")
         exps[name] = e.to_dict()
-        systems[name] = {"name": s.name, "description": s.description, "params": s.params, "domain": s.dynamics.domain.to_dict(),
-                         "inputs": s.dynamics.inputs.to_dict(), "sup_h": s.barrier.sup(), "nominal": nominal}
+        systems[name] = {
+            "name": s.name,
+            "description": s.description,
+            "params": s.params,
+            "domain": s.dynamics.domain.to_dict(),
+            "inputs": s.dynamics.inputs.to_dict(),
+            "sup_h": s.barrier.sup(),
+            "nominal": nominal,
+        }
     sz = SIZES[size]
     K = sz["trajectories"] or max(e["trajectories"] for e in exps.values())
-    arrays = {f"pinned/{s['id']}": Unit(cache_dir, s).arrays() for s in specs if s["stage"] == "pinned" and f"pinned/{s['id']}" in payloads}
+    arrays = {
+        f"pinned/{s['id']}": Unit(cache_dir, s).arrays()
+        for s in specs
+        if s["stage"] == "pinned" and f"pinned/{s['id']}" in payloads
+    }
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)
     study_dir = cache_dir.parent / "study"
     study: dict = {"folder": str(study_dir)}
@@ -252,20 +330,45 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
 
         manifest = json.loads((study_dir / "sweep.json").read_text())
         results = study_mod.load(study_dir)
-        study.update({"name": manifest["sweep"]["name"], "tasks": len(manifest["tasks"]), "results": len(results),
-                      "code": manifest["code"], "summary": study_mod.summarise(results)})
+        study.update(
+            {
+                "name": manifest["sweep"]["name"],
+                "tasks": len(manifest["tasks"]),
+                "results": len(results),
+                "code": manifest["code"],
+                "summary": study_mod.summarise(results),
+            }
+        )
     return {
         "study": study,
-        "units": {k: payloads[k] for k in (f"{s['stage']}/{s['id']}" for s in sorted(specs, key=lambda s: STAGES.index(s["stage"])))
-                  if k in payloads},
-        "arrays": arrays, "experiments": exps, "systems": systems, "code_version": code_version(), "seed": SEED,
+        "units": {
+            k: payloads[k]
+            for k in (
+                f"{s['stage']}/{s['id']}" for s in sorted(specs, key=lambda s: STAGES.index(s["stage"]))
+            )
+            if k in payloads
+        },
+        "arrays": arrays,
+        "experiments": exps,
+        "systems": systems,
+        "code_version": code_version(),
+        "seed": SEED,
         "threads": (first or {}).get("torch_threads", 1),
         "provenance": (first or {}).get("summary", {}).get("provenance", {}),
-        "size": {"name": size, "trajectories": K, "overrides": {"trajectories": K, **sz["overrides"]},
-                 "text": ("the pinned data sizes and K = 1000 trajectories per method" if size == "full" else
-                          f"K = {K} trajectories, {', '.join(f'{k} = {v}' for k, v in sz['overrides'].items())}, verification --quick"),
-                 "sweep_text": (f"the sweep runs use K = {sz['sweep_trajectories'] or K} trajectories per method and the same data sizes as the pinned runs"),
-                 "verify_text": f"{'--quick' if sz['verify_quick'] else 'full'} size, on {', '.join(VERIFY)}, seed {SEED}"},
+        "size": {
+            "name": size,
+            "trajectories": K,
+            "overrides": {"trajectories": K, **sz["overrides"]},
+            "text": (
+                "the pinned data sizes and K = 1000 trajectories per method"
+                if size == "full"
+                else f"K = {K} trajectories, {', '.join(f'{k} = {v}' for k, v in sz['overrides'].items())}, verification --quick"
+            ),
+            "sweep_text": (
+                f"the sweep runs use K = {sz['sweep_trajectories'] or K} trajectories per method and the same data sizes as the pinned runs"
+            ),
+            "verify_text": f"{'--quick' if sz['verify_quick'] else 'full'} size, on {', '.join(VERIFY)}, seed {SEED}",
+        },
     }
 
 
@@ -276,9 +379,11 @@ def render(out: Path, specs: list[dict], payloads: dict, cache_dir: Path, size: 
     rep = Report(report_data(specs, payloads, cache_dir, size)).build()
     for name, png in rep.figures.items():
         write_if_changed(out / "figures" / f"{name}.png", png)
-    meta = {"title": "ddscbf-gp — data-driven stochastic CBFs with a GP-learned diffusion term: reproduction report",
-            "subtitle": f"Size {size} · code version {code_version()} · seed {SEED} · "
-                        f"{len(payloads)} units of work · generated by python -m reports.build"}
+    meta = {
+        "title": "ddscbf-gp — data-driven stochastic CBFs with a GP-learned diffusion term: reproduction report",
+        "subtitle": f"Size {size} · code version {code_version()} · seed {SEED} · "
+        f"{len(payloads)} units of work · generated by python -m reports.build",
+    }
     html, md = write(rep, meta)
     write_if_changed(out / "report.html", html.encode())
     write_if_changed(out / "report.md", md.encode())
@@ -293,10 +398,19 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m reports.build", description=__doc__.split("\n\n")[0])
     ap.add_argument("--fresh", action="store_true", help="recompute every unit (ignore the cache)")
     ap.add_argument("--size", choices=tuple(SIZES), default="full")
-    ap.add_argument("--only", choices=ONLY, default="report", help="build only this stage (and what it needs)")
+    ap.add_argument(
+        "--only", choices=ONLY, default="report", help="build only this stage (and what it needs)"
+    )
     ap.add_argument("--out", type=Path, default=HERE / "out")
-    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="Dask workers of the local cluster (1 process, 1 thread each); 1 = inline")
-    ap.add_argument("--scheduler", default=None, help="run the units on the Dask scheduler at this address instead")
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="Dask workers of the local cluster (1 process, 1 thread each); 1 = inline",
+    )
+    ap.add_argument(
+        "--scheduler", default=None, help="run the units on the Dask scheduler at this address instead"
+    )
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     out = args.out.resolve()
@@ -304,14 +418,18 @@ def main(argv: list[str] | None = None) -> int:
     specs = plan(args.size)
     stages = NEEDS.get(args.only, (args.only,))
     specs = [s for s in specs if s["stage"] in stages]
-    console.print(f"[bold]reports.build[/] size={args.size} only={args.only} units={len(specs)} jobs={args.jobs} "
-                  f"code={code_version()} → {out}")
+    console.print(
+        f"[bold]reports.build[/] size={args.size} only={args.only} units={len(specs)} jobs={args.jobs} "
+        f"code={code_version()} → {out}"
+    )
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         payloads, log = execute(specs, cache_dir, fresh=args.fresh, jobs=args.jobs, scheduler=args.scheduler)
     except KeyboardInterrupt:
         done = sum(Unit(cache_dir, s).done() for s in specs)
-        console.print(f"[yellow]interrupted[/]: {done} of {len(specs)} units are finished and cached; run again to resume")
+        console.print(
+            f"[yellow]interrupted[/]: {done} of {len(specs)} units are finished and cached; run again to resume"
+        )
         return 130
     if log["errors"]:
         for k, e in log["errors"].items():
@@ -326,14 +444,27 @@ def main(argv: list[str] | None = None) -> int:
         write_results(out, specs, payloads, args.size)
     if args.only == "report":
         info = render(out, specs, payloads, cache_dir, args.size)
-        log["stages"]["render"] = f"render: {info['figures']} figures, report.html {info['html_bytes'] / 1e6:.1f} MB in {info['seconds']:.1f} s"
+        log["stages"]["render"] = (
+            f"render: {info['figures']} figures, report.html {info['html_bytes'] / 1e6:.1f} MB in {info['seconds']:.1f} s"
+        )
         console.print(f"[bold]stage[/] {log['stages']['render']}")
-    log.update({"size": args.size, "only": args.only, "fresh": args.fresh, "jobs": args.jobs, "code_version": code_version(),
-                "wall_seconds": time.perf_counter() - t0, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    log.update(
+        {
+            "size": args.size,
+            "only": args.only,
+            "fresh": args.fresh,
+            "jobs": args.jobs,
+            "code_version": code_version(),
+            "wall_seconds": time.perf_counter() - t0,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
+    )
     from ddscbf_gp.provenance import atomic_write_json
 
     atomic_write_json(out / "build.json", log)
-    console.print(f"[bold green]done[/] in {log['wall_seconds']:.1f} s → {out / 'report.html' if args.only == 'report' else out}")
+    console.print(
+        f"[bold green]done[/] in {log['wall_seconds']:.1f} s → {out / 'report.html' if args.only == 'report' else out}"
+    )
     return 0
 
 

@@ -77,8 +77,15 @@ class Unit:
             files.append(self.npz.name)
         if self.rrd.is_file():
             files.append(self.rrd.name)
-        payload = {**payload, "id": self.id, "stage": self.stage, "key": self.key, "code_version": code_version(),
-                   "spec": self.spec, "files": sorted(set(files))}
+        payload = {
+            **payload,
+            "id": self.id,
+            "stage": self.stage,
+            "key": self.key,
+            "code_version": code_version(),
+            "spec": self.spec,
+            "files": sorted(set(files)),
+        }
         atomic_write_json(self.json, payload)
         stale = re.compile(rf"^{re.escape(self.id)}-(?!{self.key})[0-9a-f]{{16}}\.")
         for old in self.folder.iterdir():

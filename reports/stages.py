@@ -39,6 +39,7 @@ def resolve(spec: dict):
 
 # -- measurements on a finished run ---------------------------------------------------------------
 
+
 def behaviour(run) -> dict:
     """Per method, how much the filter holds the state away from what the nominal controller does.
 
@@ -57,10 +58,16 @@ def behaviour(run) -> dict:
     for name, res in run.results.items():
         row = {"mean_abs_u": float(res.mean_abs_u.mean()), "mean_min_h": float(res.min_h.mean())}
         safe = res.safe
-        if (~safe).any():  # where the failures come from: how early they leave C and how close to ∂C they start
-            row.update({"unsafe_exit_median": float(np.median(res.exit_time[~safe])),
-                        "unsafe_early_fraction": float(np.mean(res.exit_time[~safe] <= 0.1 * res.horizon)),
-                        "unsafe_h0_median": float(np.median(h0[~safe]))})
+        if (
+            ~safe
+        ).any():  # where the failures come from: how early they leave C and how close to ∂C they start
+            row.update(
+                {
+                    "unsafe_exit_median": float(np.median(res.exit_time[~safe])),
+                    "unsafe_early_fraction": float(np.mean(res.exit_time[~safe] <= 0.1 * res.horizon)),
+                    "unsafe_h0_median": float(np.median(h0[~safe])),
+                }
+            )
         fin = np.linalg.norm(res.final_state[safe], axis=-1) if safe.any() else np.array([np.nan])
         row["final_dist"] = float(np.mean(fin))
         if res.paths is not None:
@@ -82,18 +89,31 @@ def learned_stats(run) -> dict:
     system = run.system
     grid = system.barrier.dense_points(4000, seed=run.experiment.seed)
     true = system.oracle.delta(grid, system.barrier)
-    out = {"grid_points": int(grid.shape[0]), "true_mean": float(true.mean()), "true_min": float(true.min()),
-           "true_max": float(true.max())}
+    out = {
+        "grid_points": int(grid.shape[0]),
+        "true_mean": float(true.mean()),
+        "true_min": float(true.min()),
+        "true_max": float(true.max()),
+    }
     for name, model in (("gp", run.gp), ("mlp", run.mlp)):
         if model is None:
             continue
         pred = model.predict(grid)
         err = (pred.mean - true).abs()
-        row = {"mean_pred": float(pred.mean.mean()), "sup_error": float(err.max()), "mean_abs_error": float(err.mean())}
+        row = {
+            "mean_pred": float(pred.mean.mean()),
+            "sup_error": float(err.max()),
+            "mean_abs_error": float(err.mean()),
+        }
         if name == "gp" and run.margin is not None:
             m = run.margin.pointwise(grid)
-            row.update({"margin_global": float(run.margin.global_value), "margin_mean": float(m.mean()),
-                        "coverage": float((err <= m).double().mean())})
+            row.update(
+                {
+                    "margin_global": float(run.margin.global_value),
+                    "margin_mean": float(m.mean()),
+                    "coverage": float((err <= m).double().mean()),
+                }
+            )
         out[name] = row
     return out
 
@@ -104,7 +124,12 @@ def estimator_stats(run) -> dict:
 
     ds, system = run.dataset, run.system
     true = system.oracle.delta(ds.points, system.barrier)
-    out = {"true_mean": float(true.mean()), "true_abs_max": float(true.abs().max()), "N": ds.N, "draws": ds.draws}
+    out = {
+        "true_mean": float(true.mean()),
+        "true_abs_max": float(true.abs().max()),
+        "N": ds.N,
+        "draws": ds.draws,
+    }
     for e in ESTIMATORS:
         y, se = ds.estimate(e)
         err = y - true
@@ -130,17 +155,23 @@ def learning_arrays(run, axis: int) -> dict[str, np.ndarray]:
 
     exp, system, ds = run.experiment, run.system, run.dataset
     V = system.barrier.sample(LEARNING_POINTS, torch.Generator().manual_seed(exp.seed + 99))
-    arr = {"X": ds.points.numpy(), "V": V.numpy(), "axis": np.array(axis),
-           "true_X": system.oracle.delta(ds.points, system.barrier).numpy(),
-           "true_V": system.oracle.delta(V, system.barrier).numpy(),
-           "mlp_V": run.mlp.predict(V).mean.numpy()}
+    arr = {
+        "X": ds.points.numpy(),
+        "V": V.numpy(),
+        "axis": np.array(axis),
+        "true_X": system.oracle.delta(ds.points, system.barrier).numpy(),
+        "true_V": system.oracle.delta(V, system.barrier).numpy(),
+        "mlp_V": run.mlp.predict(V).mean.numpy(),
+    }
     for e in ESTIMATORS:
         y, se = ds.estimate(e)
         arr[f"y_{e}"], arr[f"se_{e}"] = y.numpy(), se.numpy()
         if e == exp.data.estimator:
             gp, margin = run.gp, run.margin
         else:  # the library's own fit (GP + margin) on this estimator's data; its MLP is not used, so 1 epoch
-            gp, margin, _ = fit_models(exp.with_overrides(**{"data.estimator": e, "mlp.epochs": 1}), system, ds.with_estimator(e))
+            gp, margin, _ = fit_models(
+                exp.with_overrides(**{"data.estimator": e, "mlp.epochs": 1}), system, ds.with_estimator(e)
+            )
         arr[f"gp_{e}"] = gp.predict(V).mean.numpy()
         arr[f"margin_{e}"] = margin.pointwise(V).numpy()
         arr[f"margin_global_{e}"] = np.array(margin.global_value)
@@ -183,14 +214,19 @@ def portrait_arrays(run, count: int) -> dict[str, np.ndarray]:
 
 # -- the units ------------------------------------------------------------------------------------
 
+
 def _pinned(spec: dict, unit: Unit):
     from ddscbf_gp.experiments import run_experiment
     from ddscbf_gp.recording import record_run
 
     exp = resolve(spec)
     run = run_experiment(exp, record=exp.trajectories)
-    payload = {"summary": run.summary(), "behaviour": behaviour(run), "learned": learned_stats(run),
-               "estimators": estimator_stats(run)}
+    payload = {
+        "summary": run.summary(),
+        "behaviour": behaviour(run),
+        "learned": learned_stats(run),
+        "estimators": estimator_stats(run),
+    }
     arrays = {}
     if spec.get("learning_axis") is not None:
         arrays.update(learning_arrays(run, spec["learning_axis"]))

@@ -43,17 +43,35 @@ def summarise(results: list[dict]) -> dict:
         g = tuple(_value(r, k) for k in GROUP)
         N, n = r["config"]["data"]["points"], r["config"]["data"]["draws"]
         gap = out["methods.ddscbf-gp"]["safe_rate"] - out["methods.scbf"]["safe_rate"]
-        cells[(g, N, n)].append((gap, out["methods.scbf"]["safe_rate"], out["methods.ddscbf-gp"]["safe_rate"],
-                                 out["methods.scbf"]["trajectories"]))
+        cells[(g, N, n)].append(
+            (
+                gap,
+                out["methods.scbf"]["safe_rate"],
+                out["methods.ddscbf-gp"]["safe_rate"],
+                out["methods.scbf"]["trajectories"],
+            )
+        )
     rows = []
     for (g, N, n), vals in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][1] * kv[0][2], kv[0][1])):
         gaps = np.array([v[0] for v in vals])
         S = len(gaps)
         mean = float(gaps.mean())
         half = float(sps.t.ppf(0.975, S - 1) * gaps.std(ddof=1) / math.sqrt(S)) if S > 1 else float("nan")
-        rows.append({"group": dict(zip(GROUP, g, strict=True)), "N": N, "n": n, "budget": N * n, "seeds": S,
-                     "K": vals[0][3], "scbf": float(np.mean([v[1] for v in vals])),
-                     "ddscbf_gp": float(np.mean([v[2] for v in vals])), "gap": mean, "lo": mean - half, "hi": mean + half})
+        rows.append(
+            {
+                "group": dict(zip(GROUP, g, strict=True)),
+                "N": N,
+                "n": n,
+                "budget": N * n,
+                "seeds": S,
+                "K": vals[0][3],
+                "scbf": float(np.mean([v[1] for v in vals])),
+                "ddscbf_gp": float(np.mean([v[2] for v in vals])),
+                "gap": mean,
+                "lo": mean - half,
+                "hi": mean + half,
+            }
+        )
     budgets = []
     for g in sorted({tuple(r["group"].values()) for r in rows}):
         mine = [r for r in rows if tuple(r["group"].values()) == g]
@@ -96,9 +114,16 @@ def figure(summary: dict) -> bytes:
             y = np.array([100 * r["gap"] for r in best])
             lo = np.array([100 * r["lo"] for r in best])
             hi = np.array([100 * r["hi"] for r in best])
-            ax.errorbar(xs, y, yerr=[y - lo, hi - y], marker="o", ms=3, capsize=2,
-                        label=f"{'QV' if est == 'quadratic_variation' else est}, {margin}",
-                        ls="-" if margin == "lederer" else "--")
+            ax.errorbar(
+                xs,
+                y,
+                yerr=[y - lo, hi - y],
+                marker="o",
+                ms=3,
+                capsize=2,
+                label=f"{'QV' if est == 'quadratic_variation' else est}, {margin}",
+                ls="-" if margin == "lederer" else "--",
+            )
         for x in (-1, -3):
             ax.axhline(x, color="0.6", lw=0.7, ls=":")
         ax.axhline(0, color="k", lw=0.7)

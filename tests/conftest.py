@@ -7,7 +7,9 @@ torch.set_num_threads(int(os.environ.get("DDSCBF_TEST_THREADS", "2")))
 
 
 def pytest_addoption(parser):
-    parser.addoption("--stat-seed", type=int, default=None, help="offset added to every statistical test's seed")
+    parser.addoption(
+        "--stat-seed", type=int, default=None, help="offset added to every statistical test's seed"
+    )
 
 
 @pytest.fixture

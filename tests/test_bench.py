@@ -51,7 +51,10 @@ def test_quick_bench_writes_complete_json(tmp_path):
     out = tmp_path / "bench.json"
     proc = subprocess.run(
         [sys.executable, "-m", "reports.bench", "--quick", "--out", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=240,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "stage" in proc.stdout and "met" in proc.stdout  # the rich table
@@ -89,8 +92,14 @@ def test_quick_bench_writes_complete_json(tmp_path):
         assert math.isfinite(s["exponent"]["slope"]) and math.isfinite(s["exponent"]["stderr"])
 
     lat = d["latency"]
-    for k in ("cbf_b1_us", "ddscbf_gp_b1_us", "cbf_b1000_us_per_state", "ddscbf_gp_b1000_us_per_state",
-              "old_cbf_b1_us", "old_ddscbf_gp_b1_us"):
+    for k in (
+        "cbf_b1_us",
+        "ddscbf_gp_b1_us",
+        "cbf_b1000_us_per_state",
+        "ddscbf_gp_b1000_us_per_state",
+        "old_cbf_b1_us",
+        "old_ddscbf_gp_b1_us",
+    ):
         _positive_finite(lat[k], f"latency.{k}")
     for k in ("cbf", "ddscbf_gp"):  # the single-state path gives the batched path's inputs
         assert lat[f"{k}_max_abs_u_difference_b1_vs_batched"] <= 1e-9
@@ -98,7 +107,9 @@ def test_quick_bench_writes_complete_json(tmp_path):
     assert list(sg["fit_seconds"]) == [str(M) for M in sg["transitions"]] and sg["predict_points"] == 1000
     assert all(0 < sg["cells"][M] <= 8**2 for M in sg["cells"])
     sw = d["sweep"]
-    assert set(sw["workers"]) == {"1", "2"} and all(w["computed"] == sw["points"] for w in sw["workers"].values())
+    assert set(sw["workers"]) == {"1", "2"} and all(
+        w["computed"] == sw["points"] for w in sw["workers"].values()
+    )
     for w in sw["workers"].values():
         _positive_finite(w["wall_seconds"], "sweep.wall_seconds")
     _positive_finite(sw["speedup"], "sweep.speedup")
@@ -119,9 +130,19 @@ def test_quick_bench_writes_complete_json(tmp_path):
         for N in o["fit_seconds"]:
             _positive_finite(o["fit_seconds"][N], f"gp.optimizers.{opt}.fit_seconds[{N}]")
             assert math.isfinite(o["fit_mll"][N])
-    expected = {"collect.ratio", "gp.fit_seconds_5000", "gp.fit_seconds_40", "gp.fit_seconds_80", "gp.fit_mll_gain",
-                "gp.predict_ms_1000", "closed_loop.seconds", "closed_loop.vs_piqp", "closed_loop.vs_cvxpy",
-                "latency.ddscbf_gp_b1_us", "latency.cbf_b1_us"}
+    expected = {
+        "collect.ratio",
+        "gp.fit_seconds_5000",
+        "gp.fit_seconds_40",
+        "gp.fit_seconds_80",
+        "gp.fit_mll_gain",
+        "gp.predict_ms_1000",
+        "closed_loop.seconds",
+        "closed_loop.vs_piqp",
+        "closed_loop.vs_cvxpy",
+        "latency.ddscbf_gp_b1_us",
+        "latency.cbf_b1_us",
+    }
     assert set(d["targets"]) == expected
     for k, t in d["targets"].items():
         if k == "gp.fit_mll_gain":  # a difference of log-likelihoods: any finite sign

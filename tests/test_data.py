@@ -133,11 +133,15 @@ def test_recorded_transitions_match_collection_path(tmp_path):
     sums, sumsq = stats_from_raw(pt, raw, torch.full((12,), m), 0.01)
     order = [int(torch.nonzero((ds.points == p).all(-1))[0]) for p in pts]
     assert torch.allclose(ds.sums[order], sums, rtol=1e-9, atol=1e-9)
-    assert torch.allclose(ds.estimate("quadratic_variation")[1][order],
-                          torch.sqrt(torch.clamp(sumsq[:, 2] / m - (sums[:, 2] / m) ** 2, min=0) * m / (m - 1) / m), rtol=1e-6)
+    assert torch.allclose(
+        ds.estimate("quadratic_variation")[1][order],
+        torch.sqrt(torch.clamp(sumsq[:, 2] / m - (sums[:, 2] / m) ** 2, min=0) * m / (m - 1) / m),
+        rtol=1e-6,
+    )
 
 
 # -- bad input ---------------------------------------------------------------------------------------
+
 
 def test_bad_sizes():
     with pytest.raises(ConfigError, match="draws: got 1"):
@@ -149,7 +153,9 @@ def test_bad_sizes():
 def test_points_outside_c():
     s = load_system("pendulum")
     with pytest.raises(DomainError, match="outside the safe set"):
-        collect(s, CollectConfig(points=1, draws=10), points=torch.tensor([[0.45, 0.45]], dtype=torch.float64))
+        collect(
+            s, CollectConfig(points=1, draws=10), points=torch.tensor([[0.45, 0.45]], dtype=torch.float64)
+        )
 
 
 def test_corrupt_and_truncated_npz(tmp_path, pendulum_data):
@@ -200,8 +206,25 @@ def test_recorded_bad_files(tmp_path):
 def test_cli_collect_and_inspect(tmp_path):
     runner = CliRunner()
     out, js = tmp_path / "d.npz", tmp_path / "c.json"
-    res = runner.invoke(app, ["collect", "pendulum", "--points", "20", "--draws", "2000", "--estimator", "paper",
-                              "--seed", "1", "--out", str(out), "--json", str(js)])
+    res = runner.invoke(
+        app,
+        [
+            "collect",
+            "pendulum",
+            "--points",
+            "20",
+            "--draws",
+            "2000",
+            "--estimator",
+            "paper",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+            "--json",
+            str(js),
+        ],
+    )
     assert res.exit_code == 0, res.output
     data = json.loads(js.read_text())
     assert set(data) >= {"points", "draws", "estimator", "seconds", "median_se", "true_error"}
@@ -229,10 +252,15 @@ def test_bias_function_over_C_and_non_quadratic_refused():
     b = ds.bias_function(s)
     assert torch.allclose(b(ds.points), ds.bias_paper.abs(), rtol=1e-12, atol=0)
     assert torch.all(ds.bias_function(s, "quadratic_variation")(ds.points) == 0)
-    bumpy = Barrier(lambda x: 0.2 - (x**2).sum(-1) + 0.05 * torch.sin(3 * x[:, 0]), domain=Box(low=(-1.0, -1.0), high=(1.0, 1.0)))
+    bumpy = Barrier(
+        lambda x: 0.2 - (x**2).sum(-1) + 0.05 * torch.sin(3 * x[:, 0]),
+        domain=Box(low=(-1.0, -1.0), high=(1.0, 1.0)),
+    )
     assert not bumpy.is_quadratic()
     other = SimpleNamespace(barrier=bumpy)
     for est in ("paper", "drift_shifted"):
-        with pytest.raises(ConfigError, match=f"estimator: '{est}' has a bias bound only for a quadratic barrier"):
+        with pytest.raises(
+            ConfigError, match=f"estimator: '{est}' has a bias bound only for a quadratic barrier"
+        ):
             ds.bias_function(other, est)
     assert torch.all(ds.bias_function(other, "quadratic_variation")(ds.points) == 0)

@@ -17,8 +17,12 @@ from ddscbf_gp.systems.polynomial import clf_nominal
 
 def _small(name="pendulum", **kw):
     exp = load_experiment(name)
-    return exp.with_overrides(trajectories=60, horizon=1.0, **{"data.points": 40, "data.draws": 4000, "mlp.epochs": 50,
-                                                               "gp.restarts": 1}, **kw)
+    return exp.with_overrides(
+        trajectories=60,
+        horizon=1.0,
+        **{"data.points": 40, "data.draws": 4000, "mlp.epochs": 50, "gp.restarts": 1},
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +83,9 @@ def test_filter_keeps_the_deterministic_system_safe():
     x0 = s.barrier.sample(100, make_generator(2), h_min=0.05)
     r = rollout(s, make_filter("cbf", s, s.nominal), x0, dt=0.01, horizon=3.0, seed=0, noise=False)
     assert r.safe.all()
-    r0 = rollout(s, lambda x: s.dynamics.inputs.clip(s.nominal(x)), x0, dt=0.01, horizon=3.0, seed=0, noise=False)
+    r0 = rollout(
+        s, lambda x: s.dynamics.inputs.clip(s.nominal(x)), x0, dt=0.01, horizon=3.0, seed=0, noise=False
+    )
     assert not r0.safe.all()
 
 
@@ -113,6 +119,7 @@ def test_linear_feedback_is_pendulum_law():
 
 # -- bad input -------------------------------------------------------------------------------------
 
+
 def test_bad_alpha_and_R():
     with pytest.raises(ConfigError, match="alpha: got 0"):
         FilterConfig(alpha=0.0)
@@ -127,7 +134,9 @@ def test_bad_nominal_controllers():
     s = load_system("pendulum")
     x0 = s.barrier.sample(5, make_generator(6), h_min=0.1)
     f = make_filter("cbf", s, lambda x: torch.zeros(x.shape[0], 2, dtype=x.dtype))
-    with pytest.raises(ShapeError, match=r"nominal controller output u: got shape \(5, 2\), expected \(5, 1\)"):
+    with pytest.raises(
+        ShapeError, match=r"nominal controller output u: got shape \(5, 2\), expected \(5, 1\)"
+    ):
         f(x0)
     f = make_filter("cbf", s, lambda x: torch.full((x.shape[0], 1), float("nan"), dtype=x.dtype))
     with pytest.raises(DomainError, match="nominal controller output u: 5 non-finite"):
@@ -137,7 +146,9 @@ def test_bad_nominal_controllers():
 
 
 def test_experiment_file_errors(tmp_path):
-    with pytest.raises(ConfigError, match=r"unknown key 'trajectores' \(did you mean 'trajectories'\?\); valid keys are"):
+    with pytest.raises(
+        ConfigError, match=r"unknown key 'trajectores' \(did you mean 'trajectories'\?\); valid keys are"
+    ):
         experiment_from_dict({"name": "x", "system": "pendulum", "trajectores": 10})
     with pytest.raises(ConfigError, match=r"\[filter\]: unknown key 'alhpa' \(did you mean 'alpha'\?\)"):
         experiment_from_dict({"name": "x", "system": "pendulum", "filter": {"alhpa": 1}})
@@ -153,7 +164,10 @@ def test_pinned_experiments_load():
     for name in PINNED:
         exp = load_experiment(name)
         assert exp.trajectories == 1000 and exp.data.points == 200 and exp.data.draws == 50_000
-    assert load_experiment("pendulum").filter.alpha == 0.1 and load_experiment("polynomial-s010").filter.alpha == 1.0
+    assert (
+        load_experiment("pendulum").filter.alpha == 0.1
+        and load_experiment("polynomial-s010").filter.alpha == 1.0
+    )
 
 
 def test_user_experiment_with_file_system(tmp_path):
@@ -161,7 +175,9 @@ def test_user_experiment_with_file_system(tmp_path):
 
     shutil.copy("examples/unicycle_obstacle.py", tmp_path / "sys.py")
     p = tmp_path / "e.toml"
-    p.write_text('name = "user"\nsystem = "sys.py:make_system_factory"\nhorizon = 0.5\ntrajectories = 20\n'
-                 'methods = ["cbf", "scbf"]\n[x0]\nh_min = 0.2\n[data]\npoints = 20\ndraws = 500\n')
+    p.write_text(
+        'name = "user"\nsystem = "sys.py:make_system_factory"\nhorizon = 0.5\ntrajectories = 20\n'
+        'methods = ["cbf", "scbf"]\n[x0]\nh_min = 0.2\n[data]\npoints = 20\ndraws = 500\n'
+    )
     run = run_experiment(load_experiment(p))
     assert set(run.summary()["methods"]) == {"cbf", "scbf"}

@@ -156,7 +156,14 @@ def test_mean_gradient_matches_finite_differences(which, request, data):
         e[i] = h
         fd[:, i] = (model.predict(x + e).mean - model.predict(x - e).mean) / (2 * h)
     post = model._post
-    rounding = 2 * torch.finfo(torch.float64).eps * model.y_scale * post.outputscale * float(post.alpha.abs().sum()) / h
+    rounding = (
+        2
+        * torch.finfo(torch.float64).eps
+        * model.y_scale
+        * post.outputscale
+        * float(post.alpha.abs().sum())
+        / h
+    )
     assert float((grad - fd).abs().max()) <= 1e-8 + rounding
     # the differentiable mean and the cached predictor agree
     assert torch.allclose(model.mean(x), model.predict(x).mean, rtol=0, atol=1e-14)

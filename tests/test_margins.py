@@ -320,4 +320,6 @@ def test_lederer_bias_term_is_sup_over_C(gp, data, grid):
     assert m.breakdown["estimator_bias"] == pytest.approx(float(bias_fn(grid).max()), rel=1e-12)
     assert m.global_value == pytest.approx(base.global_value + m.breakdown["estimator_bias"], rel=1e-12)
     with pytest.raises(ConfigError, match="bias_fn"):
-        compute_margin("lederer", gp, grid=grid, domain=DOMAIN, bias_bound=torch.full((gp.N,), 0.01, dtype=torch.float64))
+        compute_margin(
+            "lederer", gp, grid=grid, domain=DOMAIN, bias_bound=torch.full((gp.N,), 0.01, dtype=torch.float64)
+        )

@@ -32,7 +32,10 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
     ("reports/stages.py", "learned_stats"): "evaluation: report statistics of Δ̂ against the true Δ",
     ("reports/stages.py", "estimator_stats"): "evaluation: report errors of the estimators",
     ("reports/stages.py", "learning_arrays"): "evaluation: the true Δ in Figs. 1-2",
-    ("ddscbf_gp/cli_logs.py", "fit_log_command"): "evaluation: fit --target sigma / logs, Δ̂ against the true Δ",
+    (
+        "ddscbf_gp/cli_logs.py",
+        "fit_log_command",
+    ): "evaluation: fit --target sigma / logs, Δ̂ against the true Δ",
     ("reports/logs_study.py", "main"): "evaluation: the logs study's errors of Δ̂ against the true Δ",
     ("reports/logs_figure.py", "main"): "evaluation: the logs figure's error of Δ̂ beside the margin",
     ("reports/replicates_study.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",

@@ -16,18 +16,52 @@ import pytest
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parent.parent
-SECTIONS = ("Set-up", "Figures 1 and 2", "Figure 3", "Tables I and II", "Noise sweep", "Data efficiency", "Estimators", "Verification", "Timings")
-TABLES = ("table-settings", "table-1", "table-2", "table-sweep", "table-estimators", "table-estimator-effect", "table-2x2",
-          "table-verification", "table-stage-times", "table-unit-times", "table-environment")
+SECTIONS = (
+    "Set-up",
+    "Figures 1 and 2",
+    "Figure 3",
+    "Tables I and II",
+    "Noise sweep",
+    "Data efficiency",
+    "Estimators",
+    "Verification",
+    "Timings",
+)
+TABLES = (
+    "table-settings",
+    "table-1",
+    "table-2",
+    "table-sweep",
+    "table-estimators",
+    "table-estimator-effect",
+    "table-2x2",
+    "table-verification",
+    "table-stage-times",
+    "table-unit-times",
+    "table-environment",
+)
 FIGURES = ("fig1_pendulum_learning", "fig2_polynomial-s010_learning", "fig3_phase_portraits", "noise_sweep")
-CHECKS = ("lln_l1", "estimator_bias", "estimator_l1", "gp_coverage", "sup_error_vs_sigma", "prob_bound_strict", "prob_bound_finite")
+CHECKS = (
+    "lln_l1",
+    "estimator_bias",
+    "estimator_l1",
+    "gp_coverage",
+    "sup_error_vs_sigma",
+    "prob_bound_strict",
+    "prob_bound_finite",
+)
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def build(out: Path) -> float:
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "reports.build", "--size", "quick", "--out", str(out)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "reports.build", "--size", "quick", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     return time.perf_counter() - t
 
@@ -137,7 +171,9 @@ def test_images_are_embedded_pngs(report):
     for name in want:
         assert (out / "figures" / f"{name}.png").read_bytes().startswith(PNG)
         assert f"(figures/{name}.png)" in report["md"]
-    assert "http://" not in report["html"] and "https://" not in report["html"], "the report must not load anything"
+    assert "http://" not in report["html"] and "https://" not in report["html"], (
+        "the report must not load anything"
+    )
 
 
 def test_tables_one_and_two_match_results_json(report):
@@ -167,7 +203,13 @@ def test_size_results_and_recordings_recorded(report):
     assert json.loads((out / "results" / "index.json").read_text())["size"] == "quick"
     assert json.loads((out / "build.json").read_text())["size"] == "quick"
     assert "Size quick" in report["md"]
-    for name in ("pendulum", "polynomial-s010", "polynomial-s015", "verification-pendulum", "verification-polynomial-s010"):
+    for name in (
+        "pendulum",
+        "polynomial-s010",
+        "polynomial-s015",
+        "verification-pendulum",
+        "verification-polynomial-s010",
+    ):
         assert (out / "recordings" / f"{name}.rrd").stat().st_size > 1000
 
 

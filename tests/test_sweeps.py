@@ -274,10 +274,15 @@ def test_report_units_on_dask_equal_the_serial_run(tmp_path):
 
 def _result(exp, seed_gap, *, N=100, n=10, est="quadratic_variation", margin="lederer", noise=10.0, K=500):
     scbf = 0.8
-    return {"experiment": exp, "point": {"noise_scale": noise, "data.estimator": est, "gp.margin": margin},
-            "config": {"data": {"points": N, "draws": n}},
-            "outputs": {"methods.scbf": {"safe_rate": scbf, "trajectories": K},
-                        "methods.ddscbf-gp": {"safe_rate": scbf + seed_gap, "trajectories": K}}}
+    return {
+        "experiment": exp,
+        "point": {"noise_scale": noise, "data.estimator": est, "gp.margin": margin},
+        "config": {"data": {"points": N, "draws": n}},
+        "outputs": {
+            "methods.scbf": {"safe_rate": scbf, "trajectories": K},
+            "methods.ddscbf-gp": {"safe_rate": scbf + seed_gap, "trajectories": K},
+        },
+    }
 
 
 def test_study_summary_t_interval_and_smallest_budget():
@@ -303,4 +308,7 @@ def test_study_summary_t_interval_and_smallest_budget():
     rep.data_efficiency()
     sec = rep.sections[-1]
     assert sec["title"] == "Data efficiency" and "data_efficiency" in rep.figures
-    assert [blk["id"] for blk in sec["blocks"] if blk["kind"] == "table"] == ["table-data-efficiency-budget", "table-data-efficiency"]
+    assert [blk["id"] for blk in sec["blocks"] if blk["kind"] == "table"] == [
+        "table-data-efficiency-budget",
+        "table-data-efficiency",
+    ]

@@ -52,13 +52,17 @@ def test_true_delta_closed_forms():
     x = pen.barrier.sample(16, make_generator(2))
     assert torch.allclose(pen.oracle.delta(x, pen.barrier), -math.sqrt(3) * (0.2 * x[:, 0]) ** 2)
     y = pol.barrier.sample(16, make_generator(3))
-    assert torch.allclose(pol.oracle.delta(y, pol.barrier), -(0.1 * y[:, 1]) ** 2)
+    assert torch.allclose(pol.oracle.delta(y, pol.barrier), -((0.1 * y[:, 1]) ** 2))
 
 
 def test_safe_set_sampling_and_grid():
     s = load_system("polynomial")
     pts = s.barrier.sample(500, make_generator(4), h_min=0.5)
-    assert pts.shape == (500, 2) and (s.barrier.value(pts) >= 0.5).all() and s.dynamics.domain.contains(pts).all()
+    assert (
+        pts.shape == (500, 2)
+        and (s.barrier.value(pts) >= 0.5).all()
+        and s.dynamics.domain.contains(pts).all()
+    )
     sob = s.barrier.sample(200, make_generator(4), method="sobol")
     assert (s.barrier.value(sob) >= 0).all()
     grid = s.barrier.grid(41)
@@ -152,6 +156,7 @@ def test_noise_free_rollout_is_deterministic_and_nominal_pendulum_leaves():
 
 # -- bad input -----------------------------------------------------------------------------------
 
+
 def _good_parts():
     return dict(
         name="toy",
@@ -234,12 +239,36 @@ def test_cli_systems_and_simulate(tmp_path):
     res = runner.invoke(app, ["systems"])
     assert res.exit_code == 0 and "pendulum" in res.output and "polynomial" in res.output
     out = tmp_path / "out.json"
-    res = runner.invoke(app, ["simulate", "pendulum", "--controller", "nominal", "--trajectories", "200", "--horizon", "2", "--json", str(out)])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "pendulum",
+            "--controller",
+            "nominal",
+            "--trajectories",
+            "200",
+            "--horizon",
+            "2",
+            "--json",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     data = json.loads(out.read_text())
     assert set(data) >= {"system", "safe_rate", "ci95", "trajectories", "seed"}
     assert data["ci95"][0] <= data["safe_rate"] <= data["ci95"][1]
-    res = runner.invoke(app, ["simulate", "examples/unicycle_obstacle.py:make_system_factory", "--trajectories", "50", "--horizon", "1"])
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "examples/unicycle_obstacle.py:make_system_factory",
+            "--trajectories",
+            "50",
+            "--horizon",
+            "1",
+        ],
+    )
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["simulate", "nosuch"])
     assert res.exit_code == 2 and "unknown name" in res.output

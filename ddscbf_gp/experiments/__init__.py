@@ -83,7 +83,9 @@ class GPConfig:
     beta: float = 2.0
     epsilon: float = 0.0
     restarts: int = 3
-    optimizer: str = "lbfgs"  # lbfgs (L-BFGS-B on the analytic exact MLL) | adam (the original fixed-step Adam)
+    optimizer: str = (
+        "lbfgs"  # lbfgs (L-BFGS-B on the analytic exact MLL) | adam (the original fixed-step Adam)
+    )
     target: str = "delta"  # or "sigma": a barrier-agnostic model of Σ = b bᵀ (learners/sigma.py)
     noise_structure: tuple | None = None  # rows of b that may be non-zero (Σ-mode)
     noise_model: str = "plugin"  # or "empirical" (Σ-mode and Δ-mode on logs)
@@ -117,7 +119,9 @@ class NominalConfig:
 
     def __post_init__(self):
         if self.kind not in NOMINAL_KINDS:
-            raise ConfigError(f"nominal.kind: got {self.kind!r}, expected 'system', 'zero', 'linear' or 'clf'")
+            raise ConfigError(
+                f"nominal.kind: got {self.kind!r}, expected 'system', 'zero', 'linear' or 'clf'"
+            )
         if self.kind == "linear" and self.K is None:
             raise ConfigError("nominal.K: a linear nominal controller needs K = [[...], ...] (p × n)")
 
@@ -169,7 +173,14 @@ class Experiment:
         return dataclasses.replace(self, **top)
 
 
-_SECTIONS = {"x0": X0Config, "data": DataConfig, "gp": GPConfig, "mlp": MLPConfig, "nominal": NominalConfig, "filter": FilterConfig}
+_SECTIONS = {
+    "x0": X0Config,
+    "data": DataConfig,
+    "gp": GPConfig,
+    "mlp": MLPConfig,
+    "nominal": NominalConfig,
+    "filter": FilterConfig,
+}
 
 
 def _check_keys(given: dict, cls, where: str) -> None:
@@ -215,7 +226,10 @@ def experiment_from_dict(raw: dict, *, source: str = "<dict>") -> Experiment:
                 raise ConfigError(f"{source}: [{key}] must be a table")
             _check_keys(val, _SECTIONS[key], f"{source} [{key}]")
             _check_types(val, _SECTIONS[key], f"{source} [{key}]")
-            val = {k: (tuple(tuple(r) if isinstance(r, list) else r for r in v) if isinstance(v, list) else v) for k, v in val.items()}
+            val = {
+                k: (tuple(tuple(r) if isinstance(r, list) else r for r in v) if isinstance(v, list) else v)
+                for k, v in val.items()
+            }
             kw[key] = _SECTIONS[key](**val)
         elif key == "methods":
             kw[key] = tuple(val)
@@ -235,7 +249,9 @@ def load_experiment(spec: str | Path) -> Experiment:
     if not path.suffix and (HERE / f"{spec}.toml").is_file():
         path = HERE / f"{spec}.toml"
     if not path.is_file():
-        raise ConfigError(f"experiment: {str(spec)!r} is neither a pinned experiment ({', '.join(PINNED)}) nor a TOML file")
+        raise ConfigError(
+            f"experiment: {str(spec)!r} is neither a pinned experiment ({', '.join(PINNED)}) nor a TOML file"
+        )
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -253,6 +269,7 @@ def load_experiment(spec: str | Path) -> Experiment:
 
 # -- running -------------------------------------------------------------------------------------------
 
+
 def nominal_controller(exp: Experiment, system: System) -> Controller:
     """The experiment's ``[nominal]`` controller (:func:`ddscbf_gp.controllers.make_nominal`)."""
     nc = exp.nominal
@@ -267,7 +284,9 @@ def initial_states(exp: Experiment, system: System, nominal: Controller) -> torc
     if exp.x0.kind == "uniform":
         return system.barrier.sample(K, gen, h_min=h_min)
     if exp.x0.kind == "start":
-        raise ConfigError("x0.kind: 'start' needs a multi-barrier system with a start distribution; use 'uniform'")
+        raise ConfigError(
+            "x0.kind: 'start' needs a multi-barrier system with a start distribution; use 'uniform'"
+        )
     horizon = exp.x0.horizon or exp.horizon
     pol = lambda x: system.dynamics.inputs.clip(nominal(x))  # noqa: E731
     kept, have = [], 0
@@ -279,7 +298,9 @@ def initial_states(exp: Experiment, system: System, nominal: Controller) -> torc
         have += sel.shape[0]
         if have >= K:
             return torch.cat(kept)[:K]
-    raise ConfigError("x0: the noise-free nominal controller leaves C from almost no state; use x0.kind = 'uniform'")
+    raise ConfigError(
+        "x0: the noise-free nominal controller leaves C from almost no state; use x0.kind = 'uniform'"
+    )
 
 
 @dataclass
@@ -298,8 +319,10 @@ class ExperimentRun:
 
     def __repr__(self) -> str:
         rates = ", ".join(f"{m}={100 * float(r.safe.mean()):.1f}%" for m, r in self.results.items())
-        return (f"ExperimentRun({self.experiment.name!r}, system={self.system.name!r}, N={self.dataset.N if self.dataset is not None else 0}, "
-                f"K={self.x0.shape[0]}, safe: {rates})")
+        return (
+            f"ExperimentRun({self.experiment.name!r}, system={self.system.name!r}, N={self.dataset.N if self.dataset is not None else 0}, "
+            f"K={self.x0.shape[0]}, safe: {rates})"
+        )
 
     def summary(self) -> dict:
         exp = self.experiment
@@ -324,13 +347,20 @@ class ExperimentRun:
             "methods": methods,
             "paper": dict(exp.paper),
             "margin": self.margin.to_dict() if self.margin is not None else None,
-            "gp": {"hyperparameters": getattr(self.gp, "hyperparameters", None), "fit_seconds": getattr(self.gp, "fit_seconds", None),
-                   "fit": fit_report(self.gp)},
+            "gp": {
+                "hyperparameters": getattr(self.gp, "hyperparameters", None),
+                "fit_seconds": getattr(self.gp, "fit_seconds", None),
+                "fit": fit_report(self.gp),
+            },
             "seconds": float(sum(self.timings.values())),
             "timings": dict(self.timings),
             "config": exp.to_dict(),
             "provenance": provenance(),
-            **({"logged": _jsonable(self.logged_info)} if getattr(self, "logged_info", None) is not None else {}),
+            **(
+                {"logged": _jsonable(self.logged_info)}
+                if getattr(self, "logged_info", None) is not None
+                else {}
+            ),
         }
 
 
@@ -359,14 +389,31 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
     from ..margins import compute_margin
 
     y, se = ds.estimate()
-    gp = fit_gp(ds.points, y, se, kernel=exp.gp.kernel, mean=exp.gp.mean, restarts=exp.gp.restarts, seed=exp.seed,
-                optimizer=exp.gp.optimizer)
+    gp = fit_gp(
+        ds.points,
+        y,
+        se,
+        kernel=exp.gp.kernel,
+        mean=exp.gp.mean,
+        restarts=exp.gp.restarts,
+        seed=exp.seed,
+        optimizer=exp.gp.optimizer,
+    )
     grid = system.margin_grid(seed=exp.seed)
     bias_fn = ds.bias_function(system)
     margin = compute_margin(
-        exp.gp.margin, gp, X=ds.points, y=y, se=se, bias_bound=bias_fn(ds.points), bias_fn=bias_fn, grid=grid,
+        exp.gp.margin,
+        gp,
+        X=ds.points,
+        y=y,
+        se=se,
+        bias_bound=bias_fn(ds.points),
+        bias_fn=bias_fn,
+        grid=grid,
         domain=system.dynamics.domain,
-        delta=exp.gp.delta, beta=exp.gp.beta, epsilon=exp.gp.epsilon,
+        delta=exp.gp.delta,
+        beta=exp.gp.beta,
+        epsilon=exp.gp.epsilon,
     )
     return gp, margin
 
@@ -385,7 +432,9 @@ def fit_models(exp: Experiment, system: System, ds: Dataset):
     return gp, margin, fit_mlp_model(exp, ds)
 
 
-def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False, model: str | Path | None = None) -> ExperimentRun:
+def run_experiment(
+    exp: Experiment, *, record: int = 0, progress: bool = False, model: str | Path | None = None
+) -> ExperimentRun:
     """collect → fit (GP and MLP) → closed-loop Monte Carlo of every method on common random numbers.
 
     Trajectory logs (``data.source`` ``rollouts``/``log``), Σ-mode (``gp.target = "sigma"``) and a
@@ -404,12 +453,24 @@ def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False, 
         return run_multi_experiment(exp, system=system, record=record, progress=progress)
     d = exp.data
     learned = [m for m in exp.methods if m in ("ddscbf-gp", "ddscbf-nn")]
-    ds = collect(
-        system,
-        CollectConfig(points=d.points, draws=d.draws, dt=exp.dt, design=d.design, h_min=d.h_min, memory_mb=d.memory_mb, seed=exp.seed),
-        estimator=d.estimator,
-        progress=progress,
-    ) if learned else None  # the CBF and the oracle SCBF learn nothing
+    ds = (
+        collect(
+            system,
+            CollectConfig(
+                points=d.points,
+                draws=d.draws,
+                dt=exp.dt,
+                design=d.design,
+                h_min=d.h_min,
+                memory_mb=d.memory_mb,
+                seed=exp.seed,
+            ),
+            estimator=d.estimator,
+            progress=progress,
+        )
+        if learned
+        else None
+    )  # the CBF and the oracle SCBF learn nothing
     timings["collect"] = time.perf_counter() - t
     t = time.perf_counter()
     gp, margin = fit_gp_model(exp, system, ds) if "ddscbf-gp" in exp.methods else (None, None)
@@ -424,8 +485,17 @@ def run_experiment(exp: Experiment, *, record: int = 0, progress: bool = False, 
     for method in exp.methods:
         t = time.perf_counter()
         learner = mlp if method == "ddscbf-nn" else gp
-        filt = make_filter(method, system, nominal, exp.filter, model=learner, margin=margin if method == "ddscbf-gp" else None)
-        results[method] = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record)
+        filt = make_filter(
+            method,
+            system,
+            nominal,
+            exp.filter,
+            model=learner,
+            margin=margin if method == "ddscbf-gp" else None,
+        )
+        results[method] = rollout(
+            system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record
+        )
         timings[f"mc:{method}"] = time.perf_counter() - t
     return ExperimentRun(exp, system, ds, gp, margin, mlp, x0, results, timings)
 

@@ -279,7 +279,12 @@ def kernel_matrix(
             return q2.mul_(-0.5).exp_().mul_(outputscale)
         if kind == "matern52":
             q = torch.sqrt(q2.clamp_min(1e-300))
-            return (1.0 + _SQRT5 * q).add_(q2, alpha=5.0 / 3.0).mul_(torch.exp(q.mul_(-_SQRT5))).mul_(outputscale)
+            return (
+                (1.0 + _SQRT5 * q)
+                .add_(q2, alpha=5.0 / 3.0)
+                .mul_(torch.exp(q.mul_(-_SQRT5)))
+                .mul_(outputscale)
+            )
     outs = []
     for s in range(0, a.shape[0], rows):
         q2 = None
@@ -422,8 +427,20 @@ class _GPBase:
     @classmethod
     def _from_saved(cls, d: dict, post):
         """Rebuild a model from the dict written by ``save`` and its posterior."""
-        keys = ("kernel_name", "mean_kind", "x_low", "x_width", "y_offset", "y_scale", "additional_noise", "N",
-                "data_hash", "fit_seconds", "fit_info", "jitter_escalations")
+        keys = (
+            "kernel_name",
+            "mean_kind",
+            "x_low",
+            "x_width",
+            "y_offset",
+            "y_scale",
+            "additional_noise",
+            "N",
+            "data_hash",
+            "fit_seconds",
+            "fit_info",
+            "jitter_escalations",
+        )
         return cls(posterior=post, **{k: d[k] for k in keys})
 
     def __init__(
@@ -462,8 +479,10 @@ class _GPBase:
         extra = f", inducing={self._post.Zi.shape[0]}" if self.is_sparse else ""
         conv = self.fit_info.get("converged")
         conv_s = "" if conv is None else f", converged={conv}"
-        return (f"{type(self).__name__}(kernel={self.kernel_name!r}, mean={self.mean_kind!r}, n={self.n}, N={self.N}"
-                f"{extra}{conv_s}, fit_seconds={self.fit_seconds:.3g})")
+        return (
+            f"{type(self).__name__}(kernel={self.kernel_name!r}, mean={self.mean_kind!r}, n={self.n}, N={self.N}"
+            f"{extra}{conv_s}, fit_seconds={self.fit_seconds:.3g})"
+        )
 
     # -- normalisation ------------------------------------------------------------------------
     def _to_z(self, x: Tensor) -> Tensor:
@@ -573,8 +592,23 @@ class _GPBase:
         }
 
 
-_SAVED_KEYS = ("kernel_name", "mean_kind", "x_low", "x_width", "y_offset", "y_scale", "additional_noise", "lengthscale",
-               "outputscale", "constant", "N", "data_hash", "fit_seconds", "jitter_escalations", "fit_info")
+_SAVED_KEYS = (
+    "kernel_name",
+    "mean_kind",
+    "x_low",
+    "x_width",
+    "y_offset",
+    "y_scale",
+    "additional_noise",
+    "lengthscale",
+    "outputscale",
+    "constant",
+    "N",
+    "data_hash",
+    "fit_seconds",
+    "jitter_escalations",
+    "fit_info",
+)
 
 
 def _plain(obj):
@@ -819,9 +853,13 @@ def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise):
     from ._exact_mll import ExactMLL, Layout
 
     # the bounds _set_hypers clamps to (strictly inside gpytorch's constraints), so a fit moves to gpytorch exactly
-    lay = Layout(n=Z.shape[1], constant=mean == "constant", learn_noise=learn_additional_noise,
-                 ls_bounds=(LENGTHSCALE_BOUNDS[0] * 1.001, LENGTHSCALE_BOUNDS[1] * 0.999),
-                 noise_floor=ADDITIONAL_NOISE_FLOOR * 1.01)
+    lay = Layout(
+        n=Z.shape[1],
+        constant=mean == "constant",
+        learn_noise=learn_additional_noise,
+        ls_bounds=(LENGTHSCALE_BOUNDS[0] * 1.001, LENGTHSCALE_BOUNDS[1] * 0.999),
+        noise_floor=ADDITIONAL_NOISE_FLOOR * 1.01,
+    )
     return ExactMLL(kernel, Z, y, noise, lay)
 
 
@@ -885,13 +923,27 @@ def _fit_exact_lbfgs(Z, y, noise, *, kernel, mean, restarts, iters, learn_additi
 
     from ._exact_mll import lbfgs
 
-    with threadpool_limits(limits=1, user_api="blas"):  # scipy's own BLAS threads: ~15× slower steps on 2 cores
-        return _fit_exact_lbfgs_inner(Z, y, noise, kernel=kernel, mean=mean, restarts=restarts, iters=iters,
-                                      learn_additional_noise=learn_additional_noise, gen=gen, lbfgs=lbfgs)
+    with threadpool_limits(
+        limits=1, user_api="blas"
+    ):  # scipy's own BLAS threads: ~15× slower steps on 2 cores
+        return _fit_exact_lbfgs_inner(
+            Z,
+            y,
+            noise,
+            kernel=kernel,
+            mean=mean,
+            restarts=restarts,
+            iters=iters,
+            learn_additional_noise=learn_additional_noise,
+            gen=gen,
+            lbfgs=lbfgs,
+        )
 
 
 def _fit_exact_lbfgs_inner(Z, y, noise, *, kernel, mean, restarts, iters, learn_additional_noise, gen, lbfgs):
-    obj = _exact_objective(Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise)
+    obj = _exact_objective(
+        Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise
+    )
     lay = obj.layout
     runs, best = [], None
     for r, ls0 in enumerate(_initial_lengthscales(Z.shape[1], restarts, gen)):
@@ -904,9 +956,20 @@ def _fit_exact_lbfgs_inner(Z, y, noise, *, kernel, mean, restarts, iters, learn_
             res = lbfgs(obj, th0, maxiter=min(iters, LBFGS_SCREEN_ITERS))
             err = None if math.isfinite(res["loss"]) else res["message"]
         except (NumericalError, *_TRAIN_ERRORS) as exc:
-            res, err = {"loss": math.inf, "iterations": 0, "converged": False, "pgnorm": math.inf}, f"{type(exc).__name__}: {exc}"
-        runs.append({"restart": r, "init_lengthscale": ls0.tolist(), "final_neg_mll": res["loss"], "error": err,
-                     "iterations": res["iterations"], "converged": res["converged"]})
+            res, err = (
+                {"loss": math.inf, "iterations": 0, "converged": False, "pgnorm": math.inf},
+                f"{type(exc).__name__}: {exc}",
+            )
+        runs.append(
+            {
+                "restart": r,
+                "init_lengthscale": ls0.tolist(),
+                "final_neg_mll": res["loss"],
+                "error": err,
+                "iterations": res["iterations"],
+                "converged": res["converged"],
+            }
+        )
         if err is None and (best is None or res["loss"] < best["loss"]):
             best = {**res, "restart": r}
     if best is None:
@@ -916,14 +979,17 @@ def _fit_exact_lbfgs_inner(Z, y, noise, *, kernel, mean, restarts, iters, learn_
         more = lbfgs(obj, best["theta"], maxiter=iters - best["iterations"])
         if math.isfinite(more["loss"]) and more["loss"] <= best["loss"]:
             best = {**more, "restart": best["restart"], "iterations": best["iterations"] + more["iterations"]}
-            runs[best["restart"]].update(final_neg_mll=best["loss"], converged=best["converged"],
-                                         iterations=best["iterations"])
+            runs[best["restart"]].update(
+                final_neg_mll=best["loss"], converged=best["converged"], iterations=best["iterations"]
+            )
         total += more["iterations"]
     best["total_iterations"] = total
     return best, runs, obj
 
 
-def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_additional_noise, gen, optimizer="lbfgs"):
+def _fit_exact_hypers(
+    Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_additional_noise, gen, optimizer="lbfgs"
+):
     """Restarts of the exact-MLL fit (``optimizer`` ``"lbfgs"`` or ``"adam"``); returns the best ``(module, lik, info)``.
 
     ``info`` holds ``converged``, ``iterations`` (of the kept restart), ``failed_restarts``, ``best_neg_mll``
@@ -934,8 +1000,17 @@ def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_a
     from gpytorch.utils.warnings import NumericalWarning
 
     if optimizer == "lbfgs":
-        best, runs, obj = _fit_exact_lbfgs(Z, y, noise, kernel=kernel, mean=mean, restarts=restarts, iters=iters,
-                                           learn_additional_noise=learn_additional_noise, gen=gen)
+        best, runs, obj = _fit_exact_lbfgs(
+            Z,
+            y,
+            noise,
+            kernel=kernel,
+            mean=mean,
+            restarts=restarts,
+            iters=iters,
+            learn_additional_noise=learn_additional_noise,
+            gen=gen,
+        )
         if best is None:
             raise NumericalError(
                 f"GP hyper-parameter fit failed in all {len(runs)} restarts (last: {runs[-1]['error']}); the training "
@@ -947,17 +1022,25 @@ def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_a
         mod = _exact_module_class()(Z, y, lik, kernel, mean).to(torch.float64)
         _set_hypers(mod, lik, ls, os_, const, add if learn_additional_noise else None)
         info = {
-            "restarts": runs, "best_restart": best["restart"], "best_neg_mll": best["loss"],
-            "converged": bool(best["converged"]), "iterations": int(best["iterations"]),
-            "total_iterations": int(best["total_iterations"]), "projected_gradient_norm": best["pgnorm"],
-            "failed_restarts": sum(1 for r in runs if r["error"] is not None), "gpytorch_numerical_warnings": 0,
-            "mll_evaluations": obj.evaluations, "cholesky_failures_in_line_search": obj.cholesky_failures,
+            "restarts": runs,
+            "best_restart": best["restart"],
+            "best_neg_mll": best["loss"],
+            "converged": bool(best["converged"]),
+            "iterations": int(best["iterations"]),
+            "total_iterations": int(best["total_iterations"]),
+            "projected_gradient_norm": best["pgnorm"],
+            "failed_restarts": sum(1 for r in runs if r["error"] is not None),
+            "gpytorch_numerical_warnings": 0,
+            "mll_evaluations": obj.evaluations,
+            "cholesky_failures_in_line_search": obj.cholesky_failures,
             "_hypers": (ls, os_, const, add),
         }
         return mod, lik, info
     if optimizer != "adam":  # pragma: no cover - validated earlier
         raise ConfigError(f"optimizer: got {optimizer!r}, choose one of {OPTIMIZERS}")
-    obj = _exact_objective(Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise)
+    obj = _exact_objective(
+        Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise
+    )
     best = None
     runs = []
     n_warn, first_warn = 0, None
@@ -966,8 +1049,16 @@ def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_a
             warnings.simplefilter("always", NumericalWarning)
             try:
                 mod, lik, final, rinfo = _train_exact(
-                    Z, y, noise, kernel=kernel, mean=mean, ls0=ls0, iters=iters, lr=lr,
-                    learn_additional_noise=learn_additional_noise, objective=obj,
+                    Z,
+                    y,
+                    noise,
+                    kernel=kernel,
+                    mean=mean,
+                    ls0=ls0,
+                    iters=iters,
+                    lr=lr,
+                    learn_additional_noise=learn_additional_noise,
+                    objective=obj,
                 )
                 err = None
             except (NumericalError, *_TRAIN_ERRORS) as exc:
@@ -980,7 +1071,9 @@ def _fit_exact_hypers(Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_a
         for w in caught:  # pass on anything that is not gpytorch's internal jitter chatter
             if not issubclass(w.category, (NumericalWarning, DeprecationWarning)):
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        runs.append({"restart": r, "init_lengthscale": ls0.tolist(), "final_neg_mll": final, "error": err, **rinfo})
+        runs.append(
+            {"restart": r, "init_lengthscale": ls0.tolist(), "final_neg_mll": final, "error": err, **rinfo}
+        )
         if err is None and math.isfinite(final) and (best is None or final < best[2]):
             best = (mod, lik, final, r, rinfo)
     if best is None:
@@ -1014,7 +1107,9 @@ def _warn_fit(info: dict, what: str = "GP fit") -> None:
         )
     if info.get("failed_restarts"):
         errs = [r["error"] for r in info.get("restarts", []) if r.get("error")]
-        problems.append(f"{info['failed_restarts']} of {len(info.get('restarts', []))} restarts failed (first: {errs[0] if errs else '?'})")
+        problems.append(
+            f"{info['failed_restarts']} of {len(info.get('restarts', []))} restarts failed (first: {errs[0] if errs else '?'})"
+        )
     if info.get("gpytorch_numerical_warnings"):
         problems.append(
             f"gpytorch raised {info['gpytorch_numerical_warnings']} NumericalWarning(s) (first: {info.get('first_numerical_warning')})"
@@ -1023,7 +1118,9 @@ def _warn_fit(info: dict, what: str = "GP fit") -> None:
         warnings.warn(f"{what}: " + "; ".join(problems), FitWarning, stacklevel=3)
 
 
-def _validate_options(kernel, mean, restarts, iters, lr, sparse_threshold, inducing, batch_size, optimizer="lbfgs"):
+def _validate_options(
+    kernel, mean, restarts, iters, lr, sparse_threshold, inducing, batch_size, optimizer="lbfgs"
+):
     if optimizer not in OPTIMIZERS:
         raise ConfigError(f"optimizer: got {optimizer!r}, choose one of {OPTIMIZERS}")
     if kernel not in KERNELS:
@@ -1085,7 +1182,15 @@ def fit_gp(
     (options), :class:`NumericalError` (Cholesky fails even after jitter escalation).
     """
     _validate_options(
-        kernel, mean, restarts, iters, 0.1 if lr is None else lr, sparse_threshold, inducing, batch_size, optimizer
+        kernel,
+        mean,
+        restarts,
+        iters,
+        0.1 if lr is None else lr,
+        sparse_threshold,
+        inducing,
+        batch_size,
+        optimizer,
     )
     X, y, se = _validate_training_data(X, y, se, need_se=True)
     with fit_threads(threads) as nthreads:
@@ -1107,8 +1212,10 @@ def fit_gp(
             optimizer=optimizer,
         )
     model.fit_info["threads"] = nthreads
-    _warn_fit(model.fit_info if not model.is_sparse else model.fit_info["init_from_subset"],
-              "GP fit" if not model.is_sparse else "sparse GP initialisation (exact fit on a subset)")
+    _warn_fit(
+        model.fit_info if not model.is_sparse else model.fit_info["init_from_subset"],
+        "GP fit" if not model.is_sparse else "sparse GP initialisation (exact fit on a subset)",
+    )
     return model
 
 

@@ -98,8 +98,10 @@ class MLPModel:
             p.requires_grad_(False)
 
     def __repr__(self) -> str:
-        return (f"MLPModel(hidden={list(self.hidden)}, activation={self.activation!r}, n={self.n}, N={self.N}, "
-                f"fit_seconds={self.fit_seconds:.3g})")
+        return (
+            f"MLPModel(hidden={list(self.hidden)}, activation={self.activation!r}, n={self.n}, N={self.N}, "
+            f"fit_seconds={self.fit_seconds:.3g})"
+        )
 
     @property
     def hyperparameters(self) -> dict:
@@ -166,8 +168,24 @@ class MLPModel:
     def load(cls, path, *, data_hash: str | None) -> MLPModel:
         """Load a model saved by :meth:`save`; a different ``data_hash`` raises :class:`ModelError`."""
         d = _load_dict(path, _FORMAT_MLP)
-        _check_model_version(path, d, ("n", "N", "hidden", "activation", "state", "x_mean", "x_scale", "y_mean", "y_scale",
-                                       "data_hash", "fit_seconds", "fit_info"))
+        _check_model_version(
+            path,
+            d,
+            (
+                "n",
+                "N",
+                "hidden",
+                "activation",
+                "state",
+                "x_mean",
+                "x_scale",
+                "y_mean",
+                "y_scale",
+                "data_hash",
+                "fit_seconds",
+                "fit_info",
+            ),
+        )
         _check_hash(d["data_hash"], data_hash, path)
         net = _build_net(int(d["n"]), tuple(d["hidden"]), d["activation"])
         net.load_state_dict(d["state"])

@@ -53,7 +53,9 @@ def _load_factory(spec: str) -> Callable[..., object]:
     if target.endswith(".py") or "/" in target:
         path = Path(target).expanduser()
         if not path.is_file():
-            raise SystemLoadError(f"system: file {str(path)!r} does not exist; give the path to a .py file, e.g. examples/my_system.py:make")
+            raise SystemLoadError(
+                f"system: file {str(path)!r} does not exist; give the path to a .py file, e.g. examples/my_system.py:make"
+            )
         mod_name = f"ddscbf_user_{abs(hash(str(path.resolve())))}"
         mod_spec = importlib.util.spec_from_file_location(mod_name, path)
         if mod_spec is None or mod_spec.loader is None:
@@ -63,7 +65,9 @@ def _load_factory(spec: str) -> Callable[..., object]:
         try:
             mod_spec.loader.exec_module(module)
         except Exception as exc:  # noqa: BLE001
-            raise SystemLoadError(f"system: importing {str(path)!r} raised {type(exc).__name__}: {exc}") from exc
+            raise SystemLoadError(
+                f"system: importing {str(path)!r} raised {type(exc).__name__}: {exc}"
+            ) from exc
     else:
         try:
             module = importlib.import_module(target)
@@ -71,7 +75,9 @@ def _load_factory(spec: str) -> Callable[..., object]:
             raise SystemLoadError(f"system: cannot import module {target!r}: {exc}") from exc
     factory = getattr(module, attr, None)
     if factory is None or not callable(factory):
-        raise SystemLoadError(f"system: {target!r} has no callable {attr!r}; define `def {attr}(noise_scale=1.0): return make_system(...)`")
+        raise SystemLoadError(
+            f"system: {target!r} has no callable {attr!r}; define `def {attr}(noise_scale=1.0): return make_system(...)`"
+        )
     return factory
 
 
@@ -82,11 +88,17 @@ def load_system(spec: str, *, noise_scale: float = 1.0) -> System:
     :func:`make_system`, which validates every callable on a dummy batch).
     """
     if not isinstance(noise_scale, int | float) or not math.isfinite(noise_scale) or noise_scale < 0:
-        raise SystemLoadError(f"noise_scale: got {noise_scale!r}, need a finite scale >= 0 (it multiplies the system's noise)")
+        raise SystemLoadError(
+            f"noise_scale: got {noise_scale!r}, need a finite scale >= 0 (it multiplies the system's noise)"
+        )
     if not isinstance(spec, str) or not spec:
-        raise SystemLoadError(f"system: got {spec!r}, expected a built-in name ({', '.join(BUILTIN)}) or 'file.py:factory'")
+        raise SystemLoadError(
+            f"system: got {spec!r}, expected a built-in name ({', '.join(BUILTIN)}) or 'file.py:factory'"
+        )
     if spec in BUILTIN:
-        return dataclasses.replace(BUILTIN[spec](noise_scale=noise_scale), load_spec=spec, load_noise_scale=float(noise_scale))
+        return dataclasses.replace(
+            BUILTIN[spec](noise_scale=noise_scale), load_spec=spec, load_noise_scale=float(noise_scale)
+        )
     if ":" not in spec:
         raise SystemLoadError(
             f"system: unknown name {spec!r}; built-in systems are {', '.join(BUILTIN)}, or give 'file.py:factory'"

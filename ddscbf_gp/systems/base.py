@@ -37,14 +37,22 @@ def _probe(fn: TensorFn, x: torch.Tensor, expected: tuple, what: str) -> None:
     try:
         out = fn(x)
     except Exception as exc:  # noqa: BLE001 - re-raised with context
-        raise ConfigError(f"{what}: raised {type(exc).__name__}: {exc} on a dummy batch of shape {tuple(x.shape)}") from exc
+        raise ConfigError(
+            f"{what}: raised {type(exc).__name__}: {exc} on a dummy batch of shape {tuple(x.shape)}"
+        ) from exc
     if not isinstance(out, torch.Tensor):
-        raise ConfigError(f"{what}: returned {type(out).__name__}, expected a torch.Tensor of shape {expected}")
+        raise ConfigError(
+            f"{what}: returned {type(out).__name__}, expected a torch.Tensor of shape {expected}"
+        )
     exp = tuple(x.shape[0] if e == "B" else e for e in expected)
     if tuple(out.shape) != exp:
-        raise ShapeError(f"{what}: got shape {tuple(out.shape)}, expected {exp} for a batch x of shape {tuple(x.shape)}")
+        raise ShapeError(
+            f"{what}: got shape {tuple(out.shape)}, expected {exp} for a batch x of shape {tuple(x.shape)}"
+        )
     if not torch.isfinite(out).all():
-        raise ConfigError(f"{what}: returned non-finite values on a dummy batch of X; it must be finite on the state box")
+        raise ConfigError(
+            f"{what}: returned non-finite values on a dummy batch of X; it must be finite on the state box"
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -115,7 +123,9 @@ class EulerMaruyamaSampler:
         """
         return self.step_draws_innovations(x, u, dt, xi)[0]
 
-    def step_draws_innovations(self, x: torch.Tensor, u: torch.Tensor, dt: float, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def step_draws_innovations(
+        self, x: torch.Tensor, u: torch.Tensor, dt: float, xi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Like :meth:`step_draws`, also returning the innovations ``e = x' − x − F dt (B, m, n)``.
 
         ``e`` is a function of the observed transition and the known drift, so returning it reveals
@@ -168,7 +178,9 @@ class System:
     def sampler(self) -> EulerMaruyamaSampler:
         """The transition sampler that data collection uses (no access to b)."""
         if self.oracle is None:
-            raise ConfigError(f"system {self.name}: no simulator (oracle) available; load recorded transitions instead")
+            raise ConfigError(
+                f"system {self.name}: no simulator (oracle) available; load recorded transitions instead"
+            )
         return EulerMaruyamaSampler(self.dynamics, self.oracle)
 
     def check_states(self, x, name: str = "x") -> torch.Tensor:
@@ -238,15 +250,21 @@ def make_system(
     inputs = inputs if isinstance(inputs, Box) else Box(low=inputs[0], high=inputs[1])
     probe = domain.uniform(16, torch.Generator().manual_seed(0))
     if b is None and noise_dim is None:
-        raise ConfigError("b: missing; give the diffusion b (for a simulator) or noise_dim (recorded data only)")
+        raise ConfigError(
+            "b: missing; give the diffusion b (for a simulator) or noise_dim (recorded data only)"
+        )
     if b is not None:
         try:
             bout = b(probe)
         except Exception as exc:  # noqa: BLE001
-            raise ConfigError(f"b: raised {type(exc).__name__}: {exc} on a dummy batch of shape {tuple(probe.shape)}") from exc
+            raise ConfigError(
+                f"b: raised {type(exc).__name__}: {exc} on a dummy batch of shape {tuple(probe.shape)}"
+            ) from exc
         if not isinstance(bout, torch.Tensor) or bout.ndim != 3 or bout.shape[:2] != (16, domain.dim):
             got = tuple(bout.shape) if isinstance(bout, torch.Tensor) else type(bout).__name__
-            raise ShapeError(f"b: got shape {got}, expected (B, {domain.dim}, d) for a batch x of shape {tuple(probe.shape)}")
+            raise ShapeError(
+                f"b: got shape {got}, expected (B, {domain.dim}, d) for a batch x of shape {tuple(probe.shape)}"
+            )
         d = int(bout.shape[2])
         if noise_dim is not None and noise_dim != d:
             raise ShapeError(f"b: returns d={d} noise channels but noise_dim={noise_dim}")
@@ -266,7 +284,9 @@ def make_system(
         _probe(h, probe, ("B",), "h")
         barrier = Barrier(h, domain=domain, grad=h_grad, hessian=h_hessian, sup_value=sup_h, name=f"{name}.h")
     if not (barrier.value(domain.grid(max(3, int(round(4096 ** (1 / domain.dim)))))) >= 0).any():
-        raise ConfigError(f"h: no point of a grid of X has h >= 0; the safe set C of system {name} looks empty")
+        raise ConfigError(
+            f"h: no point of a grid of X has h >= 0; the safe set C of system {name} looks empty"
+        )
     oracle = DiffusionOracle(b, n=domain.dim, d=d) if b is not None else None
     return System(
         name=name,
@@ -287,13 +307,17 @@ def _barrier_specs(barriers, h, single_extras, probe: torch.Tensor, n: int) -> t
     from ..multibarrier import BarrierSpec
 
     if h is not None or any(e is not None for e in single_extras):
-        raise ConfigError("barriers: give either h (with h_grad, h_hessian, sup_h) or barriers=[...], not both")
+        raise ConfigError(
+            "barriers: give either h (with h_grad, h_hessian, sup_h) or barriers=[...], not both"
+        )
     specs = tuple(barriers)
     if not specs:
         raise ConfigError("barriers: got an empty list; give at least one BarrierSpec or use h=")
     for j, spec in enumerate(specs):
         if not isinstance(spec, BarrierSpec):
-            raise ConfigError(f"barriers[{j}]: got {type(spec).__name__}, expected a ddscbf_gp.multibarrier.BarrierSpec")
+            raise ConfigError(
+                f"barriers[{j}]: got {type(spec).__name__}, expected a ddscbf_gp.multibarrier.BarrierSpec"
+            )
         _probe(spec.h, probe, ("B",), f"barrier {spec.name} h")
         if spec.grad is not None:
             _probe(spec.grad, probe, ("B", n), f"barrier {spec.name} grad")

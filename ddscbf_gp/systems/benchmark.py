@@ -12,7 +12,9 @@ from ..box import Box
 from .base import System, make_system
 
 
-def benchmark_nd(dim: int = 4, noise_scale: float = 1.0, *, sigma: float = 0.1, radius: float = 1.0) -> System:
+def benchmark_nd(
+    dim: int = 4, noise_scale: float = 1.0, *, sigma: float = 0.1, radius: float = 1.0
+) -> System:
     """``f = A x`` (rotations plus a weak expansion), ``g = [I_p; 0]`` with ``p = ceil(n/2)``, ``b = s·diag(x)``."""
     if dim < 2:
         from ..errors import ConfigError
@@ -50,7 +52,9 @@ def benchmark_nd(dim: int = 4, noise_scale: float = 1.0, *, sigma: float = 0.1, 
         b=b,
         h=h,
         h_grad=lambda x: -2.0 * x,
-        h_hessian=lambda x: (-2.0 * torch.eye(dim, dtype=x.dtype, device=x.device)).expand(x.shape[0], dim, dim).clone(),
+        h_hessian=lambda x: (
+            (-2.0 * torch.eye(dim, dtype=x.dtype, device=x.device)).expand(x.shape[0], dim, dim).clone()
+        ),
         sup_h=radius**2,
         domain=Box.symmetric((r,) * dim),
         inputs=Box.symmetric((5.0,) * p),

@@ -8,7 +8,9 @@ from ..box import Box
 from .base import System, make_system
 
 
-def clf_nominal(x: torch.Tensor, *, gamma: float = 1.0, u_max: float = 5.0, fallback_out: list | None = None) -> torch.Tensor:
+def clf_nominal(
+    x: torch.Tensor, *, gamma: float = 1.0, u_max: float = 5.0, fallback_out: list | None = None
+) -> torch.Tensor:
     """Min-norm CLF law for ``V = x₁² + x₂²``, ``L_fV + L_gV u ≤ −γV``, clipped to ``|u| ≤ u_max``: ``(B, 1)``.
 
     ``L_fV = 2x₁(−0.6x₁ − x₂) + 2x₂x₁³``, ``L_gV = 2x₂²``; ``u = −max(0, L_fV + γV)/L_gV`` (0 where L_gV = 0).
