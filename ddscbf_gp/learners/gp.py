@@ -679,9 +679,9 @@ class GPModel(_GPBase):
             "y_scale": self.y_scale,
         }
 
-    def save(self, path) -> None:
-        """Write the model as a plain dict of tensors/primitives (``torch.save``)."""
-        d = self._base_dict(_FORMAT_EXACT)
+    def to_dict(self, fmt: str = _FORMAT_EXACT) -> dict:
+        """The model as a plain dict of tensors/primitives (what :meth:`save` writes; :meth:`from_dict` reads it)."""
+        d = self._base_dict(fmt)
         d.update(
             {
                 "Z": self._post.Z.clone(),
@@ -690,15 +690,11 @@ class GPModel(_GPBase):
                 "jitter": self._post.jitter,
             }
         )
-        _save_atomic(d, path)
+        return d
 
     @classmethod
-    def load(cls, path, *, data_hash: str | None) -> GPModel:
-        """Load a model saved by :meth:`save`; ``data_hash`` (or ``None`` to skip the check) must match
-        the hash of the data the model was fitted on, else :class:`ModelError` names both hashes."""
-        d = _load_dict(path, _FORMAT_EXACT)
-        _check_model_version(path, d, _SAVED_KEYS + ("Z", "y", "noise", "jitter"))
-        _check_hash(d["data_hash"], data_hash, path)
+    def from_dict(cls, d: dict) -> GPModel:
+        """The model of a :meth:`to_dict` dict (already version-checked)."""
         post = _ExactPosterior(
             d["kernel_name"],
             d["Z"],
@@ -710,6 +706,19 @@ class GPModel(_GPBase):
             jitter=float(d["jitter"]),
         )
         return cls._from_saved(d, post)
+
+    def save(self, path) -> None:
+        """Write the model as a plain dict of tensors/primitives (``torch.save``)."""
+        _save_atomic(self.to_dict(), path)
+
+    @classmethod
+    def load(cls, path, *, data_hash: str | None) -> GPModel:
+        """Load a model saved by :meth:`save`; ``data_hash`` (or ``None`` to skip the check) must match
+        the hash of the data the model was fitted on, else :class:`ModelError` names both hashes."""
+        d = _load_dict(path, _FORMAT_EXACT)
+        _check_model_version(path, d, _SAVED_KEYS + ("Z", "y", "noise", "jitter"))
+        _check_hash(d["data_hash"], data_hash, path)
+        return cls.from_dict(d)
 
 
 class SparseGPModel(_GPBase):

@@ -56,7 +56,7 @@ import torch
 from torch import Tensor
 
 from ..errors import ConfigError, DataError, ModelError, ShapeError
-from .gp import GPModel, Prediction, _check_query, _ExactPosterior, fit_gp
+from .gp import GPModel, Prediction, _check_query, fit_gp
 
 __all__ = [
     "CellData",
@@ -270,33 +270,6 @@ def sigma_cells_replicates(system, config, *, structure=None) -> CellData:
 # -- the model -------------------------------------------------------------------------------------
 
 
-def _gp_to_dict(gp: GPModel) -> dict:
-    d = gp._base_dict("ddscbf_gp.GPModel")
-    d.update(
-        {
-            "Z": gp._post.Z.clone(),
-            "y": gp._post.y.clone(),
-            "noise": gp._post.noise.clone(),
-            "jitter": gp._post.jitter,
-        }
-    )
-    return d
-
-
-def _gp_from_dict(d: dict) -> GPModel:
-    post = _ExactPosterior(
-        d["kernel_name"],
-        d["Z"],
-        d["y"],
-        d["noise"],
-        d["lengthscale"],
-        d["outputscale"],
-        d["constant"],
-        jitter=float(d["jitter"]),
-    )
-    return GPModel._from_saved(d, post)
-
-
 class SigmaModel:
     """A fitted model of Σ(x): one exact GP per learned entry (``None`` for structural zeros).
 
@@ -378,7 +351,7 @@ class SigmaModel:
             "d": self.d,
             "domain": self.domain,
             "entries": [list(e) for e in self.entries],
-            "models": [None if m is None else _gp_to_dict(m) for m in self.models],
+            "models": [None if m is None else m.to_dict("ddscbf_gp.GPModel") for m in self.models],
             "fit_info": _plain(self.fit_info),
             "cells": _plain(self.cells),
         }
@@ -417,7 +390,7 @@ class SigmaModel:
             d=d["d"],
             domain=d["domain"],
             entries=d["entries"],
-            models=[None if m is None else _gp_from_dict(m) for m in d["models"]],
+            models=[None if m is None else GPModel.from_dict(m) for m in d["models"]],
             fit_info=d["fit_info"],
             cells=d["cells"],
         )
