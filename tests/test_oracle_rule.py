@@ -23,7 +23,10 @@ ALLOWED_FILES = (
 ALLOWED_DIRS = ("verification/",)
 ALLOWED_FUNCTIONS = {  # (file, top-level function): why
     ("ddscbf_gp/filters.py", "oracle_delta"): "the SCBF oracle baseline",
-    ("ddscbf_gp/multifilter.py", "oracle_terms"): "the SCBF oracle baseline of several barriers (Δ_h and Δ_ψ)",
+    (
+        "ddscbf_gp/multifilter.py",
+        "oracle_terms",
+    ): "the SCBF oracle baseline of several barriers (Δ_h and Δ_ψ)",
     (
         "ddscbf_gp/cli.py",
         "_true_error",

@@ -100,9 +100,11 @@ def test_sup_error_mutation(quick_ctx):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["prob_bound_strict", "prob_bound_finite"])
 def test_certificate_mutation(quick_ctx, name):
-    """At noise ×10 on the pendulum the plain CBF (Δ̂ ≡ 0, no margin) falls below the certificate (its
-    shortfall, Wilson upper bound minus certificate at the worst level, was measured at −0.05 to −0.11
-    at K = 200 and 500 — the least certain assertion here, ≈ 1.5 SE at K = 200); the relaxed-mode
+    """At noise ×10 on the pendulum the plain CBF (Δ̂ ≡ 0, no margin) falls below the certificate: its
+    shortfall (one-sided Wilson upper bound minus certificate at the worst level) at K = 500 was measured
+    at −0.051 to −0.081 over seeds 1, 2, 3, 5, 8, 13 (mean −0.066, SD 0.013), so the control holds with
+    probability ≈ Φ(−5) under a normal approximation (at K = 200 it was ≈ 1.5 SE and held on seed 8 of
+    20, which is why K = 500 now in quick mode too); the relaxed-mode
     DDSCBF-GP meets the finite-time certificate (false failure ≤ 3e-3 if it holds: one-sided 99.9%
     Wilson over 3 levels). DDSCBF-GP without its margin is reported, not asserted: its margin is
     ~1e-4–1e-2 against Δ ~ 0.1, so that control does not fail and the finite-time check is honestly

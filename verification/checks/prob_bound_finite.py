@@ -29,7 +29,7 @@ VACUOUS = 0.05  # a certificate below this everywhere cannot be evidence: inconc
 def prob_bound_finite(ctx: Context) -> CheckResult:
     exp = ctx.experiment
     levels = [0.5, 0.75, 0.95]
-    K = ctx.size(200, 500)
+    K = 500  # quick and full: at K = 200 the CBF control held on 1 seed of 20 (its shortfall is ~1.5 SE there)
     alpha, T = exp.filter.alpha, exp.horizon
     cfg = dataclasses.replace(exp.filter, mode="relaxed")
     runs = run_settings(

@@ -52,7 +52,7 @@ def _gate(eps):
 def prob_bound_strict(ctx: Context) -> CheckResult:
     exp = ctx.experiment
     levels = [0.5, 0.75, 0.95]
-    K = ctx.size(200, 500)
+    K = 500  # quick and full: at K = 200 the CBF control held on 1 seed of 20 (its shortfall is ~1.5 SE there)
     eps = exp.filter.epsilon
     cfg = dataclasses.replace(exp.filter, mode="strict", margin_scope="global")
     gate = _gate(eps)
