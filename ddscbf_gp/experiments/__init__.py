@@ -157,6 +157,21 @@ class Experiment:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def collect_config(self, **overrides) -> CollectConfig:
+        """The Algorithm-1 :class:`~ddscbf_gp.data.CollectConfig` of ``[data]`` with this experiment's ``dt`` and
+        ``seed`` (the one place it is built); ``overrides`` replace fields (e.g. ``points=``, ``seed=``)."""
+        d = self.data
+        cfg = CollectConfig(
+            points=d.points,
+            draws=d.draws,
+            dt=self.dt,
+            design=d.design,
+            h_min=d.h_min,
+            memory_mb=d.memory_mb,
+            seed=self.seed,
+        )
+        return dataclasses.replace(cfg, **overrides) if overrides else cfg
+
     def with_overrides(self, **kw) -> Experiment:
         """Top-level or dotted (``data.estimator``) overrides; ``None`` values are ignored."""
         top, nested = {}, {}
@@ -456,15 +471,7 @@ def run_experiment(
     ds = (
         collect(
             system,
-            CollectConfig(
-                points=d.points,
-                draws=d.draws,
-                dt=exp.dt,
-                design=d.design,
-                h_min=d.h_min,
-                memory_mb=d.memory_mb,
-                seed=exp.seed,
-            ),
+            exp.collect_config(),
             estimator=d.estimator,
             progress=progress,
         )

@@ -13,7 +13,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ..data import CollectConfig
 from ..errors import ConfigError
 from ..filters import make_filter
 from ..learners.sigma import (
@@ -69,15 +68,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         cells_x, cpd = sm.cells["x"], sm.cells["cells_per_dim"]
     elif g.target == "sigma":
         if d.source == "algorithm1":
-            cfg = CollectConfig(
-                points=d.points,
-                draws=d.draws,
-                dt=exp.dt,
-                design=d.design,
-                h_min=d.h_min,
-                memory_mb=d.memory_mb,
-                seed=exp.seed,
-            )
+            cfg = exp.collect_config()
             cells = sigma_cells_replicates(system, cfg, structure=g.noise_structure)
         else:
             data = collect_log(exp, system)

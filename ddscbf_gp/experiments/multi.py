@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..barrier import Barrier
-from ..data import CollectConfig, collect
+from ..data import collect
 from ..errors import ConfigError
 from ..montecarlo import RolloutResult, rollout
 from ..multibarrier import first_violated
@@ -131,9 +131,7 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
         return out
     n_gp = len(specs) + sum(s.degree == 2 for s in specs)
     delta = exp.gp.delta / n_gp  # union bound over the M = n_gp uniform GP bounds
-    cfg = CollectConfig(
-        points=d.points, draws=d.draws, dt=exp.dt, design=d.design, memory_mb=d.memory_mb, seed=exp.seed
-    )
+    cfg = exp.collect_config()
     X = system.barrier.sample(d.points, make_generator(exp.seed), h_min=d.h_min, method=d.design)
     grid = system.barrier.dense_points(2000, seed=exp.seed)
     datasets = [

@@ -102,12 +102,10 @@ def fitted(ctx: Context, replicate: int = 0, estimator: str | None = None):
         if estimator is not None and ("fitted", replicate, None) in ctx.cache:
             ds = ctx.cache[("fitted", replicate, None)][0]
         else:
-            cfg = CollectConfig(
+            cfg = exp.collect_config(
                 points=ctx.size(min(d.points, 80), d.points),
                 draws=ctx.size(min(d.draws, 10_000), d.draws),
-                dt=exp.dt,
-                design=d.design,
-                h_min=d.h_min,
+                memory_mb=CollectConfig().memory_mb,
                 seed=ctx.seed_for("data", replicate),
             )
             ds = collect(ctx.system, cfg, estimator=d.estimator)
