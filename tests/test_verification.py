@@ -99,7 +99,9 @@ def test_sup_error_mutation(quick_ctx):
 @pytest.mark.statistical
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["prob_bound_strict", "prob_bound_finite"])
-@pytest.mark.filterwarnings("ignore::ddscbf_gp.errors.FitWarning")  # a lost GP restart (seed 17) is reported, not fatal
+@pytest.mark.filterwarnings(
+    "ignore::ddscbf_gp.errors.FitWarning"
+)  # a lost GP restart (seed 17) is reported, not fatal
 def test_certificate_mutation(quick_ctx, name):
     """At noise ×10 on the pendulum the plain CBF (Δ̂ ≡ 0, no margin) falls below the certificate: its
     shortfall (one-sided Wilson upper bound minus certificate at the worst level) at K = 500 was measured
