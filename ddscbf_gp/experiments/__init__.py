@@ -447,6 +447,32 @@ def fit_models(exp: Experiment, system: System, ds: Dataset):
     return gp, margin, fit_mlp_model(exp, ds)
 
 
+def simulate_methods(
+    exp, system, nominal, x0, methods, *, gp=None, mlp=None, margin=None, record=0, timings=None
+) -> dict:
+    """Closed-loop Monte Carlo of ``methods`` from ``x0 (K, n)`` on common random numbers (the same Brownian
+    paths for every method); ``gp``/``margin`` serve ``ddscbf-gp``, ``mlp`` serves ``ddscbf-nn``. Per-method
+    seconds go to ``timings["mc:METHOD"]``."""
+    results = {}
+    noise_seed = exp.seed + 1000
+    for method in methods:
+        t = time.perf_counter()
+        filt = make_filter(
+            method,
+            system,
+            nominal,
+            exp.filter,
+            model=mlp if method == "ddscbf-nn" else gp,
+            margin=margin if method == "ddscbf-gp" else None,
+        )
+        results[method] = rollout(
+            system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record
+        )
+        if timings is not None:
+            timings[f"mc:{method}"] = time.perf_counter() - t
+    return results
+
+
 def run_experiment(
     exp: Experiment, *, record: int = 0, progress: bool = False, model: str | Path | None = None
 ) -> ExperimentRun:
@@ -487,23 +513,9 @@ def run_experiment(
     nominal = nominal_controller(exp, system)
     x0 = initial_states(exp, system, nominal)
     timings["x0"] = time.perf_counter() - t
-    results = {}
-    noise_seed = exp.seed + 1000  # the same Brownian paths for every method (common random numbers)
-    for method in exp.methods:
-        t = time.perf_counter()
-        learner = mlp if method == "ddscbf-nn" else gp
-        filt = make_filter(
-            method,
-            system,
-            nominal,
-            exp.filter,
-            model=learner,
-            margin=margin if method == "ddscbf-gp" else None,
-        )
-        results[method] = rollout(
-            system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record
-        )
-        timings[f"mc:{method}"] = time.perf_counter() - t
+    results = simulate_methods(
+        exp, system, nominal, x0, exp.methods, gp=gp, mlp=mlp, margin=margin, record=record, timings=timings
+    )
     return ExperimentRun(exp, system, ds, gp, margin, mlp, x0, results, timings)
 
 

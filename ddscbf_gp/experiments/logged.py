@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 from ..errors import ConfigError
-from ..filters import make_filter
 from ..learners.sigma import (
     SigmaModel,
     data_reach,
@@ -26,7 +25,6 @@ from ..learners.sigma import (
 )
 from ..logs import RolloutConfig, TransitionLog, collect_rollouts, load_log
 from ..margins import compute_margin
-from ..montecarlo import rollout
 from ..systems import System, load_system
 
 __all__ = ["collect_log", "fit_logged", "run_logged"]
@@ -125,22 +123,20 @@ def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
     nominal = nominal_controller(exp, system)
     x0 = initial_states(exp, system, nominal)
     timings["x0"] = time.perf_counter() - t
-    results = {}
-    noise_seed = exp.seed + 1000  # common random numbers, as in run_experiment
-    for method in methods:
-        t = time.perf_counter()
-        filt = make_filter(
-            method,
-            system,
-            nominal,
-            exp.filter,
-            model=learner,
-            margin=margin if method == "ddscbf-gp" else None,
-        )
-        results[method] = rollout(
-            system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record
-        )
-        timings[f"mc:{method}"] = time.perf_counter() - t
+    from . import simulate_methods
+
+    results = simulate_methods(
+        exp,
+        system,
+        nominal,
+        x0,
+        methods,
+        gp=learner,
+        mlp=learner,
+        margin=margin,
+        record=record,
+        timings=timings,
+    )
     run = ExperimentRun(exp, system, data, learner, margin, None, x0, results, timings)
     run.logged_info = {**info, "skipped_methods": [m for m in exp.methods if m not in methods]}
     return run
