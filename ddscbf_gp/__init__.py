@@ -24,6 +24,7 @@ from .errors import (
 )
 from .learned import LearnedDelta, learn
 from .shield import Shield, ShieldOutput
+from .single_state import SingleState
 from .systems import System, load_system, make_system
 
 __all__ = [
@@ -41,6 +42,7 @@ __all__ = [
     "ShapeError",
     "Shield",
     "ShieldOutput",
+    "SingleState",
     "System",
     "SystemLoadError",
     "__version__",

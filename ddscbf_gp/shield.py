@@ -12,7 +12,8 @@ Inputs ``x (n,)`` / ``u_nom (p,)`` or ``x (B, n)`` / ``u_nom (B, p)``, torch ten
 output has the layout and type of ``x``. Computation is float64.
 
 The single-state path (B = 1) is a hot path for control loops: the system's f, g, h, ∇h are called once on
-a ``(1, n)`` tensor, the exact GP posterior is evaluated from precomputed numpy factors (``α = K̃⁻¹(y − c)``
+a ``(1, n)`` tensor — or, where the system gives them (:class:`~ddscbf_gp.single_state.SingleState`, checked
+against the torch functions), as plain float functions of the state, which saves their torch dispatch — the exact GP posterior is evaluated from precomputed numpy factors (``α = K̃⁻¹(y − c)``
 and ``L⁻¹``) and the one-constraint QP is solved in closed form in float arithmetic (any p, diagonal R). It gives the
 batched path's outputs to rounding (a test compares them on many random states); batches (B > 1) and
 ``qp="piqp"`` take the batched path; learners other than the exact GP give Δ̂ through their torch ``predict``.
@@ -31,6 +32,7 @@ from .errors import ConfigError
 from .filters import DeltaFn, FilterConfig, SafetyFilter, learned_delta, zero_delta
 from .learned import LearnedDelta, _parts
 from .qp import QPStatus
+from .single_state import SingleState, check_single_state
 from .systems.base import System
 
 __all__ = ["Shield", "ShieldOutput"]
@@ -125,6 +127,8 @@ class Shield:
         alpha: class-K gain of the relaxed condition ``≥ −α h``; mode: ``"relaxed"`` or ``"strict"`` (``≥ ε``);
         epsilon: ε of the strict condition; qp: ``"exact"`` (closed form) or ``"piqp"``;
         margin_scope: ``"pointwise"`` m(x) or ``"global"`` (its sup over C); R: ``(p, p)`` weight (identity).
+        single_state: float versions of f, g, h, ∇h for single states (default: the system's own
+            ``single_state``, if any); checked against the torch functions here.
 
     Call ``shield(x, u_nom) -> u`` or ``shield.filter(x, u_nom) -> ShieldOutput``.
     """
@@ -140,11 +144,18 @@ class Shield:
         qp: str = "exact",
         margin_scope: str = "pointwise",
         R=None,
+        single_state: SingleState | None = None,
     ) -> None:
         dyn, bar, _ = _parts(system)
         given = system
+        if single_state is not None:
+            check_single_state(
+                single_state, dyn, bar, name=getattr(system, "name", "the (dynamics, barrier) pair")
+            )
         if not isinstance(system, System):
-            system = System(name="user", dynamics=dyn, barrier=bar, oracle=None)
+            system = System(name="user", dynamics=dyn, barrier=bar, oracle=None, single_state=single_state)
+        elif single_state is None:
+            single_state = system.single_state
         if qp not in ("exact", "piqp"):
             raise ConfigError(f"qp: got {qp!r}, expected 'exact' or 'piqp'")
         config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
@@ -164,11 +175,12 @@ class Shield:
         self.system, self.learned, self.config, self.method = system, learned, config, name
         self.n, self.p = dyn.n, dyn.p
         self._filter = SafetyFilter(system, _no_nominal, fn, config, name=name)  # u_nom comes with each call
-        self._setup_fast_path()
+        self._setup_fast_path(single_state)
 
     # -- set-up of the single-state path ---------------------------------------------------------
-    def _setup_fast_path(self) -> None:
+    def _setup_fast_path(self, single: SingleState | None) -> None:
         cfg, dyn, bar = self.config, self.system.dynamics, self.system.barrier
+        self._single_state = single
         self._fast = cfg.qp == "exact"  # the exact backend's R is diagonal (checked when it was built)
         self._lo, self._hi = list(dyn.inputs.low), list(dyn.inputs.high)
         R = self._filter.solver.spec.R  # QPSpec fills None with the identity when it is built
@@ -197,10 +209,14 @@ class Shield:
         ``x1 (1, n)`` float64 tensor, ``xs`` the same state as n floats, ``u_nom`` p floats; ``u`` is a
         list of p floats. The arithmetic is that of :class:`~ddscbf_gp.qp.ExactSolver` for one state.
         """
-        fx = self._f(x1).tolist()[0]
-        gx = self._g(x1).tolist()[0]
-        gr = self._grad(x1).tolist()[0]
-        hx = self._h(x1).item()
+        ss = self._single_state
+        if ss is not None:  # the system's float functions (checked against the torch ones when built)
+            fx, gx, gr, hx = ss.f(xs), ss.g(xs), ss.grad(xs), float(ss.h(xs))
+        else:
+            fx = self._f(x1).tolist()[0]
+            gx = self._g(x1).tolist()[0]
+            gr = self._grad(x1).tolist()[0]
+            hx = self._h(x1).item()
         lf = 0.0
         for gi, fi in zip(gr, fx, strict=True):
             lf += gi * fi

@@ -31,6 +31,7 @@ CLI: ``python -m reports.bench [--quick] [--out PATH] [--threads T]``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import math
@@ -655,6 +656,15 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
             for _ in range(R):
                 old(xb)
 
+        bare = Shield(dataclasses.replace(system, single_state=None), lrn)  # f, g, h, ∇h through torch
+
+        def loop_torch_fns(shield=bare):
+            for xi, ui in zip(xs, us, strict=True):
+                shield(xi, ui)
+
+        t_tf, _ = timed(loop_torch_fns, repeats=sz.repeats, warmup=sz.warmup)
+        out[f"{key}_b1_torch_functions_us"] = t_tf["median"] / S * 1e6
+        timing[f"{key}_b1_torch_functions"] = t_tf
         t_nb, res = timed(batch_new, repeats=sz.repeats, warmup=sz.warmup)
         t_ob, _ = timed(batch_old, repeats=sz.repeats, warmup=sz.warmup)
         one = torch.as_tensor(np.stack([shield(xi, ui) for xi, ui in zip(xs, us, strict=True)]))
@@ -672,8 +682,10 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
         for key in ("cbf", "ddscbf_gp"):
             out[f"{key}_b1000_us_per_state"] = out[f"{key}_b{Bb}_us_per_state"]
     out["how"] = (
-        "new: ddscbf_gp.Shield(x, u_nom) with numpy x (n,), u_nom (p,) (the single-state float path), one call per "
-        "state over distinct states of C, and the same Shield at a (B, n) batch; old: the experiments' "
+        "new: ddscbf_gp.Shield(x, u_nom) with numpy x (n,), u_nom (p,) (the single-state float path, with the "
+        "system's SingleState float f, g, h, grad), one call per state over distinct states of C, and the same "
+        "Shield at a (B, n) batch; *_b1_torch_functions_us: the same single-state path with the system's torch "
+        "f, g, h, grad (a system without SingleState); old: the experiments' "
         "make_filter(method, ...)(x) (nominal inside) called with x of shape (1, n) per state (per-call dispatch) "
         "and at the batch (batch_calls_per_repeat calls per timed repeat); every figure is the median of the timed "
         "repeats divided by the calls or states"
@@ -976,6 +988,13 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
                 f"Shield B=1, {name} (us/call)",
                 _fmt(lat[f"{key}_b1_us"]),
                 *tgt(f"latency.{key}_b1_us"),
+            ),
+            (
+                "latency",
+                f"Shield B=1, {name}, torch f/g/h (us/call)",
+                _fmt(lat[f"{key}_b1_torch_functions_us"]),
+                "",
+                "",
             ),
             ("latency", f"old filter B=1, {name} (us/call)", _fmt(lat[f"old_{key}_b1_us"]), "", ""),
             ("latency", f"Shield B={B}, {name} (us/state)", _fmt(lat[f"{key}_b{B}_us_per_state"]), "", ""),

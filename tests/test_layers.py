@@ -73,6 +73,7 @@ LAYERS = [
     "box",
     "stats",
     "barrier",
+    "single_state",
     "sde",
     "systems",
     "estimators",

@@ -94,7 +94,7 @@ def multi_initial_states(exp, system: System) -> torch.Tensor:
 
 
 def _sub_system(system: System, barrier: Barrier) -> System:
-    return dataclasses.replace(system, barrier=barrier, barriers=())
+    return dataclasses.replace(system, barrier=barrier, barriers=(), single_state=None)
 
 
 def _fit(kind: str, exp, X, y, se, grid, domain, delta):

@@ -21,6 +21,7 @@ from ..barrier import Barrier
 from ..box import Box
 from ..errors import ConfigError, DomainError, ShapeError
 from ..sde import em_step
+from ..single_state import SingleState, check_single_state
 
 TensorFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -157,6 +158,9 @@ class System:
     #: the barriers of a multi-barrier system (``barrier`` is then their composite ``min_j h_j``); empty
     #: for a single-barrier system. See :mod:`ddscbf_gp.multibarrier`.
     barriers: tuple = ()
+    #: optional float versions of f, g, h, ∇h at one state for the control-loop hot path
+    #: (:class:`~ddscbf_gp.single_state.SingleState`, checked against the torch functions when built)
+    single_state: SingleState | None = None
 
     def __repr__(self) -> str:
         oracle = "oracle" if self.oracle is not None else "no oracle"
@@ -235,6 +239,7 @@ def make_system(
     description: str = "",
     params: dict | None = None,
     barriers: list | tuple | None = None,
+    single_state: SingleState | None = None,
 ) -> System:
     """Build and validate a :class:`System` from plain batched torch callables.
 
@@ -245,6 +250,9 @@ def make_system(
 
     ``barriers``: instead of ``h``, several :class:`~ddscbf_gp.multibarrier.BarrierSpec` (safe where every
     ``h_j >= 0``); each is probed like ``h`` and ``System.barrier`` becomes their composite ``min_j h_j``.
+
+    ``single_state``: optional float versions of f, g, h, ∇h at one state (:class:`SingleState`), used by
+    :class:`~ddscbf_gp.Shield` for single states; they are checked against the torch functions here.
     """
     domain = domain if isinstance(domain, Box) else Box(low=domain[0], high=domain[1])
     inputs = inputs if isinstance(inputs, Box) else Box(low=inputs[0], high=inputs[1])
@@ -287,6 +295,12 @@ def make_system(
         raise ConfigError(
             f"h: no point of a grid of X has h >= 0; the safe set C of system {name} looks empty"
         )
+    if single_state is not None:
+        if specs:
+            raise ConfigError(
+                "single_state: not supported with barriers=[...]; give it for a single-h system or leave it out"
+            )
+        check_single_state(single_state, dyn, barrier, name=name)
     oracle = DiffusionOracle(b, n=domain.dim, d=d) if b is not None else None
     return System(
         name=name,
@@ -297,6 +311,7 @@ def make_system(
         description=description,
         params=dict(params or {}),
         barriers=specs,
+        single_state=single_state,
     )
 
 

@@ -7,6 +7,7 @@ import math
 import torch
 
 from ..box import Box
+from ..single_state import SingleState
 from .base import System, make_system
 
 GRAVITY, LENGTH, MASS = 10.0, 0.7, 1.0
@@ -49,6 +50,15 @@ def pendulum(noise_scale: float = 1.0, *, sigma: float = 0.1, gain: float = 0.75
     def nominal(x):
         return (-gain * MASS * GRAVITY * LENGTH * x[:, 0]).unsqueeze(-1)
 
+    g_col = ((0.0,), (1.0 / (MASS * LENGTH**2),))
+    p00, p01, p11 = P[0][0], P[0][1], P[1][1]
+    single = SingleState(  # the same arithmetic as f, g, h, h_grad above, for one state (Shield's hot path)
+        f=lambda x: (x[1], (GRAVITY / LENGTH) * math.sin(x[0])),
+        g=lambda x: g_col,
+        h=lambda x: C_LEVEL - (p00 * x[0] * x[0] + 2.0 * p01 * x[0] * x[1] + p11 * x[1] * x[1]),
+        grad=lambda x: (-2.0 * (p00 * x[0] + p01 * x[1]), -2.0 * (p01 * x[0] + p11 * x[1])),
+    )
+
     return make_system(
         name="pendulum",
         f=f,
@@ -63,6 +73,7 @@ def pendulum(noise_scale: float = 1.0, *, sigma: float = 0.1, gain: float = 0.75
         nominal=nominal,
         description="Example 1: inverted pendulum, g=10, l=0.7, m=1, b=[s·θ, 0], h=0.2−xᵀPx",
         params={"noise_scale": noise_scale, "s": s, "gain": gain, "m": MASS, "g": GRAVITY, "l": LENGTH},
+        single_state=single,
     )
 
 

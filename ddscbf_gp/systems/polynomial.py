@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from ..box import Box
+from ..single_state import SingleState
 from .base import System, make_system
 
 
@@ -75,6 +76,12 @@ def polynomial(noise_scale: float = 1.0, *, sigma: float = 0.1) -> System:
         out[:, 1, 1] = -2.0
         return out
 
+    single = SingleState(  # the same arithmetic as f, g, h, h_grad above, for one state (Shield's hot path)
+        f=lambda x: (-0.6 * x[0] - x[1], x[0] ** 3),
+        g=lambda x: ((0.0,), (x[1],)),
+        h=lambda x: 1.0 - x[0] - x[1] ** 2,
+        grad=lambda x: (-1.0, -2.0 * x[1]),
+    )
     return make_system(
         name="polynomial",
         f=f,
@@ -89,4 +96,5 @@ def polynomial(noise_scale: float = 1.0, *, sigma: float = 0.1) -> System:
         nominal=CLFNominal(),
         description="Example 2: polynomial system, b=[0, s·x₂], h=1−x₁−x₂² on X=[−2,1]×[−2,2]",
         params={"noise_scale": noise_scale, "s": s, "sigma": sigma},
+        single_state=single,
     )
