@@ -28,7 +28,9 @@ correction are O(M·C).
 ``v_kl = Σ_kk Σ_ll + Σ_kl²`` evaluated at a pilot estimate Σ̂ — iteration 0 fits with a pooled
 (homoscedastic) variance, each further iteration (``plugin_iters``) plugs the previous GP means in
 (diagonals clamped at ≥ 0, a floor of 1e−8·max v) and refits. It is right for Gaussian innovations
-and stable in thin cells. The alternative ``noise="empirical"`` uses each cell's sample variance
+and stable in thin cells. The pilot's |Σ̂_kl| is taken at its upper value ``|μ| + plugin_upper·sd``
+(:data:`PLUGIN_UPPER` = 2): where the logs are thin an underestimated pilot would understate the
+noise and make the GP overconfident. The alternative ``noise="empirical"`` uses each cell's sample variance
 of the targets (pooled where a cell has < 2 transitions); with few transitions per cell (the
 exploration-log case) those variances are themselves χ²-noisy, often far too small, which makes
 the GP overconfident exactly where the data are thin — ``tests/test_sigma.py``
@@ -441,6 +443,16 @@ class SigmaDelta:
         return self.predict(x)
 
 
+#: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target. The pilot is
+#: least accurate where the logs are thin, and there an underestimated Σ̂ gives an underestimated noise
+#: variance 2Σ̂²/n — the GP then trusts a few low targets (χ²₁-distributed, skewed to small values) and is
+#: overconfident. Evaluating the variance at the upper value is pessimistic exactly there and changes
+#: little where the data are dense (sd ≪ μ). Measured (pendulum ×10, rollout logs, seeds 0–3, 2-sd
+#: coverage of |Δ − Δ̂| on a 100×100 grid of C): 10⁴ transitions 0.64–0.77 with 0, 0.73–0.85 with 2;
+#: 10⁵ transitions 0.69–1.00 with 0, 0.76–1.00 with 2; mean margin +9 % (10⁴) and +3 % (10⁵).
+PLUGIN_UPPER = 2.0
+
+
 def _pooled_var(cells: CellData) -> Tensor:
     """Pooled per-transition variance ``(E,)`` of the targets over all transitions."""
     c = cells.count.to(torch.float64).unsqueeze(-1)
@@ -462,6 +474,7 @@ def fit_sigma(
     restarts: int = 2,
     noise: str = "plugin",
     plugin_iters: int = 1,
+    plugin_upper: float = PLUGIN_UPPER,
     zero_tol: float = 1e-16,
     cell_correction: bool = True,
     seed: int = 0,
@@ -469,7 +482,11 @@ def fit_sigma(
     """Fit one exact heteroscedastic GP per entry of Σ to aggregated targets (see the module docstring).
 
     ``system_spec``: ``System.spec()`` of the system (n, d and the state box X are stored).
+    ``plugin_upper``: the plug-in variance Σ_kkΣ_ll + Σ_kl² of a cell is evaluated at the pilot's
+    ``|μ| + plugin_upper·sd`` (see :data:`PLUGIN_UPPER`).
     """
+    if not isinstance(plugin_upper, int | float) or not math.isfinite(plugin_upper) or plugin_upper < 0:
+        raise ConfigError(f"plugin_upper: got {plugin_upper!r}, need a finite number >= 0 (posterior SDs)")
     if noise not in NOISE_MODELS:
         raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
     if not isinstance(plugin_iters, int) or plugin_iters < 0:
@@ -521,9 +538,12 @@ def fit_sigma(
             S = torch.zeros(X.shape[0], n, n, dtype=torch.float64)
             for i in learn:
                 k, l_ = ent[i]
-                mu = models[i].predict(X).mean.to(torch.float64)
+                pr = models[i].predict(X)
+                mu = pr.mean.to(torch.float64)
                 if k == l_:
                     mu = mu.clamp_min(0.0)
+                if plugin_upper:  # pessimistic plug-in: |Σ_kl| at its upper confidence value
+                    mu = mu + plugin_upper * pr.sd.to(torch.float64) * (1.0 if k == l_ else torch.sign(mu))
                 S[:, k, l_] = mu
                 S[:, l_, k] = mu
             var = torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
@@ -538,6 +558,7 @@ def fit_sigma(
         "structural_zero_entries": [list(ent[i]) for i in zero],
         "noise": noise,
         "plugin_iters": plugin_iters if noise == "plugin" else 0,
+        "plugin_upper": float(plugin_upper) if noise == "plugin" else None,
         "cell_correction": bool(cell_correction and noise == "plugin" and cells.starts is not None),
         "cells": int(X.shape[0]),
         "cells_per_dim": cells.cells_per_dim,
@@ -568,6 +589,7 @@ def fit_delta_cells(
     restarts: int = 2,
     noise: str = "plugin",
     plugin_iters: int = 1,
+    plugin_upper: float = PLUGIN_UPPER,
     cell_correction: bool = True,
     seed: int = 0,
 ) -> GPModel:
@@ -575,7 +597,8 @@ def fit_delta_cells(
 
     Plug-in variance of one q: ``½ tr((∇²hΣ)²) ≤ 2Δ²`` when ∇²h is semi-definite (eigenvalues of
     ∇²hΣ share a sign, Σλ² ≤ (Σλ)²; equality for rank-one b), so ``2Δ̂²`` is used there; otherwise
-    (indefinite ∇²h) the cells' empirical variance is used and ``fit_info['noise']`` says so.
+    (indefinite ∇²h) the cells' empirical variance is used and ``fit_info['noise']`` says so. As in
+    :func:`fit_sigma`, the pilot is taken at ``|Δ̂| + plugin_upper·sd`` (:data:`PLUGIN_UPPER`).
     """
     if noise not in NOISE_MODELS:
         raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
@@ -590,7 +613,8 @@ def fit_delta_cells(
         shift = torch.zeros_like(y)
         for it in range(plugin_iters + 1):
             gp = _fit_cells(cells.x, y - shift, var, cnt, kernel=kernel, restarts=restarts, seed=seed)
-            var = 2.0 * gp.predict(cells.x).mean.to(torch.float64) ** 2
+            pr = gp.predict(cells.x)  # pessimistic plug-in, as in fit_sigma: |Δ̂| + plugin_upper·sd
+            var = 2.0 * (pr.mean.to(torch.float64).abs() + plugin_upper * pr.sd.to(torch.float64)) ** 2
             if cell_correction and it < plugin_iters:
                 shift = cells.correction(gp)
     gp.fit_info.update(
