@@ -2,7 +2,8 @@
 
 Stages (each a set of cached units, see :mod:`reports.stages`): ``pinned`` (the three pinned
 experiments, with the data of Figs 1–3 and the recordings), ``sweep`` (noise ×3, ×10), ``estimators``
-(the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check). ``--only record``
+(the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check), ``logs`` (DDSCBF-GP from
+trajectory logs and Algorithm-1 data at equal transition counts, Δ- and Σ-mode, :mod:`reports.logs_stage`). ``--only record``
 computes what the recordings need (pinned, verify) and writes only reports/out/recordings/;
 ``--only report`` (the default) builds everything and writes report.html, report.md, results/,
 figures/ and recordings/. A finished unit is reused unless ``--fresh``; the outputs are written
@@ -25,7 +26,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from .cache import Unit, code_version
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("pinned", "sweep", "estimators", "verify")
+STAGES = ("pinned", "sweep", "estimators", "verify", "logs")
 ONLY = (*STAGES, "record", "report")
 NEEDS = {"record": ("pinned", "verify"), "report": STAGES}
 SEED = 0
@@ -36,14 +37,30 @@ ESTIMATOR_RUNS = ("pendulum", "polynomial-s010")
 VERIFY = ("pendulum", "polynomial-s010")
 RRD_TRAJECTORIES = 20
 SIZES = {
-    "full": {"trajectories": None, "overrides": {}, "sweep_trajectories": None, "verify_quick": False},
+    "full": {
+        "trajectories": None,
+        "overrides": {},
+        "sweep_trajectories": None,
+        "verify_quick": False,
+        # issue 14: (noise scale, data source, transition counts, targets) of the logs stage, K = 1000
+        "logs": (
+            (10.0, "rollouts", (1_000, 10_000, 100_000, 1_000_000), ("sigma", "delta")),
+            (10.0, "algorithm1", (1_000, 10_000, 100_000), ("sigma", "delta")),
+            (1.0, "rollouts", (10_000, 100_000), ("sigma", "delta")),
+            (1.0, "algorithm1", (10_000,), ("sigma", "delta")),
+        ),
+        "logs_trajectories": 1000,
+    },
     "quick": {
         "trajectories": 100,
         "overrides": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
         "sweep_trajectories": 100,
         "verify_quick": True,
+        "logs": ((10.0, "rollouts", (10_000,), ("sigma",)), (10.0, "algorithm1", (10_000,), ("delta",))),
+        "logs_trajectories": 100,
     },
 }
+LOGS_FIGURE = (10.0, "rollouts", 10_000, "sigma")  # the unit whose fit the logs figure shows
 # Rough compute seconds per unit (one thread, full size): the longest are started first.
 COST = {
     "verify/sup_error_vs_sigma": 45,
@@ -54,6 +71,7 @@ COST = {
     "sweep": 15,
     "estimators": 15,
     "verify": 10,
+    "logs": 15,
 }
 
 console = Console(stderr=True, highlight=False)
@@ -71,10 +89,11 @@ def plan(size: str) -> list[dict]:
 
     sz = SIZES[size]
     specs = []
+    logs_units: list[dict] = []
 
     def add(stage, uid, name, overrides, **extra):
         spec = {"stage": stage, "id": uid, "experiment": name, "overrides": overrides, "size": size, **extra}
-        specs.append({**spec, "config": resolve(spec).to_dict()})
+        specs.append({**spec, "config": resolve(spec).to_dict()})  # logs units: see the end of plan()
 
     for name in PINNED:
         base = load_experiment(name)
@@ -111,10 +130,58 @@ def plan(size: str) -> list[dict]:
     for name in VERIFY:
         for check in REGISTRY:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
+    K = sz["logs_trajectories"]
+    for ns in sorted({row[0] for row in sz["logs"]}, reverse=True):
+        logs_units.append(
+            {
+                "stage": "logs",
+                "id": f"x{ns:g}-baselines",
+                "part": "baselines",
+                "noise_scale": ns,
+                "target": "sigma",
+            }
+        )
+    for ns, source, sizes, targets in sz["logs"]:
+        for M in sizes:
+            for target in targets:
+                logs_units.append(
+                    {
+                        "stage": "logs",
+                        "id": f"x{ns:g}-{source}-{M}-{target}",
+                        "part": "learned",
+                        "noise_scale": ns,
+                        "source": source,
+                        "transitions": M,
+                        "target": target,
+                        "figure": (ns, source, M, target) == LOGS_FIGURE,
+                    }
+                )
+    logs_units.append(
+        {
+            "stage": "logs",
+            "id": "second-barrier",
+            "part": "second-barrier",
+            "noise_scale": 10.0,
+            "target": "sigma",
+        }
+    )
+    from .logs_stage import logs_experiment
+
+    for u in logs_units:
+        exp = logs_experiment(
+            noise_scale=u["noise_scale"],
+            source=u.get("source", "rollouts"),
+            transitions=u.get("transitions", 10_000),
+            target=u["target"],
+            trajectories=K,
+        )
+        specs.append({**u, "trajectories": K, "size": size, "experiment": exp.name, "config": exp.to_dict()})
     return specs
 
 
 def cost(spec: dict) -> float:
+    if spec["stage"] == "logs":  # collection and the cell fit grow with the transitions
+        return COST["logs"] + 5e-5 * spec.get("transitions", 0)
     return COST.get(f"{spec['stage']}/{spec.get('check')}", COST[spec["stage"]])
 
 
@@ -318,9 +385,10 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     sz = SIZES[size]
     K = sz["trajectories"] or max(e["trajectories"] for e in exps.values())
     arrays = {
-        f"pinned/{s['id']}": Unit(cache_dir, s).arrays()
+        f"{s['stage']}/{s['id']}": Unit(cache_dir, s).arrays()
         for s in specs
-        if s["stage"] == "pinned" and f"pinned/{s['id']}" in payloads
+        if (s["stage"] == "pinned" or (s["stage"] == "logs" and s.get("figure")))
+        and f"{s['stage']}/{s['id']}" in payloads
     }
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)
     study_dir = cache_dir.parent / "study"

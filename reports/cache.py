@@ -21,7 +21,7 @@ from ddscbf_gp.provenance import atomic_write_bytes, atomic_write_json, source_h
 ROOT = Path(__file__).resolve().parent.parent
 # The code whose output the cache holds: the library, the verification checks, and this builder's
 # compute functions (figures and rendering are redone on every build, so they are not part of it).
-CODE = ("ddscbf_gp", "verification", "reports/stages.py")
+CODE = ("ddscbf_gp", "verification", "reports/stages.py", "reports/logs_stage.py")
 
 
 @cache

@@ -1038,6 +1038,12 @@ class Report:
             blocks.append({"kind": "ul", "items": warns[:30]})
         self.section("Timings and environment", blocks)
 
+    def logs(self) -> None:
+        """Trajectory logs and Σ models (issue 14): ``reports/logs_report.py``."""
+        from . import logs_report
+
+        logs_report.section(self)
+
     def build(self) -> Report:
         for part in (
             self.setup,
@@ -1046,6 +1052,7 @@ class Report:
             self.tables,
             self.sweep,
             self.data_efficiency,
+            self.logs,
             self.estimators,
             self.verification,
             self.timings,

@@ -10,6 +10,7 @@ on this project's small tensors, see DESIGN.md §5) or inline with ``--jobs 1``.
 - ``estimators``: the same experiment with the GP trained on the ``paper`` estimator and the MLP on
   ``quadratic_variation`` — with the pinned run, the 2×2 of learner {MLP, GP} × estimator {paper, QV}.
 - ``verify``: one verification check.
+- ``logs``: DDSCBF-GP from trajectory logs / Algorithm-1 data at one transition count (``reports/logs_stage.py``).
 """
 
 from __future__ import annotations
@@ -263,7 +264,24 @@ def _verify(spec: dict, unit: Unit):
     return {"check": res.to_dict(), "doc": " ".join(doc.split()), "experiment": spec["experiment"]}, None
 
 
-COMPUTE = {"pinned": _pinned, "sweep": _sweep, "estimators": _estimators, "verify": _verify}
+def _logs(spec: dict, unit: Unit):
+    from . import logs_stage
+
+    exp = logs_stage.logs_experiment(
+        noise_scale=spec["noise_scale"],
+        source=spec.get("source", "rollouts"),
+        transitions=spec.get("transitions", 10_000),
+        target=spec.get("target", "sigma"),
+        trajectories=spec["trajectories"],
+    )
+    if spec["part"] == "baselines":
+        return logs_stage.baselines(exp), None
+    if spec["part"] == "second-barrier":
+        return logs_stage.second_barrier(exp), None
+    return logs_stage.learned_run(exp, figure=spec.get("figure", False))
+
+
+COMPUTE = {"pinned": _pinned, "sweep": _sweep, "estimators": _estimators, "verify": _verify, "logs": _logs}
 
 
 def init_worker(threads: int = 1) -> None:

@@ -40,8 +40,9 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
         "ddscbf_gp/cli_logs.py",
         "fit_log_command",
     ): "evaluation: fit --target sigma / logs, Δ̂ against the true Δ",
-    ("reports/logs_study.py", "main"): "evaluation: the logs study's errors of Δ̂ against the true Δ",
-    ("reports/logs_figure.py", "main"): "evaluation: the logs figure's error of Δ̂ beside the margin",
+    ("reports/logs_stage.py", "learned_run"): "evaluation: the logs stage's errors of Δ̂ against the true Δ",
+    ("reports/logs_stage.py", "figure_arrays"): "evaluation: the logs figure's error of Δ̂ beside the margin",
+    ("reports/logs_stage.py", "second_barrier"): "evaluation: errors of Δ̂ for the second barrier",
     ("reports/replicates_study.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",
 }
 HIDDEN = ("__oracle", "_EulerMaruyamaSampler__oracle")

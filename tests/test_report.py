@@ -23,6 +23,7 @@ SECTIONS = (
     "Tables I and II",
     "Noise sweep",
     "Data efficiency",
+    "Trajectory logs and Σ models",
     "Estimators",
     "Verification",
     "Timings",
@@ -35,12 +36,20 @@ TABLES = (
     "table-estimators",
     "table-estimator-effect",
     "table-2x2",
+    "table-logs",
+    "table-logs-second-barrier",
     "table-verification",
     "table-stage-times",
     "table-unit-times",
     "table-environment",
 )
-FIGURES = ("fig1_pendulum_learning", "fig2_polynomial-s010_learning", "fig3_phase_portraits", "noise_sweep")
+FIGURES = (
+    "fig1_pendulum_learning",
+    "fig2_polynomial-s010_learning",
+    "fig3_phase_portraits",
+    "noise_sweep",
+    "logs_margin_density",
+)
 CHECKS = (
     "lln_l1",
     "estimator_bias",

@@ -23,7 +23,7 @@ from ddscbf_gp.logs import RolloutConfig, collect_rollouts
 from ddscbf_gp.margins import compute_margin, evaluate
 from ddscbf_gp.systems import load_system
 from ddscbf_gp.systems.pendulum import pendulum
-from reports.logs_study import second_barrier_system
+from reports.logs_stage import second_barrier_system
 
 
 def _log(system, M, seed, **kw):

@@ -1,0 +1,251 @@
+"""The report's ``logs`` stage (issue 14): DDSCBF-GP from trajectory logs and from Algorithm-1 data at equal
+transition counts, Δ-mode and Σ-mode, against the oracle SCBF on common random numbers.
+
+Every unit runs the experiment ``pendulum-x10-logs`` (at its own noise scale) with one data source, one
+transition count M and one target, fits once and runs the closed loop with each margin (the uniform
+``lederer`` bound, the ``beta`` heuristic, ``none``) on the experiment's initial states and Brownian paths,
+so its per-trajectory safe flags pair with the ``baselines`` unit's CBF and SCBF flags. Algorithm-1 data at
+M transitions: N = :data:`ALG1_POINTS` reset states uniform in C × n = M / N one-step draws.
+
+``python -m reports.logs_study`` runs the same units outside the report (any sizes, one JSON file).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+EXPERIMENT = str(
+    Path(__file__).resolve().parent.parent / "ddscbf_gp" / "experiments" / "pendulum-x10-logs.toml"
+)
+MARGINS = ("lederer", "beta", "none")
+ALG1_POINTS = 100
+FIGURE_CELLS = 60  # cells per axis of the margin/density figure
+
+
+def logs_experiment(*, noise_scale: float, source: str, transitions: int, target: str, trajectories: int):
+    """The experiment of one unit: ``pendulum-x10-logs`` with the source, size and target set."""
+    from ddscbf_gp.experiments import load_experiment
+
+    base = load_experiment(EXPERIMENT)
+    over: dict = {
+        "noise_scale": noise_scale,
+        "trajectories": trajectories,
+        "gp.target": target,
+        "gp.margin": "lederer",
+    }
+    if source == "algorithm1":
+        n = max(1, transitions // ALG1_POINTS)
+        over.update({"data.source": "algorithm1", "data.points": ALG1_POINTS, "data.draws": n})
+    else:
+        over.update({"data.transitions": transitions, "data.episodes": max(100, 3 * transitions // 50)})
+    return base.with_overrides(**over)
+
+
+def flags(safe: np.ndarray) -> str:
+    """Per-trajectory safe flags as a compact string of 0/1 (JSON payloads)."""
+    return "".join("1" if s else "0" for s in np.asarray(safe, dtype=bool))
+
+
+def unflag(s: str) -> np.ndarray:
+    return np.frombuffer(s.encode(), dtype=np.uint8) == ord("1")
+
+
+def _rate(safe: np.ndarray) -> dict:
+    """Safe rate, Wilson 95 % interval and the flags of one method's Monte Carlo."""
+    from ddscbf_gp.stats import wilson
+
+    w = wilson(int(safe.sum()), safe.size)
+    return {"safe_rate": w.rate, "ci95": [w.lo, w.hi], "safe": flags(safe)}
+
+
+def _setup(exp):
+    from ddscbf_gp.experiments import initial_states, nominal_controller
+    from ddscbf_gp.systems import load_system
+
+    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    nominal = nominal_controller(exp, system)
+    return system, nominal, initial_states(exp, system, nominal)
+
+
+def baselines(exp) -> dict:
+    """CBF and the oracle SCBF on the experiment's initial states and Brownian paths."""
+    from ddscbf_gp.experiments import simulate_methods
+
+    system, nominal, x0 = _setup(exp)
+    res = simulate_methods(exp, system, nominal, x0, ("cbf", "scbf"))
+    out = {m: _rate(r.safe) for m, r in res.items()}
+    return {"methods": out, "trajectories": int(x0.shape[0]), "noise_scale": exp.noise_scale}
+
+
+def fit(exp, system):
+    """``(learner, margin, info)``: Algorithm-1 Δ-mode through the pinned pipeline, everything else through
+    :func:`ddscbf_gp.experiments.logged.fit_logged`."""
+    if exp.data.source == "algorithm1" and exp.gp.target == "delta":
+        from ddscbf_gp.data import collect
+        from ddscbf_gp.experiments import fit_gp_model
+
+        ds = collect(system, exp.collect_config(), estimator=exp.data.estimator)
+        gp, margin = fit_gp_model(exp, system, ds)
+        return gp, margin, {"transitions": exp.data.points * exp.data.draws, "points": exp.data.points}
+    from ddscbf_gp.experiments.logged import fit_logged
+
+    learner, margin, data, info = fit_logged(exp, system)
+    if exp.data.source == "algorithm1":
+        info["transitions"] = exp.data.points * exp.data.draws
+    return learner, margin, info
+
+
+def learned_run(exp, *, margins=MARGINS, figure: bool = False) -> tuple[dict, dict]:
+    """One fit, then the closed loop with each margin: ``(payload, arrays)`` (arrays: the figure's grids)."""
+    from ddscbf_gp.experiments import simulate_methods
+    from ddscbf_gp.margins import compute_margin, evaluate
+
+    system, nominal, x0 = _setup(exp)
+    t0 = time.perf_counter()
+    learner, margin0, info = fit(exp, system)
+    fit_s = time.perf_counter() - t0
+    grid = system.barrier.grid(100)
+    true = system.oracle.delta(grid, system.barrier)  # evaluation only (README, "The oracle rule")
+    rows = []
+    for kind in margins:
+        margin = (
+            margin0
+            if kind == exp.gp.margin
+            else compute_margin(
+                kind,
+                learner,
+                grid=system.margin_grid(seed=exp.seed),
+                domain=system.dynamics.domain,
+                delta=exp.gp.delta,
+                beta=exp.gp.beta,
+            )
+        )
+        ev = evaluate(learner, margin, grid, true)
+        t1 = time.perf_counter()
+        res = simulate_methods(exp, system, nominal, x0, ("ddscbf-gp",), gp=learner, margin=margin)[
+            "ddscbf-gp"
+        ]
+        rows.append(
+            {
+                "margin": kind,
+                **_rate(res.safe),
+                "fallbacks": int(res.fallbacks.sum()),
+                "max_excess": ev["max_excess"],
+                "sup_error": ev["sup_error"],
+                "sup_abs_delta": ev["sup_abs_delta"],
+                "coverage_2sd": ev["coverage"]["2sd"],
+                "margin_mean": float(margin.pointwise(grid).mean()),
+                "mc_seconds": time.perf_counter() - t1,
+            }
+        )
+    payload = {
+        "source": exp.data.source,
+        "target": exp.gp.target,
+        "noise_scale": exp.noise_scale,
+        "transitions": int(info.get("transitions", exp.data.transitions or 0)),
+        "episodes": info.get("episodes"),
+        "reach": info.get("reach"),
+        "fit_seconds": fit_s,
+        "runs": rows,
+    }
+    arrays = figure_arrays(exp, system, learner, margin0) if figure else {}
+    return payload, arrays
+
+
+def figure_arrays(exp, system, learner, margin) -> dict[str, np.ndarray]:
+    """Grids of C for the figure: transitions per cell of the log, the margin m(x) and |Δ − Δ̂|."""
+    from ddscbf_gp.experiments.logged import collect_log
+
+    log = collect_log(exp, system)
+    tr = log.transitions(system)
+    low, high = system.dynamics.domain.tensors(dtype=torch.float64)
+    G = FIGURE_CELLS
+    edges = [np.linspace(float(low[i]), float(high[i]), G + 1) for i in range(2)]
+    counts, _, _ = np.histogram2d(tr.x[:, 0].numpy(), tr.x[:, 1].numpy(), bins=edges)
+    centres = [0.5 * (e[1:] + e[:-1]) for e in edges]
+    xx, yy = np.meshgrid(centres[0], centres[1], indexing="ij")
+    pts = torch.as_tensor(np.stack([xx.ravel(), yy.ravel()], -1))
+    inside = system.barrier.value(pts) >= 0
+    m = margin.pointwise(pts)
+    err = (learner.predict(pts).mean - system.oracle.delta(pts, system.barrier)).abs()  # evaluation only
+    nan = torch.full_like(m, float("nan"))
+    return {
+        "fig_counts": counts,
+        "fig_margin": torch.where(inside, m, nan).reshape(G, G).numpy(),
+        "fig_error": torch.where(inside, err, nan).reshape(G, G).numpy(),
+        "fig_x": centres[0],
+        "fig_y": centres[1],
+    }
+
+
+def second_barrier_system(noise_scale: float):
+    """The pendulum with a barrier written after the data: a tilted ellipse with an off-diagonal Hessian."""
+    from ddscbf_gp.systems import make_system
+    from ddscbf_gp.systems.pendulum import pendulum
+
+    base = pendulum(noise_scale)
+    s = 0.1 * noise_scale
+
+    def b(x):
+        out = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        out[:, 0, 0] = s * x[:, 0]
+        return out
+
+    def h(x):
+        return 0.12 - 1.5 * x[:, 0] ** 2 - 0.8 * x[:, 0] * x[:, 1] - x[:, 1] ** 2
+
+    return make_system(
+        name="pendulum-h2",
+        f=base.dynamics.f,
+        g=base.dynamics.g,
+        b=b,
+        h=h,
+        domain=base.dynamics.domain,
+        inputs=base.dynamics.inputs,
+        nominal=base.nominal,
+        description="pendulum, barrier h2 = 0.12 − 1.5θ² − 0.8θθ̇ − θ̇²",
+    )
+
+
+def second_barrier(exp, *, margins=MARGINS) -> dict:
+    """One Σ model fitted on the pendulum's logs (its own barrier), then used unchanged for a second barrier
+    written afterwards (a tilted ellipse with an off-diagonal Hessian), against that barrier's SCBF."""
+    from ddscbf_gp.experiments import simulate_methods
+    from ddscbf_gp.experiments.logged import fit_logged
+    from ddscbf_gp.margins import compute_margin, evaluate
+    from ddscbf_gp.systems import load_system
+
+    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    learner, _, _, _ = fit_logged(exp, system)
+    s2 = second_barrier_system(exp.noise_scale)
+    nominal = s2.nominal
+    x2 = s2.barrier.sample(exp.trajectories, torch.Generator().manual_seed(exp.seed + 17), h_min=0.06)
+    base = simulate_methods(exp, s2, nominal, x2, ("cbf", "scbf"))
+    l2 = learner.sigma.for_barrier(s2.barrier)
+    grid = s2.barrier.grid(100)
+    true = s2.oracle.delta(grid, s2.barrier)  # evaluation only
+    rows = []
+    for kind in margins:
+        margin = compute_margin(
+            kind, l2, grid=s2.margin_grid(seed=exp.seed), domain=s2.dynamics.domain, beta=exp.gp.beta
+        )
+        ev = evaluate(l2, margin, grid, true)
+        res = simulate_methods(exp, s2, nominal, x2, ("ddscbf-gp",), gp=l2, margin=margin)["ddscbf-gp"]
+        rows.append(
+            {
+                "margin": kind,
+                **_rate(res.safe),
+                "max_excess": ev["max_excess"],
+                "sup_error": ev["sup_error"],
+            }
+        )
+    return {
+        "barrier": s2.description,
+        "fitted_on": f"pendulum h, {exp.data.transitions:,} logged transitions",
+        "baselines": {m: _rate(r.safe) for m, r in base.items()},
+        "runs": rows,
+    }
