@@ -750,7 +750,7 @@ def verify(
     if json_path:
         atomic_write_json(json_path, payload)
     if record:
-        from .recording import record_checks
+        from verification import record_checks
 
         record_checks(
             results,

@@ -237,6 +237,7 @@ class LearnedDelta:
     # -- the bundle ----------------------------------------------------------------------------
     def save(self, path) -> Path:
         """Write the deployable bundle (``torch.save`` of plain tensors and primitives; atomic)."""
+        from .margins import margin_state
         from .provenance import atomic_write_bytes
 
         with tempfile.TemporaryDirectory() as tmp:  # the learner's own file format, embedded as a dict
@@ -249,14 +250,7 @@ class LearnedDelta:
                 "version": _VERSION,
                 "learner": self.learner,
                 "model": model_state,
-                "margin": {
-                    "kind": m.kind.value,
-                    "global_value": float(m.global_value),
-                    "heuristic": bool(m.heuristic),
-                    "offset": float(m.offset),
-                    "sd_coefficient": float(m.sd_coefficient),
-                    "breakdown": m.to_dict()["breakdown"],  # JSON-ready: plain numbers, lists and strings
-                },
+                "margin": margin_state(m),
                 "fingerprint": self.fingerprint,  # primitives and the probe tensors
                 "config": self.config,
                 "data": self.data,
@@ -274,7 +268,7 @@ class LearnedDelta:
         mismatch with the saved fingerprint raises :class:`ModelError` naming the differing parts.
         """
         from .learners import load_model
-        from .margins import Margin, MarginKind
+        from .margins import margin_from_state
 
         path = Path(path)
         if not path.is_file():
@@ -298,16 +292,7 @@ class LearnedDelta:
             f = Path(tmp) / "model.pt"
             torch.save(d["model"], f)
             model = load_model(f, data_hash=None)
-        m = d["margin"]
-        margin = Margin(
-            kind=MarginKind(m["kind"]),
-            global_value=m["global_value"],
-            breakdown=m["breakdown"],
-            heuristic=m["heuristic"],
-            offset=m["offset"],
-            sd_coefficient=m["sd_coefficient"],
-            model=model,
-        )
+        margin = margin_from_state(d["margin"], model)
         out = cls(
             model=model,
             margin=margin,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -11,6 +12,8 @@ import tempfile
 from functools import cache
 from importlib import metadata
 from pathlib import Path
+
+import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = (
@@ -185,7 +188,32 @@ def atomic_write_json(path: str | os.PathLike, obj) -> Path:
     )
 
 
+def plain(obj, *, keep_tensors: bool = False):
+    """The one converter of nested results (dicts, lists, tensors) to plain data, used by every ``to_dict``,
+    JSON writer and model file.
+
+    Dicts become dicts with ``str`` keys and lists/tuples become lists, recursively. ``keep_tensors=False``
+    (JSON): tensors become nested lists and non-finite floats the strings ``"inf"``/``"nan"``; everything
+    else is left as is (``json.dumps`` converts numpy values, paths and enums through :func:`_default`, as
+    :func:`atomic_write_json` does). ``keep_tensors=True`` (``torch.save`` read back with
+    ``weights_only=True``): tensors become detached CPU copies, ``bool``/``int``/``float``/``str``/``None``
+    stay, anything else becomes its ``str``.
+    """
+    if isinstance(obj, dict):
+        return {str(k): plain(v, keep_tensors=keep_tensors) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v, keep_tensors=keep_tensors) for v in obj]
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().clone() if keep_tensors else obj.detach().cpu().tolist()
+    if keep_tensors:
+        return obj if isinstance(obj, (bool, int, float, str)) or obj is None else str(obj)
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    return obj
+
+
 def _default(o):
+    """The leaves :func:`plain` leaves to ``json.dumps``: numpy scalars and arrays, paths, enums."""
     import numpy as np
 
     if isinstance(o, np.generic):

@@ -256,8 +256,7 @@ def write_results(out: Path, specs: list[dict], payloads: dict, size: str) -> No
 
 def write_recordings(out: Path, cache_dir: Path, specs: list[dict], payloads: dict) -> list[Path]:
     """The runs' recordings (written by the pinned units) and one recording of each experiment's checks."""
-    from ddscbf_gp.recording import record_checks
-    from verification import CheckResult
+    from verification import CheckResult, record_checks
 
     written = []
     for s in specs:

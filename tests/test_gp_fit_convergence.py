@@ -12,8 +12,7 @@ import torch
 
 from ddscbf_gp.box import Box
 from ddscbf_gp.errors import FitWarning
-from ddscbf_gp.learners import fit_gp
-from ddscbf_gp.learners import gp as gpmod
+from ddscbf_gp.learners import fit_gp, gp_fit, gpytorch_model
 
 DOMAIN = Box(low=(-2.0, -2.0), high=(2.0, 2.0))
 
@@ -67,9 +66,9 @@ def test_analytic_mll_and_gradient_match_gpytorch(kernel, data):
     ls, os_, c, add = torch.tensor([0.4, 0.9], dtype=torch.float64), 1.7, 0.1, 2e-3
     th = lay.pack(ls, os_, c, add)
     loss, grad = fun(th)
-    lik = gpmod._make_likelihood(noise, True)
-    mod = gpmod._exact_module_class()(Z, yn, lik, kernel, "constant").to(torch.float64)
-    gpmod._set_hypers(mod, lik, ls, os_, c, add)
+    lik = gpytorch_model.make_likelihood(noise, True)
+    mod = gpytorch_model.exact_module_class()(Z, yn, lik, kernel, "constant").to(torch.float64)
+    gpytorch_model.set_hypers(mod, lik, ls, os_, c, add)
     mod.train()
     lik.train()
     with gpytorch.settings.max_cholesky_size(10**9), torch.no_grad():
@@ -114,13 +113,13 @@ def test_gpytorch_numerical_warnings_are_surfaced(data, monkeypatch):
     from gpytorch.utils.warnings import NumericalWarning
 
     X, y, se = data
-    real = gpmod._train_exact
+    real = gp_fit._train_exact
 
     def noisy(*a, **k):
         warnings.warn("planted: CG terminated early", NumericalWarning, stacklevel=1)
         return real(*a, **k)
 
-    monkeypatch.setattr(gpmod, "_train_exact", noisy)
+    monkeypatch.setattr(gp_fit, "_train_exact", noisy)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         m = fit_gp(X, y, se, optimizer="adam", iters=400, restarts=1)

@@ -64,7 +64,7 @@ def test_one_nominal_controller_factory():
         make_nominal(system, "linear")
 
 
-#: The house's layers, lowest first (DESIGN.md §7, "no arrow runs up this list"), as far as these modules go.
+#: The house's layers, lowest first (DESIGN.md §7, "no arrow runs up this list"): every module of ddscbf_gp.
 LAYERS = [
     "errors",
     "_checks",
@@ -73,6 +73,7 @@ LAYERS = [
     "box",
     "stats",
     "barrier",
+    "multibarrier",
     "sde",
     "systems",
     "estimators",
@@ -86,11 +87,119 @@ LAYERS = [
     "colors",
     "controllers",
     "montecarlo",
+    "multifilter",
+    "logs",
     "experiments",
+    "sweeps",
     "gym",
     "recording",
+    "cli_logs",
     "cli",
 ]
+
+#: Layers inside a package, lowest first (a module may import only those before it, and the layers above).
+SUBLAYERS = {
+    "learners": [
+        "_exact_mll",
+        "base",
+        "kernels",
+        "posterior",
+        "gpytorch_model",
+        "gp_fit",
+        "gp",
+        "mlp",
+        "sigma",
+    ],
+    "margins": ["core", "serialise", "heuristic", "lederer", "paper", "sigma", "compute"],
+    "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles"],
+}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _absolute_imports(path: Path) -> set[str]:
+    """Every ``ddscbf_gp`` module ``path`` imports (relative imports resolved; top-level and lazy alike)."""
+    import ast
+
+    mod = _module_name(path)
+    base = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            target = ".".join(base[: len(base) - node.level + 1] + ([node.module] if node.module else []))
+            if node.module is None:
+                out.update(f"{target}.{a.name}" for a in node.names)
+            else:
+                out.add(target)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "ddscbf_gp":
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.split(".")[0] == "ddscbf_gp")
+    return out
+
+
+def test_no_module_imports_a_higher_layer():
+    """Every module of ddscbf_gp against LAYERS and SUBLAYERS (the package root, for ``__version__``, is allowed)."""
+    problems = []
+    for path in sorted((ROOT / "ddscbf_gp").rglob("*.py")):
+        mod = _module_name(path).split(".")
+        if len(mod) == 1:
+            continue  # ddscbf_gp/__init__.py: the public surface re-exports from every layer
+        layer = mod[1]
+        assert layer in LAYERS, f"ddscbf_gp.{layer} is missing from LAYERS"
+        for dep in sorted(_absolute_imports(path)):
+            d = dep.split(".")
+            if len(d) == 1 or d[1] == "__version__":
+                continue
+            if d[1] != layer:
+                if LAYERS.index(d[1]) > LAYERS.index(layer):
+                    problems.append(f"{'.'.join(mod)} imports the higher layer {dep}")
+            elif len(mod) > 2 and len(d) > 2 and layer in SUBLAYERS:
+                sub = SUBLAYERS[layer]
+                assert mod[2] in sub and d[2] in sub, (
+                    f"{'.'.join(mod)} / {dep}: missing from SUBLAYERS[{layer!r}]"
+                )
+                if sub.index(d[2]) > sub.index(mod[2]):
+                    problems.append(f"{'.'.join(mod)} imports the higher sub-layer {dep}")
+    assert problems == []
+
+
+def test_mlp_imports_no_private_name_of_gp():
+    import ast
+
+    tree = ast.parse((ROOT / "ddscbf_gp" / "learners" / "mlp.py").read_text())
+    private = [
+        a.name
+        for node in ast.walk(tree)
+        if isinstance(node, ast.ImportFrom) and node.module in ("gp", "ddscbf_gp.learners.gp")
+        for a in node.names
+        if a.name.startswith("_")
+    ]
+    assert private == []
+    assert not any(isinstance(n, ast.ImportFrom) and n.module == "gp" for n in ast.walk(tree))
+
+
+def test_the_library_does_not_import_verification():
+    """Only the command line (``ddscbf-gp verify``, the application on top) runs the checks."""
+    for path in sorted((ROOT / "ddscbf_gp").rglob("*.py")):
+        if path.name == "cli.py":
+            continue
+        assert not any(d.split(".")[0] == "verification" for d in _imports_any(path)), path
+
+
+def _imports_any(path: Path) -> set[str]:
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return out
 
 
 def _imports(path: Path) -> set[str]:

@@ -14,7 +14,7 @@ import torch
 from ddscbf_gp.box import Box
 from ddscbf_gp.errors import ConfigError, DataError, DomainError, ModelError, NumericalError, ShapeError
 from ddscbf_gp.learners import GPModel, MLPModel, SparseGPModel, data_hash, fit_gp, fit_mlp, load_model
-from ddscbf_gp.learners.gp import kernel_matrix, robust_cholesky
+from ddscbf_gp.learners.kernels import kernel_matrix, robust_cholesky
 
 DOMAIN = Box(low=(-2.0, -2.0), high=(2.0, 2.0))
 

@@ -11,7 +11,7 @@ import torch
 from ddscbf_gp.box import Box
 from ddscbf_gp.errors import ConfigError, ModelError, ShapeError
 from ddscbf_gp.learners import fit_gp, fit_mlp
-from ddscbf_gp.learners.gp import kernel_matrix
+from ddscbf_gp.learners.kernels import kernel_matrix
 from ddscbf_gp.margins import (
     Margin,
     MarginKind,

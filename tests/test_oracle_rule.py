@@ -125,7 +125,7 @@ def test_only_allowed_modules_read_the_true_diffusion():
             "def leak(system, x):\n    return system.sampler()._EulerMaruyamaSampler__oracle.b(x)\n",
         ),
         (
-            "ddscbf_gp/margins.py",
+            "ddscbf_gp/margins/compute.py",
             "def leak(s):\n    return getattr(s.sampler(), '_EulerMaruyamaSampler__oracle')\n",
         ),
         ("ddscbf_gp/montecarlo.py", "def leak(s):\n    return getattr(s, 'oracle').b\n"),

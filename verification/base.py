@@ -1,10 +1,8 @@
-"""The check registry, result type and shared context of the verification module."""
+"""The result type and shared context of the verification checks (the registry: :mod:`.registry`)."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -12,7 +10,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ddscbf_gp.errors import ConfigError
 from ddscbf_gp.experiments import Experiment, load_experiment
 from ddscbf_gp.systems import System, load_system
 
@@ -248,33 +245,5 @@ class Context:
         return torch.Generator().manual_seed(self.seed_for(check, *task))
 
 
+#: A check: a function of the :class:`Context` returning its :class:`CheckResult`.
 CheckFn = Callable[[Context], CheckResult]
-REGISTRY: dict[str, CheckFn] = {}
-
-
-def register(name: str):
-    def deco(fn: CheckFn) -> CheckFn:
-        REGISTRY[name] = fn
-        return fn
-
-    return deco
-
-
-def run_checks(
-    names=None, *, context: Context, progress: Callable[[str], None] | None = None
-) -> list[CheckResult]:
-    """Run the named checks (all if ``names`` is empty) in registry order."""
-    from . import checks  # noqa: F401  (registers the checks)
-
-    names = list(names or REGISTRY)
-    unknown = [n for n in names if n not in REGISTRY]
-    if unknown:
-        raise ConfigError(f"check: unknown {unknown}; valid checks are {', '.join(REGISTRY)}")
-    out = []
-    for name in names:
-        if progress:
-            progress(name)
-        t = time.perf_counter()
-        res = REGISTRY[name](context)
-        out.append(dataclasses.replace(res, seconds=time.perf_counter() - t))
-    return out

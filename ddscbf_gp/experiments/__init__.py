@@ -22,9 +22,8 @@ from ..data import CollectConfig, Dataset, collect
 from ..errors import ConfigError
 from ..estimators import Estimator
 from ..filters import METHODS, FilterConfig, make_filter
-from ..margins import _jsonable
 from ..montecarlo import RolloutResult, rollout
-from ..provenance import provenance
+from ..provenance import plain, provenance
 from ..sde import make_generator
 from ..stats import paired_difference
 from ..systems import System, load_system
@@ -371,11 +370,7 @@ class ExperimentRun:
             "timings": dict(self.timings),
             "config": exp.to_dict(),
             "provenance": provenance(),
-            **(
-                {"logged": _jsonable(self.logged_info)}
-                if getattr(self, "logged_info", None) is not None
-                else {}
-            ),
+            **({"logged": plain(self.logged_info)} if getattr(self, "logged_info", None) is not None else {}),
         }
 
 

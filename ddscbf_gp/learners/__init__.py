@@ -3,7 +3,8 @@
 
 All take plain tensors ``X (N, n)``, ``y (N,)`` (estimates of Δ) and ``se (N,)`` (their standard
 errors), return a fitted model with ``predict(x) -> Prediction(mean (B,), sd (B,) | None)``,
-a differentiable ``mean(x)``, and ``save(path)`` / ``load(path, data_hash=...)``.
+a differentiable ``mean(x)``, and ``save(path)`` / ``load(path, data_hash=...)`` — the
+:class:`~ddscbf_gp.learners.base.Learner` protocol (:mod:`.base` holds what every learner shares).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from pathlib import Path
 import torch
 
 from ..errors import ModelError
-from .gp import GPModel, Prediction, SparseGPModel, data_hash, fit_gp
+from .base import Learner, Prediction, data_hash
+from .gp import GPFitConfig, GPModel, SparseGPModel, fit_gp
 from .mlp import MLPModel, fit_mlp
 
 __all__ = [
@@ -21,14 +23,13 @@ __all__ = [
     "SparseGPModel",
     "MLPModel",
     "Prediction",
+    "GPFitConfig",
     "fit_gp",
     "fit_mlp",
     "data_hash",
     "load_model",
     "Learner",
 ]
-
-Learner = GPModel | SparseGPModel | MLPModel
 
 _BY_FORMAT = {
     "ddscbf_gp.GPModel": GPModel,

@@ -19,18 +19,18 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import ConfigError, ModelError
-from .gp import (
-    _FILE_VERSION,
+from ..provenance import plain
+from .base import (
+    FILE_VERSION,
     Prediction,
-    _check_hash,
-    _check_model_version,
-    _check_query,
-    _load_dict,
-    _plain,
-    _save_atomic,
-    _validate_training_data,
+    check_hash,
+    check_model_version,
+    check_query,
     data_hash,
     fit_threads,
+    load_dict,
+    save_atomic,
+    validate_training_data,
 )
 
 __all__ = ["MLPModel", "fit_mlp", "ACTIVATIONS"]
@@ -116,7 +116,7 @@ class MLPModel:
 
     def mean(self, x: Tensor) -> Tensor:
         """Network output Δ̂(x) ``(B,)`` at ``x (B, n)``, differentiable through autograd."""
-        xx, dt = _check_query(x, self.n)
+        xx, dt = check_query(x, self.n)
         out = self._net((xx - self.x_mean) / self.x_scale).squeeze(-1)
         return (self.y_mean + self.y_scale * out).to(dt)
 
@@ -147,7 +147,7 @@ class MLPModel:
 
         d = {
             "format": _FORMAT_MLP,
-            "version": _FILE_VERSION,
+            "version": FILE_VERSION,
             "ddscbf_gp_version": __version__,
             "n": self.n,
             "N": self.N,
@@ -160,15 +160,15 @@ class MLPModel:
             "y_scale": self.y_scale,
             "data_hash": self.data_hash,
             "fit_seconds": self.fit_seconds,
-            "fit_info": _plain(self.fit_info),
+            "fit_info": plain(self.fit_info, keep_tensors=True),
         }
-        _save_atomic(d, path)
+        save_atomic(d, path)
 
     @classmethod
     def load(cls, path, *, data_hash: str | None) -> MLPModel:
         """Load a model saved by :meth:`save`; a different ``data_hash`` raises :class:`ModelError`."""
-        d = _load_dict(path, _FORMAT_MLP)
-        _check_model_version(
+        d = load_dict(path, _FORMAT_MLP)
+        check_model_version(
             path,
             d,
             (
@@ -186,7 +186,7 @@ class MLPModel:
                 "fit_info",
             ),
         )
-        _check_hash(d["data_hash"], data_hash, path)
+        check_hash(d["data_hash"], data_hash, path)
         net = _build_net(int(d["n"]), tuple(d["hidden"]), d["activation"])
         net.load_state_dict(d["state"])
         return cls(
@@ -235,7 +235,7 @@ def fit_mlp(
             raise ConfigError(f"{name}: got {v!r}, need an integer >= 1")
     if not (lr > 0):
         raise ConfigError(f"lr: got {lr!r}, need > 0")
-    X, y, se = _validate_training_data(X, y, se, need_se=False)
+    X, y, se = validate_training_data(X, y, se, need_se=False)
     with fit_threads(threads) as nthreads:
         model = _fit_mlp(
             X,
@@ -256,7 +256,7 @@ def _fit_mlp(X, y, se, *, hidden, epochs, lr, batch_size, activation, seed) -> M
     t0 = time.perf_counter()
     N, n = X.shape
     x_mean, x_scale = X.mean(dim=0), X.std(dim=0)
-    if (x_scale <= 0).any():  # pragma: no cover - _validate_training_data rejects constant inputs
+    if (x_scale <= 0).any():  # pragma: no cover - validate_training_data rejects constant inputs
         raise ModelError("X: an input dimension is constant; its scale cannot be standardised")
     y_mean, y_scale = float(y.mean()), float(y.std())
     Xn, yn = (X - x_mean) / x_scale, (y - y_mean) / y_scale

@@ -36,7 +36,7 @@ the GP overconfident exactly where the data are thin — ``tests/test_sigma.py``
 transitions the empirical model's uniform margin is exceeded (max excess > 0), the plug-in's is not. (Fitting the Gaussian likelihood of e itself
 would need a non-Gaussian-likelihood GP per entry and is not done.)
 
-Margin (:func:`sigma_margin`): per-entry Lederer et al. (2019) bounds, each at confidence
+Margin (:func:`ddscbf_gp.margins.sigma.sigma_margin`): per-entry Lederer et al. (2019) bounds, each at confidence
 ``1 − δ/E`` (union bound over the E learned entries), combined as
 ``|Δ_h − Δ̂_h| ≤ ½ Σ_kl |∇²h_kl(x)| m_kl(x)`` — a uniform bound on X for any barrier h; and the
 heuristic β·sd(Δ̂_h). Entries whose every target is below ``zero_tol`` times the largest diagonal
@@ -46,7 +46,6 @@ are *structural zeros*: predicted 0 with margin 0, and listed in ``fit_info``.
 
 from __future__ import annotations
 
-import io
 import math
 import time
 from dataclasses import dataclass, field
@@ -56,13 +55,14 @@ import torch
 from torch import Tensor
 
 from ..errors import ConfigError, DataError, ModelError, ShapeError
-from .gp import GPModel, Prediction, _check_query, fit_gp
+from ..provenance import plain
+from .base import Prediction, check_query, save_atomic
+from .gp import GPModel, fit_gp
 
 __all__ = [
     "CellData",
     "SigmaModel",
     "SigmaDelta",
-    "SigmaMargin",
     "entries_for",
     "aggregate",
     "sigma_cells",
@@ -70,7 +70,6 @@ __all__ = [
     "delta_cells",
     "fit_sigma",
     "fit_delta_cells",
-    "sigma_margin",
     "data_reach",
 ]
 
@@ -291,7 +290,7 @@ class SigmaModel:
         return [i for i, m in enumerate(self.models) if m is not None]
 
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        x, _ = _check_query(x, self.n)
+        x, _ = check_query(x, self.n)
         B, E = x.shape[0], len(self.entries)
         mean = torch.zeros(B, E, dtype=torch.float64)
         sd = torch.zeros(B, E, dtype=torch.float64)
@@ -352,15 +351,11 @@ class SigmaModel:
             "domain": self.domain,
             "entries": [list(e) for e in self.entries],
             "models": [None if m is None else m.to_dict("ddscbf_gp.GPModel") for m in self.models],
-            "fit_info": _plain(self.fit_info),
-            "cells": _plain(self.cells),
+            "fit_info": plain(self.fit_info, keep_tensors=True),
+            "cells": plain(self.cells, keep_tensors=True),
         }
         path = Path(path)
-        buf = io.BytesIO()
-        torch.save(d, buf)
-        from ..provenance import atomic_write_bytes
-
-        atomic_write_bytes(path, buf.getvalue())
+        save_atomic(d, path)
         return path
 
     @classmethod
@@ -394,12 +389,6 @@ class SigmaModel:
             fit_info=d["fit_info"],
             cells=d["cells"],
         )
-
-
-def _plain(obj):
-    from .gp import _plain as plain
-
-    return plain(obj)
 
 
 class SigmaDelta:
@@ -607,158 +596,6 @@ def fit_delta_cells(
         }
     )
     return gp
-
-
-# -- margins ---------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, kw_only=True)
-class SigmaMargin:
-    """m(x) for Δ̂_h of a Σ model: ``Σ_e |w_e(x)| (offset_e + coef_e s_e(x)) + ε`` (uniform) or ``β·sd(Δ̂_h) + ε``.
-
-    Duck-types :class:`ddscbf_gp.margins.Margin` (``kind``, ``global_value``, ``breakdown``,
-    ``heuristic``, ``pointwise``, ``to_dict``); ``pointwise_override`` tells the filter to call
-    :meth:`pointwise`.
-    """
-
-    kind: object
-    global_value: float
-    breakdown: dict
-    heuristic: bool
-    model: SigmaDelta = field(repr=False, compare=False)
-    offsets: tuple = ()
-    coefs: tuple = ()
-    beta: float | None = None
-    epsilon: float = 0.0
-    pointwise_override: bool = True
-    offset: float = 0.0
-    sd_coefficient: float = float("nan")
-
-    def pointwise(self, x: Tensor) -> Tensor:
-        if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[1] != self.model.n:
-            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-            raise ShapeError(f"x: got {shape}, expected (B, {self.model.n})")
-        w, _, sd = self.model.entry_prediction(x)
-        if self.beta is not None:
-            m = self.beta * ((w * sd) ** 2).sum(-1).sqrt()
-        else:
-            off = torch.tensor(self.offsets, dtype=torch.float64)
-            co = torch.tensor(self.coefs, dtype=torch.float64)
-            m = (w.abs() * (off + co * sd)).sum(-1)
-        return (m + self.epsilon).to(x.dtype if x.is_floating_point() else torch.float64)
-
-    def to_dict(self) -> dict:
-        from ..margins import _jsonable
-
-        return {
-            "kind": getattr(self.kind, "value", self.kind),
-            "global_value": self.global_value,
-            "heuristic": self.heuristic,
-            "offset": None,
-            "sd_coefficient": None,
-            "breakdown": _jsonable(self.breakdown),
-        }
-
-
-def sigma_margin(
-    kind,
-    model: SigmaDelta,
-    *,
-    grid: Tensor,
-    domain,
-    delta: float = 0.05,
-    beta: float = 2.0,
-    epsilon: float = 0.0,
-):
-    """The margin of Δ̂_h from a Σ model (called by :func:`ddscbf_gp.margins.compute_margin`).
-
-    ``lederer``: per learned entry the Lederer et al. Thm 3.1 bound at δ/E (union bound over the
-    E learned entries; each entry's own δ is split again between Thm 3.1 and its Lipschitz
-    constant), combined as ½ Σ_kl |∇²h_kl| m_kl(x); structural zeros contribute 0.
-    ``beta``: β·sd(Δ̂_h) (heuristic). ``none``: ε.
-    """
-    from ..margins import MarginKind, compute_margin
-
-    kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
-    sig = model.sigma
-    if kind is MarginKind.NONE:
-        return compute_margin(kind, model, grid=grid, domain=domain, epsilon=epsilon)
-    if kind is MarginKind.PAPER:
-        raise ModelError(
-            "paper margin: not defined for a Σ model (it bounds one Δ fit); use kind='lederer', 'beta' or 'none'"
-        )
-    grid = torch.as_tensor(grid, dtype=torch.float64)
-    E = len(sig.entries)
-    if kind is MarginKind.BETA:
-        mm = SigmaMargin(
-            kind=kind,
-            global_value=0.0,
-            breakdown={},
-            heuristic=True,
-            model=model,
-            beta=float(beta),
-            epsilon=epsilon,
-        )
-        g = float(mm.pointwise(grid).max())
-        return SigmaMargin(
-            kind=kind,
-            global_value=g,
-            heuristic=True,
-            model=model,
-            beta=float(beta),
-            epsilon=epsilon,
-            breakdown={
-                "beta": beta,
-                "epsilon": epsilon,
-                "total": g,
-                "note": "heuristic, no guarantee: beta * sd(Delta_h)",
-            },
-        )
-    learned = sig.learned
-    d_e = delta / max(1, len(learned))
-    offsets, coefs, per = [0.0] * E, [0.0] * E, {}
-    for i in learned:
-        mi = compute_margin("lederer", sig.models[i], grid=grid, domain=domain, delta=d_e)
-        offsets[i], coefs[i] = float(mi.offset), float(mi.sd_coefficient)
-        per[str(tuple(sig.entries[i]))] = {
-            "offset": offsets[i],
-            "sqrt_beta": coefs[i],
-            "global": mi.global_value,
-            "tau": mi.breakdown["tau"],
-            "gamma": mi.breakdown["gamma"],
-        }
-    mm = SigmaMargin(
-        kind=kind,
-        global_value=0.0,
-        breakdown={},
-        heuristic=False,
-        model=model,
-        offsets=tuple(offsets),
-        coefs=tuple(coefs),
-        epsilon=epsilon,
-    )
-    g = float(mm.pointwise(grid).max())
-    breakdown = {
-        "entries": per,
-        "delta": delta,
-        "delta_per_entry": d_e,
-        "learned_entries": len(learned),
-        "structural_zero_entries": [list(sig.entries[i]) for i in range(E) if i not in learned],
-        "combination": "1/2 sum_kl |d2h_kl(x)| m_kl(x) (union bound over entries)",
-        "epsilon": epsilon,
-        "total": g,
-        "sd_max": float(model.predict(grid).sd.max()),
-    }
-    return SigmaMargin(
-        kind=kind,
-        global_value=g,
-        breakdown=breakdown,
-        heuristic=False,
-        model=model,
-        offsets=tuple(offsets),
-        coefs=tuple(coefs),
-        epsilon=epsilon,
-    )
 
 
 def data_reach(

@@ -20,7 +20,7 @@ from ddscbf_gp.data import CollectConfig, collect
 from ddscbf_gp.estimators import ESTIMATORS, draw_terms, point_terms
 from ddscbf_gp.stats import loglog_slope
 
-from ..base import CheckResult, Context, Curve, register
+from ..base import CheckResult, Context, Curve
 from ..quadrature import hermite_rule
 from ._common import bonferroni_z, control, discriminating_points, sqrt2pi
 
@@ -38,7 +38,6 @@ def exact_expectations(system, x, tau):
     return {k: (v * w).sum(-1) for k, v in terms.items()}, pt
 
 
-@register("estimator_bias")
 def estimator_bias(ctx: Context) -> CheckResult:
     s = ctx.system
     taus = ctx.size([1e-3, 1e-2, 1e-1], list(np.logspace(-4, -1, 7)))

@@ -13,13 +13,12 @@ import numpy as np
 from ddscbf_gp.data import CollectConfig, collect
 from ddscbf_gp.estimators import ESTIMATORS
 
-from ..base import CheckResult, Context, Curve, register
+from ..base import CheckResult, Context, Curve
 from ._common import bonferroni_z, control, sqrt2pi
 
 ALPHA = 1e-3
 
 
-@register("estimator_l1")
 def estimator_l1(ctx: Context) -> CheckResult:
     s, exp = ctx.system, ctx.experiment
     N, R, n = ctx.size(12, 30), ctx.size(40, 60), ctx.size(2000, 10_000)

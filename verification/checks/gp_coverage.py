@@ -18,7 +18,7 @@ import torch
 
 from ddscbf_gp.margins import compute_margin, evaluate
 
-from ..base import CheckResult, Context, Curve, register
+from ..base import CheckResult, Context, Curve
 from ._common import control, fitted, grid_of_C
 
 GRID = 10_000
@@ -92,7 +92,6 @@ def scaled(margin, factor: float):
     )
 
 
-@register("gp_coverage")
 def gp_coverage(ctx: Context) -> CheckResult:
     s, exp = ctx.system, ctx.experiment
     grid = grid_of_C(ctx, GRID)

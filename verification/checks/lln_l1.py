@@ -15,7 +15,7 @@ import torch
 from ddscbf_gp.data import CollectConfig, collect
 from ddscbf_gp.stats import loglog_slope
 
-from ..base import CheckResult, Context, Curve, register
+from ..base import CheckResult, Context, Curve
 from ._common import bonferroni_z, control, discriminating_points, exact_term_moments, sqrt2pi
 
 ALPHA = 1e-3  # family-wise false-failure probability of the CLT bands
@@ -51,7 +51,6 @@ def l1_curves(ctx: Context, pts: torch.Tensor, ns, M: int, check: str = "lln_l1"
     return out
 
 
-@register("lln_l1")
 def lln_l1(ctx: Context) -> CheckResult:
     s, dt = ctx.system, ctx.experiment.dt
     ns = ctx.size([100, 1000, 10_000, 100_000], [100, 316, 1000, 3162, 10_000, 31_623, 100_000])

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..base import CheckResult, Context, register
+from ..base import CheckResult, Context
 from ._certificates import (
     DISCRIMINATING_NOISE,
     EXITS_NOTE,
@@ -25,7 +25,6 @@ CONFIDENCE = 0.999
 VACUOUS = 0.05  # a certificate below this everywhere cannot be evidence: inconclusive
 
 
-@register("prob_bound_finite")
 def prob_bound_finite(ctx: Context) -> CheckResult:
     exp = ctx.experiment
     levels = [0.5, 0.75, 0.95]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..base import CheckResult, Context, register
+from ..base import CheckResult, Context
 from ._certificates import (
     DISCRIMINATING_NOISE,
     EXITS_NOTE,
@@ -48,7 +48,6 @@ def _gate(eps):
     return gate
 
 
-@register("prob_bound_strict")
 def prob_bound_strict(ctx: Context) -> CheckResult:
     exp = ctx.experiment
     levels = [0.5, 0.75, 0.95]

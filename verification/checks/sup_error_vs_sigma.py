@@ -10,13 +10,12 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats as sps
 
-from ..base import CheckResult, Context, Curve, register
+from ..base import CheckResult, Context, Curve
 from ._common import control, fitted, grid_of_C
 
 ALPHA = 0.05
 
 
-@register("sup_error_vs_sigma")
 def sup_error_vs_sigma(ctx: Context) -> CheckResult:
     s = ctx.system
     R = ctx.size(3, 10)

@@ -1,0 +1,114 @@
+"""Stationary ARD kernels in pure torch (RBF, Matérn-5/2; the normalised space of :mod:`.gp`) and the
+robust Cholesky factorisation (jitter escalation) every posterior uses.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+from torch import Tensor
+
+from ..errors import ConfigError, NumericalError
+
+__all__ = ["KERNELS", "kernel_matrix", "robust_cholesky", "JITTER_START", "JITTER_GROWTH", "JITTER_TRIES"]
+
+KERNELS = ("rbf", "matern52")
+#: Jitter escalation: first jitter relative to the mean diagonal, growth factor, number of tries.
+JITTER_START, JITTER_GROWTH, JITTER_TRIES = 1e-10, 10.0, 6
+
+_SQRT5 = math.sqrt(5.0)
+
+
+def kernel_matrix(
+    kind: str, a: Tensor, b: Tensor, lengthscale: Tensor, outputscale: float | Tensor
+) -> Tensor:
+    """Stationary ARD kernel ``k(a_i, b_j)``: ``(A, B)`` from ``a (A, n)``, ``b (B, n)``, ``lengthscale (n,)``.
+
+    ``rbf``: ``s² exp(−q²/2)``; ``matern52``: ``s² (1 + √5 q + 5q²/3) e^{−√5 q}``, with
+    ``q = ‖(a − b)/ℓ‖``. Differences are formed directly, one input dimension at a time (exact,
+    no cancellation as in the ‖a‖² + ‖b‖² − 2ab expansion), in row chunks of at most 2²² entries;
+    differentiable in ``a`` (also at ``a = b``).
+    """
+    rows = max(1, (1 << 22) // max(1, b.shape[0]))
+    a_s, b_s = a / lengthscale, b / lengthscale
+    needs_grad = torch.is_grad_enabled() and (a_s.requires_grad or b_s.requires_grad)
+    if not needs_grad and a.shape[0] <= rows:  # prediction fast path: one chunk, in place (no autograd graph)
+        q2 = torch.square(a_s[:, :1] - b_s[:, 0])
+        for i in range(1, a.shape[1]):
+            q2.add_(torch.square(a_s[:, i : i + 1] - b_s[:, i]))
+        if kind == "rbf":
+            return q2.mul_(-0.5).exp_().mul_(outputscale)
+        if kind == "matern52":
+            q = torch.sqrt(q2.clamp_min(1e-300))
+            return (
+                (1.0 + _SQRT5 * q)
+                .add_(q2, alpha=5.0 / 3.0)
+                .mul_(torch.exp(q.mul_(-_SQRT5)))
+                .mul_(outputscale)
+            )
+    outs = []
+    for s in range(0, a.shape[0], rows):
+        q2 = None
+        for i in range(a.shape[1]):
+            d = a_s[s : s + rows, i : i + 1] - b_s[:, i]
+            q2 = d * d if q2 is None else q2 + d * d
+        if kind == "rbf":
+            outs.append(outputscale * torch.exp(-0.5 * q2))
+        elif kind == "matern52":
+            q = torch.sqrt(q2.clamp_min(1e-300))
+            outs.append(outputscale * (1.0 + _SQRT5 * q + (5.0 / 3.0) * q2) * torch.exp(-_SQRT5 * q))
+        else:  # pragma: no cover - validated earlier
+            raise ConfigError(f"kernel: unknown {kind!r}; choose one of {KERNELS}")
+    if not outs:
+        return a.new_zeros((0, b.shape[0]))
+    return torch.cat(outs, dim=0)
+
+
+def robust_cholesky(A: Tensor, *, what: str) -> tuple[Tensor, float, int]:
+    """Lower Cholesky factor of the symmetric ``A (N, N)`` with jitter escalation.
+
+    Tries ``A`` as is, then ``A + j I`` with ``j = 1e-10·mean(diag A)``, ×10 each time, six tries.
+    Returns ``(L, jitter, escalations)``; warns (``RuntimeWarning``) when jitter was needed. Raises
+    :class:`NumericalError` naming ``what`` if ``A`` is non-finite or still fails (not positive
+    definite, e.g. a non-PSD kernel matrix).
+    """
+    if not torch.isfinite(A).all():
+        raise NumericalError(
+            f"Cholesky of the {what} ({A.shape[0]}×{A.shape[0]}): the matrix has non-finite entries; "
+            "check the training inputs, targets and hyper-parameters (NaN lengthscale or noise)"
+        )
+    L, info = torch.linalg.cholesky_ex(A)
+    if int(info) == 0 and torch.isfinite(L).all():
+        return L, 0.0, 0
+    scale = float(A.diagonal().mean())
+    if not (scale > 0.0):
+        raise NumericalError(
+            f"Cholesky of the {what} failed: the mean diagonal is {scale:.3g} <= 0, so the matrix is not "
+            "positive definite; check the kernel hyper-parameters and the noise variances"
+        )
+    eye = torch.eye(A.shape[0], dtype=A.dtype, device=A.device)
+    jitter = JITTER_START * scale
+    for k in range(1, JITTER_TRIES + 1):
+        L, info = torch.linalg.cholesky_ex(A + jitter * eye)
+        if int(info) == 0 and torch.isfinite(L).all():
+            warnings.warn(
+                f"Cholesky of the {what} needed jitter {jitter:.3g} ({jitter / scale:.1e} × mean diagonal, "
+                f"{k} escalation(s)); the matrix is nearly singular (e.g. duplicate inputs with tiny noise)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            return L, jitter, k
+        jitter *= JITTER_GROWTH
+    try:
+        lam = float(torch.linalg.eigvalsh(A)[0])
+        eig = f"smallest eigenvalue {lam:.3g}"
+    except Exception:  # noqa: BLE001 - only for the message
+        eig = "eigenvalues unavailable"
+    raise NumericalError(
+        f"Cholesky of the {what} ({A.shape[0]}×{A.shape[0]}) failed even after {JITTER_TRIES} jitter escalations "
+        f"up to {jitter / JITTER_GROWTH:.3g} ({jitter / JITTER_GROWTH / scale:.1e} × mean diagonal; {eig}): the "
+        "matrix is not positive definite. Fix: enable learn_additional_noise=True, remove duplicate inputs, "
+        "or check that the standard errors are not far below the target scale"
+    )

@@ -1,0 +1,150 @@
+"""compute_margin: the one dispatch from a margin kind and a fitted learner to its :class:`Margin`
+(:mod:`.paper`, :mod:`.lederer`, :mod:`.heuristic`, and :mod:`.sigma` for a Σ model's Δ̂_h), and
+:func:`evaluate` (errors of a learner against the true Δ on a grid)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..box import Box
+from ..errors import ConfigError, ShapeError
+from .core import Margin, MarginKind, as_points, as_vector, check_margin_options
+from .heuristic import beta_margin, none_margin
+from .lederer import lederer_margin
+from .paper import paper_margin
+from .sigma import sigma_margin
+
+__all__ = ["compute_margin", "evaluate"]
+
+
+def compute_margin(
+    kind: MarginKind | str,
+    model,
+    *,
+    X: Tensor | None = None,
+    y: Tensor | None = None,
+    se: Tensor | None = None,
+    bias_bound: Tensor | None = None,
+    grid: Tensor | None = None,
+    domain: Box | None = None,
+    delta: float = 0.05,
+    beta: float = 2.0,
+    epsilon: float = 0.0,
+    lipschitz_delta: float | None = None,
+    bias_fn=None,
+) -> Margin:
+    """The margin of the given ``kind`` for a fitted learner.
+
+    ``X (N, n)``, ``y (N,)``, ``se (N,)``: the training data (``paper``); ``bias_bound (N,)``: a
+    bound on each estimate's deterministic bias (default 0); ``grid (G, n)``: points of the safe set
+    C (the sup is taken over them); ``domain``: the state box X (``paper`` with a GP's L_Δ, and
+    ``lederer``); ``delta`` ∈ (0, 1): failure probability; ``beta`` > 0 (``beta`` kind);
+    ``epsilon`` ≥ 0: Proposition 1's ε, added to every kind; ``lipschitz_delta``: a known
+    Lipschitz constant of Δ (``paper``); ``bias_fn``: ``x (B, n) ↦ |bias(x)| (B,)``, the estimator's
+    bias as a function of the state (:meth:`Dataset.bias_function`). ``lederer`` adds its sup over
+    the grid of C (the GP learns Δ + bias, and |Δ − μ| ≤ |Δ + b − μ| + sup_C |b|); a non-zero
+    ``bias_bound`` without ``bias_fn`` is refused there (the max over the training points is not a
+    bound over C). ``paper`` uses ``bias_bound`` (else ``bias_fn`` at the training points) in its δ.
+
+    Breakdown keys — ``paper``: eta, delta, theta, L, L_mu, L_delta, L_delta_source,
+    fill_distance, sigma (= η + δ + 2θ), epsilon, total (= σ + ε), confidence_delta;
+    ``lederer``: tau, beta, gamma, L_k, L_mu (rigorous, used), L_mu_grid (max ‖∇μ‖, reported),
+    L_delta, omega, norm_Kinv, norm_alpha, delta, delta_thm31, delta_L, log_covering, sd_max,
+    tau_at_grid_edge (True when the best τ is an end of the τ grid),
+    epsilon, total.
+    """
+    kind = check_margin_options(kind, delta=delta, beta=beta, epsilon=epsilon)
+    if lipschitz_delta is not None and not (float(lipschitz_delta) >= 0.0 and math.isfinite(lipschitz_delta)):
+        raise ConfigError(f"lipschitz_delta: got {lipschitz_delta!r}, need a finite value >= 0")
+    delta, beta, epsilon = float(delta), float(beta), float(epsilon)
+    n = getattr(model, "n", None)
+
+    if kind is MarginKind.NONE:
+        return none_margin(model, epsilon=epsilon)
+    if getattr(model, "is_sigma_delta", False):  # Δ̂_h of a Σ model: per-entry bounds (margins/sigma.py)
+        return sigma_margin(
+            kind,
+            model,
+            grid=as_points(grid, n, "grid"),
+            domain=domain,
+            delta=delta,
+            beta=beta,
+            epsilon=epsilon,
+            compute_margin=compute_margin,
+        )
+
+    grid = as_points(grid, n, "grid")
+    if domain is not None:
+        if domain.dim != grid.shape[1]:
+            raise ShapeError(f"domain: has dimension {domain.dim}, grid has {grid.shape[1]}")
+        if not bool(domain.contains(grid, tol=1e-9 * max(domain.widths)).all()):
+            raise ConfigError("grid: some points lie outside the domain box; the grid must sample C ⊂ X")
+
+    if kind is MarginKind.BETA:
+        return beta_margin(model, grid=grid, beta=beta, epsilon=epsilon)
+
+    if domain is None:
+        raise ConfigError(f"domain: required for the {kind.value!r} margin (the state box X)")
+
+    if kind is MarginKind.PAPER:
+        if bias_bound is None and bias_fn is not None:
+            bias_bound = torch.as_tensor(bias_fn(as_points(X, n, "X")), dtype=torch.float64).abs()
+        return paper_margin(
+            model,
+            X=X,
+            y=y,
+            se=se,
+            bias_bound=bias_bound,
+            grid=grid,
+            domain=domain,
+            delta=delta,
+            epsilon=epsilon,
+            lipschitz_delta=lipschitz_delta,
+        )
+    if bias_fn is not None:
+        bias_max = float(torch.as_tensor(bias_fn(grid), dtype=torch.float64).abs().max())
+    else:
+        bias_max = 0.0
+        if bias_bound is not None:
+            bb = as_vector(bias_bound, int(getattr(model, "N", len(bias_bound))), "bias_bound")
+            if (bb < 0).any():
+                raise ConfigError("bias_bound: must be >= 0 (a bound on |bias|)")
+            if float(bb.max()) > 0.0:
+                raise ConfigError(
+                    "bias_fn: the lederer margin needs the estimator's bias as a function of x (its sup over C, "
+                    "e.g. Dataset.bias_function(system)), not bias_bound at the training points"
+                )
+    return lederer_margin(model, grid=grid, domain=domain, delta=delta, epsilon=epsilon, bias_max=bias_max)
+
+
+def evaluate(model, margin: Margin, grid: Tensor, true_delta: Tensor) -> dict:
+    """Errors of ``model`` against the true Δ on ``grid (G, n)`` (``true_delta (G,)``).
+
+    Returns ``sup_error``, ``rmse``, ``sup_abs_delta``, ``max_excess`` (max of |μ − Δ| − m(x);
+    ≤ 0 when the margin covers everywhere), ``margin_global`` and ``coverage``: fractions of grid
+    points with |μ − Δ| ≤ m(x) (``margin``) and ≤ k·s(x) (``1sd``, ``2sd``, ``3sd``; None when the
+    model has no uncertainty).
+    """
+    grid = as_points(grid, getattr(model, "n", None), "grid")
+    true_delta = as_vector(true_delta, grid.shape[0], "true_delta")
+    pred = model.predict(grid)
+    err = (pred.mean.to(torch.float64) - true_delta).abs()
+    m = margin.pointwise(grid).to(torch.float64)
+    cov = {"margin": float((err <= m).double().mean())}
+    for k in (1, 2, 3):
+        cov[f"{k}sd"] = (
+            None if pred.sd is None else float((err <= k * pred.sd.to(torch.float64)).double().mean())
+        )
+    return {
+        "sup_error": float(err.max()),
+        "rmse": float(err.pow(2).mean().sqrt()),
+        "sup_abs_delta": float(true_delta.abs().max()),
+        "max_excess": float((err - m).max()),
+        "margin_global": margin.global_value,
+        "margin_kind": margin.kind.value,
+        "grid_points": int(grid.shape[0]),
+        "coverage": cov,
+    }

@@ -1,0 +1,138 @@
+"""The margin type: :class:`MarginKind`, :class:`Margin` (m(x) = offset + sd_coefficient · s(x)), the option
+check every kind shares, and the grid helpers (input checks, fill distance, max ‖∇μ‖ over a grid).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ..errors import ConfigError, ShapeError
+from ..provenance import plain
+
+__all__ = [
+    "MarginKind",
+    "Margin",
+    "check_margin_options",
+    "as_points",
+    "as_vector",
+    "fill_distance",
+    "max_grad_norm",
+]
+
+
+class MarginKind(enum.Enum):
+    PAPER = "paper"
+    LEDERER = "lederer"
+    BETA = "beta"
+    NONE = "none"
+
+
+@dataclass(frozen=True, kw_only=True)
+class Margin:
+    """A margin m(x) = ``offset + sd_coefficient · s(x)`` (s the learner's posterior SD).
+
+    ``global_value``: sup over the grid of C (Proposition 1's σ + ε). ``breakdown``: the components
+    (see :func:`compute_margin`). ``heuristic``: True when no guarantee backs the value.
+    """
+
+    kind: MarginKind
+    global_value: float
+    breakdown: dict
+    heuristic: bool
+    offset: float = 0.0
+    sd_coefficient: float = 0.0
+    model: object = field(default=None, repr=False, compare=False)
+
+    def __repr__(self) -> str:
+        tag = ", heuristic" if self.heuristic else ""
+        return (
+            f"Margin(kind={self.kind.value!r}, global={self.global_value:.4g}, offset={self.offset:.4g}, "
+            f"sd_coefficient={self.sd_coefficient:.4g}{tag})"
+        )
+
+    def pointwise(self, x: Tensor) -> Tensor:
+        """m(x) ``(B,)`` at ``x (B, n)``; a constant for ``paper``/``none``."""
+        if not isinstance(x, Tensor) or x.ndim != 2:
+            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ShapeError(f"x: got {shape}, expected (B, n)")
+        n = getattr(self.model, "n", None)
+        if n is not None and x.shape[1] != n:
+            raise ShapeError(f"x: got shape {tuple(x.shape)}, expected (B, {n})")
+        dt = x.dtype if x.is_floating_point() else torch.float64
+        if self.sd_coefficient == 0.0:
+            return torch.full((x.shape[0],), float(self.offset), dtype=dt, device=x.device)
+        sd = self.model.predict(x).sd
+        return (self.offset + self.sd_coefficient * sd).to(dt)
+
+    def to_dict(self) -> dict:
+        return {
+            "kind": self.kind.value,
+            "global_value": self.global_value,
+            "heuristic": self.heuristic,
+            "offset": self.offset,
+            "sd_coefficient": self.sd_coefficient,
+            "breakdown": plain(self.breakdown),
+        }
+
+
+def check_margin_options(kind, *, delta: float = 0.05, beta: float = 2.0, epsilon: float = 0.0) -> MarginKind:
+    """Validate a margin's kind and numbers (before any fit); returns the :class:`MarginKind`."""
+    try:
+        kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
+    except ValueError:
+        raise ConfigError(f"kind: got {kind!r}, choose one of {[k.value for k in MarginKind]}") from None
+    if not (isinstance(delta, (int, float)) and 0.0 < float(delta) < 1.0):
+        raise ConfigError(f"delta: got {delta!r}, need 0 < delta < 1 (a failure probability)")
+    if not (isinstance(beta, (int, float)) and float(beta) > 0.0 and math.isfinite(beta)):
+        raise ConfigError(f"beta: got {beta!r}, need a finite beta > 0")
+    if not (isinstance(epsilon, (int, float)) and float(epsilon) >= 0.0 and math.isfinite(epsilon)):
+        raise ConfigError(f"epsilon: got {epsilon!r}, need a finite epsilon >= 0")
+    return kind
+
+
+def as_points(t, n: int | None, name: str) -> Tensor:
+    if t is None:
+        raise ConfigError(f"{name}: required for this margin kind")
+    t = torch.as_tensor(t).detach().to(torch.float64)
+    if t.ndim != 2 or (n is not None and t.shape[1] != n) or t.shape[0] < 1:
+        raise ShapeError(
+            f"{name}: got shape {tuple(t.shape)}, expected (G, {n if n is not None else 'n'}) with G >= 1"
+        )
+    if not torch.isfinite(t).all():
+        raise ConfigError(f"{name}: has non-finite entries")
+    return t
+
+
+def as_vector(t, N: int, name: str) -> Tensor:
+    t = torch.as_tensor(t).detach().to(torch.float64)
+    if t.ndim != 1 or t.shape[0] != N:
+        raise ShapeError(f"{name}: got shape {tuple(t.shape)}, expected ({N},)")
+    if not torch.isfinite(t).all():
+        raise ConfigError(f"{name}: has non-finite entries")
+    return t
+
+
+def fill_distance(grid: Tensor, X: Tensor, *, chunk: int = 4096) -> float:
+    """``max_g min_i ‖g − x_i‖`` over ``grid (G, n)`` and training points ``X (N, n)`` (chunked)."""
+    best = 0.0
+    for s in range(0, grid.shape[0], chunk):
+        d = torch.cdist(grid[s : s + chunk], X, compute_mode="donot_use_mm_for_euclid_dist")
+        best = max(best, float(d.min(dim=1).values.max()))
+    return best
+
+
+def max_grad_norm(model, grid: Tensor, *, chunk: int = 4096) -> float:
+    """``max_g ‖∇μ(g)‖`` over ``grid (G, n)``, by autograd through ``model.mean``."""
+    best = 0.0
+    for s in range(0, grid.shape[0], chunk):
+        x = grid[s : s + chunk].detach().to(torch.float64).clone().requires_grad_(True)
+        with torch.enable_grad():
+            mu = model.mean(x)
+            (g,) = torch.autograd.grad(mu.sum(), x)
+        best = max(best, float(g.norm(dim=1).max()))
+    return best

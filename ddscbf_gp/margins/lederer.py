@@ -1,0 +1,233 @@
+r"""The Lederer, Umlauft & Hirche (NeurIPS 2019) uniform bound (the ``lederer`` margin, Thm 3.1) and the
+constants it needs: the kernels' Lipschitz constants, the derivative kernels and the probabilistic Lipschitz
+constant of a GP sample (Thm 3.2), the covering number of the domain box, and the GP's Thm 3.1 terms
+(‖K̃⁻¹‖, ‖K̃⁻¹(y − m)‖).
+
+Kernel constants (derivations; all in original input/target units, i.e. lengthscales ``ℓ_i`` =
+normalised lengthscale × data width, signal variance ``s² = σ_y² × outputscale``; ``u = (x−x')/ℓ``
+componentwise, ``q = ‖u‖``, ``ℓ_min = min_i ℓ_i``):
+
+* Lipschitz constant of ``k(·, x')`` (``L_k``). ``∇_x k = κ'(q) ∇_x q`` with
+  ``‖∇_x q‖ = ‖D⁻¹u‖/q ≤ 1/ℓ_min``.
+  RBF, ``κ(q) = s² e^{−q²/2}``: ``|κ'| = s² q e^{−q²/2} ≤ s² e^{−1/2}`` (at q = 1), so
+  ``L_k = s² e^{−1/2}/ℓ_min`` (tight along the shortest lengthscale).
+  Matérn-5/2, ``κ(q) = s²(1 + √5q + 5q²/3)e^{−√5q}``: ``κ'(q) = −(5/3)s² q(1 + √5q)e^{−√5q}``,
+  maximal where ``5q² − √5q − 1 = 0``, i.e. ``√5q = φ`` (the golden ratio), so
+  ``L_k = (5/3)(φ/√5)(1 + φ)e^{−φ} s²/ℓ_min ≈ 0.6261 s²/ℓ_min``.
+* Derivative kernels ``k^{∂i} = ∂²k/∂x_i∂x'_i`` (Thm 3.2).
+  RBF: ``k^{∂i} = (s²/ℓ_i²)(1 − u_i²)e^{−q²/2}``, so ``k^{∂i}(x,x) = s²/ℓ_i²``. Its gradient in u
+  has squared norm ``e^{−q²}[(1 − a²)²b² + a²(3 − a²)²]`` (a = u_i, b² = q² − a²) ≤
+  ``e^{−1} + max_t t(3 − t)²e^{−t}`` (t* = 3 − √6), hence
+  ``L^{∂i} = C_RBF s²/(ℓ_i² ℓ_min)``, ``C_RBF = √(e^{−1} + t*(3 − t*)²e^{−t*}) ≈ 1.508``.
+  Matérn-5/2: ``k^{∂i} = (5s²/(3ℓ_i²))(1 + √5q − 5u_i²)e^{−√5q}``, ``k^{∂i}(x,x) = 5s²/(3ℓ_i²)``;
+  the u-gradient is ``e^{−√5q}(−5u + 5√5 u_i² u/q − 10u_i e_i)`` with norm ≤
+  ``(15q + 5√5q²)e^{−√5q}``, maximal at ``q* = (√65 − √5)/10``, hence
+  ``L^{∂i} = (5/3)·C_M·s²/(ℓ_i² ℓ_min)``, ``C_M ≈ 3.407``. (Matérn-5/2 has only two continuous
+  derivatives at 0, fewer than the four Thm 3.2 asks for; the theorem's proof uses only the
+  Lipschitz continuity of k^{∂i} through the Dudley bound, which holds here — stated in the
+  breakdown.)
+* Thm 3.2: with probability ≥ 1 − δ_L a sample is Lipschitz with constant ``‖L̂‖₂``,
+  ``L̂_i = √(2 log(2n/δ_L))·σ_i + 12√(6n)·max(σ_i, √(r_X L^{∂i}))``, ``σ_i = √(k^{∂i}(x,x))`` and
+  ``r_X`` the diameter (maximal extension) of the domain box.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..box import Box
+from ..errors import ConfigError, ModelError, NumericalError
+from .core import Margin, MarginKind, max_grad_norm
+
+__all__ = [
+    "kernel_lipschitz",
+    "derivative_kernel_constants",
+    "gp_sample_lipschitz",
+    "log_covering_number",
+    "lederer_terms",
+    "gp_lipschitz_delta",
+    "lederer_margin",
+]
+
+_PHI = (1.0 + math.sqrt(5.0)) / 2.0
+_MATERN_LK = (5.0 / 3.0) * (_PHI / math.sqrt(5.0)) * (1.0 + _PHI) * math.exp(-_PHI)
+_T_RBF = 3.0 - math.sqrt(6.0)
+_C_RBF = math.sqrt(math.exp(-1.0) + _T_RBF * (3.0 - _T_RBF) ** 2 * math.exp(-_T_RBF))
+_Q_M = (math.sqrt(65.0) - math.sqrt(5.0)) / 10.0
+_C_MATERN = (15.0 * _Q_M + 5.0 * math.sqrt(5.0) * _Q_M**2) * math.exp(-math.sqrt(5.0) * _Q_M)
+_TAU_GRID = 241
+
+
+def _check_kernel(kind: str) -> None:
+    if kind not in ("rbf", "matern52"):
+        raise ConfigError(f"kernel: got {kind!r}; constants are derived for 'rbf' and 'matern52'")
+
+
+def kernel_lipschitz(kind: str, lengthscale, outputscale: float) -> float:
+    """``L_k``: Lipschitz constant of ``x ↦ k(x, x')`` for every ``x'`` (ARD, ``lengthscale (n,)``)."""
+    _check_kernel(kind)
+    lmin = float(torch.as_tensor(lengthscale, dtype=torch.float64).min())
+    c = math.exp(-0.5) if kind == "rbf" else _MATERN_LK
+    return c * float(outputscale) / lmin
+
+
+def derivative_kernel_constants(kind: str, lengthscale, outputscale: float) -> tuple[Tensor, Tensor]:
+    """``(σ_i, L^{∂i})`` ``(n,)`` each: ``σ_i = √(k^{∂i}(x,x))`` and the Lipschitz constant of ``k^{∂i}``."""
+    _check_kernel(kind)
+    ls = torch.as_tensor(lengthscale, dtype=torch.float64).reshape(-1)
+    s2 = float(outputscale)
+    if kind == "rbf":
+        sd = math.sqrt(s2) / ls
+        lip = _C_RBF * s2 / (ls**2 * ls.min())
+    else:
+        sd = math.sqrt(5.0 / 3.0 * s2) / ls
+        lip = (5.0 / 3.0) * _C_MATERN * s2 / (ls**2 * ls.min())
+    return sd, lip
+
+
+def gp_sample_lipschitz(
+    kind: str, lengthscale, outputscale: float, *, diameter: float, delta_L: float
+) -> float:
+    """Lederer et al. (2019) Thm 3.2: a Lipschitz constant of a GP sample on a set of the given
+    ``diameter``, holding with probability ≥ 1 − ``delta_L``."""
+    if not 0.0 < delta_L < 1.0:
+        raise ConfigError(f"delta_L: got {delta_L}, need 0 < delta_L < 1")
+    sd, lip = derivative_kernel_constants(kind, lengthscale, outputscale)
+    n = sd.shape[0]
+    per = math.sqrt(2.0 * math.log(2.0 * n / delta_L)) * sd + 12.0 * math.sqrt(6.0 * n) * torch.maximum(
+        sd, torch.sqrt(diameter * lip)
+    )
+    return float(per.norm())
+
+
+def log_covering_number(widths, tau: float) -> float:
+    """``log M(τ)``, ``M(τ) = ∏_i max(1, ⌈w_i √n/(2τ)⌉)``: a Euclidean τ-cover of the box with widths ``w``."""
+    w = [float(v) for v in widths]
+    n = len(w)
+    return sum(math.log(max(1.0, math.ceil(wi * math.sqrt(n) / (2.0 * tau)))) for wi in w)
+
+
+def lederer_terms(model) -> dict:
+    """Quantities of Lederer et al. (2019) Thm 3.1 for an exact GP, in **original units** (inputs and targets).
+
+    ``K̃ = σ_y²(K_n + diag(noise_n) + jitter)`` is the training matrix in target units, so
+    ``‖K̃⁻¹‖₂ = 1/(σ_y² λ_min(K̃_n))`` and ``‖K̃⁻¹(y − m)‖₂ = ‖α_n‖/σ_y``.
+    """
+    p = model.exact_posterior
+    lam_min = p.min_eigenvalue()
+    if not lam_min > 0:
+        raise NumericalError(
+            f"lederer_terms: the training kernel matrix has smallest eigenvalue {lam_min:.3g} <= 0; "
+            "refit with learn_additional_noise=True"
+        )
+    return {
+        "kernel": model.kernel_name,
+        "N": model.N,
+        "lengthscale": (p.lengthscale * model.x_width).tolist(),
+        "outputscale": p.outputscale * model.y_scale**2,
+        "norm_Kinv": 1.0 / (lam_min * model.y_scale**2),
+        "norm_alpha": float(p.alpha.norm()) / model.y_scale,
+        "max_k": p.outputscale * model.y_scale**2,
+    }
+
+
+def gp_lipschitz_delta(model, domain: Box, delta_L: float) -> tuple[float, dict]:
+    hp = model.hyperparameters
+    diam = math.sqrt(sum(w * w for w in domain.widths))
+    L = gp_sample_lipschitz(
+        model.kernel_name, hp["lengthscale"], hp["outputscale"], diameter=diam, delta_L=delta_L
+    )
+    return L, {"diameter": diam, "delta_L": delta_L}
+
+
+def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0) -> Margin:
+    from ..learners.gp import GPModel, SparseGPModel
+
+    if isinstance(model, SparseGPModel):
+        raise ModelError(
+            "lederer margin: Thm 3.1 bounds the exact GP posterior, and this is a sparse (variational) GP; "
+            "refit with fit_gp(..., sparse=False) on fewer points, or use kind='paper' or 'beta'"
+        )
+    if not isinstance(model, GPModel):
+        raise ModelError(
+            f"lederer margin: needs an exact GP model, got {type(model).__name__}; use kind='paper' or 'none'"
+        )
+    t = lederer_terms(model)
+    kern, ls, s2, N = t["kernel"], t["lengthscale"], t["outputscale"], t["N"]
+    delta1 = delta_L = delta / 2.0
+    L_k = kernel_lipschitz(kern, ls, s2)
+    L_mu = L_k * math.sqrt(N) * t["norm_alpha"]
+    L_mu_grid = max_grad_norm(model, grid)
+    diam = math.sqrt(sum(w * w for w in domain.widths))
+    L_delta = gp_sample_lipschitz(kern, ls, s2, diameter=diam, delta_L=delta_L)
+    sd = model.predict(grid).sd.to(torch.float64)
+    sd_max = float(sd.max())
+    r = max(domain.widths)
+    c_omega = 2.0 * L_k * (1.0 + N * t["norm_Kinv"] * t["max_k"])
+    best = None
+    for e in torch.linspace(-24.0, -2.0, _TAU_GRID, dtype=torch.float64).tolist():
+        tau = r * 10.0**e
+        logM = log_covering_number(domain.widths, tau)
+        b = 2.0 * (logM - math.log(delta1))
+        omega = math.sqrt(tau * c_omega)
+        gamma = tau * (L_mu + L_delta) + math.sqrt(b) * omega
+        bound = math.sqrt(b) * sd_max + gamma
+        if best is None or bound < best[0]:
+            best = (bound, tau, b, gamma, omega, logM)
+    bound, tau, b, gamma, omega, logM = best
+    sqb = math.sqrt(b)
+    breakdown = {
+        "tau": tau,
+        "beta": b,
+        "sqrt_beta": sqb,
+        "gamma": gamma,
+        "L_k": L_k,
+        "L_mu": L_mu,
+        "L_mu_grid": L_mu_grid,
+        "L_delta": L_delta,
+        "omega": omega,
+        "norm_Kinv": t["norm_Kinv"],
+        "norm_alpha": t["norm_alpha"],
+        "max_k": t["max_k"],
+        "delta": delta,
+        "delta_thm31": delta1,
+        "delta_L": delta_L,
+        "log_covering": logM,
+        "covering": "prod_i ceil(w_i sqrt(n) / (2 tau))",
+        "sd_max": sd_max,
+        "r_max_edge": r,
+        "diameter": diam,
+        "tau_grid": [r * 1e-24, r * 1e-2, _TAU_GRID],
+        "tau_at_grid_edge": bool(tau <= r * 1e-24 * (1 + 1e-9) or tau >= r * 1e-2 * (1 - 1e-9)),
+        "epsilon": epsilon,
+        "estimator_bias": bias_max,
+        "total": bound + bias_max + epsilon,
+        "kernel": kern,
+        "N": N,
+        "notes": [
+            "Delta is assumed to be a sample of the fitted GP prior (hyper-parameters as fitted)",
+            "delta split by a union bound: delta/2 for Thm 3.1, delta/2 for the Lipschitz constant (Thm 3.2)",
+            "Thm 3.1 needs zero-mean noise: with a biased estimator the GP learns Delta + bias, so the sup over "
+            "the grid of C of the estimator's bias |b(x)| is added (|Delta - mu| <= |Delta + b - mu| + sup_C|b|)",
+        ]
+        + (
+            [
+                "Matern-5/2 has fewer than the 4 derivatives Thm 3.2 assumes; its proof needs only Lipschitz "
+                "derivative kernels, which hold"
+            ]
+            if kern == "matern52"
+            else []
+        ),
+    }
+    return Margin(
+        kind=MarginKind.LEDERER,
+        global_value=bound + bias_max + epsilon,
+        breakdown=breakdown,
+        heuristic=False,
+        offset=gamma + bias_max + epsilon,
+        sd_coefficient=sqb,
+        model=model,
+    )

@@ -1,0 +1,33 @@
+"""A :class:`~ddscbf_gp.margins.core.Margin` as plain data and back (the deployable bundle of
+:class:`ddscbf_gp.learned.LearnedDelta` stores it next to its model)."""
+
+from __future__ import annotations
+
+from .core import Margin, MarginKind
+
+__all__ = ["margin_state", "margin_from_state"]
+
+
+def margin_state(m) -> dict:
+    """The margin's numbers as primitives (the breakdown JSON-ready: plain numbers, lists and strings)."""
+    return {
+        "kind": m.kind.value,
+        "global_value": float(m.global_value),
+        "heuristic": bool(m.heuristic),
+        "offset": float(m.offset),
+        "sd_coefficient": float(m.sd_coefficient),
+        "breakdown": m.to_dict()["breakdown"],
+    }
+
+
+def margin_from_state(d: dict, model) -> Margin:
+    """The :class:`Margin` of a :func:`margin_state` dict, for ``model`` (the learner it was computed for)."""
+    return Margin(
+        kind=MarginKind(d["kind"]),
+        global_value=d["global_value"],
+        breakdown=d["breakdown"],
+        heuristic=d["heuristic"],
+        offset=d["offset"],
+        sd_coefficient=d["sd_coefficient"],
+        model=model,
+    )
