@@ -112,6 +112,7 @@ SUBLAYERS = {
     ],
     "margins": ["core", "serialise", "heuristic", "lederer", "paper", "sigma", "compute"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles"],
+    "recording": ["validate", "blueprint", "recorder", "read", "run"],
 }
 
 

@@ -32,7 +32,7 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
         "_true_error",
     ): "evaluation: collect/inspect error of the estimates against the true Δ",
     ("ddscbf_gp/cli.py", "fit"): "evaluation: the fitted Δ̂ against the true Δ on a grid of C",
-    ("ddscbf_gp/recording.py", "record_run"): "evaluation: the true Δ drawn beside Δ̂ in a recording",
+    ("ddscbf_gp/recording/run.py", "record_run"): "evaluation: the true Δ drawn beside Δ̂ in a recording",
     ("reports/stages.py", "learned_stats"): "evaluation: report statistics of Δ̂ against the true Δ",
     ("reports/stages.py", "estimator_stats"): "evaluation: report errors of the estimators",
     ("reports/stages.py", "learning_arrays"): "evaluation: the true Δ in Figs. 1-2",

@@ -266,4 +266,4 @@ def test_only_recording_imports_rerun():
     users = sorted(
         os.path.relpath(p, pkg) for p in pkg.rglob("*.py") if pat.search(p.read_text(encoding="utf-8"))
     )
-    assert users == ["recording.py"]
+    assert users and all(u.startswith("recording" + os.sep) for u in users), users

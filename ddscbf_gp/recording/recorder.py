@@ -1,4 +1,5 @@
-"""Rerun recordings of experiments: safe set, training data, GP field, closed-loop trajectories.
+"""The :class:`Recorder`: one ``.rrd`` file of an experiment — safe set, training data, GP field, closed-loop
+trajectories, curves, text.
 
 This is the only module of ddscbf-gp that imports :mod:`rerun`. A :class:`Recorder` writes one
 ``.rrd`` file that a user opens with ``rerun PATH.rrd``::
@@ -38,119 +39,35 @@ The file is written to a temporary file next to ``path`` and renamed onto ``path
 
 from __future__ import annotations
 
-import hashlib
 import os
-import re
-import subprocess
-import sys
 import weakref
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .colors import DEFAULT_METHOD_COLOR, METHOD_COLORS, method_color  # noqa: F401 - re-exported
-from .errors import ConfigError, DomainError, ShapeError
-
-__all__ = [
-    "METHOD_COLORS",
-    "Recorder",
-    "content_digest",
-    "method_color",
-    "read_entities",
-    "verify_file",
-]
-
-SAFE_SET_COLOR = (230, 230, 230)
-DOMAIN_COLOR = (110, 110, 110)
-EXIT_COLOR = (214, 39, 40)
-TRAINING_COLOR = (200, 200, 200)
-
-_LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
-_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
-_PATH_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
-_ROW_ID = "rerun.controls.RowId"
-# Viridis, 5 anchors; enough for a readable colour scale without matplotlib.
-_VIRIDIS = np.array(
-    [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64
+from ..colors import method_color
+from ..errors import ConfigError, DomainError, ShapeError
+from .blueprint import make_blueprint
+from .validate import (
+    _LEVELS,
+    DOMAIN_COLOR,
+    EXIT_COLOR,
+    SAFE_SET_COLOR,
+    TRAINING_COLOR,
+    _array,
+    _check_entity,
+    _check_name,
+    _colormap,
+    _expect,
+    _finite,
+    _finite_rows,
+    _shade,
 )
 
-
-# --------------------------------------------------------------------------- validation helpers
-
-
-def _array(x: Any, name: str, ndim: int | tuple[int, ...], *, dtype=np.float64) -> np.ndarray:
-    a = np.asarray(x.detach().cpu() if hasattr(x, "detach") else x, dtype=dtype)
-    ndims = (ndim,) if isinstance(ndim, int) else ndim
-    if a.ndim not in ndims:
-        raise ShapeError(f"{name}: got shape {a.shape}, expected {' or '.join(f'{d}-D' for d in ndims)}")
-    return a
-
-
-def _expect(a: np.ndarray, shape: tuple, name: str) -> None:
-    ok = a.ndim == len(shape) and all(e is None or e == s for e, s in zip(shape, a.shape, strict=True))
-    if not ok:
-        exp = "(" + ", ".join("*" if e is None else str(e) for e in shape) + ")"
-        raise ShapeError(f"{name}: got shape {a.shape}, expected {exp}")
-
-
-def _finite(a: np.ndarray, name: str) -> None:
-    if not np.isfinite(a).all():
-        raise DomainError(f"{name}: {int((~np.isfinite(a)).sum())} non-finite entries (NaN or inf)")
-
-
-def _check_name(name: str, what: str) -> str:
-    if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise ConfigError(
-            f"{what} {name!r}: use letters, digits, '_', '-' or '.' (it becomes an entity path part)"
-        )
-    return name
-
-
-def _check_entity(entity: str) -> str:
-    e = entity.strip("/") if isinstance(entity, str) else entity
-    if not isinstance(e, str) or not _PATH_RE.match(e):
-        raise ConfigError(
-            f"entity {entity!r}: expected parts of letters, digits, '_', '-', '.' joined by '/'"
-        )
-    return e
-
-
-def _colormap(
-    values: np.ndarray, lo: float | None = None, hi: float | None = None
-) -> tuple[np.ndarray, float, float]:
-    """Viridis colours ``(N, 3)`` uint8 for ``values (N,)``; non-finite values are grey. Returns colours, lo, hi."""
-    v = np.asarray(values, dtype=np.float64)
-    fin = np.isfinite(v)
-    if lo is None or hi is None:
-        lo = float(v[fin].min()) if fin.any() else 0.0
-        hi = float(v[fin].max()) if fin.any() else 1.0
-    span = hi - lo
-    s = np.zeros_like(v) if span <= 0 else np.clip((np.where(fin, v, lo) - lo) / span, 0.0, 1.0)
-    pos = s * (len(_VIRIDIS) - 1)
-    k = np.minimum(pos.astype(np.int64), len(_VIRIDIS) - 2)
-    w = (pos - k)[:, None]
-    rgb = (1.0 - w) * _VIRIDIS[k] + w * _VIRIDIS[k + 1]
-    rgb[~fin] = 127.0
-    return np.rint(rgb).astype(np.uint8), lo, hi
-
-
-def _shade(rgb: tuple[int, int, int], j: int, m: int) -> list[int]:
-    """Colour ``j`` of ``m`` variations of ``rgb`` (component 0 is ``rgb`` itself, later ones lighter)."""
-    if m <= 1 or j == 0:
-        return list(rgb)
-    f = 0.6 * j / (m - 1)
-    return [int(round(c + f * (255 - c))) for c in rgb]
-
-
-def _finite_rows(xy: np.ndarray) -> np.ndarray:
-    return xy[np.isfinite(xy).all(axis=1)]
-
-
-# --------------------------------------------------------------------------- recorder
+__all__ = ["Recorder"]
 
 
 def _discard(rec: rr.RecordingStream, tmp: str) -> None:
@@ -201,7 +118,7 @@ class Recorder:
             raise ConfigError("recording_id: pass a non-empty string, e.g. f'{experiment}-seed-{seed}'")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        from .provenance import make_temp_file
+        from ..provenance import make_temp_file
 
         fd, tmp = make_temp_file(self.path)
         os.close(fd)
@@ -667,178 +584,4 @@ class Recorder:
     # ------------------------------------------------------------------ viewer layout
 
     def _make_blueprint(self) -> rrb.Blueprint:
-        tabs: list[Any] = []
-        plane = list(self._world) + [
-            f"methods/{m}/{part}" for m in self._methods for part in ("phase", "exits")
-        ]
-        plane += [f"{e}/**" for e in self._world]
-        if plane:
-            tabs.append(
-                rrb.Spatial2DView(name="phase plane", origin="/", contents=[f"+ /{c}" for c in plane])
-            )
-        for m in self._methods:
-            tabs.append(
-                rrb.Vertical(
-                    rrb.TimeSeriesView(name=f"{m}: h(X_t)", origin=f"/methods/{m}/h"),
-                    rrb.TimeSeriesView(name=f"{m}: u(t)", origin=f"/methods/{m}/u"),
-                    name=m,
-                )
-            )
-        if "gp" in self._parts:
-            g = self._gp_entity
-            over = [f"+ /{e}" for e in self._world]
-            views = [
-                rrb.Spatial2DView(name="GP mean", origin="/", contents=[f"+ /{g}/mean", *over]),
-                rrb.Spatial2DView(name="GP band width", origin="/", contents=[f"+ /{g}/band", *over]),
-            ]
-            if "gp_true" in self._parts:
-                views.append(
-                    rrb.Spatial2DView(name="true delta", origin="/", contents=[f"+ /{g}/true_delta", *over])
-                )
-            views.append(rrb.TextDocumentView(name="GP legend", origin=f"/{g}/legend"))
-            tabs.append(rrb.Grid(*views, name="GP field"))
-        for c in self._curves:
-            tabs.append(rrb.TimeSeriesView(name=c, origin=f"/{c}"))
-        if self._text_entities:
-            tabs.append(
-                rrb.TextLogView(name="events", origin="/", contents=[f"+ /{e}" for e in self._text_entities])
-            )
-        if not tabs:
-            return rrb.Blueprint(auto_layout=True, auto_views=True)
-        parts: list[Any] = [rrb.Tabs(*tabs)]
-        timeline = "t" if self._methods else ("index" if self._curves else None)
-        if timeline is not None:
-            parts.append(rrb.TimePanel(timeline=timeline))
-        return rrb.Blueprint(*parts, collapse_panels=False)
-
-
-# --------------------------------------------------------------------------- reading back
-
-
-def _recording_chunks(path: str | os.PathLike):
-    from rerun.chunk import RrdReader
-
-    reader = RrdReader(str(path))
-    recs = reader.recordings()
-    if len(recs) != 1:
-        raise ConfigError(f"{path}: expected one recording, found {len(recs)}")
-    return recs[0], reader.stream(store=recs[0]).to_chunks()
-
-
-def read_entities(path: str | os.PathLike) -> dict[str, int]:
-    """Entity path -> row count of the recording in ``path`` (read with ``rerun.chunk.RrdReader``).
-
-    The count is the number of non-static rows of the entity; an entity with only static data
-    (e.g. the safe set) maps to its number of static rows. Entity paths are as rerun writes them,
-    with a leading ``/`` (e.g. ``"/methods/cbf/h/0"``); ``/__properties`` is included.
-    """
-    _, chunks = _recording_chunks(path)
-    temporal: dict[str, int] = {}
-    static: dict[str, int] = {}
-    for c in chunks:
-        d = static if c.is_static else temporal
-        d[c.entity_path] = d.get(c.entity_path, 0) + c.num_rows
-    out = dict(static)
-    out.update(temporal)
-    return dict(sorted(out.items()))
-
-
-def content_digest(path: str | os.PathLike) -> str:
-    """SHA-256 of the recording's contents, independent of rerun's row ids, chunk ids and chunking.
-
-    Covers the application id, the recording id and, for every row, its entity path, whether it
-    is static, its timeline values and its component values, in logging order. Two files with the
-    same digest show the same data in the viewer. The blueprint (viewer layout) is not included.
-    """
-    entry, chunks = _recording_chunks(path)
-    rows: list[tuple[bytes, str, bool, list]] = []
-    for c in chunks:
-        rb = c.to_record_batch()
-        names = rb.schema.names
-        rid = rb.column(names.index(_ROW_ID)).to_pylist()
-        cols = {n: rb.column(n).to_pylist() for n in names if n != _ROW_ID}
-        keys = sorted(cols)
-        for r in range(rb.num_rows):
-            rows.append((rid[r], c.entity_path, bool(c.is_static), [(k, cols[k][r]) for k in keys]))
-    rows.sort(key=lambda x: x[0])  # row ids increase in logging order
-    h = hashlib.sha256()
-    h.update(repr((entry.application_id, entry.recording_id)).encode())
-    for _, ent, st, vals in rows:
-        h.update(repr((ent, st, vals)).encode())
-    return h.hexdigest()
-
-
-def _rerun_executable() -> str:
-    exe = Path(sys.executable).parent / ("rerun.exe" if os.name == "nt" else "rerun")
-    if exe.exists():
-        return str(exe)
-    import shutil
-
-    found = shutil.which("rerun")
-    if found is None:
-        raise ConfigError("cannot find the `rerun` executable next to the Python interpreter or on PATH")
-    return found
-
-
-def verify_file(path: str | os.PathLike, *, timeout: float = 120.0) -> bool:
-    """Run ``rerun rrd verify PATH`` (the ``rerun`` next to ``sys.executable``); True on exit status 0."""
-    try:
-        res = subprocess.run(
-            [_rerun_executable(), "rrd", "verify", str(path)],
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            check=False,
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-    return res.returncode == 0
-
-
-# -- views of whole runs --------------------------------------------------------------------------------
-
-
-def record_run(run, path, *, max_trajectories: int | None = None) -> Path:
-    """A recording of an :class:`~ddscbf_gp.experiments.ExperimentRun`: safe set, training data, the GP
-    mean and margin band over C, and per method the recorded trajectories with h(t), u(t), exits and fallbacks."""
-    import torch
-
-    exp, system = run.experiment, run.system
-    rid = f"{exp.name}-seed{exp.seed}-noise{exp.noise_scale:g}"
-    box = system.dynamics.domain
-    with Recorder(path, recording_id=rid, name=exp.name) as rec:
-        rec.safe_set(
-            system.barrier.boundary_lines(), domain_box=(np.array(box.low[:2]), np.array(box.high[:2]))
-        )
-        if run.dataset is not None:  # runs of the CBF/SCBF alone collect no data
-            rec.training_points(run.dataset.points.numpy(), run.dataset.estimates.numpy())
-        if run.gp is not None and system.n == 2:
-            grid = system.margin_grid(seed=exp.seed)
-            pred = run.gp.predict(grid)
-            band = run.margin.pointwise(grid) if run.margin is not None else torch.zeros_like(pred.mean)
-            true = system.oracle.delta(grid, system.barrier) if system.oracle is not None else None
-            rec.gp_field(
-                grid.numpy(),
-                pred.mean.numpy(),
-                band.numpy(),
-                true_delta=None if true is None else true.numpy(),
-            )
-        for method, res in run.results.items():
-            if res.paths is None:
-                continue
-            R = res.paths.shape[0] if max_trajectories is None else min(max_trajectories, res.paths.shape[0])
-            steps = np.where(np.isfinite(res.exit_time[:R]), np.round(res.exit_time[:R] / res.dt), -1).astype(
-                int
-            )
-            fb = None if res.fallback_paths is None else res.fallback_paths[:R]
-            rec.trajectories(
-                method, res.paths[:R], res.h_paths[:R], res.u_paths[:R], res.dt, exit_steps=steps, fallback=fb
-            )
-        summary = run.summary()
-        for method, m in summary["methods"].items():
-            rec.text(
-                f"{method}: safe rate {100 * m['safe_rate']:.1f}% (95% CI {100 * m['ci95'][0]:.1f}–{100 * m['ci95'][1]:.1f}%), "
-                f"{m['fallbacks']} QP fallbacks",
-                level="INFO",
-            )
-    return Path(path)
+        return make_blueprint(self)
