@@ -112,6 +112,7 @@ SUBLAYERS = {
     ],
     "margins": ["core", "serialise", "heuristic", "lederer", "paper", "sigma", "compute"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles"],
+    "experiments": ["schema", "results", "steps", "logged", "multi", "run"],
     "recording": ["validate", "blueprint", "recorder", "read", "run"],
 }
 

@@ -110,7 +110,8 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
 
 
 def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
-    from . import ExperimentRun, initial_states, nominal_controller
+    from .results import ExperimentRun
+    from .steps import initial_states, nominal_controller
 
     timings: dict[str, float] = {}
     t = time.perf_counter()
@@ -123,7 +124,7 @@ def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
     nominal = nominal_controller(exp, system)
     x0 = initial_states(exp, system, nominal)
     timings["x0"] = time.perf_counter() - t
-    from . import simulate_methods
+    from .steps import simulate_methods
 
     results = simulate_methods(
         exp,

@@ -188,7 +188,7 @@ def run_multi_experiment(
 ) -> MultiExperimentRun:
     """collect → fit per barrier → closed-loop Monte Carlo of every method (common random numbers)."""
     from ..systems import load_system
-    from . import nominal_controller
+    from .steps import nominal_controller
 
     if record:
         raise ConfigError(
