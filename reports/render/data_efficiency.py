@@ -1,0 +1,107 @@
+"""The data-efficiency study (a Dask sweep): errors and margins against the data size."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from .format import pct
+
+if TYPE_CHECKING:
+    from .report import Report
+
+
+def data_efficiency(rep: Report) -> None:
+    """The data-efficiency study of ``make study`` (a ``ddscbf-gp sweep`` folder), if it has been run."""
+    from .. import study
+
+    st = rep.d.get("study") or {}
+    summ = st.get("summary")
+    if not summ or not summ["rows"]:
+        rep.section(
+            "Data efficiency",
+            [
+                {
+                    "kind": "p",
+                    "text": (
+                        "Not built here: the study is a Dask sweep of its own (`make study`, or `make study STUDY=quick` for the "
+                        "reduced grid; resumable, and `SCHEDULER=tcp://host:8786` runs it on a cluster). Its results are read from "
+                        f"`{st.get('folder', 'reports/out/study')}` by the next `make report`."
+                    ),
+                }
+            ],
+        )
+        return
+    rows = [
+        [
+            r["group"]["experiment"],
+            f"×{r['group']['noise_scale']:g}",
+            "QV" if r["group"]["data.estimator"] == "quadratic_variation" else r["group"]["data.estimator"],
+            r["group"]["gp.margin"],
+            str(r["N"]),
+            str(r["n"]),
+            f"{r['budget']:.0e}",
+            str(r["seeds"]),
+            str(r["K"]),
+            pct(r["scbf"]),
+            pct(r["ddscbf_gp"]),
+            f"{100 * r['gap']:+.1f} [{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}]",
+        ]
+        for r in summ["rows"]
+    ]
+    best = [
+        [
+            b["group"]["experiment"],
+            f"×{b['group']['noise_scale']:g}",
+            "QV" if b["group"]["data.estimator"] == "quadratic_variation" else b["group"]["data.estimator"],
+            b["group"]["gp.margin"],
+            "none ≤ 10⁷" if b["within_1pp"] is None else f"{b['within_1pp']:.0e}",
+            "none ≤ 10⁷" if b["within_3pp"] is None else f"{b['within_3pp']:.0e}",
+        ]
+        for b in summ["budgets"]
+    ]
+    seeds = sorted({r["seeds"] for r in summ["rows"]})
+    blocks = [
+        {
+            "kind": "p",
+            "text": (
+                f"Sweep `{st['name']}` ({st['results']} of {st['tasks']} points finished, code {st['code']}): the safe-rate gap "
+                "DDSCBF-GP − SCBF against the number of one-step transitions N·n (the paper uses 10⁷). Each seed draws its own "
+                f"data, GP and Monte Carlo on common random numbers; the interval is a 95% Student-t interval over the {seeds} "
+                "seeds of the per-seed paired gaps. 'Within x pp' = the whole interval inside ±x pp (equivalence; a large "
+                "positive gap is conservatism, not a match)."
+            ),
+        },
+        rep.figure(
+            "data_efficiency",
+            study.figure(summ),
+            "DDSCBF-GP − SCBF (pp) against N·n, the better N/n split per budget, 95% t-intervals over seeds.",
+        ),
+        {
+            "kind": "table",
+            "id": "table-data-efficiency-budget",
+            "caption": "Smallest budget N·n within 1 pp and 3 pp of SCBF",
+            "header": ["system", "noise", "estimator", "margin", "within 1 pp", "within 3 pp"],
+            "rows": best,
+        },
+        {
+            "kind": "table",
+            "id": "table-data-efficiency",
+            "caption": "Data efficiency: every grid point (means over seeds)",
+            "header": [
+                "system",
+                "noise",
+                "estimator",
+                "margin",
+                "N",
+                "n",
+                "N·n",
+                "seeds",
+                "K",
+                "SCBF",
+                "DDSCBF-GP",
+                "gap pp [95% CI]",
+            ],
+            "rows": rows,
+        },
+    ]
+    rep.section("Data efficiency", blocks)
