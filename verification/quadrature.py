@@ -25,17 +25,6 @@ def hermite_rule(d: int, k: int | None = None, dtype=torch.float64) -> tuple[tor
     return torch.as_tensor(nodes, dtype=dtype), torch.as_tensor(weights, dtype=dtype)
 
 
-def expected_h_after_step(
-    system, x: torch.Tensor, u: torch.Tensor, tau: float, *, k: int | None = None
-) -> torch.Tensor:
-    """``E h(X_τ)`` after one EM step from each row of ``x (B, n)`` under ``u (B, p)``: ``(B,)``."""
-    nodes, weights = hermite_rule(system.d, k, x.dtype)
-    xi = nodes.unsqueeze(0).expand(x.shape[0], -1, -1)
-    nxt = system.sampler().step_draws(x, u, tau, xi)
-    B, K, n = nxt.shape
-    return (system.barrier.value(nxt.reshape(B * K, n)).reshape(B, K) * weights).sum(-1)
-
-
 def moments_after_step(
     system, x: torch.Tensor, u: torch.Tensor, tau: float, *, k: int | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:

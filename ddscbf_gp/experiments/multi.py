@@ -13,7 +13,6 @@ so all M uniform bounds hold together with probability ≥ 1 − δ.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 
@@ -218,49 +217,3 @@ def run_multi_experiment(
 
 def _flags(hexstr: str, K: int) -> np.ndarray:
     return np.unpackbits(np.frombuffer(bytes.fromhex(hexstr), dtype=np.uint8))[:K].astype(bool)
-
-
-def merge_summaries(summaries: list[dict]) -> dict:
-    """One summary from per-method summaries of the same experiment (run as separate processes, e.g. one per
-    method): the methods are joined and ``diff_vs_scbf`` is recomputed from the per-trajectory safe flags,
-    which pair up because x0 and the Brownian paths depend only on the seed (common random numbers).
-
-    Raises :class:`ConfigError` when the summaries differ in anything but ``methods``.
-    """
-    if not summaries:
-        raise ConfigError("summaries: got none; give the per-method summaries to merge")
-
-    def key(s):
-        cfg = dict(s["config"])
-        cfg.pop("methods", None)
-        return json.dumps(cfg, sort_keys=True, default=str)
-
-    if len({key(s) for s in summaries}) != 1:
-        raise ConfigError(
-            "summaries: they come from different experiment configs (besides methods); merge runs of one config only"
-        )
-    out = dict(summaries[0])
-    out["methods"], out["models"], out["timings"] = {}, {}, {}
-    for s in summaries:
-        dup = set(s["methods"]) & set(out["methods"])
-        if dup:
-            raise ConfigError(f"summaries: method(s) {sorted(dup)} appear twice; give each method once")
-        out["methods"].update(s["methods"])
-        out["models"].update(s.get("models", {}))
-        out["timings"].update({f"{k}": v for k, v in s.get("timings", {}).items() if k.startswith("mc:")})
-    out["seconds"] = float(sum(s["seconds"] for s in summaries))
-    ref = out["methods"].get("scbf")
-    for rec in out["methods"].values():
-        K = rec["trajectories"]
-        rec["diff_vs_scbf"] = (
-            None
-            if ref is None
-            else list(paired_difference(_flags(rec["safe_flags"], K), _flags(ref["safe_flags"], K)))
-        )
-    out["config"] = dict(out["config"], methods=list(out["methods"]))
-    out["merged_from"] = len(summaries)
-    return out
-
-
-def safe_rates(run: MultiExperimentRun) -> dict[str, float]:
-    return {m: float(np.mean(r.safe)) for m, r in run.results.items()}

@@ -143,11 +143,5 @@ def nominal(ctx: Context):
     return nominal_controller(ctx.experiment, ctx.system)
 
 
-def wilson_upper(k: int, n: int, confidence: float) -> float:
-    from ddscbf_gp.stats import wilson
-
-    return wilson(k, n, confidence).hi
-
-
 def sqrt2pi() -> float:
     return math.sqrt(2 / math.pi)
