@@ -229,21 +229,7 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
                     "jitter": post.jitter,
                 }
             )
-            model: GPModel | SparseGPModel = GPModel(
-                posterior=post,
-                kernel_name=kernel,
-                mean_kind=mean,
-                x_low=x_low,
-                x_width=x_width,
-                y_offset=y_offset,
-                y_scale=y_scale,
-                additional_noise=add,
-                N=N,
-                data_hash=h,
-                fit_seconds=time.perf_counter() - t0,
-                fit_info=info,
-                jitter_escalations=post.escalations,
-            )
+            cls: type[GPModel] | type[SparseGPModel] = GPModel
         else:
             post, add, info, mod, lik = fit_sparse(
                 Z,
@@ -261,20 +247,21 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
                 seed=int(seed),
                 optimizer=optimizer,
             )
-            model = SparseGPModel(
-                posterior=post,
-                kernel_name=kernel,
-                mean_kind=mean,
-                x_low=x_low,
-                x_width=x_width,
-                y_offset=y_offset,
-                y_scale=y_scale,
-                additional_noise=add,
-                N=N,
-                data_hash=h,
-                fit_seconds=time.perf_counter() - t0,
-                fit_info=info,
-                jitter_escalations=post.escalations,
-            )
+            cls = SparseGPModel
+    model = cls(
+        posterior=post,
+        kernel_name=kernel,
+        mean_kind=mean,
+        x_low=x_low,
+        x_width=x_width,
+        y_offset=y_offset,
+        y_scale=y_scale,
+        additional_noise=add,
+        N=N,
+        data_hash=h,
+        fit_seconds=time.perf_counter() - t0,
+        fit_info=info,
+        jitter_escalations=post.escalations,
+    )
     model._gp_module, model._gp_likelihood = mod, lik
     return model
