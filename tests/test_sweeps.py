@@ -290,6 +290,7 @@ def test_study_summary_t_interval_and_smallest_budget():
     from scipy import stats as sps
 
     from reports.render import Report
+    from reports.render.data_efficiency import data_efficiency
     from reports.study import summarise
 
     # 10³: far safer than SCBF (a conservative margin), which a one-sided rule would count as "within"
@@ -305,7 +306,7 @@ def test_study_summary_t_interval_and_smallest_budget():
     # a defect that pools the wrong way (e.g. the best seed only) would put 1 pp at 10⁴: it is not
     assert row["lo"] < -0.01
     rep = Report({"units": {}, "study": {"name": "t", "tasks": 9, "results": 9, "code": "x", "summary": s}})
-    rep.data_efficiency()
+    data_efficiency(rep)
     sec = rep.sections[-1]
     assert sec["title"] == "Data efficiency" and "data_efficiency" in rep.figures
     assert [blk["id"] for blk in sec["blocks"] if blk["kind"] == "table"] == [
