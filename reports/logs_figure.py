@@ -1,7 +1,7 @@
 """Issue 14 figure outside the report: logged states over C beside the uniform margin m(x) and |Δ − Δ̂|.
 
 ``python -m reports.logs_figure [--transitions M] [--target sigma|delta] [--out FILE.png]``: the same figure as
-the report's logs section (:func:`reports.logs_report.figure` of :func:`reports.logs_stage.figure_arrays`).
+the report's logs section (:func:`reports.render.logs.figure` of :func:`reports.logs_stage.figure_arrays`).
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "logs_margin_density.png
 def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.systems import load_system
 
-    from .logs_report import figure
     from .logs_stage import figure_arrays, fit, logs_experiment
+    from .render.logs import figure
 
     ap = argparse.ArgumentParser(prog="python -m reports.logs_figure")
     ap.add_argument("--transitions", type=int, default=10_000)

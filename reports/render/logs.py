@@ -11,7 +11,7 @@ import io
 
 import numpy as np
 
-from .logs_stage import unflag
+from ..logs_stage import unflag
 
 SOURCE = {"rollouts": "logs (rollouts)", "algorithm1": "Algorithm 1 (resets)"}
 
@@ -55,7 +55,7 @@ def figure(arr: dict) -> bytes:
 
 
 def section(report) -> None:
-    """Append the section to ``report`` (a :class:`reports.render.Report`)."""
+    """Append the section to ``report`` (a :class:`reports.render.report.Report`)."""
     from ddscbf_gp.stats import paired_difference
 
     units = {k.split("/", 1)[1]: v for k, v in report.units.items() if k.startswith("logs/")}
