@@ -43,11 +43,14 @@ SIZES = {
         "sweep_trajectories": None,
         "verify_quick": False,
         # issue 14: (noise scale, data source, transition counts, targets) of the logs stage, K = 1000
+        # (Δ- and Σ-mode coincide for the pendulum's rank-one b and constant ∇²h: both only where the issue asks)
         "logs": (
-            (10.0, "rollouts", (1_000, 10_000, 100_000, 1_000_000), ("sigma", "delta")),
-            (10.0, "algorithm1", (1_000, 10_000, 100_000), ("sigma", "delta")),
-            (1.0, "rollouts", (10_000, 100_000), ("sigma", "delta")),
-            (1.0, "algorithm1", (10_000,), ("sigma", "delta")),
+            (10.0, "rollouts", (10_000, 100_000), ("sigma", "delta")),
+            (10.0, "rollouts", (1_000, 1_000_000), ("sigma",)),
+            (10.0, "algorithm1", (10_000,), ("sigma", "delta")),
+            (10.0, "algorithm1", (1_000, 100_000), ("delta",)),
+            (1.0, "rollouts", (10_000,), ("sigma", "delta")),
+            (1.0, "algorithm1", (10_000,), ("delta",)),
         ),
         "logs_trajectories": 1000,
     },

@@ -87,8 +87,8 @@ def section(report) -> None:
                         f"{r['max_excess']:.3g}",
                         f"{r['coverage_2sd']:.2f}",
                         f"{r['margin_mean']:.3g}",
-                        f"{100 * (v.get('reach') or {}).get('fraction_in_occupied_cells', float('nan')):.0f}%"
-                        if v.get("reach")
+                        f"{100 * v['reach']['fraction_in_occupied_cells']:.0f}%"
+                        if "fraction_in_occupied_cells" in (v.get("reach") or {})
                         else "—",
                     ]
                 )
