@@ -681,7 +681,10 @@ def run(
     if json_path:
         atomic_write_json(json_path, summary)
     if record:
-        from .recording import record_run
+        if hasattr(result, "filters"):  # several barriers (experiments/multi.py)
+            from .recording_multi import record_multi_run as record_run
+        else:
+            from .recording import record_run
 
         record_run(result, record)
         console.print(f"recording → {record}  (open with `rerun {record}`)")

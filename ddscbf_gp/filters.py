@@ -21,6 +21,7 @@ the fallback is counted (``Action.fallback``).
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -100,6 +101,10 @@ class FilterConfig:
     qp: str = "exact"
     margin_scope: str = "pointwise"  # or "global"
     R: tuple | None = None
+    slack: str = (
+        "none"  # or "elastic": the always-feasible slack QP of the multi-barrier filter (multifilter.py)
+    )
+    slack_weight: float = 1e4  # ρ₁ of the elastic penalty ρ₁1ᵀs + ½|s|² (above the largest multiplier)
 
     def __post_init__(self) -> None:
         try:
@@ -114,9 +119,17 @@ class FilterConfig:
             raise ConfigError(f"qp: got {self.qp!r}, expected 'exact', 'piqp' or 'cvxpy'")
         if self.margin_scope not in ("pointwise", "global"):
             raise ConfigError(f"margin_scope: got {self.margin_scope!r}, expected 'pointwise' or 'global'")
+        if self.slack not in ("none", "elastic"):
+            raise ConfigError(f"filter.slack: got {self.slack!r}, expected 'none' or 'elastic'")
+        w = self.slack_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w > 0):
+            raise ConfigError(
+                f"filter.slack_weight: got {w!r}, the slack penalty must be a finite number > 0"
+            )
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("mode", "alpha", "epsilon", "qp", "margin_scope", "R")}
+        keys = ("mode", "alpha", "epsilon", "qp", "margin_scope", "R", "slack", "slack_weight")
+        return {k: getattr(self, k) for k in keys}
 
 
 class SafetyFilter:
@@ -227,6 +240,11 @@ def make_filter(
         m = Method(method)
     except ValueError:
         raise ConfigError(f"method: got {method!r}, expected one of {', '.join(METHODS)}") from None
+    if config.slack != "none":
+        raise ConfigError(
+            f"filter.slack: {config.slack!r} is for systems with several barriers (barriers=[...]); "
+            "a single-barrier filter falls back fail-closed, use slack = 'none'"
+        )
     if m is Method.CBF:
         fn = zero_delta
     elif m is Method.SCBF:

@@ -2,8 +2,8 @@
 
 Stages (each a set of cached units, see :mod:`reports.stages`): ``pinned`` (the three pinned
 experiments, with the data of Figs 1–3 and the recordings), ``sweep`` (noise ×3, ×10), ``estimators``
-(the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check). ``--only record``
-computes what the recordings need (pinned, verify) and writes only reports/out/recordings/;
+(the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check), ``obstacles`` (the multi-barrier experiment). ``--only record``
+computes what the recordings need (pinned, verify, obstacles) and writes only reports/out/recordings/;
 ``--only report`` (the default) builds everything and writes report.html, report.md, results/,
 figures/ and recordings/. A finished unit is reused unless ``--fresh``; the outputs are written
 atomically, so an interrupted build resumes where it stopped.
@@ -25,9 +25,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from .cache import Unit, code_version
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("pinned", "sweep", "estimators", "verify")
+STAGES = ("pinned", "sweep", "estimators", "verify", "obstacles")
 ONLY = (*STAGES, "record", "report")
-NEEDS = {"record": ("pinned", "verify"), "report": STAGES}
+NEEDS = {"record": ("pinned", "verify", "obstacles"), "report": STAGES}
 SEED = 0
 SWEEP = {"pendulum": (3.0, 10.0), "polynomial-s010": (3.0, 10.0)}
 LEARNING_AXIS = {"pendulum": 0, "polynomial-s010": 1}  # Δ depends on θ (pendulum) and on x₂ (polynomial)
@@ -35,6 +35,7 @@ PORTRAIT = ("polynomial-s010",)
 ESTIMATOR_RUNS = ("pendulum", "polynomial-s010")
 VERIFY = ("pendulum", "polynomial-s010")
 RRD_TRAJECTORIES = 20
+OBSTACLES = "obstacles"  # the multi-barrier experiment (issue 15): reports/obstacles_*.py
 SIZES = {
     "full": {"trajectories": None, "overrides": {}, "sweep_trajectories": None, "verify_quick": False},
     "quick": {
@@ -54,6 +55,7 @@ COST = {
     "sweep": 15,
     "estimators": 15,
     "verify": 10,
+    "obstacles": 150,
 }
 
 console = Console(stderr=True, highlight=False)
@@ -108,6 +110,9 @@ def plan(size: str) -> list[dict]:
                     "methods": ["scbf", "ddscbf-nn", "ddscbf-gp"],
                 },
             )
+    base = load_experiment(OBSTACLES)
+    over = {"trajectories": sz["trajectories"] or base.trajectories, **sz["overrides"]}
+    add("obstacles", OBSTACLES, OBSTACLES, over, rrd=RRD_TRAJECTORIES)
     for name in VERIFY:
         for check in REGISTRY:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
@@ -261,7 +266,7 @@ def write_recordings(out: Path, cache_dir: Path, specs: list[dict], payloads: di
 
     written = []
     for s in specs:
-        if s["stage"] == "pinned" and s.get("rrd"):
+        if s["stage"] in ("pinned", "obstacles") and s.get("rrd"):
             u = Unit(cache_dir, s)
             if u.rrd.is_file():
                 dest = out / "recordings" / f"{s['id']}.rrd"
@@ -318,9 +323,9 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     sz = SIZES[size]
     K = sz["trajectories"] or max(e["trajectories"] for e in exps.values())
     arrays = {
-        f"pinned/{s['id']}": Unit(cache_dir, s).arrays()
+        f"{s['stage']}/{s['id']}": Unit(cache_dir, s).arrays()
         for s in specs
-        if s["stage"] == "pinned" and f"pinned/{s['id']}" in payloads
+        if s["stage"] in ("pinned", "obstacles") and f"{s['stage']}/{s['id']}" in payloads
     }
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)
     study_dir = cache_dir.parent / "study"

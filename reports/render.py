@@ -1038,6 +1038,11 @@ class Report:
             blocks.append({"kind": "ul", "items": warns[:30]})
         self.section("Timings and environment", blocks)
 
+    def obstacles(self) -> None:
+        from . import obstacles_section  # several barriers (issue 15)
+
+        obstacles_section.add(self)
+
     def build(self) -> Report:
         for part in (
             self.setup,
@@ -1046,6 +1051,7 @@ class Report:
             self.tables,
             self.sweep,
             self.data_efficiency,
+            self.obstacles,
             self.estimators,
             self.verification,
             self.timings,

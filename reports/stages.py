@@ -263,7 +263,19 @@ def _verify(spec: dict, unit: Unit):
     return {"check": res.to_dict(), "doc": " ".join(doc.split()), "experiment": spec["experiment"]}, None
 
 
-COMPUTE = {"pinned": _pinned, "sweep": _sweep, "estimators": _estimators, "verify": _verify}
+def _obstacles(spec: dict, unit: Unit):
+    from .obstacles_stage import compute  # several barriers (issue 15)
+
+    return compute(spec, unit)
+
+
+COMPUTE = {
+    "pinned": _pinned,
+    "sweep": _sweep,
+    "estimators": _estimators,
+    "verify": _verify,
+    "obstacles": _obstacles,
+}
 
 
 def init_worker(threads: int = 1) -> None:

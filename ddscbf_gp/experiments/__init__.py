@@ -481,6 +481,10 @@ def run_experiment(
     Trajectory logs (``data.source`` ``rollouts``/``log``), Σ-mode (``gp.target = "sigma"``) and a
     saved Σ ``model`` (skips collection and fitting) run through :func:`.logged.run_logged`.
     """
+    if model is None and exp.data.source == "algorithm1" and load_system(exp.system).barriers:
+        from .multi import run_multi_experiment  # several barriers (Δ- or Σ-mode): experiments/multi.py
+
+        return run_multi_experiment(exp, record=record, progress=progress)
     if model is not None or exp.data.source != "algorithm1" or exp.gp.target != "delta":
         from .logged import run_logged
 

@@ -127,13 +127,20 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
     specs, domain, d = system.barriers, system.dynamics.domain, exp.data
     kinds = [k for k, m in (("gp", "ddscbf-gp"), ("mlp", "ddscbf-nn")) if m in methods]
     out: dict = {"summary": {}}
+    if (
+        "gp" in kinds and exp.gp.target == "sigma"
+    ):  # one Σ model for every barrier (experiments/multi_sigma.py)
+        from .multi_sigma import fit_sigma_barrier_terms
+
+        out["ddscbf-gp"], out["summary"] = fit_sigma_barrier_terms(exp, system)
+        kinds.remove("gp")
     if not kinds:
         return out
     n_gp = len(specs) + sum(s.degree == 2 for s in specs)
     delta = exp.gp.delta / n_gp  # union bound over the M = n_gp uniform GP bounds
     cfg = exp.collect_config()
     X = system.barrier.sample(d.points, make_generator(exp.seed), h_min=d.h_min, method=d.design)
-    grid = system.barrier.dense_points(2000, seed=exp.seed)
+    grid = system.margin_grid(seed=exp.seed)
     datasets = [
         collect(_sub_system(system, s.barrier(domain)), cfg, estimator=d.estimator, points=X) for s in specs
     ]
@@ -179,21 +186,22 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
             )
             out["summary"][f"{method}:{spec.name}"] = info
         out[method] = terms
-    out["summary"]["confidence_delta_each"] = delta
+        if kind == "gp":
+            out["summary"]["confidence_delta_each"] = delta
     return out
 
 
 def run_multi_experiment(
-    exp, *, system: System | None = None, record: int = 0, progress: bool = False, elastic: bool = False
+    exp, *, system: System | None = None, record: int = 0, progress: bool = False, elastic: bool | None = None
 ) -> MultiExperimentRun:
-    """collect → fit per barrier → closed-loop Monte Carlo of every method (common random numbers)."""
+    """collect → fit per barrier → closed-loop Monte Carlo of every method (common random numbers).
+
+    ``record``: keep the full paths of the first ``record`` trajectories per method (for recordings and
+    figures). ``elastic``: the slack QP (default: ``exp.filter.slack == 'elastic'``).
+    """
     from ..systems import load_system
     from . import nominal_controller
 
-    if record:
-        raise ConfigError(
-            "record: rerun recordings of multi-barrier experiments are not implemented; run without --record"
-        )
     timings: dict[str, float] = {}
     t = time.perf_counter()
     system = system or load_system(exp.system, noise_scale=exp.noise_scale)
@@ -208,9 +216,17 @@ def run_multi_experiment(
     for method in exp.methods:
         t = time.perf_counter()
         filt = make_multi_filter(
-            method, system, nominal, exp.filter, learned=models.get(method), elastic=elastic
+            method,
+            system,
+            nominal,
+            exp.filter,
+            learned=models.get(method),
+            elastic=exp.filter.slack == "elastic" if elastic is None else elastic,
+            slack_weight=exp.filter.slack_weight,
         )
-        results[method] = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed)
+        results[method] = rollout(
+            system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record
+        )
         filters[method] = filt
         timings[f"mc:{method}"] = time.perf_counter() - t
     return MultiExperimentRun(exp, system, models, x0, results, filters, timings)

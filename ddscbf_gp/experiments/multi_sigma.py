@@ -1,0 +1,111 @@
+"""Several barriers from one barrier-agnostic Σ model (``[gp] target = "sigma"``): fit once, serve every h_j and ψ_j.
+
+One exact GP per entry of Σ = b bᵀ (:mod:`ddscbf_gp.learners.sigma`), fitted once on Algorithm-1
+replicates at points of the composite safe set C, gives for every barrier
+
+    Δ̂_h(x) = ½ tr(Σ̂(x) ∇²h(x)),    |Δ_h − Δ̂_h| ≤ ½ Σ_kl |∇²h_kl(x)| m_kl(x),
+
+and, for a relative-degree-2 barrier, the Itô term of the learned auxiliary function
+ψ̂ = L_f h + Δ̂_h − m̄_h + α₁h (a known function once Σ̂ is fixed) as ``½ tr(Σ̂ ∇²ψ̂)`` with ∇²ψ̂ by
+autograd through Σ̂'s mean, and the same per-entry bound with the weights |∇²ψ̂_kl|.
+
+Why this and not one Δ-GP per barrier (:func:`ddscbf_gp.experiments.multi.fit_barrier_models`):
+(1) the barrier's known curvature ∇²h enters analytically, so the GP learns only the unknown Σ(x) —
+on ``obstacles`` a smooth bump in p_x — instead of Δ_h, which for an exponential speed face varies as
+e^{k(v−1)} (a factor e^{2k·v_box} ≈ 3000 across C) and needs a short length scale, i.e. a large posterior
+SD between 200 points in ℝ⁴; the margin then also scales with |∇²h|, vanishing away from the face;
+(2) the uniform guarantee: the E per-entry Lederer bounds hold together with probability ≥ 1 − δ
+(union bound, δ/E each), and on that one event the bound above holds for *every* barrier and every ψ̂
+simultaneously — no further split over the m barriers, and no second, noisier ψ dataset.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..barrier import Barrier
+from ..learners.sigma import fit_sigma, sigma_cells_replicates
+from ..margins import compute_margin
+from ..multifilter import BarrierTerms
+from ..systems import System
+
+__all__ = ["fit_sigma_barrier_terms"]
+
+
+def _psi_function(spec, f, delta_mean, mbar: float):
+    """ψ̂(x) = ∇h·f + Δ̂_h(x) − m̄_h + α₁h, differentiable in x (``delta_mean`` differentiable)."""
+
+    def psi(x):
+        with torch.enable_grad():
+            xr = x if x.requires_grad else x.detach().clone().requires_grad_(True)
+            grad = (
+                spec.grad(xr)
+                if spec.grad is not None
+                else torch.autograd.grad(spec.h(xr).sum(), xr, create_graph=True)[0]
+            )
+            out = (grad * f(xr)).sum(-1) + delta_mean(xr) - mbar + spec.alpha1 * spec.h(xr)
+        return out if x.requires_grad else out.detach()
+
+    return psi
+
+
+def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms:
+    from ..filters import learned_delta
+
+    first = learned_delta(model_h, margin_h, scope=scope)
+    mbar = 0.0 if margin_h is None else float(margin_h.global_value)
+    second = None
+    if model_psi is not None:
+        pair = learned_delta(model_psi, margin_psi, scope=scope)
+        second = lambda x, psi: pair(x)  # noqa: E731
+    return BarrierTerms(first=first, psi_delta=lambda x: model_h.mean(x) - mbar, second=second)
+
+
+def fit_sigma_barrier_terms(exp, system: System) -> tuple[list[BarrierTerms], dict]:
+    """``([BarrierTerms per barrier], summary)`` for ``ddscbf-gp`` from one Σ model (see the module docstring).
+
+    Margins (``exp.gp.margin``) take their sup over :meth:`System.margin_grid` — for h_j and ψ̂_j alike, so
+    each entry's Lederer bound (its τ is chosen on that grid) is one event shared by every barrier;
+    ``scope`` is ``exp.filter.margin_scope``.
+    """
+    g, domain = exp.gp, system.dynamics.domain
+    cells = sigma_cells_replicates(system, exp.collect_config(), structure=g.noise_structure)
+    sm = fit_sigma(
+        cells,
+        system_spec=system.spec(),
+        kernel=g.kernel,
+        restarts=g.restarts,
+        noise=g.noise_model,
+        seed=exp.seed,
+    )
+    grid = system.margin_grid(seed=exp.seed)
+    f = system.dynamics.f
+
+    def margin(model, pts):
+        return compute_margin(
+            g.margin, model, grid=pts, domain=domain, delta=g.delta, beta=g.beta, epsilon=g.epsilon
+        )
+
+    terms, summary = [], {}
+    for spec in system.barriers:
+        model_h = sm.for_barrier(spec.barrier(domain))
+        margin_h = margin(model_h, grid)
+        info = {"margin_h": margin_h.global_value}
+        model_psi = margin_psi = None
+        if spec.degree == 2:
+            mbar = float(margin_h.global_value)
+            psi = _psi_function(spec, f, model_h.mean, mbar)
+            model_psi = sm.for_barrier(Barrier(psi, domain=domain, name=f"{spec.name}.psi"))
+            margin_psi = margin(model_psi, grid)  # the same grid: each entry's τ, hence its event, is shared
+            info["margin_psi"] = margin_psi.global_value
+        terms.append(_terms(model_h, margin_h, model_psi, margin_psi, exp.filter.margin_scope))
+        summary[f"ddscbf-gp:{spec.name}"] = info
+    learned = len(sm.learned)
+    summary["target"] = "sigma"
+    summary["sigma_fit"] = {
+        k: sm.fit_info[k]
+        for k in ("learned_entries", "structural_zero_entries", "fit_seconds", "transitions")
+    }
+    summary["confidence_delta_each"] = g.delta / max(1, learned)
+    summary["union_bound"] = f"{learned} Σ entries at δ/{learned} each; holds for every barrier and ψ̂ at once"
+    return terms, summary
