@@ -115,8 +115,8 @@ class FilterConfig:
             raise ConfigError(f"alpha: got {self.alpha}, the class-K gain α must be > 0 (e.g. alpha=0.1)")
         if self.epsilon < 0:
             raise ConfigError(f"epsilon: got {self.epsilon}, must be ≥ 0")
-        if self.qp not in ("exact", "piqp", "cvxpy"):
-            raise ConfigError(f"qp: got {self.qp!r}, expected 'exact', 'piqp' or 'cvxpy'")
+        if self.qp not in ("exact", "piqp", "cvxpy", "enum"):
+            raise ConfigError(f"qp: got {self.qp!r}, expected 'exact', 'piqp', 'cvxpy' or 'enum'")
         if self.margin_scope not in ("pointwise", "global"):
             raise ConfigError(f"margin_scope: got {self.margin_scope!r}, expected 'pointwise' or 'global'")
         if self.slack not in ("none", "elastic"):

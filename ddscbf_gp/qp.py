@@ -706,6 +706,10 @@ def make_solver(name: str, *, R=None, lo, hi, tol: float = 1e-9) -> QPSolver:
         lo, hi: ``(p,)`` finite input bounds, ``lo < hi`` (tensors or sequences).
         tol: tolerance of the active-set flags in the result.
     """
+    if name == "enum":  # batched active-set enumeration for small p and k (qp_enum.py)
+        from .qp_enum import EnumSolver
+
+        return EnumSolver(R=R, lo=lo, hi=hi, tol=tol)
     if name not in _BACKENDS:
         raise ConfigError(f"name: unknown QP backend {name!r}; choose one of {sorted(_BACKENDS)}")
     return _BACKENDS[name](R=R, lo=lo, hi=hi, tol=tol)
