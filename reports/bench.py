@@ -737,7 +737,8 @@ def bench_multi_constraint(sz: Sizes) -> dict:
     """Stage 9: closed-loop cost per state of the m-constraint PIQP filter (m = 1, 2, 5) against the exact m = 1 path.
 
     The ``obstacles`` system with the CBF terms (no learning): m = 1 is disc 1 (relative degree 2), m = 2 both
-    discs, m = 5 both discs and three affine speed faces |v_i| ≤ 1; the exact path solves the same m = 1 problem.
+    discs, m = 5 both discs and three affine speed faces |v_i| ≤ 1; the exact path solves the same m = 1 problem;
+    ``enum`` is the batched active-set enumeration (:mod:`ddscbf_gp.qp_enum`, no loop over states).
     """
     import dataclasses
 
@@ -759,11 +760,26 @@ def bench_multi_constraint(sz: Sizes) -> dict:
         "per_state_us": {},
         "timing": {},
     }
+    # one fixed set of mid-course states (the nominal law, noise-free, after 1 s) for the split per step
+    mid = rollout(
+        full,
+        lambda x: full.dynamics.inputs.clip(full.nominal(x)),
+        x0,
+        dt=0.01,
+        horizon=1.0,
+        seed=0,
+        noise=False,
+    )
+    X = torch.as_tensor(mid.final_state)
+    out["split_us"] = {}
     for label, m, qp in (
         ("exact_m1", 1, "exact"),
         ("piqp_m1", 1, "piqp"),
         ("piqp_m2", 2, "piqp"),
         ("piqp_m5", 5, "piqp"),
+        ("enum_m1", 1, "enum"),
+        ("enum_m2", 2, "enum"),
+        ("enum_m5", 5, "enum"),
     ):
         specs = pool[:m]
         system = dataclasses.replace(
@@ -777,10 +793,27 @@ def bench_multi_constraint(sz: Sizes) -> dict:
         )
         out["timing"][label] = stats
         out["per_state_us"][label] = stats["median"] / (K * steps) * 1e6
+        # the same step split in its parts, on the fixed states X: constraints (autograd, ψ) and the QP alone
+        u_nom = system.dynamics.inputs.clip(system.nominal(X))
+        st_c, (a, c) = timed(lambda filt=filt: filt.constraints(X), repeats=sz.repeats, warmup=1)
+        st_q, res = timed(
+            lambda filt=filt, a=a, c=c, u_nom=u_nom: filt.solver.solve(u_nom, a, c),
+            repeats=sz.repeats,
+            warmup=1,
+        )
+        out["split_us"][label] = {
+            "constraints": st_c["median"] / X.shape[0] * 1e6,
+            "qp": st_q["median"] / X.shape[0] * 1e6,
+            "fallback_share": float(res.fallback.double().mean()),
+            "active_constraints_mean": float(res.active.sum(-1).double().mean()),
+        }
     out["ratio_to_exact_m1"] = {
         k: v / out["per_state_us"]["exact_m1"] for k, v in out["per_state_us"].items()
     }
-    out["note"] = "per state = one trajectory step (constraints by autograd, the QP, the Euler–Maruyama step)"
+    out["note"] = (
+        "per state = one trajectory step (constraints by autograd, the QP, the Euler–Maruyama step); split_us: "
+        "the constraint build and the QP alone on one fixed set of mid-course states (the nominal law after 1 s)"
+    )
     return out
 
 

@@ -114,7 +114,11 @@ def test_quick_bench_writes_complete_json(tmp_path):
         _positive_finite(w["wall_seconds"], "sweep.wall_seconds")
     _positive_finite(sw["speedup"], "sweep.speedup")
     mc = d["multi_constraint"]
-    assert set(mc["per_state_us"]) == {"exact_m1", "piqp_m1", "piqp_m2", "piqp_m5"}
+    labels = {"exact_m1", "piqp_m1", "piqp_m2", "piqp_m5", "enum_m1", "enum_m2", "enum_m5"}
+    assert set(mc["per_state_us"]) == labels and set(mc["split_us"]) == labels
+    for k, v in mc["split_us"].items():
+        _positive_finite(v["constraints"], f"multi_constraint.split_us.{k}.constraints")
+        _positive_finite(v["qp"], f"multi_constraint.split_us.{k}.qp")
     for k, v in mc["per_state_us"].items():
         _positive_finite(v, f"multi_constraint.per_state_us.{k}")
     assert mc["ratio_to_exact_m1"]["exact_m1"] == 1.0

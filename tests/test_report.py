@@ -23,6 +23,7 @@ SECTIONS = (
     "Tables I and II",
     "Noise sweep",
     "Data efficiency",
+    "Several barriers: obstacles",
     "Estimators",
     "Verification",
     "Timings",
@@ -36,11 +37,19 @@ TABLES = (
     "table-estimator-effect",
     "table-2x2",
     "table-verification",
+    "table-obstacles",
+    "table-obstacles-constraints",
     "table-stage-times",
     "table-unit-times",
     "table-environment",
 )
-FIGURES = ("fig1_pendulum_learning", "fig2_polynomial-s010_learning", "fig3_phase_portraits", "noise_sweep")
+FIGURES = (
+    "fig1_pendulum_learning",
+    "fig2_polynomial-s010_learning",
+    "fig3_phase_portraits",
+    "noise_sweep",
+    "obstacles_portrait",
+)
 CHECKS = (
     "lln_l1",
     "estimator_bias",
@@ -198,6 +207,24 @@ def test_tables_one_and_two_match_results_json(report):
         assert data["summary"]["methods"]["scbf"]["trajectories"] == 100  # the quick size
 
 
+def test_obstacles_table_matches_results_json(report):
+    """Every number of the obstacles table is the one in results/obstacles-obstacles.json (all four methods)."""
+    out, tables = report["out"], report["page"].tables
+    header, *rows = tables["table-obstacles"]
+    assert len(rows) == 4
+    seen = set()
+    for row in rows:
+        for attrs, text in row[1:]:
+            if "data-src" in attrs:
+                file, path = attrs["data-src"].split("#")
+                assert file == "obstacles-obstacles.json"
+                data = json.loads((out / "results" / file).read_text())
+                assert text == fmt(lookup(data, path), attrs["data-fmt"]), (file, path, text)
+                seen.add(path)
+    for m in ("cbf", "scbf", "ddscbf-nn", "ddscbf-gp"):
+        assert f"summary.methods.{m}.ci95" in seen and f"summary.methods.{m}.diff_vs_scbf" in seen
+
+
 def test_size_results_and_recordings_recorded(report):
     out = report["out"]
     assert json.loads((out / "results" / "index.json").read_text())["size"] == "quick"
@@ -209,6 +236,7 @@ def test_size_results_and_recordings_recorded(report):
         "polynomial-s015",
         "verification-pendulum",
         "verification-polynomial-s010",
+        "obstacles",
     ):
         assert (out / "recordings" / f"{name}.rrd").stat().st_size > 1000
 

@@ -24,12 +24,61 @@ from __future__ import annotations
 import torch
 
 from ..barrier import Barrier
-from ..learners.sigma import fit_sigma, sigma_cells_replicates
+from ..learners.sigma import SigmaDelta, fit_sigma, sigma_cells_replicates
 from ..margins import compute_margin
 from ..multifilter import BarrierTerms
 from ..systems import System
 
 __all__ = ["fit_sigma_barrier_terms"]
+
+
+class _SharedSigma:
+    """A :class:`~ddscbf_gp.learners.sigma.SigmaModel` whose ``predict(x)`` is computed once per state batch and
+    shared by every barrier's :class:`~ddscbf_gp.learners.sigma.SigmaDelta` (the filter evaluates all m
+    constraints at the same ``x`` object; an in-place change of ``x`` bumps its version and recomputes)."""
+
+    def __init__(self, sigma):
+        self._sigma = sigma
+        self._cache = None
+
+    def __getattr__(self, name):
+        return getattr(self._sigma, name)
+
+    def predict(self, x):
+        c = self._cache
+        if c is not None and c[0] is x and c[1] == x._version:
+            return c[2]
+        out = self._sigma.predict(x)
+        self._cache = (x, x._version, out)
+        return out
+
+
+def _rebind(first, model, grid):
+    """The margin of another barrier from the per-entry bounds of ``first`` (the same τ, β and event per entry):
+    ``½ Σ_kl |∇²h_kl| (offset_kl + coef_kl s_kl(x))``, its sup over ``grid`` as the global value."""
+    import dataclasses
+
+    m = dataclasses.replace(first, model=model, global_value=0.0)
+    g = float(m.pointwise(grid).max())
+    sd = float(model.predict(grid).sd.max())
+    return dataclasses.replace(m, global_value=g, breakdown={**first.breakdown, "total": g, "sd_max": sd})
+
+
+def _sparse_mean(model):
+    """Differentiable Δ̂_h(x) = Σ_e w_e(x) μ_e(x) over the entries whose weight is not zero at every state of x
+    (a disc's ∇²h touches only the two position entries: 2 of 10 GP means on ψ̂'s autograd path)."""
+
+    def mean(x):
+        w = model.weights(x)
+        used = (w != 0).any(0).tolist()
+        out = torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
+        for i, u in enumerate(used):
+            gp = model.sigma.models[i]
+            if u and gp is not None:
+                out = out + w[:, i] * gp.mean(x)
+        return out
+
+    return mean
 
 
 def _psi_function(spec, f, delta_mean, mbar: float):
@@ -58,7 +107,8 @@ def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms
     if model_psi is not None:
         pair = learned_delta(model_psi, margin_psi, scope=scope)
         second = lambda x, psi: pair(x)  # noqa: E731
-    return BarrierTerms(first=first, psi_delta=lambda x: model_h.mean(x) - mbar, second=second)
+    delta_mean = _sparse_mean(model_h)
+    return BarrierTerms(first=first, psi_delta=lambda x: delta_mean(x) - mbar, second=second)
 
 
 def fit_sigma_barrier_terms(exp, system: System) -> tuple[list[BarrierTerms], dict]:
@@ -78,24 +128,32 @@ def fit_sigma_barrier_terms(exp, system: System) -> tuple[list[BarrierTerms], di
         noise=g.noise_model,
         seed=exp.seed,
     )
+    shared = _SharedSigma(sm)
     grid = system.margin_grid(seed=exp.seed)
     f = system.dynamics.f
+    first: list = []
 
     def margin(model, pts):
-        return compute_margin(
+        if (
+            first and g.margin == "lederer"
+        ):  # per-entry bounds do not depend on the barrier: compute them once
+            return _rebind(first[0], model, pts)
+        out = compute_margin(
             g.margin, model, grid=pts, domain=domain, delta=g.delta, beta=g.beta, epsilon=g.epsilon
         )
+        first.append(out)
+        return out
 
     terms, summary = [], {}
     for spec in system.barriers:
-        model_h = sm.for_barrier(spec.barrier(domain))
+        model_h = SigmaDelta(shared, spec.barrier(domain))
         margin_h = margin(model_h, grid)
         info = {"margin_h": margin_h.global_value}
         model_psi = margin_psi = None
         if spec.degree == 2:
             mbar = float(margin_h.global_value)
-            psi = _psi_function(spec, f, model_h.mean, mbar)
-            model_psi = sm.for_barrier(Barrier(psi, domain=domain, name=f"{spec.name}.psi"))
+            psi = _psi_function(spec, f, _sparse_mean(model_h), mbar)
+            model_psi = SigmaDelta(shared, Barrier(psi, domain=domain, name=f"{spec.name}.psi"))
             margin_psi = margin(model_psi, grid)  # the same grid: each entry's τ, hence its event, is shared
             info["margin_psi"] = margin_psi.global_value
         terms.append(_terms(model_h, margin_h, model_psi, margin_psi, exp.filter.margin_scope))
