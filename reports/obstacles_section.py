@@ -41,6 +41,58 @@ def sentences(s: dict) -> list[str]:
     return out
 
 
+def study_blocks(rep) -> list[dict]:
+    """The options table of ``python -m reports.obstacles_study`` (Σ vs Δ models × margins), when it has been run."""
+    import json
+    from pathlib import Path
+
+    folder = (rep.d.get("study") or {}).get("folder")
+    path = Path(folder).parent / "obstacles_study.json" if folder else None
+    if path is None or not path.is_file():
+        return []
+    st = json.loads(path.read_text())
+    rows = [
+        [
+            f"{v['target']} / {v['margin']}",
+            fmt(v["safe_rate"], "pct"),
+            fmt(v["ci95"], "ci"),
+            fmt(v["diff_vs_scbf"], "pp"),
+            ", ".join(
+                f"{k.split(':', 1)[1]} {m['margin_h']:.2g}"
+                for k, m in v["margins"].items()
+                if m.get("margin_h")
+            ),
+        ]
+        for v in st["variants"]
+    ]
+    K = st["variants"][0]["trajectories"] if st["variants"] else 0
+    return [
+        {
+            "kind": "p",
+            "text": (
+                "Which model of the Itô terms (`python -m reports.obstacles_study`, read from "
+                f"`{path.name}`): DDSCBF-GP refitted per variant on the same data sizes, K = {K}, the same initial states "
+                f"and Brownian paths; SCBF {fmt(st['baselines']['scbf']['safe_rate'], 'pct')}, CBF "
+                f"{fmt(st['baselines']['cbf']['safe_rate'], 'pct')}. `none` (no margin) separates the learned mean's error "
+                "from the margin's conservatism."
+            ),
+        },
+        {
+            "kind": "table",
+            "id": "table-obstacles-options",
+            "caption": "DDSCBF-GP variants on obstacles: model (Σ or Δ per barrier) / margin",
+            "header": [
+                "model / margin",
+                "safe rate",
+                "95% CI",
+                "Δ vs SCBF [95% CI]",
+                "global margin per barrier",
+            ],
+            "rows": rows,
+        },
+    ]
+
+
 def add(rep) -> None:
     u = rep.unit("obstacles", "obstacles")
     if u is None:
@@ -158,6 +210,7 @@ def add(rep) -> None:
                 + ".",
             }
         )
+    blocks += study_blocks(rep)
     arr = rep.d["arrays"].get("obstacles/obstacles")
     if arr and "paths_nominal" in arr:
         from . import obstacles_figure

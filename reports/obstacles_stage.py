@@ -73,7 +73,7 @@ def compute(spec: dict, unit) -> tuple[dict, dict]:
     arrays["box"] = np.array([system.dynamics.domain.low[:2], system.dynamics.domain.high[:2]], dtype=float)
     payload = {
         "summary": summary,
-        "noise_free": noise_free(run, int(spec.get("noise_free", 200))),
+        "noise_free": noise_free(run, int(spec.get("noise_free", 100))),
         "portrait": R,
     }
     return payload, arrays
