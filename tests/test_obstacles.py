@@ -26,8 +26,9 @@ def sigma_fit():
 
     exp = load_experiment("obstacles").with_overrides(**SMALL)
     system = load_system(exp.system, noise_scale=exp.noise_scale)
-    terms, summary = fit_sigma_barrier_terms(exp, system)
-    return exp, system, terms, summary
+    learners: list = []
+    terms, summary = fit_sigma_barrier_terms(exp, system, learners=learners)
+    return exp, system, terms, summary, learners
 
 
 def _excess(system, exp, terms, scale: float) -> dict[str, float]:
@@ -54,7 +55,7 @@ def test_sigma_margin_covers_every_barrier_and_psi_uniformly(sigma_fit):
     Seeded (seed 0). False-failure probability ≤ δ = 0.05 by the union bound (the event that every entry's
     bound holds); the margins are conservative, the measured excess is far below 0.
     """
-    exp, system, terms, _ = sigma_fit
+    exp, system, terms, _, _ = sigma_fit
     full = _excess(system, exp, terms, 1.0)
     assert len(full) == 8
     assert max(full.values()) <= 0, full
@@ -64,7 +65,7 @@ def test_sigma_margin_covers_every_barrier_and_psi_uniformly(sigma_fit):
 
 def test_sigma_summary_states_one_union_bound(sigma_fit):
     """The Σ path splits δ over the learned entries once (not over barriers): confidence_delta_each = δ/E."""
-    exp, system, _, summary = sigma_fit
+    exp, system, _, summary, _ = sigma_fit
     E = len(summary["sigma_fit"]["learned_entries"])
     assert E == 10 and summary["target"] == "sigma"
     assert summary["confidence_delta_each"] == pytest.approx(exp.gp.delta / E)
@@ -163,3 +164,21 @@ def test_cli_run_obstacles_with_record(tmp_path):
     assert (tmp_path / "o.rrd").stat().st_size > 0
     s = json.loads((tmp_path / "o.json").read_text())
     assert set(s["methods"]) == {"cbf", "scbf"} and "first_violated" in s["methods"]["cbf"]
+
+
+def test_psi_hessian_closed_form_matches_autograd(sigma_fit):
+    """The closed-form ∇²ψ̂ of the Σ path (RBF GP-mean Hessians, experiments/multi_sigma.py) equals autograd's
+    double backward through ψ̂ to 1e-9 at 300 states. Catches a dropped chain-rule factor 1/x_width² or a wrong
+    sign of the −D term (errors of the size of ∇²μ itself)."""
+    from ddscbf_gp.barrier import Barrier
+
+    exp, system, terms, _, learners = sigma_fit
+    filt = make_multi_filter("ddscbf-gp", system, nominal_controller(exp, system), exp.filter, learned=terms)
+    x = system.barrier.sample(300, torch.Generator().manual_seed(3))
+    for spec, t, (_, model) in zip(system.barriers, terms, learners, strict=True):
+        if spec.degree != 2:
+            continue
+        psi = filt.psi(spec, t)
+        fast = model.barrier.hessian(x)
+        auto = Barrier(psi, domain=system.dynamics.domain).autograd(x).hess
+        assert float((fast - auto).abs().max()) <= 1e-9 * (1 + float(auto.abs().max()))

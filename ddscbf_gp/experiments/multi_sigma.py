@@ -81,6 +81,60 @@ def _sparse_mean(model):
     return mean
 
 
+def _rbf_mean_hessian(gp, x):
+    """``∇²μ(x) (B, n, n)`` of an exact RBF GP's posterior mean in closed form, or None for other models.
+
+    ``μ(x) = y_off + y_scale (c + Σ_i α_i s² e^{−½|D^{½}(z − Z_i)|²})`` with ``z = (x − x_low)/x_width`` and
+    ``D = diag(ℓ⁻²)``: ``∇²_z k_i = k_i (D d_i d_iᵀ D − D)``, ``d_i = z − Z_i``, and ``∇²_x = W ∇²_z W``,
+    ``W = diag(1/x_width)``. One pass over the (B, N) kernel instead of n double-backward passes.
+    """
+    post = getattr(gp, "_post", None)
+    if post is None or getattr(post, "kind", None) != "rbf" or not hasattr(post, "alpha"):
+        return None
+    z = gp._to_z(x.to(torch.float64))
+    inv_l2 = post.lengthscale.to(z) ** -2  # (n,)
+    d = (z.unsqueeze(1) - post.Z.to(z).unsqueeze(0)) * inv_l2  # (B, N, n) = D d_i
+    k = post.outputscale * torch.exp(-0.5 * (d * d / inv_l2).sum(-1))  # (B, N)
+    ka = k * post.alpha.to(z)  # (B, N)
+    Hz = torch.einsum("bn,bni,bnj->bij", ka, d, d) - ka.sum(-1)[:, None, None] * torch.diag(inv_l2)
+    w = 1.0 / gp.x_width.to(z)
+    return (gp.y_scale * Hz * w[:, None] * w[None, :]).to(x.dtype)
+
+
+def _psi_hessian(spec, f, model):
+    """``∇²ψ̂ (B, n, n)``: autograd on ``∇h·f + α₁h`` (no learner in it) plus ``Σ_e w_e ∇²μ_e`` in closed form,
+    valid when ∇²h is constant (w constant, e.g. a disc); None when that does not apply (autograd then)."""
+    H0 = spec.hessian
+    if H0 is None:
+        return None
+
+    def cheap(x):
+        grad = (
+            spec.grad(x)
+            if spec.grad is not None
+            else torch.autograd.grad(spec.h(x).sum(), x, create_graph=True)[0]
+        )
+        return (grad * f(x)).sum(-1) + spec.alpha1 * spec.h(x)
+
+    cheap_bar = Barrier(cheap, domain=model.barrier.domain, name=f"{spec.name}.psi0")
+
+    def hess(x):
+        w = model.weights(x)
+        if not bool((w == w[:1]).all()):  # ∇²h varies with x: its derivatives enter ∇²Δ̂_h
+            return None
+        out = cheap_bar.autograd(x).hess
+        for i, used in enumerate((w[0] != 0).tolist()):
+            gp = model.sigma.models[i]
+            if used and gp is not None:
+                Hi = _rbf_mean_hessian(gp, x)
+                if Hi is None:
+                    return None
+                out = out + w[0, i] * Hi
+        return out
+
+    return hess
+
+
 def _psi_function(spec, f, delta_mean, mbar: float):
     """ψ̂(x) = ∇h·f + Δ̂_h(x) − m̄_h + α₁h, differentiable in x (``delta_mean`` differentiable)."""
 
@@ -111,8 +165,12 @@ def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms
     return BarrierTerms(first=first, psi_delta=lambda x: delta_mean(x) - mbar, second=second)
 
 
-def fit_sigma_barrier_terms(exp, system: System) -> tuple[list[BarrierTerms], dict]:
+def fit_sigma_barrier_terms(
+    exp, system: System, *, learners: list | None = None
+) -> tuple[list[BarrierTerms], dict]:
     """``([BarrierTerms per barrier], summary)`` for ``ddscbf-gp`` from one Σ model (see the module docstring).
+
+    ``learners``: if a list is given, ``(Δ̂_h learner, Δ̂_ψ̂ learner or None)`` per barrier is appended to it.
 
     Margins (``exp.gp.margin``) take their sup over :meth:`System.margin_grid` — for h_j and ψ̂_j alike, so
     each entry's Lederer bound (its τ is chosen on that grid) is one event shared by every barrier;
@@ -153,10 +211,20 @@ def fit_sigma_barrier_terms(exp, system: System) -> tuple[list[BarrierTerms], di
         if spec.degree == 2:
             mbar = float(margin_h.global_value)
             psi = _psi_function(spec, f, _sparse_mean(model_h), mbar)
-            model_psi = SigmaDelta(shared, Barrier(psi, domain=domain, name=f"{spec.name}.psi"))
+            fast, auto = _psi_hessian(spec, f, model_h), Barrier(psi, domain=domain, name=f"{spec.name}.psi")
+
+            def psi_hess(x, fast=fast, auto=auto):
+                H = None if fast is None else fast(x)
+                return auto.autograd(x).hess if H is None else H
+
+            model_psi = SigmaDelta(
+                shared, Barrier(psi, domain=domain, hessian=psi_hess, name=f"{spec.name}.psi")
+            )
             margin_psi = margin(model_psi, grid)  # the same grid: each entry's τ, hence its event, is shared
             info["margin_psi"] = margin_psi.global_value
         terms.append(_terms(model_h, margin_h, model_psi, margin_psi, exp.filter.margin_scope))
+        if learners is not None:
+            learners.append((model_h, model_psi))
         summary[f"ddscbf-gp:{spec.name}"] = info
     learned = len(sm.learned)
     summary["target"] = "sigma"
