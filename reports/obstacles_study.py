@@ -1,6 +1,6 @@
 """Issue 15 study: which model of the Itô terms makes DDSCBF-GP on ``obstacles`` match the oracle SCBF.
 
-``python -m reports.obstacles_study [--trajectories K] [--out FILE]``
+``python -m reports.obstacles_study [--trajectories K] [--out FILE] [--quick]``
 
 Variants of DDSCBF-GP, each with its own fit and a closed-loop Monte Carlo on the experiment's initial
 states and Brownian paths (common random numbers, so the paired difference to SCBF uses per-trajectory
@@ -45,9 +45,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--trajectories", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument(
+        "--quick", action="store_true", help="small data (60 points × 4000 draws, 1 restart): a smoke test"
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    base = load_experiment("obstacles").with_overrides(trajectories=args.trajectories)
+    small = {"data.points": 60, "data.draws": 4000, "gp.restarts": 1} if args.quick else {}
+    base = load_experiment("obstacles").with_overrides(trajectories=args.trajectories, **small)
     t = time.perf_counter()
     ref_run = run_multi_experiment(base.with_overrides(methods=("cbf", "scbf")))
     ref = ref_run.results["scbf"]
