@@ -739,6 +739,13 @@ def bench_multi_constraint(sz: Sizes) -> dict:
     The ``obstacles`` system with the CBF terms (no learning): m = 1 is disc 1 (relative degree 2), m = 2 both
     discs, m = 5 both discs and three affine speed faces |v_i| ≤ 1; the exact path solves the same m = 1 problem;
     ``enum`` is the batched active-set enumeration (:mod:`ddscbf_gp.qp_enum`, no loop over states).
+
+    Why PIQP at m = 5 is cheaper per state than at m = 2 (measured on the fixed states of ``split_us``: the
+    constraint build is 1.3–2.5 µs for every m, the QP is the rest): PIQP's interior-point iteration count.
+    On 300 of those states the mean iterations were 16.8 (m = 1), 23.9 (m = 2) and 14.1 (m = 5): at m ≤ 2 the
+    disc constraints are far from active (median slack ≈ 36 at the saturated u_nom) and the tight duality-gap
+    tolerance (1e-14) takes many iterations to drive their multipliers to zero; at m = 5 a speed face is
+    active at u_nom (mean 1.18 active constraints at the solution), which centres the problem.
     """
     import dataclasses
 

@@ -182,3 +182,29 @@ def test_psi_hessian_closed_form_matches_autograd(sigma_fit):
         fast = model.barrier.hessian(x)
         auto = Barrier(psi, domain=system.dynamics.domain).autograd(x).hess
         assert float((fast - auto).abs().max()) <= 1e-9 * (1 + float(auto.abs().max()))
+
+
+@pytest.mark.parametrize(
+    "line, key",
+    [
+        ('slack = "soft"', "filter.slack: got 'soft'"),
+        ("slack_weight = -3.0", "filter.slack_weight: got -3.0"),
+    ],
+)
+def test_cli_bad_slack_is_one_error_line(tmp_path, line, key):
+    """A bad slack setting in the TOML: exit ≠ 0, exactly one ``error:`` line naming the key, no traceback."""
+    toml = (ROOT / "ddscbf_gp/experiments/obstacles.toml").read_text()
+    toml = (
+        toml.replace('slack = "none"', line)
+        if "slack =" in line
+        else toml.replace("slack_weight = 1e4", line)
+    )
+    (tmp_path / "bad.toml").write_text(toml)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ddscbf_gp.cli", "run", str(tmp_path / "bad.toml")],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0 and "Traceback" not in out
+    errors = [ln for ln in out.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and key in errors[0], out[-1000:]
