@@ -220,7 +220,7 @@ def add(rep) -> None:
                 "obstacles_portrait",
                 obstacles_figure.portrait(arr),
                 f"obstacles: the first {u['portrait']} trajectories per method in the x–y plane under noise (coloured), the "
-                "noise-free nominal PD law from the same starts (grey, dashed: it runs through the discs), discs in black, goal ★, "
+                "noise-free nominal PD law from the same starts (grey, dashed, mostly hidden under them), discs in black, goal ★, "
                 "red × where a trajectory left C.",
             )
         )
