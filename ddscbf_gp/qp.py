@@ -697,11 +697,18 @@ class CvxpySolver(_PerStateSolver):
 _BACKENDS: dict[str, type[_Solver]] = {"exact": ExactSolver, "piqp": PiqpSolver, "cvxpy": CvxpySolver}
 
 
+def register_backend(name: str, cls: type[_Solver]) -> None:
+    """Add a solver class under ``name`` for :func:`make_solver` (``qp_enum`` registers ``"enum"``: it is
+    built on this module's classes, so it sits one layer above and registers itself when imported)."""
+    _BACKENDS[name] = cls
+
+
 def make_solver(name: str, *, R=None, lo, hi, tol: float = 1e-9) -> QPSolver:
     """Build a filter-QP solver.
 
     Args:
-        name: ``"exact"`` (batched closed form; k = 1, diagonal R), ``"piqp"`` or ``"cvxpy"`` (reference).
+        name: ``"exact"`` (batched closed form; k = 1, diagonal R), ``"piqp"``, ``"cvxpy"`` (reference) or a
+            registered backend (``"enum"``, :mod:`ddscbf_gp.qp_enum`, once imported — the filters import it).
         R: ``(p, p)`` symmetric positive-definite weight; identity if ``None``.
         lo, hi: ``(p,)`` finite input bounds, ``lo < hi`` (tensors or sequences).
         tol: tolerance of the active-set flags in the result.

@@ -2,9 +2,10 @@
 
 Stages (each a set of cached units, see :mod:`reports.stages`): ``pinned`` (the three pinned
 experiments, with the data of Figs 1–3 and the recordings), ``sweep`` (noise ×3, ×10), ``estimators``
-(the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check), ``logs`` (DDSCBF-GP from
-trajectory logs and Algorithm-1 data at equal transition counts, Δ- and Σ-mode, :mod:`reports.logs_stage`). ``--only record``
-computes what the recordings need (pinned, verify) and writes only reports/out/recordings/;
+(the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check), ``obstacles`` (the
+multi-barrier experiment), ``logs`` (DDSCBF-GP from trajectory logs and Algorithm-1 data at equal transition
+counts, Δ- and Σ-mode, :mod:`reports.logs_stage`). ``--only record``
+computes what the recordings need (pinned, verify, obstacles) and writes only reports/out/recordings/;
 ``--only report`` (the default) builds everything and writes report.html, report.md, results/,
 figures/ and recordings/. A finished unit is reused unless ``--fresh``; the outputs are written
 atomically, so an interrupted build resumes where it stopped.
@@ -26,9 +27,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from .cache import Unit, code_version
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("pinned", "sweep", "estimators", "verify", "logs")
+STAGES = ("pinned", "sweep", "estimators", "verify", "obstacles", "logs")
 ONLY = (*STAGES, "record", "report")
-NEEDS = {"record": ("pinned", "verify"), "report": STAGES}
+NEEDS = {"record": ("pinned", "verify", "obstacles"), "report": STAGES}
 SEED = 0
 SWEEP = {"pendulum": (3.0, 10.0), "polynomial-s010": (3.0, 10.0)}
 LEARNING_AXIS = {"pendulum": 0, "polynomial-s010": 1}  # Δ depends on θ (pendulum) and on x₂ (polynomial)
@@ -36,6 +37,7 @@ PORTRAIT = ("polynomial-s010",)
 ESTIMATOR_RUNS = ("pendulum", "polynomial-s010")
 VERIFY = ("pendulum", "polynomial-s010")
 RRD_TRAJECTORIES = 20
+OBSTACLES = "obstacles"  # the multi-barrier experiment (issue 15): reports/obstacles_*.py
 SIZES = {
     "full": {
         "trajectories": None,
@@ -74,6 +76,7 @@ COST = {
     "sweep": 15,
     "estimators": 15,
     "verify": 10,
+    "obstacles": 150,
     "logs": 15,
 }
 
@@ -130,6 +133,9 @@ def plan(size: str) -> list[dict]:
                     "methods": ["scbf", "ddscbf-nn", "ddscbf-gp"],
                 },
             )
+    base = load_experiment(OBSTACLES)
+    over = {"trajectories": sz["trajectories"] or base.trajectories, **sz["overrides"]}
+    add("obstacles", OBSTACLES, OBSTACLES, over, rrd=RRD_TRAJECTORIES)
     for name in VERIFY:
         for check in REGISTRY:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
@@ -330,7 +336,7 @@ def write_recordings(out: Path, cache_dir: Path, specs: list[dict], payloads: di
 
     written = []
     for s in specs:
-        if s["stage"] == "pinned" and s.get("rrd"):
+        if s["stage"] in ("pinned", "obstacles") and s.get("rrd"):
             u = Unit(cache_dir, s)
             if u.rrd.is_file():
                 dest = out / "recordings" / f"{s['id']}.rrd"
@@ -389,7 +395,7 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     arrays = {
         f"{s['stage']}/{s['id']}": Unit(cache_dir, s).arrays()
         for s in specs
-        if (s["stage"] == "pinned" or (s["stage"] == "logs" and s.get("figure")))
+        if (s["stage"] in ("pinned", "obstacles") or (s["stage"] == "logs" and s.get("figure")))
         and f"{s['stage']}/{s['id']}" in payloads
     }
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)

@@ -281,7 +281,20 @@ def _logs(spec: dict, unit: Unit):
     return logs_stage.learned_run(exp, figure=spec.get("figure", False))
 
 
-COMPUTE = {"pinned": _pinned, "sweep": _sweep, "estimators": _estimators, "verify": _verify, "logs": _logs}
+def _obstacles(spec: dict, unit: Unit):
+    from .obstacles_stage import compute  # several barriers (issue 15)
+
+    return compute(spec, unit)
+
+
+COMPUTE = {
+    "pinned": _pinned,
+    "sweep": _sweep,
+    "estimators": _estimators,
+    "verify": _verify,
+    "obstacles": _obstacles,
+    "logs": _logs,
+}
 
 
 def init_worker(threads: int = 1) -> None:

@@ -82,6 +82,7 @@ LAYERS = [
     "learners",
     "margins",
     "qp",
+    "qp_enum",
     "filters",
     "learned",
     "shield",
@@ -113,8 +114,8 @@ SUBLAYERS = {
     ],
     "margins": ["core", "serialise", "heuristic", "lederer", "paper", "sigma", "compute"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles"],
-    "experiments": ["schema", "results", "steps", "logged", "multi", "run"],
-    "recording": ["validate", "blueprint", "recorder", "read", "run"],
+    "experiments": ["schema", "results", "steps", "logged", "multi_sigma", "multi", "run"],
+    "recording": ["validate", "blueprint", "recorder", "read", "run", "multi"],
 }
 
 
