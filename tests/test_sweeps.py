@@ -130,8 +130,8 @@ def _children(pid: int) -> list:
 @pytest.mark.slow
 def test_interrupt_and_killed_worker_then_resume_recomputes_only_missing(tmp_path):
     sweep = write_sweep(
-        tmp_path, noise=(1.0, 2.0, 3.0), replicates=2, extra={"trajectories": 150, "horizon": 1.5}
-    )
+        tmp_path, noise=(1.0, 2.0, 3.0), replicates=2, extra={"trajectories": 600, "horizon": 3.0}
+    )  # ~3 s a point: a missed first Ctrl-C still leaves the sweep running for the second
     out = tmp_path / "out"
     # 1) SIGKILL one worker mid-sweep: Dask reschedules its task; the sweep still finishes every point.
     killed_out = tmp_path / "killed"
@@ -167,8 +167,17 @@ def test_interrupt_and_killed_worker_then_resume_recomputes_only_missing(tmp_pat
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / "results").glob("*.json")):
         time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=120)
+    # One SIGINT was once missed on a quiet machine (the sweep then finished all 6 points and exited 0; it
+    # passed on rerun): press Ctrl-C again, as a user would, while the client is still running.
+    for _ in range(5):
+        proc.send_signal(signal.SIGINT)
+        try:
+            stdout, stderr = proc.communicate(timeout=8.0)  # a handled Ctrl-C exits in ~1-2 s
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    else:
+        stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stdout + stderr
     assert "Traceback" not in stdout + stderr and "--resume" in stdout
     kept = {p.name: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
