@@ -128,10 +128,16 @@ def _children(pid: int) -> list:
 
 
 @pytest.mark.slow
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT to its default disposition and unblocked (as in an interactive shell)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def test_interrupt_and_killed_worker_then_resume_recomputes_only_missing(tmp_path):
     sweep = write_sweep(
-        tmp_path, noise=(1.0, 2.0, 3.0), replicates=2, extra={"trajectories": 600, "horizon": 3.0}
-    )  # ~3 s a point: a missed first Ctrl-C still leaves the sweep running for the second
+        tmp_path, noise=(1.0, 2.0, 3.0), replicates=2, extra={"trajectories": 150, "horizon": 1.5}
+    )
     out = tmp_path / "out"
     # 1) SIGKILL one worker mid-sweep: Dask reschedules its task; the sweep still finishes every point.
     killed_out = tmp_path / "killed"
@@ -156,29 +162,24 @@ def test_interrupt_and_killed_worker_then_resume_recomputes_only_missing(tmp_pat
     assert proc.returncode == 0, stdout + stderr
     assert len(list((killed_out / "results").glob("*.json"))) == 6
 
-    # 2) Ctrl-C (SIGINT) of the client after the first point: exit 130, finished points kept.
+    # 2) Ctrl-C (SIGINT) of the client after the first point: exit 130, finished points kept. The child gets
+    # the default SIGINT disposition: a test run started in the background (`make test &`, nohup) ignores
+    # SIGINT, children inherit SIG_IGN and Python then installs no KeyboardInterrupt handler.
     proc = subprocess.Popen(
         [*CLI, "sweep", str(sweep), "--out", str(out), "--workers", "1"],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_default_sigint,
     )
     deadline = time.time() + 120
     while time.time() < deadline and not list((out / "results").glob("*.json")):
         time.sleep(0.1)
-    # One SIGINT was once missed on a quiet machine (the sweep then finished all 6 points and exited 0; it
-    # passed on rerun): press Ctrl-C again, as a user would, while the client is still running.
-    for _ in range(5):
-        proc.send_signal(signal.SIGINT)
-        try:
-            stdout, stderr = proc.communicate(timeout=8.0)  # a handled Ctrl-C exits in ~1-2 s
-            break
-        except subprocess.TimeoutExpired:
-            continue
-    else:
-        stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stdout + stderr
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    state = f"parent SIGINT handler {signal.getsignal(signal.SIGINT)}, blocked {signal.pthread_sigmask(signal.SIG_BLOCK, [])}"
+    assert proc.returncode == 130, stdout + stderr + state
     assert "Traceback" not in stdout + stderr and "--resume" in stdout
     kept = {p.name: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
     assert 1 <= len(kept) < 6
