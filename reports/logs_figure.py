@@ -35,8 +35,8 @@ def main(argv: list[str] | None = None) -> int:
         trajectories=1,
     )
     system = load_system(exp.system, noise_scale=exp.noise_scale)
-    learner, margin, _ = fit(exp, system)
-    arr = figure_arrays(exp, system, learner, margin)
+    learner, margin, _, log = fit(exp, system)
+    arr = figure_arrays(log, system, learner, margin)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_bytes(figure(arr))
     excess = float(torch.nan_to_num(torch.as_tensor(arr["fig_error"] - arr["fig_margin"]), nan=-1e300).max())

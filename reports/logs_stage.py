@@ -82,21 +82,22 @@ def baselines(exp) -> dict:
 
 
 def fit(exp, system):
-    """``(learner, margin, info)``: Algorithm-1 Δ-mode through the pinned pipeline, everything else through
-    :func:`ddscbf_gp.experiments.logged.fit_logged`."""
+    """``(learner, margin, info, log)``: Algorithm-1 Δ-mode through the pinned pipeline, everything else through
+    :func:`ddscbf_gp.experiments.logged.fit_logged`; ``log`` is the :class:`TransitionLog` fitted on (``None``
+    for Algorithm-1 data), so the figure reuses it instead of collecting it again."""
     if exp.data.source == "algorithm1" and exp.gp.target == "delta":
         from ddscbf_gp.data import collect
         from ddscbf_gp.experiments import fit_gp_model
 
         ds = collect(system, exp.collect_config(), estimator=exp.data.estimator)
         gp, margin = fit_gp_model(exp, system, ds)
-        return gp, margin, {"transitions": exp.data.points * exp.data.draws, "points": exp.data.points}
+        return gp, margin, {"transitions": exp.data.points * exp.data.draws, "points": exp.data.points}, None
     from ddscbf_gp.experiments.logged import fit_logged
 
     learner, margin, data, info = fit_logged(exp, system)
     if exp.data.source == "algorithm1":
         info["transitions"] = exp.data.points * exp.data.draws
-    return learner, margin, info
+    return learner, margin, info, data
 
 
 def learned_run(exp, *, margins=MARGINS, figure: bool = False) -> tuple[dict, dict]:
@@ -106,7 +107,7 @@ def learned_run(exp, *, margins=MARGINS, figure: bool = False) -> tuple[dict, di
 
     system, nominal, x0 = _setup(exp)
     t0 = time.perf_counter()
-    learner, margin0, info = fit(exp, system)
+    learner, margin0, info, log = fit(exp, system)
     fit_s = time.perf_counter() - t0
     grid = system.barrier.grid(100)
     true = system.oracle.delta(grid, system.barrier)  # evaluation only (README, "The oracle rule")
@@ -152,15 +153,14 @@ def learned_run(exp, *, margins=MARGINS, figure: bool = False) -> tuple[dict, di
         "fit_seconds": fit_s,
         "runs": rows,
     }
-    arrays = figure_arrays(exp, system, learner, margin0) if figure else {}
+    arrays = figure_arrays(log, system, learner, margin0) if figure and log is not None else {}
     return payload, arrays
 
 
-def figure_arrays(exp, system, learner, margin) -> dict[str, np.ndarray]:
-    """Grids of C for the figure: transitions per cell of the log, the margin m(x) and |Δ − Δ̂|."""
-    from ddscbf_gp.experiments.logged import collect_log
-
-    log = collect_log(exp, system)
+def figure_arrays(log, system, learner, margin) -> dict[str, np.ndarray]:
+    """Grids of the figure over X (``FIGURE_CELLS`` per axis, n = 2): ``fig_counts (G, G)`` transitions of ``log``
+    per cell, ``fig_margin``/``fig_error (G, G)`` m(x) and |Δ − Δ̂| at the cell centres (NaN outside C),
+    ``fig_x``/``fig_y (G,)`` the centres."""
     tr = log.transitions(system)
     low, high = system.dynamics.domain.tensors(dtype=torch.float64)
     G = FIGURE_CELLS

@@ -255,3 +255,37 @@ def test_second_build_reuses_the_cache(report):
     assert (out / "report.html").read_text() == report["html"]
     assert (out / "report.md").read_text() == report["md"]
     assert {p.name: p.read_bytes() for p in (out / "results").glob("*.json")} == results
+
+
+def test_logs_table_matches_results_json(report):
+    """Each row of the logs table is recomputed from results/logs-*.json: the safe rate from the unit's flags and
+    the paired difference from those flags and the baselines' SCBF flags (a row paired with the wrong unit, or a
+    rate not from its flags, fails)."""
+    from ddscbf_gp.stats import paired_difference
+    from reports.logs_stage import unflag
+
+    out, tables = report["out"], report["page"].tables
+    header, *rows = tables["table-logs"]
+    base = json.loads((out / "results" / "logs-x10-baselines.json").read_text())
+    scbf = unflag(base["methods"]["scbf"]["safe"])
+    units = [json.loads(p.read_text()) for p in (out / "results").glob("logs-x10-*.json")]
+    want = {}
+    for u in units:
+        for r in u.get("runs", []) if "source" in u else []:
+            safe = unflag(r["safe"])
+            assert abs(safe.mean() - r["safe_rate"]) < 1e-12
+            d = paired_difference(safe, scbf)
+            key = (f"{u['transitions']:,}", u["target"], r["margin"], u["source"])
+            want[key] = (
+                f"{100 * r['safe_rate']:.1f}%",
+                f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]",
+            )
+    seen = 0
+    for row in rows:
+        cells = [text for _, text in row]
+        source = "rollouts" if cells[2].startswith("logs") else "algorithm1"
+        key = (cells[1], cells[3], cells[4], source)
+        rate, diff = want[key]
+        assert cells[5].startswith(rate) and cells[6] == diff, (key, cells)
+        seen += 1
+    assert seen == len(want) >= 6

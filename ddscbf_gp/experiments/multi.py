@@ -29,6 +29,7 @@ from ..provenance import provenance
 from ..sde import make_generator
 from ..stats import paired_difference
 from ..systems import System
+from .results import summary_header
 
 __all__ = ["MultiExperimentRun", "run_multi_experiment", "fit_barrier_models", "multi_initial_states"]
 
@@ -61,11 +62,7 @@ class MultiExperimentRun:
             s["filter"] = self.filters[name].stats_dict()
             methods[name] = s
         return {
-            "experiment": exp.name,
-            "seed": exp.seed,
-            "noise_scale": exp.noise_scale,
-            "estimator": exp.data.estimator,
-            "qp": exp.filter.qp,
+            **summary_header(exp),
             "barriers": [s.to_dict() for s in specs],
             "methods": methods,
             "paper": dict(exp.paper),

@@ -52,11 +52,7 @@ class ExperimentRun:
             s.pop("diff_vs_reference", None)
             methods[name] = s
         return {
-            "experiment": exp.name,
-            "seed": exp.seed,
-            "noise_scale": exp.noise_scale,
-            "estimator": exp.data.estimator,
-            "qp": exp.filter.qp,
+            **summary_header(exp),
             "methods": methods,
             "paper": dict(exp.paper),
             "margin": self.margin.to_dict() if self.margin is not None else None,
@@ -71,6 +67,17 @@ class ExperimentRun:
             "provenance": provenance(),
             **({"logged": plain(self.logged_info)} if getattr(self, "logged_info", None) is not None else {}),
         }
+
+
+def summary_header(exp) -> dict:
+    """The first keys of every run summary (single- and multi-barrier): experiment, seed, noise, estimator, QP."""
+    return {
+        "experiment": exp.name,
+        "seed": exp.seed,
+        "noise_scale": exp.noise_scale,
+        "estimator": exp.data.estimator,
+        "qp": exp.filter.qp,
+    }
 
 
 def fit_report(model) -> dict | None:

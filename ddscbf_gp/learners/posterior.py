@@ -141,21 +141,7 @@ class _GPBase:
     @classmethod
     def _from_saved(cls, d: dict, post):
         """Rebuild a model from the dict written by ``save`` and its posterior."""
-        keys = (
-            "kernel_name",
-            "mean_kind",
-            "x_low",
-            "x_width",
-            "y_offset",
-            "y_scale",
-            "additional_noise",
-            "N",
-            "data_hash",
-            "fit_seconds",
-            "fit_info",
-            "jitter_escalations",
-        )
-        return cls(posterior=post, **{k: d[k] for k in keys})
+        return cls(posterior=post, **{k: d[k] for k in _MODEL_KEYS})
 
     def __init__(
         self,
@@ -306,7 +292,8 @@ class _GPBase:
         }
 
 
-_SAVED_KEYS = (
+#: the constructor fields of a saved model (``_from_saved``); the file also holds the hyper-parameters
+_MODEL_KEYS = (
     "kernel_name",
     "mean_kind",
     "x_low",
@@ -314,15 +301,13 @@ _SAVED_KEYS = (
     "y_offset",
     "y_scale",
     "additional_noise",
-    "lengthscale",
-    "outputscale",
-    "constant",
     "N",
     "data_hash",
     "fit_seconds",
-    "jitter_escalations",
     "fit_info",
+    "jitter_escalations",
 )
+_SAVED_KEYS = _MODEL_KEYS + ("lengthscale", "outputscale", "constant")
 
 
 class GPModel(_GPBase):
