@@ -80,6 +80,26 @@ def paired_difference(a: np.ndarray, b: np.ndarray, confidence: float = 0.95) ->
     return float(d), float(max(lo, -1.0)), float(min(hi, 1.0))
 
 
+def relative_sd_floor(transitions: int, rank: int = 1) -> float:
+    """The smallest relative standard deviation ``sd(Δ̂_h(x)) / |Δ_h(x)|`` any unbiased estimator can reach from
+    ``transitions`` one-step Euler–Maruyama transitions, at every state x and for every barrier h (Cramér–Rao).
+
+    Take the most favourable case: Σ(x) = c·Σ₀(x) with Σ₀ known and only the scale c unknown. A transition
+    at x has e ~ N(0, c Σ₀(x) dt); its score in c is ``(q − r)/(2c)`` with ``q = eᵀΣ₀⁺e/(c dt) ~ χ²_r``,
+    r = rank Σ₀(x) ≤ ``rank``, so its Fisher information is r/(2c²) and M transitions carry at most
+    ``rank·M/(2c²)``. Hence Var(ĉ) ≥ 2c²/(rank·M), and Δ̂_h(x) = ĉ·½tr(Σ₀∇²h) has a relative SD of at
+    least ``√(2/(rank·M))`` wherever Δ_h(x) ≠ 0. A richer model of Σ contains this one-parameter family
+    as a submodel, so its bound can only be larger. ``rank``: an upper bound on rank Σ, min(n, d) of the
+    system. A one-sided (1 − δ) lower confidence bound on Δ_h built from an (asymptotically) normal
+    estimator therefore needs a margin of at least ``z_{1−δ}·√(2/(rank·M))·|Δ_h(x)|``.
+    """
+    if not isinstance(transitions, int | np.integer) or transitions < 1:
+        raise ValueError(f"transitions: got {transitions!r}, need an integer M >= 1")
+    if not isinstance(rank, int | np.integer) or rank < 1:
+        raise ValueError(f"rank: got {rank!r}, need an integer >= 1 (an upper bound on rank Σ)")
+    return math.sqrt(2.0 / (int(rank) * int(transitions)))
+
+
 @dataclass(frozen=True)
 class Slope:
     """A least-squares slope with its standard error."""

@@ -44,16 +44,21 @@ SIZES = {
         "overrides": {},
         "sweep_trajectories": None,
         "verify_quick": False,
-        # issue 14: (noise scale, data source, transition counts, targets) of the logs stage, K = 1000
-        # (Δ- and Σ-mode coincide for the pendulum's rank-one b and constant ∇²h: both only where the issue asks)
+        # issue 14: (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
+        # (Δ- and Σ-mode coincide for a rank-one b and constant ∇²h, as on both systems: both only where the
+        # issue asks)
         "logs": (
-            (10.0, "rollouts", (10_000, 100_000), ("sigma", "delta")),
-            (10.0, "rollouts", (1_000, 1_000_000), ("sigma",)),
-            (10.0, "algorithm1", (10_000,), ("sigma", "delta")),
-            (10.0, "algorithm1", (1_000, 100_000), ("delta",)),
-            (1.0, "rollouts", (10_000,), ("sigma", "delta")),
-            (1.0, "algorithm1", (10_000,), ("delta",)),
+            ("pendulum", 10.0, "rollouts", (10_000,), ("sigma", "delta")),
+            ("pendulum", 10.0, "rollouts", (1_000, 100_000, 1_000_000), ("sigma",)),
+            ("pendulum", 10.0, "algorithm1", (10_000,), ("sigma", "delta")),
+            ("pendulum", 10.0, "algorithm1", (1_000, 100_000), ("delta",)),
+            ("pendulum", 1.0, "rollouts", (10_000, 100_000), ("sigma",)),
+            ("pendulum", 1.0, "algorithm1", (10_000,), ("delta",)),
+            ("polynomial", 10.0, "rollouts", (10_000, 100_000), ("sigma",)),
+            ("polynomial", 1.0, "rollouts", (10_000, 100_000), ("sigma",)),
         ),
+        # (system, noise scale) of the margin-price units: the oracle with the Cramér–Rao margin
+        "logs_price": (("pendulum", 10.0), ("polynomial", 10.0)),
         "logs_trajectories": 1000,
     },
     "quick": {
@@ -61,11 +66,15 @@ SIZES = {
         "overrides": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
         "sweep_trajectories": 100,
         "verify_quick": True,
-        "logs": ((10.0, "rollouts", (10_000,), ("sigma",)), (10.0, "algorithm1", (10_000,), ("delta",))),
+        "logs": (
+            ("pendulum", 10.0, "rollouts", (10_000,), ("sigma",)),
+            ("pendulum", 10.0, "algorithm1", (10_000,), ("delta",)),
+        ),
+        "logs_price": (("pendulum", 10.0),),
         "logs_trajectories": 100,
     },
 }
-LOGS_FIGURE = (10.0, "rollouts", 10_000, "sigma")  # the unit whose fit the logs figure shows
+LOGS_FIGURE = ("pendulum", 10.0, "rollouts", 10_000, "sigma")  # the unit whose fit the logs figure shows
 # Rough compute seconds per unit (one thread, full size): the longest are started first.
 COST = {
     "verify/sup_error_vs_sigma": 45,
@@ -140,36 +149,50 @@ def plan(size: str) -> list[dict]:
         for check in REGISTRY:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
     K = sz["logs_trajectories"]
-    for ns in sorted({row[0] for row in sz["logs"]}, reverse=True):
+    for system, ns in sorted({row[:2] for row in sz["logs"]}, key=lambda r: (r[0], -r[1])):
         logs_units.append(
             {
                 "stage": "logs",
-                "id": f"x{ns:g}-baselines",
+                "id": f"{system}-x{ns:g}-baselines",
                 "part": "baselines",
+                "system": system,
                 "noise_scale": ns,
                 "target": "sigma",
             }
         )
-    for ns, source, sizes, targets in sz["logs"]:
+    for system, ns, source, sizes, targets in sz["logs"]:
         for M in sizes:
             for target in targets:
                 logs_units.append(
                     {
                         "stage": "logs",
-                        "id": f"x{ns:g}-{source}-{M}-{target}",
+                        "id": f"{system}-x{ns:g}-{source}-{M}-{target}",
                         "part": "learned",
+                        "system": system,
                         "noise_scale": ns,
                         "source": source,
                         "transitions": M,
                         "target": target,
-                        "figure": (ns, source, M, target) == LOGS_FIGURE,
+                        "figure": (system, ns, source, M, target) == LOGS_FIGURE,
                     }
                 )
+    for system, ns in sz["logs_price"]:
+        logs_units.append(
+            {
+                "stage": "logs",
+                "id": f"{system}-x{ns:g}-margin-price",
+                "part": "margin-price",
+                "system": system,
+                "noise_scale": ns,
+                "target": "sigma",
+            }
+        )
     logs_units.append(
         {
             "stage": "logs",
-            "id": "second-barrier",
+            "id": "pendulum-second-barrier",
             "part": "second-barrier",
+            "system": "pendulum",
             "noise_scale": 10.0,
             "target": "sigma",
         }
@@ -183,14 +206,15 @@ def plan(size: str) -> list[dict]:
             transitions=u.get("transitions", 10_000),
             target=u["target"],
             trajectories=K,
+            system=u["system"],
         )
         specs.append({**u, "trajectories": K, "size": size, "experiment": exp.name, "config": exp.to_dict()})
     return specs
 
 
 def cost(spec: dict) -> float:
-    if spec["stage"] == "logs":  # collection and the cell fit grow with the transitions
-        return COST["logs"] + 5e-5 * spec.get("transitions", 0)
+    if spec["stage"] == "logs":  # the closed loops grow with the horizon, collection and the fit with M
+        return COST["logs"] * spec["config"]["horizon"] / 6.5 + 5e-5 * spec.get("transitions", 0)
     return COST.get(f"{spec['stage']}/{spec.get('check')}", COST[spec["stage"]])
 
 

@@ -1,11 +1,14 @@
 """The report's ``logs`` stage (issue 14): DDSCBF-GP from trajectory logs and from Algorithm-1 data at equal
 transition counts, Δ-mode and Σ-mode, against the oracle SCBF on common random numbers.
 
-Every unit runs the experiment ``pendulum-x10-logs`` (at its own noise scale) with one data source, one
-transition count M and one target, fits once and runs the closed loop with each margin (the uniform
-``lederer`` bound, the ``beta`` heuristic, ``none``) on the experiment's initial states and Brownian paths,
-so its per-trajectory safe flags pair with the ``baselines`` unit's CBF and SCBF flags. Algorithm-1 data at
-M transitions: N = :data:`ALG1_POINTS` reset states uniform in C × n = M / N one-step draws.
+Every unit runs one of :data:`EXPERIMENTS` (``pendulum-x10-logs``, ``polynomial-s010-logs``; at its own noise
+scale) with one data source, one transition count M and one target, fits once and runs the closed loop with
+each margin (the uniform ``lederer`` bound, the ``beta`` heuristic, ``none``) on the experiment's initial
+states and Brownian paths, so its per-trajectory safe flags pair with the ``baselines`` unit's CBF and SCBF
+flags. Algorithm-1 data at M transitions: N = :data:`ALG1_POINTS` reset states uniform in C × n = M / N
+one-step draws. The ``margin-price`` unit runs the oracle SCBF itself with a margin r·|Δ(x)|, at the
+Cramér–Rao floor r(M) of :func:`ddscbf_gp.stats.relative_sd_floor` and at fixed r: what a calibrated
+margin costs at M transitions whatever the learner.
 
 ``python -m reports.logs_study`` runs the same units outside the report (any sizes, one JSON file).
 """
@@ -14,23 +17,41 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from statistics import NormalDist
 
 import numpy as np
 import torch
 
-EXPERIMENT = str(
-    Path(__file__).resolve().parent.parent / "ddscbf_gp" / "experiments" / "pendulum-x10-logs.toml"
-)
+_EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "ddscbf_gp" / "experiments"
+#: system name → the logs experiment of that system
+EXPERIMENTS = {
+    "pendulum": str(_EXPERIMENTS_DIR / "pendulum-x10-logs.toml"),
+    "polynomial": str(_EXPERIMENTS_DIR / "polynomial-s010-logs.toml"),
+}
+EXPERIMENT = EXPERIMENTS["pendulum"]
 MARGINS = ("lederer", "beta", "none")
 ALG1_POINTS = 100
 FIGURE_CELLS = 60  # cells per axis of the margin/density figure
+#: the margin-price unit: transition counts whose Cramér–Rao margin is run, fixed relative margins, and the
+#: one-sided confidence of the margin (z = 1.645 at δ = 0.05)
+PRICE_TRANSITIONS = (1_000, 10_000, 100_000, 1_000_000)
+PRICE_RELATIVE = (0.01, 0.02, 0.05)
+PRICE_DELTA = 0.05
 
 
-def logs_experiment(*, noise_scale: float, source: str, transitions: int, target: str, trajectories: int):
-    """The experiment of one unit: ``pendulum-x10-logs`` with the source, size and target set."""
+def logs_experiment(
+    *,
+    noise_scale: float,
+    source: str,
+    transitions: int,
+    target: str,
+    trajectories: int,
+    system: str = "pendulum",
+):
+    """The experiment of one unit: the logs experiment of ``system`` with the source, size and target set."""
     from ddscbf_gp.experiments import load_experiment
 
-    base = load_experiment(EXPERIMENT)
+    base = load_experiment(EXPERIMENTS[system])
     over: dict = {
         "noise_scale": noise_scale,
         "trajectories": trajectories,
@@ -79,6 +100,52 @@ def baselines(exp) -> dict:
     res = simulate_methods(exp, system, nominal, x0, ("cbf", "scbf"))
     out = {m: _rate(r.safe) for m, r in res.items()}
     return {"methods": out, "trajectories": int(x0.shape[0]), "noise_scale": exp.noise_scale}
+
+
+def margin_price(
+    exp,
+    *,
+    transitions=PRICE_TRANSITIONS,
+    relative=PRICE_RELATIVE,
+    delta: float = PRICE_DELTA,
+) -> dict:
+    """The oracle SCBF with a margin ``r·|Δ(x)|`` on the experiment's initial states and Brownian paths.
+
+    ``r`` runs over the Cramér–Rao floor ``z_{1−δ}·√(2/(rank·M))`` for each M in ``transitions`` (rank =
+    min(n, d)) — the smallest one-sided (1 − δ) pointwise margin any estimator of Σ from M transitions can
+    justify, even one that knows Σ up to a scale (:func:`ddscbf_gp.stats.relative_sd_floor`) — and over the
+    fixed fractions ``relative``. A learner with a calibrated margin pays at least the price of its row, so
+    a row's paired difference to SCBF is a floor for DDSCBF-GP with that much data."""
+    from ddscbf_gp.experiments.steps import brownian_seed
+    from ddscbf_gp.filters import SafetyFilter
+    from ddscbf_gp.montecarlo import rollout
+    from ddscbf_gp.stats import relative_sd_floor
+
+    system, nominal, x0 = _setup(exp)
+    oracle, barrier = system.oracle, system.barrier  # the oracle baseline's own Δ (README, "The oracle rule")
+    z = NormalDist().inv_cdf(1.0 - delta)
+    rank = min(system.n, system.d)
+    cases = [("floor", int(M), z * relative_sd_floor(int(M), rank)) for M in transitions]
+    cases += [("fixed", None, float(r)) for r in relative]
+    rows = []
+    for kind, M, r in cases:
+
+        def fn(x, r=r):
+            d = oracle.delta(x, barrier)
+            return d, r * d.abs()
+
+        filt = SafetyFilter(system, nominal, fn, exp.filter, name=f"scbf+{r:.4f}|Δ|")
+        res = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=brownian_seed(exp))
+        rows.append({"kind": kind, "transitions": M, "relative": r, **_rate(res.safe)})
+    return {
+        "system": system.name,
+        "noise_scale": exp.noise_scale,
+        "trajectories": int(x0.shape[0]),
+        "delta": delta,
+        "z": z,
+        "rank": rank,
+        "runs": rows,
+    }
 
 
 def fit(exp, system):

@@ -1,11 +1,12 @@
 """Issue 14 study outside the report: the ``logs`` stage's units at any sizes, into one JSON file.
 
-``python -m reports.logs_study [--sizes 1000 10000 ...] [--targets sigma delta] [--sources rollouts algorithm1]
-[--noise-scale S] [--trajectories K] [--out FILE]``
+``python -m reports.logs_study [--system pendulum|polynomial] [--sizes 1000 10000 ...] [--targets sigma delta]
+[--sources rollouts algorithm1] [--noise-scale S] [--trajectories K] [--no-price] [--out FILE]``
 
 The same computations as ``make report``'s logs stage (:mod:`reports.logs_stage`): per source, size and
 target one fit and the closed loop with each margin on the experiment's initial states and Brownian paths,
-the CBF/SCBF baselines, and one Σ model serving a second barrier. Paired differences to SCBF are printed.
+the CBF/SCBF baselines, the oracle with the Cramér–Rao margin (the price of any calibrated margin) and, on
+the pendulum, one Σ model serving a second barrier. Paired differences to SCBF are printed.
 """
 
 from __future__ import annotations
@@ -22,15 +23,25 @@ def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.provenance import atomic_write_json, provenance
     from ddscbf_gp.stats import paired_difference
 
-    from .logs_stage import baselines, learned_run, logs_experiment, second_barrier, unflag
+    from .logs_stage import (
+        EXPERIMENTS,
+        baselines,
+        learned_run,
+        logs_experiment,
+        margin_price,
+        second_barrier,
+        unflag,
+    )
 
     ap = argparse.ArgumentParser(prog="python -m reports.logs_study")
+    ap.add_argument("--system", choices=sorted(EXPERIMENTS), default="pendulum")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000, 1_000_000])
     ap.add_argument("--targets", nargs="+", default=["sigma", "delta"])
     ap.add_argument("--sources", nargs="+", default=["rollouts"])
     ap.add_argument("--noise-scale", type=float, default=10.0)
     ap.add_argument("--trajectories", type=int, default=1000)
     ap.add_argument("--no-second-barrier", action="store_true")
+    ap.add_argument("--no-price", action="store_true")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -42,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
             transitions=M,
             target=target,
             trajectories=args.trajectories,
+            system=args.system,
         )
 
     base = baselines(exp())
@@ -62,7 +74,16 @@ def main(argv: list[str] | None = None) -> int:
                         flush=True,
                     )
                 atomic_write_json(args.out, {**out, "provenance": provenance()})
-    if not args.no_second_barrier:
+    if not args.no_price:
+        out["margin_price"] = margin_price(exp())
+        for r in out["margin_price"]["runs"]:
+            r["diff_vs_scbf"] = d = list(paired_difference(unflag(r["safe"]), scbf))
+            print(
+                f"oracle + {100 * r['relative']:.2f}%|Δ| ({r['kind']}, M={r['transitions']}) vs SCBF "
+                f"{100 * d[0]:+.1f} pp [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]",
+                flush=True,
+            )
+    if not args.no_second_barrier and args.system == "pendulum":
         sb = second_barrier(exp())
         scbf2 = unflag(sb["baselines"]["scbf"]["safe"])
         for r in sb["runs"]:

@@ -273,11 +273,14 @@ def _logs(spec: dict, unit: Unit):
         transitions=spec.get("transitions", 10_000),
         target=spec.get("target", "sigma"),
         trajectories=spec["trajectories"],
+        system=spec.get("system", "pendulum"),
     )
     if spec["part"] == "baselines":
         return logs_stage.baselines(exp), None
     if spec["part"] == "second-barrier":
         return logs_stage.second_barrier(exp), None
+    if spec["part"] == "margin-price":
+        return logs_stage.margin_price(exp), None
     return logs_stage.learned_run(exp, figure=spec.get("figure", False))
 
 

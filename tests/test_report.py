@@ -38,6 +38,7 @@ TABLES = (
     "table-estimator-effect",
     "table-2x2",
     "table-logs",
+    "table-logs-price-pendulum",
     "table-logs-second-barrier",
     "table-verification",
     "table-obstacles",
@@ -259,33 +260,51 @@ def test_second_build_reuses_the_cache(report):
 
 def test_logs_table_matches_results_json(report):
     """Each row of the logs table is recomputed from results/logs-*.json: the safe rate from the unit's flags and
-    the paired difference from those flags and the baselines' SCBF flags (a row paired with the wrong unit, or a
-    rate not from its flags, fails)."""
+    the paired difference from those flags and its own (system, noise) baselines' SCBF flags (a row paired with
+    the wrong unit, or a rate not from its flags, fails); so are the margin-price rows."""
     from ddscbf_gp.stats import paired_difference
     from reports.logs_stage import unflag
 
     out, tables = report["out"], report["page"].tables
     header, *rows = tables["table-logs"]
-    base = json.loads((out / "results" / "logs-x10-baselines.json").read_text())
-    scbf = unflag(base["methods"]["scbf"]["safe"])
-    units = [json.loads(p.read_text()) for p in (out / "results").glob("logs-x10-*.json")]
+    units = {p.name: json.loads(p.read_text()) for p in (out / "results").glob("logs-*.json")}
+
+    def scbf_of(system, ns):
+        base = units[f"logs-{system}-x{ns:g}-baselines.json"]
+        return unflag(base["methods"]["scbf"]["safe"])
+
+    def pp(d):
+        return f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]"
+
     want = {}
-    for u in units:
+    for name, u in units.items():
         for r in u.get("runs", []) if "source" in u else []:
+            system = name.removeprefix("logs-").split("-x", 1)[0]
             safe = unflag(r["safe"])
             assert abs(safe.mean() - r["safe_rate"]) < 1e-12
-            d = paired_difference(safe, scbf)
-            key = (f"{u['transitions']:,}", u["target"], r["margin"], u["source"])
-            want[key] = (
-                f"{100 * r['safe_rate']:.1f}%",
-                f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]",
+            d = paired_difference(safe, scbf_of(system, u["noise_scale"]))
+            key = (
+                system,
+                f"×{u['noise_scale']:g}",
+                f"{u['transitions']:,}",
+                u["target"],
+                r["margin"],
+                u["source"],
             )
+            want[key] = (f"{100 * r['safe_rate']:.1f}%", pp(d))
     seen = 0
     for row in rows:
         cells = [text for _, text in row]
-        source = "rollouts" if cells[2].startswith("logs") else "algorithm1"
-        key = (cells[1], cells[3], cells[4], source)
+        source = "rollouts" if cells[3].startswith("logs") else "algorithm1"
+        key = (cells[0], cells[1], cells[2], cells[4], cells[5], source)
         rate, diff = want[key]
-        assert cells[5].startswith(rate) and cells[6] == diff, (key, cells)
+        assert cells[6].startswith(rate) and cells[7] == diff, (key, cells)
         seen += 1
     assert seen == len(want) >= 6
+    price = units["logs-pendulum-x10-margin-price.json"]
+    _, *prow = tables["table-logs-price-pendulum"]
+    scbf = scbf_of("pendulum", 10.0)
+    assert [[t for _, t in r][3] for r in prow] == [
+        pp(paired_difference(unflag(r["safe"]), scbf)) for r in price["runs"]
+    ]
+    assert len(prow) == len(price["runs"]) >= 5

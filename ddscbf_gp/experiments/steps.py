@@ -99,6 +99,11 @@ def fit_models(exp: Experiment, system: System, ds: Dataset):
     return gp, margin, fit_mlp_model(exp, ds)
 
 
+def brownian_seed(exp) -> int:
+    """The seed of the Brownian paths every method of ``exp`` runs on (common random numbers)."""
+    return exp.seed + 1000
+
+
 def simulate_methods(
     exp, system, nominal, x0, methods, *, gp=None, mlp=None, margin=None, record=0, timings=None
 ) -> dict:
@@ -106,7 +111,7 @@ def simulate_methods(
     paths for every method); ``gp``/``margin`` serve ``ddscbf-gp``, ``mlp`` serves ``ddscbf-nn``. Per-method
     seconds go to ``timings["mc:METHOD"]``."""
     results = {}
-    noise_seed = exp.seed + 1000
+    noise_seed = brownian_seed(exp)
     for method in methods:
         t = time.perf_counter()
         filt = make_filter(

@@ -54,6 +54,45 @@ def figure(arr: dict) -> bytes:
     return buf.getvalue()
 
 
+SYSTEM_TEXT = {
+    "pendulum": "pendulum (b = [sθ, 0])",
+    "polynomial": "polynomial-s010 (b = [0, s x₂])",
+}
+
+
+def _unit_system(key: str, v: dict) -> str:
+    return v.get("system") or key.split("-x", 1)[0]
+
+
+def _price_block(price: dict, scbf: np.ndarray) -> dict:
+    """The margin-price table of one system: the oracle with a margin r·|Δ(x)| against itself."""
+    from ddscbf_gp.stats import paired_difference
+
+    rows = []
+    for r in price["runs"]:
+        d = paired_difference(unflag(r["safe"]), scbf)
+        what = (
+            f"floor at M = {r['transitions']:,}"
+            if r["kind"] == "floor"
+            else f"fixed {100 * r['relative']:g}%"
+        )
+        rows.append([what, f"{100 * r['relative']:.2f}%", _pct(r), _pp(d)])
+    return {
+        "kind": "table",
+        "id": f"table-logs-price-{price['system']}",
+        "caption": (
+            f"What a calibrated margin costs: the oracle SCBF itself with a margin r·|Δ(x)|, "
+            f"{price['system']} ×{price['noise_scale']:g}, paired with SCBF. 'floor at M' is r = z·√(2/(rank·M)) with "
+            f"z = {price['z']:.3f} (one-sided {100 * (1 - price['delta']):g}%) and rank {price['rank']}: no estimator of Σ "
+            "from M transitions — not even one that knows Σ up to a scale — justifies a smaller pointwise margin "
+            "(Cramér–Rao, ddscbf_gp.stats.relative_sd_floor), so DDSCBF-GP with M transitions and a calibrated margin "
+            "cannot beat that row."
+        ),
+        "header": ["margin", "r", "safe rate", "vs SCBF (pp)"],
+        "rows": rows,
+    }
+
+
 def section(report) -> None:
     """Append the section to ``report`` (a :class:`reports.render.report.Report`)."""
     from ddscbf_gp.stats import paired_difference
@@ -62,21 +101,32 @@ def section(report) -> None:
     if not units:
         return
     blocks: list[dict] = []
-    rows, scales = [], sorted({v["noise_scale"] for v in units.values() if "noise_scale" in v}, reverse=True)
-    summary = []
-    for ns in scales:
-        base = units.get(f"x{ns:g}-baselines")
+    rows, summary = [], []
+    groups = sorted(
+        {(_unit_system(k, v), v["noise_scale"]) for k, v in units.items() if "noise_scale" in v},
+        key=lambda g: (g[0] != "pendulum", g[0], -g[1]),
+    )
+    floors: dict[tuple[str, float], dict] = {}
+    for system, ns in groups:
+        tag = f"{system}-x{ns:g}-"
+        base = units.get(f"{tag}baselines")
         if base is None:
             continue
         scbf = unflag(base["methods"]["scbf"]["safe"])
         cbf = base["methods"]["cbf"]
-        learned = [v for k, v in units.items() if k.startswith(f"x{ns:g}-") and "runs" in v and "source" in v]
+        learned = [v for k, v in units.items() if k.startswith(tag) and "runs" in v and "source" in v]
         learned.sort(key=lambda v: (v["transitions"], v["source"] != "rollouts", v["target"]))
+        price = units.get(f"{tag}margin-price")
+        if price is not None:
+            for r in price["runs"]:
+                if r["kind"] == "floor":
+                    floors[(system, ns, r["transitions"])] = paired_difference(unflag(r["safe"]), scbf)
         for v in learned:
             for r in v["runs"]:
                 d = paired_difference(unflag(r["safe"]), scbf)
                 rows.append(
                     [
+                        system,
                         f"×{ns:g}",
                         f"{v['transitions']:,}",
                         SOURCE.get(v["source"], v["source"]),
@@ -92,26 +142,34 @@ def section(report) -> None:
                         else "—",
                     ]
                 )
-                if v["source"] == "rollouts" and v["transitions"] == 10_000 and ns == max(scales):
-                    summary.append((v["target"], r["margin"], d))
-        summary_text = (
-            f"×{ns:g}: SCBF (oracle) {_pct(base['methods']['scbf'])}, CBF {_pct(cbf)} "
-            f"({base['trajectories']} trajectories)."
+                if v["source"] == "rollouts" and v["transitions"] == 10_000 and ns == 10.0:
+                    summary.append((system, v["target"], r["margin"], d, floors.get((system, ns, 10_000))))
+        blocks.append(
+            {
+                "kind": "p",
+                "text": (
+                    f"{SYSTEM_TEXT.get(system, system)} ×{ns:g}: SCBF (oracle) {_pct(base['methods']['scbf'])}, "
+                    f"CBF {_pct(cbf)} ({base['trajectories']} trajectories)."
+                ),
+            }
         )
-        blocks.append({"kind": "p", "text": summary_text})
+        if price is not None:
+            blocks.append(_price_block(price, scbf))
     if rows:
         blocks.insert(
             0,
             {
                 "kind": "p",
                 "text": (
-                    "DDSCBF-GP on the pendulum learned from trajectory logs (no resets: episodes started uniformly in C "
-                    "under the nominal law + N(0, 1) exploration on u, ended on leaving C) and from Algorithm-1 data with the "
-                    "same number of one-step transitions (100 reset states × M/100 draws), in Δ-mode (a GP on Δ_h) and "
-                    "Σ-mode (a GP per entry of Σ = b bᵀ). Each row is one fit and one closed loop on common random numbers; "
-                    "'vs SCBF' is the paired difference of safe rates (pp, Newcombe 95% interval); 'max excess' = max over a "
-                    "100×100 grid of C of |Δ − Δ̂| − m(x) (≤ 0: the margin covers everywhere); '2-sd' = share of that grid "
-                    "where |Δ − Δ̂| ≤ 2 sd; 'in cells' = share of C in occupied cells of the log."
+                    "DDSCBF-GP learned from trajectory logs (no resets: episodes started uniformly in C under the "
+                    "system's nominal law + N(0, 1) exploration on u, ended on leaving C) and from Algorithm-1 data with "
+                    "the same number of one-step transitions (100 reset states × M/100 draws), in Δ-mode (a GP on Δ_h) "
+                    "and Σ-mode (a GP per entry of Σ = b bᵀ), on the pendulum and on polynomial-s010. Each row is one "
+                    "fit and one closed loop on common random numbers; 'vs SCBF' is the paired difference of safe rates "
+                    "(pp, Newcombe 95% interval); 'max excess' = max over a 100×100 grid of C of |Δ − Δ̂| − m(x) (≤ 0: the "
+                    "margin covers everywhere); '2-sd' = share of that grid where |Δ − Δ̂| ≤ 2 sd; 'in cells' = share of C "
+                    "in occupied cells of the log. Δ- and Σ-mode coincide on both systems (b has rank one and ∇²h is "
+                    "constant), so Δ-mode is run only at 10⁴ logged transitions and on Algorithm-1 data."
                 ),
             },
         )
@@ -121,6 +179,7 @@ def section(report) -> None:
                 "id": "table-logs",
                 "caption": "Trajectory logs vs Algorithm 1 at equal transition counts",
                 "header": [
+                    "system",
                     "noise",
                     "transitions",
                     "data",
@@ -141,13 +200,14 @@ def section(report) -> None:
             {
                 "kind": "ul",
                 "items": [
-                    f"10⁴ logged transitions, {t}-mode, margin {m}: {_pp(d)} pp vs SCBF"
+                    f"{system} ×10, 10⁴ logged transitions, {t}-mode, margin {m}: {_pp(d)} pp vs SCBF"
                     + (" — within 1 pp" if -0.01 <= d[1] and d[2] <= 0.01 else "")
-                    for t, m, d in summary
+                    + (f" (the Cramér–Rao floor of any calibrated margin at 10⁴: {_pp(fl)} pp)" if fl else "")
+                    for system, t, m, d, fl in summary
                 ],
             }
         )
-    sb = units.get("second-barrier")
+    sb = units.get("pendulum-second-barrier")
     if sb:
         scbf2 = unflag(sb["baselines"]["scbf"]["safe"])
         blocks.append(
