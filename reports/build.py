@@ -46,16 +46,16 @@ SIZES = {
         "verify_quick": False,
         # issue 14: (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
         # (Δ- and Σ-mode coincide for a rank-one b and constant ∇²h, as on both systems: both only where the
-        # issue asks)
+        # issue asks; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
         "logs": (
             ("pendulum", 10.0, "rollouts", (10_000,), ("sigma", "delta")),
             ("pendulum", 10.0, "rollouts", (1_000, 100_000, 1_000_000), ("sigma",)),
             ("pendulum", 10.0, "algorithm1", (10_000,), ("sigma", "delta")),
             ("pendulum", 10.0, "algorithm1", (1_000, 100_000), ("delta",)),
-            ("pendulum", 1.0, "rollouts", (10_000, 100_000), ("sigma",)),
+            ("pendulum", 1.0, "rollouts", (10_000,), ("sigma",)),
             ("pendulum", 1.0, "algorithm1", (10_000,), ("delta",)),
-            ("polynomial", 10.0, "rollouts", (10_000, 100_000), ("sigma",)),
-            ("polynomial", 1.0, "rollouts", (10_000, 100_000), ("sigma",)),
+            ("polynomial", 10.0, "rollouts", (10_000,), ("sigma",)),
+            ("polynomial", 1.0, "rollouts", (10_000,), ("sigma",)),
         ),
         # (system, noise scale) of the margin-price units: the oracle with the Cramér–Rao margin
         "logs_price": (("pendulum", 10.0), ("polynomial", 10.0)),
@@ -81,6 +81,7 @@ COST = {
     "verify/prob_bound_strict": 40,
     "verify/prob_bound_finite": 45,
     "verify/gp_coverage": 25,
+    "verify/sigma_coverage": 20,
     "pinned": 25,
     "sweep": 15,
     "estimators": 15,

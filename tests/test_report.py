@@ -60,6 +60,7 @@ CHECKS = (
     "estimator_bias",
     "estimator_l1",
     "gp_coverage",
+    "sigma_coverage",
     "sup_error_vs_sigma",
     "prob_bound_strict",
     "prob_bound_finite",

@@ -14,6 +14,7 @@ EXPECTED = [
     "estimator_bias",
     "estimator_l1",
     "gp_coverage",
+    "sigma_coverage",
     "sup_error_vs_sigma",
     "prob_bound_strict",
     "prob_bound_finite",
@@ -84,6 +85,29 @@ def test_gp_coverage_uniform_and_mutations(quick_ctx, quick_poly, system):
         "margin 0 (quadratic_variation data)",
         "Lederer margin without its bias term (paper data)",
     }
+
+
+@pytest.mark.statistical
+@pytest.mark.parametrize("system", ["pendulum", "polynomial-s010"])
+def test_sigma_coverage_on_logs_and_mutations(quick_ctx, quick_poly, system):
+    """The Σ model fitted on 10⁴ rollout-logged transitions (no resets) covers |Δ_h − Δ̂_h| at every grid point
+    and along the local search, for the system's barrier and a second barrier it never saw; a wrong
+    noise_structure, the margin ÷ 30 and the margin 0 all leave points uncovered.
+
+    False-failure probability ≤ δ = 0.05 per system under Lederer's assumption (each entry of Σ a GP
+    sample); Σ is a fixed function here. Measured over seeds 0–3 (quick, 10⁴ transitions): max excess
+    −6.8e-5 … −8.3e-5 (pendulum), −1.1e-3 … −1.7e-3 (polynomial-s010), while every control exceeds 0 by
+    ≥ 3e-4, so the outcome is decided by the model, not by chance: it is the regression test of the Σ-mode
+    uniform bound on logs.
+    """
+    ctx = quick_ctx if system == "pendulum" else quick_poly
+    (res,) = run_checks(["sigma_coverage"], context=ctx)
+    per = res.details["per_transitions"]["10000"]
+    assert per["h"]["max_excess"] <= 0 and per["h2"]["max_excess"] <= 0, per
+    assert res.details["grid_points"] >= 10_000
+    assert res.passed and res.conclusive and res.verdict == "pass", _brief(res)
+    names = {c.name for c in res.negative_controls}
+    assert any(n.startswith("noise_structure") for n in names) and len(names) == 6, names
 
 
 @pytest.mark.statistical

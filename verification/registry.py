@@ -17,6 +17,7 @@ from .checks import (
     lln_l1,
     prob_bound_finite,
     prob_bound_strict,
+    sigma_coverage,
     sup_error_vs_sigma,
 )
 
@@ -28,6 +29,7 @@ REGISTRY: dict[str, CheckFn] = {
     "estimator_bias": estimator_bias.estimator_bias,
     "estimator_l1": estimator_l1.estimator_l1,
     "gp_coverage": gp_coverage.gp_coverage,
+    "sigma_coverage": sigma_coverage.sigma_coverage,
     "sup_error_vs_sigma": sup_error_vs_sigma.sup_error_vs_sigma,
     "prob_bound_strict": prob_bound_strict.prob_bound_strict,
     "prob_bound_finite": prob_bound_finite.prob_bound_finite,

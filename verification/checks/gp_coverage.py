@@ -25,11 +25,13 @@ GRID = 10_000
 STARTS, DIRECTIONS, ROUNDS = 24, 16, 40
 
 
-def excess_fn(ctx: Context, gp, margin):
+def excess_fn(ctx: Context, gp, margin, barrier=None):
+    """``x ↦ |Δ_h(x) − μ(x)| − m(x)`` for ``barrier`` (the system's own h when None)."""
     s = ctx.system
+    h = s.barrier if barrier is None else barrier
 
     def f(x: torch.Tensor) -> torch.Tensor:
-        err = (gp.predict(x).mean.to(torch.float64) - s.oracle.delta(x, s.barrier)).abs()
+        err = (gp.predict(x).mean.to(torch.float64) - s.oracle.delta(x, h)).abs()
         return err - margin.pointwise(x).to(torch.float64)
 
     return f
@@ -66,8 +68,9 @@ def local_search(
     return float(fx[k]), x[k]
 
 
-def judge_margin(ctx: Context, gp, margin, grid, true, tag: str) -> dict:
-    f = excess_fn(ctx, gp, margin)
+def judge_margin(ctx: Context, gp, margin, grid, true, tag: str, barrier=None) -> dict:
+    """Max excess of ``margin`` over ``grid`` (of C) and a local search from its worst points, for ``barrier``."""
+    f = excess_fn(ctx, gp, margin, barrier)
     ev = evaluate(gp, margin, grid, true)
     on_grid = f(grid)
     search_max, search_at = local_search(ctx, f, grid, on_grid, tag)
