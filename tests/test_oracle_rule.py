@@ -43,7 +43,10 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
     ("reports/logs_stage.py", "learned_run"): "evaluation: the logs stage's errors of Δ̂ against the true Δ",
     ("reports/logs_stage.py", "figure_arrays"): "evaluation: the logs figure's error of Δ̂ beside the margin",
     ("reports/logs_stage.py", "second_barrier"): "evaluation: errors of Δ̂ for the second barrier",
-    ("reports/logs_stage.py", "margin_price"): "the oracle baseline itself with a margin r·|Δ| (the margin-price study)",
+    (
+        "reports/logs_stage.py",
+        "margin_price",
+    ): "the oracle baseline itself with a margin r·|Δ| (the margin-price study)",
     ("reports/replicates_study.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",
 }
 HIDDEN = ("__oracle", "_EulerMaruyamaSampler__oracle")
