@@ -54,8 +54,13 @@ SIZES = {
             ("pendulum", 10.0, "algorithm1", (1_000, 100_000), ("delta",)),
             ("pendulum", 1.0, "rollouts", (10_000,), ("sigma",)),
             ("pendulum", 1.0, "algorithm1", (10_000,), ("delta",)),
-            ("polynomial", 10.0, "rollouts", (10_000,), ("sigma",)),
-            ("polynomial", 1.0, "rollouts", (10_000,), ("sigma",)),
+            (
+                "polynomial",
+                10.0,
+                "rollouts",
+                (10_000,),
+                ("sigma",),
+            ),  # ×1: CBF ≈ SCBF, coverage in sigma_coverage
         ),
         # (system, noise scale) of the margin-price units: the oracle with the Cramér–Rao margin
         "logs_price": (("pendulum", 10.0), ("polynomial", 10.0)),

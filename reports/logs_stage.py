@@ -50,6 +50,7 @@ def logs_experiment(
 ):
     """The experiment of one unit: the logs experiment of ``system`` with the source, size and target set."""
     from ddscbf_gp.experiments import load_experiment
+    from ddscbf_gp.experiments.logged import episodes_for
 
     base = load_experiment(EXPERIMENTS[system])
     over: dict = {
@@ -62,7 +63,7 @@ def logs_experiment(
         n = max(1, transitions // ALG1_POINTS)
         over.update({"data.source": "algorithm1", "data.points": ALG1_POINTS, "data.draws": n})
     else:
-        over.update({"data.transitions": transitions, "data.episodes": max(100, 3 * transitions // 50)})
+        over.update({"data.transitions": transitions, "data.episodes": episodes_for(transitions)})
     return base.with_overrides(**over)
 
 

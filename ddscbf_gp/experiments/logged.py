@@ -27,7 +27,13 @@ from ..logs import RolloutConfig, TransitionLog, collect_rollouts, load_log
 from ..margins import compute_margin
 from ..systems import System, load_system
 
-__all__ = ["collect_log", "fit_logged", "run_logged"]
+__all__ = ["collect_log", "fit_logged", "run_logged", "episodes_for"]
+
+
+def episodes_for(transitions: int) -> int:
+    """Episodes to collect for a log truncated to ``transitions``: 3 per 50 transitions (≥ 100), enough for
+    the pinned systems, whose episodes under nominal + exploration last ≈ 50 steps before leaving C."""
+    return max(100, 3 * transitions // 50)
 
 
 def collect_log(exp, system: System) -> TransitionLog:

@@ -27,7 +27,7 @@ import dataclasses
 import torch
 
 from ddscbf_gp.barrier import Barrier
-from ddscbf_gp.experiments.logged import collect_log
+from ddscbf_gp.experiments.logged import collect_log, episodes_for
 from ddscbf_gp.learners.sigma import fit_sigma, sigma_cells
 from ddscbf_gp.margins import compute_margin, evaluate
 
@@ -82,7 +82,7 @@ def logs_experiment(ctx: Context, transitions: int):
             "data.source": "rollouts",
             "data.policy": "nominal",
             "data.exploration": EXPLORATION,
-            "data.episodes": max(100, 3 * transitions // 50),
+            "data.episodes": episodes_for(transitions),
             "data.episode_horizon": EPISODE_HORIZON,
             "data.transitions": transitions,
             "gp.target": "sigma",
