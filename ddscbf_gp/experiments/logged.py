@@ -27,7 +27,21 @@ from ..logs import RolloutConfig, TransitionLog, collect_rollouts, load_log
 from ..margins import compute_margin
 from ..systems import System, load_system
 
-__all__ = ["collect_log", "fit_logged", "run_logged", "episodes_for"]
+__all__ = ["collect_log", "fit_logged", "fit_sigma_model", "run_logged", "episodes_for"]
+
+
+def fit_sigma_model(exp, system: System, cells, *, seed: int | None = None) -> SigmaModel:
+    """One Σ model on ``cells`` (:class:`~ddscbf_gp.learners.sigma.CellData`) with the experiment's ``[gp]``
+    kernel, restarts and noise model; ``seed`` defaults to the experiment's."""
+    g = exp.gp
+    return fit_sigma(
+        cells,
+        system_spec=system.spec(),
+        kernel=g.kernel,
+        restarts=g.restarts,
+        noise=g.noise_model,
+        seed=exp.seed if seed is None else seed,
+    )
 
 
 def episodes_for(transitions: int) -> int:
@@ -77,14 +91,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         else:
             data = collect_log(exp, system)
             cells = sigma_cells(data, system, cells_per_dim=d.cells_per_dim, structure=g.noise_structure)
-        sm = fit_sigma(
-            cells,
-            system_spec=system.spec(),
-            kernel=g.kernel,
-            restarts=g.restarts,
-            noise=g.noise_model,
-            seed=exp.seed,
-        )
+        sm = fit_sigma_model(exp, system, cells)
         learner = sm.for_barrier(system.barrier)
         info["fit"] = sm.fit_info
         cells_x, cpd = cells.x, cells.cells_per_dim

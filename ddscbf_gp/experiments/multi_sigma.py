@@ -24,10 +24,11 @@ from __future__ import annotations
 import torch
 
 from ..barrier import Barrier
-from ..learners.sigma import SigmaDelta, fit_sigma, sigma_cells_replicates
+from ..learners.sigma import SigmaDelta, sigma_cells_replicates
 from ..margins import compute_margin
 from ..multifilter import BarrierTerms
 from ..systems import System
+from .logged import fit_sigma_model
 
 __all__ = ["fit_sigma_barrier_terms"]
 
@@ -178,14 +179,7 @@ def fit_sigma_barrier_terms(
     """
     g, domain = exp.gp, system.dynamics.domain
     cells = sigma_cells_replicates(system, exp.collect_config(), structure=g.noise_structure)
-    sm = fit_sigma(
-        cells,
-        system_spec=system.spec(),
-        kernel=g.kernel,
-        restarts=g.restarts,
-        noise=g.noise_model,
-        seed=exp.seed,
-    )
+    sm = fit_sigma_model(exp, system, cells)
     shared = _SharedSigma(sm)
     grid = system.margin_grid(seed=exp.seed)
     f = system.dynamics.f

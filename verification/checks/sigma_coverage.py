@@ -27,8 +27,8 @@ import dataclasses
 import torch
 
 from ddscbf_gp.barrier import Barrier
-from ddscbf_gp.experiments.logged import collect_log, episodes_for
-from ddscbf_gp.learners.sigma import fit_sigma, sigma_cells
+from ddscbf_gp.experiments.logged import collect_log, episodes_for, fit_sigma_model
+from ddscbf_gp.learners.sigma import sigma_cells
 from ddscbf_gp.margins import compute_margin, evaluate
 
 from ..base import CheckResult, Context, Curve
@@ -108,33 +108,20 @@ def sigma_coverage(ctx: Context) -> CheckResult:
         g = exp.gp
         log = collect_log(exp, s)
         cells = sigma_cells(log, s, cells_per_dim=exp.data.cells_per_dim, structure=g.noise_structure)
+        wrong = sigma_cells(log, s, cells_per_dim=exp.data.cells_per_dim, structure=(quiet,))
         fits = {
-            "plugin": fit_sigma(
-                cells,
-                system_spec=s.spec(),
-                kernel=g.kernel,
-                restarts=g.restarts,
-                noise="plugin",
-                seed=ctx.seed,
-            ),
+            "plugin": fit_sigma_model(exp, s, cells, seed=ctx.seed),
             # the planted defect: noise_structure declares only the row of b that carries the least noise
-            "wrong structure": fit_sigma(
-                sigma_cells(log, s, cells_per_dim=exp.data.cells_per_dim, structure=(quiet,)),
-                system_spec=s.spec(),
-                kernel=g.kernel,
-                restarts=g.restarts,
-                noise="plugin",
-                seed=ctx.seed,
-            ),
+            "wrong structure": fit_sigma_model(exp, s, wrong, seed=ctx.seed),
         }
         mgrid = s.margin_grid(seed=exp.seed)
         res: dict = {"transitions": log.num_transitions, "episodes": log.episodes}
         for name, b in barriers.items():
             plants = {}
-            for noise, sm in fits.items():
+            for kind, sm in fits.items():
                 learner = sm.for_barrier(b)
                 m = compute_margin("lederer", learner, grid=mgrid, domain=s.dynamics.domain, delta=g.delta)
-                if noise == "plugin":
+                if kind == "plugin":
                     r = judge_margin(ctx, learner, m, grid, truth[name], f"sigma/{M}/{name}", barrier=b)
                     r["coverage_2sd"] = r["evaluation"]["coverage"]["2sd"]
                     err = (learner.predict(grid).mean - truth[name]).abs()
