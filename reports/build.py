@@ -62,8 +62,9 @@ SIZES = {
                 ("sigma",),
             ),  # ×1: CBF ≈ SCBF, coverage in sigma_coverage
         ),
-        # (system, noise scale) of the margin-price units: the oracle with the Cramér–Rao margin
-        "logs_price": (("pendulum", 10.0), ("polynomial", 10.0)),
+        # (system, noise scale, trajectories, DDSCBF-GP margins) of the margin-price units: the oracle with the
+        # Cramér–Rao margin and, on the same K states, DDSCBF-GP from 10⁴ logs (K = 5000: ±0.4 pp intervals)
+        "logs_price": (("pendulum", 10.0, 5000, ("beta", "none")), ("polynomial", 10.0, 1000, ())),
         "logs_trajectories": 1000,
     },
     "quick": {
@@ -75,7 +76,7 @@ SIZES = {
             ("pendulum", 10.0, "rollouts", (10_000,), ("sigma",)),
             ("pendulum", 10.0, "algorithm1", (10_000,), ("delta",)),
         ),
-        "logs_price": (("pendulum", 10.0),),
+        "logs_price": (("pendulum", 10.0, 100, ("beta",)),),
         "logs_trajectories": 100,
     },
 }
@@ -182,7 +183,7 @@ def plan(size: str) -> list[dict]:
                         "figure": (system, ns, source, M, target) == LOGS_FIGURE,
                     }
                 )
-    for system, ns in sz["logs_price"]:
+    for system, ns, k_price, learned in sz["logs_price"]:
         logs_units.append(
             {
                 "stage": "logs",
@@ -191,6 +192,9 @@ def plan(size: str) -> list[dict]:
                 "system": system,
                 "noise_scale": ns,
                 "target": "sigma",
+                "transitions": 10_000,
+                "trajectories": k_price,
+                "learned": list(learned),
             }
         )
     logs_units.append(
@@ -206,21 +210,23 @@ def plan(size: str) -> list[dict]:
     from .logs_stage import logs_experiment
 
     for u in logs_units:
+        u = {"trajectories": K, **u}
         exp = logs_experiment(
             noise_scale=u["noise_scale"],
             source=u.get("source", "rollouts"),
             transitions=u.get("transitions", 10_000),
             target=u["target"],
-            trajectories=K,
+            trajectories=u["trajectories"],
             system=u["system"],
         )
-        specs.append({**u, "trajectories": K, "size": size, "experiment": exp.name, "config": exp.to_dict()})
+        specs.append({**u, "size": size, "experiment": exp.name, "config": exp.to_dict()})
     return specs
 
 
 def cost(spec: dict) -> float:
     if spec["stage"] == "logs":  # the closed loops grow with the horizon, collection and the fit with M
-        return COST["logs"] * spec["config"]["horizon"] / 6.5 + 5e-5 * spec.get("transitions", 0)
+        k = spec["trajectories"] / 1000
+        return COST["logs"] * k * spec["config"]["horizon"] / 6.5 + 5e-5 * spec.get("transitions", 0)
     return COST.get(f"{spec['stage']}/{spec.get('check')}", COST[spec["stage"]])
 
 

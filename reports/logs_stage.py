@@ -109,14 +109,18 @@ def margin_price(
     transitions=PRICE_TRANSITIONS,
     relative=PRICE_RELATIVE,
     delta: float = PRICE_DELTA,
+    learned: tuple[str, ...] = (),
 ) -> dict:
-    """The oracle SCBF with a margin ``r·|Δ(x)|`` on the experiment's initial states and Brownian paths.
+    """The oracle SCBF with a margin ``r·|Δ(x)|``, on the experiment's initial states and Brownian paths, paired
+    with the unit's own SCBF run (``scbf``: its flags), so the unit may use more trajectories than the others.
 
     ``r`` runs over the Cramér–Rao floor ``z_{1−δ}·√(2/(rank·M))`` for each M in ``transitions`` (rank =
-    min(n, d)) — the smallest one-sided (1 − δ) pointwise margin any estimator of Σ from M transitions can
-    justify, even one that knows Σ up to a scale (:func:`ddscbf_gp.stats.relative_sd_floor`) — and over the
-    fixed fractions ``relative``. A learner with a calibrated margin pays at least the price of its row, so
-    a row's paired difference to SCBF is a floor for DDSCBF-GP with that much data."""
+    min(n, d)) — the smallest one-sided (1 − δ) pointwise margin that an unbiased estimator of Σ from M
+    transitions can justify, even one that knows Σ up to a scale (:func:`ddscbf_gp.stats.relative_sd_floor`)
+    — and over the fixed fractions ``relative``. ``learned``: margins (e.g. ``("beta", "none")``) with which
+    DDSCBF-GP, fitted as the experiment says, also runs on the same states and paths (rows of kind
+    ``learned``), so the learner and the floor are compared on one sample."""
+    from ddscbf_gp.experiments import simulate_methods
     from ddscbf_gp.experiments.steps import brownian_seed
     from ddscbf_gp.filters import SafetyFilter
     from ddscbf_gp.montecarlo import rollout
@@ -126,6 +130,7 @@ def margin_price(
     oracle, barrier = system.oracle, system.barrier  # the oracle baseline's own Δ (README, "The oracle rule")
     z = NormalDist().inv_cdf(1.0 - delta)
     rank = min(system.n, system.d)
+    scbf = simulate_methods(exp, system, nominal, x0, ("scbf",))["scbf"]
     cases = [("floor", int(M), z * relative_sd_floor(int(M), rank)) for M in transitions]
     cases += [("fixed", None, float(r)) for r in relative]
     rows = []
@@ -138,6 +143,20 @@ def margin_price(
         filt = SafetyFilter(system, nominal, fn, exp.filter, name=f"scbf+{r:.4f}|Δ|")
         res = rollout(system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=brownian_seed(exp))
         rows.append({"kind": kind, "transitions": M, "relative": r, **_rate(res.safe)})
+    if learned:
+        payload, _ = learned_run(exp, margins=learned)
+        for r in payload["runs"]:
+            rows.append(
+                {
+                    "kind": "learned",
+                    "transitions": payload["transitions"],
+                    "relative": None,
+                    "margin": r["margin"],
+                    "target": payload["target"],
+                    "source": payload["source"],
+                    **{k: r[k] for k in ("safe_rate", "ci95", "safe", "max_excess", "margin_mean")},
+                }
+            )
     return {
         "system": system.name,
         "noise_scale": exp.noise_scale,
@@ -145,6 +164,7 @@ def margin_price(
         "delta": delta,
         "z": z,
         "rank": rank,
+        "scbf": _rate(scbf.safe),
         "runs": rows,
     }
 

@@ -42,17 +42,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trajectories", type=int, default=1000)
     ap.add_argument("--no-second-barrier", action="store_true")
     ap.add_argument("--no-price", action="store_true")
+    ap.add_argument("--price-trajectories", type=int, default=5000)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
-    def exp(source="rollouts", M=10_000, target="sigma"):
+    def exp(source="rollouts", M=10_000, target="sigma", trajectories=None):
         return logs_experiment(
             noise_scale=args.noise_scale,
             source=source,
             transitions=M,
             target=target,
-            trajectories=args.trajectories,
+            trajectories=trajectories or args.trajectories,
             system=args.system,
         )
 
@@ -75,12 +76,20 @@ def main(argv: list[str] | None = None) -> int:
                     )
                 atomic_write_json(args.out, {**out, "provenance": provenance()})
     if not args.no_price:
-        out["margin_price"] = margin_price(exp())
-        for r in out["margin_price"]["runs"]:
-            r["diff_vs_scbf"] = d = list(paired_difference(unflag(r["safe"]), scbf))
+        out["margin_price"] = price = margin_price(
+            exp(trajectories=args.price_trajectories), learned=("beta", "none")
+        )
+        own = unflag(price["scbf"]["safe"])
+        for r in price["runs"]:
+            r["diff_vs_scbf"] = d = list(paired_difference(unflag(r["safe"]), own))
+            what = (
+                f"DDSCBF-GP {r['margin']}"
+                if r["kind"] == "learned"
+                else f"oracle + {100 * r['relative']:.2f}%|Δ|"
+            )
             print(
-                f"oracle + {100 * r['relative']:.2f}%|Δ| ({r['kind']}, M={r['transitions']}) vs SCBF "
-                f"{100 * d[0]:+.1f} pp [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]",
+                f"{what} ({r['kind']}, M={r['transitions']}) vs SCBF {100 * d[0]:+.1f} pp "
+                f"[{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]",
                 flush=True,
             )
     if not args.no_second_barrier and args.system == "pendulum":

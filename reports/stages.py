@@ -280,7 +280,7 @@ def _logs(spec: dict, unit: Unit):
     if spec["part"] == "second-barrier":
         return logs_stage.second_barrier(exp), None
     if spec["part"] == "margin-price":
-        return logs_stage.margin_price(exp), None
+        return logs_stage.margin_price(exp, learned=tuple(spec.get("learned", ()))), None
     return logs_stage.learned_run(exp, figure=spec.get("figure", False))
 
 

@@ -304,8 +304,9 @@ def test_logs_table_matches_results_json(report):
     assert seen == len(want) >= 6
     price = units["logs-pendulum-x10-margin-price.json"]
     _, *prow = tables["table-logs-price-pendulum"]
-    scbf = scbf_of("pendulum", 10.0)
-    assert [[t for _, t in r][3] for r in prow] == [
-        pp(paired_difference(unflag(r["safe"]), scbf)) for r in price["runs"]
+    own = unflag(price["scbf"]["safe"])  # the price unit pairs with its own SCBF run (its own K)
+    assert [[t for _, t in r][3] for r in prow[1:]] == [
+        pp(paired_difference(unflag(r["safe"]), own)) for r in price["runs"]
     ]
-    assert len(prow) == len(price["runs"]) >= 5
+    assert len(prow) - 1 == len(price["runs"]) >= 5
+    assert {r["kind"] for r in price["runs"]} == {"floor", "fixed", "learned"}

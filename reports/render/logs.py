@@ -64,31 +64,38 @@ def _unit_system(key: str, v: dict) -> str:
     return v.get("system") or key.split("-x", 1)[0]
 
 
-def _price_block(price: dict, scbf: np.ndarray) -> dict:
-    """The margin-price table of one system: the oracle with a margin r·|Δ(x)| against itself."""
+def _price_block(price: dict) -> dict:
+    """The margin-price table of one system: the oracle with a margin r·|Δ(x)|, and DDSCBF-GP from 10⁴ logs,
+    against the unit's own SCBF run on the same states and Brownian paths."""
     from ddscbf_gp.stats import paired_difference
 
-    rows = []
+    scbf = unflag(price["scbf"]["safe"])
+    rows = [["SCBF (oracle)", "0", _pct(price["scbf"]), "—"]]
     for r in price["runs"]:
         d = paired_difference(unflag(r["safe"]), scbf)
-        what = (
-            f"floor at M = {r['transitions']:,}"
-            if r["kind"] == "floor"
-            else f"fixed {100 * r['relative']:g}%"
-        )
-        rows.append([what, f"{100 * r['relative']:.2f}%", _pct(r), _pp(d)])
+        if r["kind"] == "learned":
+            what = f"DDSCBF-GP, {r['target']}-mode, {r['transitions']:,} logged transitions, margin {r['margin']}"
+            rel = "—"
+        else:
+            what = (
+                f"oracle, floor at M = {r['transitions']:,}"
+                if r["kind"] == "floor"
+                else f"oracle, fixed {100 * r['relative']:g}%"
+            )
+            rel = f"{100 * r['relative']:.2f}%"
+        rows.append([what, rel, _pct(r), _pp(d)])
     return {
         "kind": "table",
         "id": f"table-logs-price-{price['system']}",
         "caption": (
-            f"What a calibrated margin costs: the oracle SCBF itself with a margin r·|Δ(x)|, "
-            f"{price['system']} ×{price['noise_scale']:g}, paired with SCBF. 'floor at M' is r = z·√(2/(rank·M)) with "
-            f"z = {price['z']:.3f} (one-sided {100 * (1 - price['delta']):g}%) and rank {price['rank']}: no estimator of Σ "
-            "from M transitions — not even one that knows Σ up to a scale — justifies a smaller pointwise margin "
-            "(Cramér–Rao, ddscbf_gp.stats.relative_sd_floor), so DDSCBF-GP with M transitions and a calibrated margin "
-            "cannot beat that row."
+            f"What a calibrated margin costs, {price['system']} ×{price['noise_scale']:g}, {price['trajectories']} "
+            f"trajectories (one sample of initial states and Brownian paths for every row): the oracle SCBF run "
+            f"with a margin r·|Δ(x)|. 'floor at M': r = z·√(2/(rank·M)), z = {price['z']:.3f} (one-sided "
+            f"{100 * (1 - price['delta']):g}%), rank {price['rank']} — no unbiased estimator of Σ from M transitions, "
+            "not even one that knows Σ up to a scale, justifies a smaller pointwise margin (Cramér–Rao, "
+            "ddscbf_gp.stats.relative_sd_floor), so no calibrated learner with M transitions beats that row."
         ),
-        "header": ["margin", "r", "safe rate", "vs SCBF (pp)"],
+        "header": ["controller", "r", "safe rate", "vs SCBF (pp)"],
         "rows": rows,
     }
 
@@ -118,9 +125,13 @@ def section(report) -> None:
         learned.sort(key=lambda v: (v["transitions"], v["source"] != "rollouts", v["target"]))
         price = units.get(f"{tag}margin-price")
         if price is not None:
+            own = unflag(price["scbf"]["safe"])
             for r in price["runs"]:
                 if r["kind"] == "floor":
-                    floors[(system, ns, r["transitions"])] = paired_difference(unflag(r["safe"]), scbf)
+                    floors[(system, ns, r["transitions"])] = (
+                        paired_difference(unflag(r["safe"]), own),
+                        price,
+                    )
         for v in learned:
             for r in v["runs"]:
                 d = paired_difference(unflag(r["safe"]), scbf)
@@ -143,7 +154,7 @@ def section(report) -> None:
                     ]
                 )
                 if v["source"] == "rollouts" and v["transitions"] == 10_000 and ns == 10.0:
-                    summary.append((system, v["target"], r["margin"], d, floors.get((system, ns, 10_000))))
+                    summary.append((system, v["target"], r["margin"], d, base["trajectories"]))
         blocks.append(
             {
                 "kind": "p",
@@ -154,7 +165,7 @@ def section(report) -> None:
             }
         )
         if price is not None:
-            blocks.append(_price_block(price, scbf))
+            blocks.append(_price_block(price))
     if rows:
         blocks.insert(
             0,
@@ -196,17 +207,27 @@ def section(report) -> None:
             }
         )
     if summary:
-        blocks.append(
-            {
-                "kind": "ul",
-                "items": [
-                    f"{system} ×10, 10⁴ logged transitions, {t}-mode, margin {m}: {_pp(d)} pp vs SCBF"
-                    + (" — within 1 pp" if -0.01 <= d[1] and d[2] <= 0.01 else "")
-                    + (f" (the Cramér–Rao floor of any calibrated margin at 10⁴: {_pp(fl)} pp)" if fl else "")
-                    for system, t, m, d, fl in summary
-                ],
-            }
-        )
+        items = [
+            f"{system} ×10, 10⁴ logged transitions, {t}-mode, margin {m}: {_pp(d)} pp vs SCBF ({k} trajectories)"
+            + (" — within 1 pp" if -0.01 <= d[1] and d[2] <= 0.01 else "")
+            for system, t, m, d, k in summary
+        ]
+        for (system, ns, M), (d, price) in floors.items():
+            if M != 10_000:
+                continue
+            items.append(
+                f"{system} ×{ns:g}, {price['trajectories']} trajectories: the oracle with the Cramér–Rao margin of "
+                f"10⁴ transitions {_pp(d)} pp vs SCBF"
+            )
+            own = unflag(price["scbf"]["safe"])
+            for r in price["runs"]:
+                if r["kind"] == "learned":
+                    items.append(
+                        f"{system} ×{ns:g}, {price['trajectories']} trajectories: DDSCBF-GP ({r['target']}-mode, "
+                        f"10⁴ logged transitions, margin {r['margin']}) {_pp(paired_difference(unflag(r['safe']), own))} pp "
+                        "vs SCBF"
+                    )
+        blocks.append({"kind": "ul", "items": items})
     sb = units.get("pendulum-second-barrier")
     if sb:
         scbf2 = unflag(sb["baselines"]["scbf"]["safe"])
