@@ -64,7 +64,7 @@ SIZES = {
         ),
         # (system, noise scale, trajectories, DDSCBF-GP margins) of the margin-price units: the oracle with the
         # Cramér–Rao margin and, on the same K states, DDSCBF-GP from 10⁴ logs (K = 5000: ±0.4 pp intervals)
-        "logs_price": (("pendulum", 10.0, 5000, ("beta", "none")), ("polynomial", 10.0, 1000, ())),
+        "logs_price": (("pendulum", 10.0, 5000, ("beta",)), ("polynomial", 10.0, 1000, ())),
         "logs_trajectories": 1000,
     },
     "quick": {

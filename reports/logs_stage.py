@@ -35,7 +35,7 @@ FIGURE_CELLS = 60  # cells per axis of the margin/density figure
 #: the margin-price unit: transition counts whose Cramér–Rao margin is run, fixed relative margins, and the
 #: one-sided confidence of the margin (z = 1.645 at δ = 0.05)
 PRICE_TRANSITIONS = (1_000, 10_000, 100_000, 1_000_000)
-PRICE_RELATIVE = (0.01, 0.02, 0.05)
+PRICE_RELATIVE = ()  # fixed fractions r (none in the report: the four floors span 0.2–7 %)
 PRICE_DELTA = 0.05
 
 

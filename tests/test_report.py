@@ -309,4 +309,4 @@ def test_logs_table_matches_results_json(report):
         pp(paired_difference(unflag(r["safe"]), own)) for r in price["runs"]
     ]
     assert len(prow) - 1 == len(price["runs"]) >= 5
-    assert {r["kind"] for r in price["runs"]} == {"floor", "fixed", "learned"}
+    assert {r["kind"] for r in price["runs"]} == {"floor", "learned"}
