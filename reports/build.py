@@ -45,7 +45,7 @@ SIZES = {
         "sweep_trajectories": None,
         "verify_quick": False,
         # issue 14: (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
-        # (Δ- and Σ-mode coincide for a rank-one b and constant ∇²h, as on both systems: both only where the
+        # (Δ- and Σ-mode coincide when Σ has one non-zero entry and ∇²h is constant, as on both systems: both only where the
         # issue asks; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
         "logs": (
             ("pendulum", 10.0, "rollouts", (10_000,), ("sigma", "delta")),

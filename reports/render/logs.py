@@ -113,7 +113,7 @@ def section(report) -> None:
         {(_unit_system(k, v), v["noise_scale"]) for k, v in units.items() if "noise_scale" in v},
         key=lambda g: (g[0] != "pendulum", g[0], -g[1]),
     )
-    floors: dict[tuple[str, float], dict] = {}
+    floors: dict[tuple[str, float, int], tuple] = {}  # (system, noise, M) → (paired diff, unit)
     for system, ns in groups:
         tag = f"{system}-x{ns:g}-"
         base = units.get(f"{tag}baselines")
@@ -179,8 +179,8 @@ def section(report) -> None:
                     "fit and one closed loop on common random numbers; 'vs SCBF' is the paired difference of safe rates "
                     "(pp, Newcombe 95% interval); 'max excess' = max over a 100×100 grid of C of |Δ − Δ̂| − m(x) (≤ 0: the "
                     "margin covers everywhere); '2-sd' = share of that grid where |Δ − Δ̂| ≤ 2 sd; 'in cells' = share of C "
-                    "in occupied cells of the log. Δ- and Σ-mode coincide on both systems (b has rank one and ∇²h is "
-                    "constant), so Δ-mode is run only at 10⁴ logged transitions and on Algorithm-1 data."
+                    "in occupied cells of the log. Δ- and Σ-mode coincide on both systems (the noise enters one state, so Σ "
+                    "has one non-zero entry, and ∇²h is constant), so Δ-mode is run only at 10⁴ logged transitions and on Algorithm-1 data."
                 ),
             },
         )
