@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
                 atomic_write_json(args.out, {**out, "provenance": provenance()})
     if not args.no_price:
         out["margin_price"] = price = margin_price(
-            exp(trajectories=args.price_trajectories), learned=("beta", "none")
+            exp(trajectories=args.price_trajectories), relative=(0.01, 0.02, 0.05), learned=("beta", "none")
         )
         own = unflag(price["scbf"]["safe"])
         for r in price["runs"]:
