@@ -101,8 +101,8 @@ def sigma_coverage(ctx: Context) -> CheckResult:
     ctrls = []
     worst = -float("inf")
     sizes = ctx.size(QUICK_SIZES, SIZES)
-    b = s.oracle.b(grid)  # (G, n, d): which row of b carries the least noise over C (the planted defect)
-    quiet = int(torch.argmin((b**2).sum(-1).mean(0)))
+    # the row of b that carries the least noise over C (b(grid): (G, n, d)), for the planted defect
+    quiet = int(torch.argmin((s.oracle.b(grid) ** 2).sum(-1).mean(0)))
     for M in sizes:
         exp = logs_experiment(ctx, M)
         g = exp.gp
