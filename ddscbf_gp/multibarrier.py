@@ -37,6 +37,7 @@ __all__ = [
     "box_limits",
     "composite_barrier",
     "first_violated",
+    "psi_function",
 ]
 
 
@@ -333,6 +334,33 @@ def _exp_face(
         return out
 
     return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
+
+
+def psi_function(
+    spec: BarrierSpec,
+    f: Callable[[torch.Tensor], torch.Tensor],
+    delta_mean: Callable[[torch.Tensor], torch.Tensor],
+    mbar: float,
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The learned auxiliary function of a degree-2 barrier, ``ψ̂(x) = ∇h·f + Δ̂_h(x) − m̄_h + α₁h``.
+
+    ``f``: the drift ``(B, n) -> (B, n)``; ``delta_mean``: Δ̂_h ``(B, n) -> (B,)``, differentiable in x;
+    ``mbar``: the global margin of Δ̂_h. Returns ``ψ̂: (B, n) -> (B,)``, differentiable in x when x requires
+    grad (∇h from ``spec.grad`` or autograd), detached otherwise.
+    """
+
+    def psi(x):
+        with torch.enable_grad():
+            xr = x if x.requires_grad else x.detach().clone().requires_grad_(True)
+            grad = (
+                spec.grad(xr)
+                if spec.grad is not None
+                else torch.autograd.grad(spec.h(xr).sum(), xr, create_graph=True)[0]
+            )
+            out = (grad * f(xr)).sum(-1) + delta_mean(xr) - mbar + spec.alpha1 * spec.h(xr)
+        return out if x.requires_grad else out.detach()
+
+    return psi
 
 
 def composite_barrier(specs: Sequence[BarrierSpec], domain: Box, *, name: str = "min") -> Barrier:

@@ -119,7 +119,12 @@ def margin_price(
     transitions can justify, even one that knows Σ up to a scale (:func:`ddscbf_gp.stats.relative_sd_floor`)
     — and over the fixed fractions ``relative``. ``learned``: margins (e.g. ``("beta", "none")``) with which
     DDSCBF-GP, fitted as the experiment says, also runs on the same states and paths (rows of kind
-    ``learned``), so the learner and the floor are compared on one sample."""
+    ``learned``), so the learner and the floor are compared on one sample.
+
+    Returns ``{system, noise_scale, trajectories K, delta, z, rank, scbf, runs}``: ``scbf`` and every row of
+    ``runs`` carry ``safe_rate``, ``ci95`` and ``safe`` (the K per-trajectory flags as a 0/1 string,
+    :func:`flags`); a row also has ``kind`` (``floor``/``fixed``/``learned``), ``transitions`` and ``relative`` r.
+    """
     from ddscbf_gp.experiments import simulate_methods
     from ddscbf_gp.experiments.steps import brownian_seed
     from ddscbf_gp.filters import SafetyFilter

@@ -23,7 +23,7 @@ from ..barrier import Barrier
 from ..data import collect
 from ..errors import ConfigError
 from ..montecarlo import RolloutResult, rollout
-from ..multibarrier import first_violated
+from ..multibarrier import first_violated, psi_function
 from ..multifilter import BarrierTerms, MultiBarrierFilter, learned_terms, make_multi_filter
 from ..provenance import provenance
 from ..sde import make_generator
@@ -153,16 +153,7 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
                 mbar = 0.0 if margin_h is None else float(margin_h.global_value)
                 f = system.dynamics.f
 
-                def psi(x, spec=spec, model_h=model_h, mbar=mbar, f=f):
-                    with torch.enable_grad():
-                        xr = x if x.requires_grad else x.detach().clone().requires_grad_(True)
-                        grad = (
-                            spec.grad(xr)
-                            if spec.grad is not None
-                            else torch.autograd.grad(spec.h(xr).sum(), xr, create_graph=True)[0]
-                        )
-                        out = (grad * f(xr)).sum(-1) + model_h.mean(xr) - mbar + spec.alpha1 * spec.h(xr)
-                    return out if x.requires_grad else out.detach()
+                psi = psi_function(spec, f, model_h.mean, mbar)
 
                 psi_barrier = Barrier(psi, domain=domain, name=f"{spec.name}.psi")
                 keep = psi(X) >= 0

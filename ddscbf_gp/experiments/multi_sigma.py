@@ -26,6 +26,7 @@ import torch
 from ..barrier import Barrier
 from ..learners.sigma import SigmaDelta, sigma_cells_replicates
 from ..margins import compute_margin
+from ..multibarrier import psi_function
 from ..multifilter import BarrierTerms
 from ..systems import System
 from .logged import fit_sigma_model
@@ -136,23 +137,6 @@ def _psi_hessian(spec, f, model):
     return hess
 
 
-def _psi_function(spec, f, delta_mean, mbar: float):
-    """ψ̂(x) = ∇h·f + Δ̂_h(x) − m̄_h + α₁h, differentiable in x (``delta_mean`` differentiable)."""
-
-    def psi(x):
-        with torch.enable_grad():
-            xr = x if x.requires_grad else x.detach().clone().requires_grad_(True)
-            grad = (
-                spec.grad(xr)
-                if spec.grad is not None
-                else torch.autograd.grad(spec.h(xr).sum(), xr, create_graph=True)[0]
-            )
-            out = (grad * f(xr)).sum(-1) + delta_mean(xr) - mbar + spec.alpha1 * spec.h(xr)
-        return out if x.requires_grad else out.detach()
-
-    return psi
-
-
 def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms:
     from ..filters import learned_delta
 
@@ -204,7 +188,7 @@ def fit_sigma_barrier_terms(
         model_psi = margin_psi = None
         if spec.degree == 2:
             mbar = float(margin_h.global_value)
-            psi = _psi_function(spec, f, _sparse_mean(model_h), mbar)
+            psi = psi_function(spec, f, _sparse_mean(model_h), mbar)
             fast, auto = _psi_hessian(spec, f, model_h), Barrier(psi, domain=domain, name=f"{spec.name}.psi")
 
             def psi_hess(x, fast=fast, auto=auto):
