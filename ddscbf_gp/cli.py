@@ -441,6 +441,9 @@ def fit(
     ),
     cells_per_dim: int = typer.Option(24, help="logs: aggregation cells per axis of X"),
     noise_model: str = typer.Option("plugin", help="logs/Σ: plugin | empirical"),
+    basis: str | None = typer.Option(
+        None, help="explicit GP basis: none | linear | quadratic (default: quadratic on logs, none otherwise)"
+    ),
 ) -> None:
     """Fit a learner of Δ (or of Σ with --target sigma) and its margin; with the oracle, evaluate on a grid of C."""
     from .logs import LOG_FORMAT
@@ -464,6 +467,7 @@ def fit(
                 json_path=json_path,
                 cells_per_dim=cells_per_dim,
                 noise_model=noise_model,
+                basis=basis,
             )
         except DDSCBFError as exc:
             _fail(exc)
@@ -500,6 +504,7 @@ def fit(
                     seed=seed,
                     sparse=True if learner == "gp-sparse" else None,
                     optimizer=optimizer,
+                    basis=basis or "none",
                 )
         fit_seconds = time.perf_counter() - t0
         grid = system.margin_grid(seed=seed)

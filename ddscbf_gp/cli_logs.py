@@ -100,7 +100,20 @@ def collect_log_command(
 
 
 def fit_log_command(
-    console, *, data, target, kernel, margin, beta, delta, seed, out, json_path, cells_per_dim, noise_model
+    console,
+    *,
+    data,
+    target,
+    kernel,
+    margin,
+    beta,
+    delta,
+    seed,
+    out,
+    json_path,
+    cells_per_dim,
+    noise_model,
+    basis=None,
 ) -> None:
     from .learners.sigma import data_reach, delta_cells, fit_delta_cells, fit_sigma, sigma_cells
     from .logs import LOG_FORMAT, load_log
@@ -121,17 +134,22 @@ def fit_log_command(
     spec = sysinfo.get("spec", sysinfo.get("name"))
     system = load_system(spec, noise_scale=sysinfo.get("params", {}).get("noise_scale", 1.0))
     log = load_log(data, system)
+    from .learners.sigma import DEFAULT_BASIS
+
+    basis = basis or DEFAULT_BASIS
     t0 = time.perf_counter()
     if target == "sigma":
         cells = sigma_cells(log, system, cells_per_dim=cells_per_dim)
-        sm = fit_sigma(cells, system_spec=system.spec(), kernel=kernel, noise=noise_model, seed=seed)
+        sm = fit_sigma(
+            cells, system_spec=system.spec(), kernel=kernel, noise=noise_model, seed=seed, basis=basis
+        )
         sm.fit_info["system"] = {**system.spec(), "spec": spec}
         model = sm.for_barrier(system.barrier)
         fit_seconds = time.perf_counter() - t0
         sm.save(out)
     else:
         cells = delta_cells(log, system, cells_per_dim=cells_per_dim)
-        model = fit_delta_cells(cells, kernel=kernel, noise=noise_model, seed=seed)
+        model = fit_delta_cells(cells, kernel=kernel, noise=noise_model, seed=seed, basis=basis)
         fit_seconds = time.perf_counter() - t0
         model.save(out)
     grid = system.margin_grid(seed=seed)
@@ -168,6 +186,7 @@ def fit_log_command(
                 "transitions": cells.transitions,
                 "cells": int(cells.x.shape[0]),
                 "noise_model": noise_model,
+                "basis": basis,
                 "kernel": kernel,
                 "seed": seed,
                 "data": str(data),

@@ -89,6 +89,20 @@ class _FastGP:
         self.y_offset, self.y_scale = float(fac["y_offset"]), float(fac["y_scale"])
         self._q2 = np.empty(L.shape[0])
         self._d = np.empty(L.shape[0])
+        # explicit basis (R&W §2.7): k gains b φ(z)ᵀΦᵀ and the prior variance b‖φ‖²
+        self.basis = fac.get("basis")
+        if self.basis is not None:
+            self.degree, self.bvar = int(self.basis[0]), float(self.basis[1])
+            self.Phi_b = np.ascontiguousarray((self.bvar * fac["Phi"]).numpy())  # (N, p)
+
+    def _phi(self, x: list[float]) -> np.ndarray:
+        c = [(xi - lo) / w - 0.5 for xi, lo, w in zip(x, self.x_low, self.x_width, strict=True)]
+        cols = [1.0]
+        if self.degree >= 1:
+            cols += c
+        if self.degree >= 2:
+            cols += [c[i] * c[j] for i in range(len(c)) for j in range(i, len(c))]
+        return np.asarray(cols)
 
     def __call__(self, x: list[float], need_sd: bool) -> tuple[float, float]:
         q2, d = self._q2, self._d
@@ -108,11 +122,16 @@ class _FastGP:
         else:  # matern52
             q = np.sqrt(np.maximum(q2, 1e-300))
             k = (1.0 + math.sqrt(5.0) * q + (5.0 / 3.0) * q2) * np.exp(q * -math.sqrt(5.0)) * self.outputscale
+        prior = self.outputscale
+        if self.basis is not None:  # k(z, Z) += b Φ φ(z): α·k then includes the basis mean φᵀw
+            phi = self._phi(x)
+            k = k + self.Phi_b @ phi
+            prior += self.bvar * float(phi @ phi)
         if not need_sd:
             return self.y_offset + self.y_scale * (self.constant + float(self.alpha @ k)), 0.0
         r = self.W @ k
         v = r[1:]
-        var = self.outputscale - float(v @ v)
+        var = prior - float(v @ v)
         mean = self.y_offset + self.y_scale * (self.constant + float(r[0]))
         return mean, self.y_scale * math.sqrt(var if var > 0.0 else 0.0)
 

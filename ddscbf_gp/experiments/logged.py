@@ -15,6 +15,7 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..learners.sigma import (
+    DEFAULT_BASIS,
     SigmaModel,
     data_reach,
     delta_cells,
@@ -41,6 +42,7 @@ def fit_sigma_model(exp, system: System, cells, *, seed: int | None = None) -> S
         restarts=g.restarts,
         noise=g.noise_model,
         seed=exp.seed if seed is None else seed,
+        basis=g.basis or DEFAULT_BASIS,
     )
 
 
@@ -99,7 +101,12 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         data = collect_log(exp, system)
         cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim)
         learner = fit_delta_cells(
-            cells, kernel=g.kernel, restarts=g.restarts, noise=g.noise_model, seed=exp.seed
+            cells,
+            kernel=g.kernel,
+            restarts=g.restarts,
+            noise=g.noise_model,
+            seed=exp.seed,
+            basis=g.basis or DEFAULT_BASIS,
         )
         info["fit"] = learner.fit_info
         cells_x, cpd = cells.x, cells.cells_per_dim

@@ -22,6 +22,7 @@ simultaneously — no further split over the m barriers, and no second, noisier 
 from __future__ import annotations
 
 import torch
+from torch import Tensor
 
 from ..barrier import Barrier
 from ..learners.sigma import SigmaDelta, sigma_cells_replicates
@@ -83,6 +84,24 @@ def _sparse_mean(model):
     return mean
 
 
+def _basis_hessian(post, n: int) -> Tensor:
+    """``∇²_z φ(z)ᵀw (n, n)`` of an explicit basis mean (constant: degree ≤ 2, features ordered as
+    :func:`~ddscbf_gp.learners.kernels.basis_features`: 1, c_i, then c_i c_j for i ≤ j)."""
+    H = torch.zeros(n, n, dtype=torch.float64)
+    if post.basis[0] < 2:
+        return H
+    w = post.basis_weights
+    k = 1 + n
+    for i in range(n):
+        for j in range(i, n):
+            if i == j:
+                H[i, i] = 2.0 * w[k]
+            else:
+                H[i, j] = H[j, i] = w[k]
+            k += 1
+    return H
+
+
 def _rbf_mean_hessian(gp, x):
     """``∇²μ(x) (B, n, n)`` of an exact RBF GP's posterior mean in closed form, or None for other models.
 
@@ -99,6 +118,8 @@ def _rbf_mean_hessian(gp, x):
     k = post.outputscale * torch.exp(-0.5 * (d * d / inv_l2).sum(-1))  # (B, N)
     ka = k * post.alpha.to(z)  # (B, N)
     Hz = torch.einsum("bn,bni,bnj->bij", ka, d, d) - ka.sum(-1)[:, None, None] * torch.diag(inv_l2)
+    if getattr(post, "basis", None) is not None:
+        Hz = Hz + _basis_hessian(post, z.shape[1]).to(z)
     w = 1.0 / gp.x_width.to(z)
     return (gp.y_scale * Hz * w[:, None] * w[None, :]).to(x.dtype)
 

@@ -77,6 +77,9 @@ class GPConfig:
     target: str = "delta"  # or "sigma": a barrier-agnostic model of Σ = b bᵀ (learners/sigma.py)
     noise_structure: tuple | None = None  # rows of b that may be non-zero (Σ-mode)
     noise_model: str = "plugin"  # or "empirical" (Σ-mode and Δ-mode on logs)
+    # explicit polynomial basis of the GP prior: none | linear | quadratic; unset: quadratic for Σ-mode and
+    # Δ-mode on logs (learners/sigma.py DEFAULT_BASIS), none for Δ-mode on Algorithm-1 data (the paper's GP)
+    basis: str | None = None
 
     def __post_init__(self):
         if self.optimizer not in ("lbfgs", "adam"):
@@ -85,6 +88,8 @@ class GPConfig:
             raise ConfigError(f"gp.restarts: got {self.restarts!r}, need an integer >= 1")
         if self.target not in ("delta", "sigma"):
             raise ConfigError(f"gp.target: got {self.target!r}, expected 'delta' or 'sigma'")
+        if self.basis is not None and self.basis not in ("none", "linear", "quadratic"):
+            raise ConfigError(f"gp.basis: got {self.basis!r}, expected 'none', 'linear' or 'quadratic'")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -65,6 +65,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
         restarts=exp.gp.restarts,
         seed=exp.seed,
         optimizer=exp.gp.optimizer,
+        basis=exp.gp.basis or "none",
     )
     grid = system.margin_grid(seed=exp.seed)
     bias_fn = ds.bias_function(system)

@@ -9,7 +9,8 @@ The loss is gpytorch's ``ExactMarginalLogLikelihood`` negated and divided by N::
 
     L(θ) = [½ rᵀ K̃⁻¹ r + ½ log|K̃| + (N/2) log 2π] / N,    r = y − c,  K̃ = K + diag(noise) + σ²_add I
 
-with one Cholesky ``K̃ = LLᵀ`` per evaluation; ``α = K̃⁻¹ r`` and ``W = ααᵀ − K̃⁻¹`` give every partial
+with one Cholesky ``K̃ = LLᵀ`` per evaluation (an explicit basis adds the fixed ``b ΦΦᵀ`` to K̃; it has no
+parameter, so every derivative below keeps K = the stationary part); ``α = K̃⁻¹ r`` and ``W = ααᵀ − K̃⁻¹`` give every partial
 derivative as a trace, ``∂L/∂θ_k = −½ tr(W ∂K̃/∂θ_k)/N`` (and ``∂L/∂c = −1ᵀα/N``):
 ``∂K/∂log ℓ_d = K ∘ D_d`` (RBF) or ``s²(5/3)(1 + √5 q)e^{−√5 q} ∘ D_d`` (Matérn-5/2) with
 ``D_d = (Δz_d/ℓ_d)²``, ``∂K/∂log s² = K``, ``∂K̃/∂log σ²_add = σ²_add I``.
@@ -92,8 +93,11 @@ class Layout:
 class ExactMLL:
     """``L(θ)`` and ``∇L(θ)`` for fixed data ``Z (N, n)``, ``y (N,)`` and fixed noise variances ``noise (N,)``."""
 
-    def __init__(self, kind: str, Z: Tensor, y: Tensor, noise: Tensor, layout: Layout) -> None:
+    def __init__(
+        self, kind: str, Z: Tensor, y: Tensor, noise: Tensor, layout: Layout, *, extra: Tensor | None = None
+    ) -> None:
         self.kind, self.Z, self.y, self.noise, self.layout = kind, Z, y, noise, layout
+        self.extra = extra  # a fixed prior covariance added to K (an explicit basis, b ΦΦᵀ), or None
         self.N = Z.shape[0]
         # squared coordinate differences per dimension, flattened to (n, N²), computed once
         self.sq = torch.stack(
@@ -118,7 +122,7 @@ class ExactMLL:
             lin = q.mul_(_SQRT5).add_(1.0)  # 1 + √5 q
             K = (lin + (5.0 / 3.0) * q2) * e * os_
             dK_base = lin.mul_(e).mul_(os_ * 5.0 / 3.0)
-        Kt = K.clone()
+        Kt = K.clone() if self.extra is None else K + self.extra
         Kt.diagonal().add_(self.noise + add)
         L, info = torch.linalg.cholesky_ex(Kt)
         if int(info) != 0:

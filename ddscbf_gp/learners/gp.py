@@ -44,7 +44,7 @@ from ..errors import ConfigError
 from .base import Prediction, data_hash, fit_threads, validate_training_data
 from .gp_fit import OPTIMIZERS, fit_exact_hypers, fit_sparse, warn_fit
 from .gpytorch_model import get_hypers
-from .kernels import KERNELS, kernel_matrix, robust_cholesky
+from .kernels import BASIS_VARIANCE, KERNELS, basis_degree, kernel_matrix, robust_cholesky
 from .posterior import ExactPosterior, GPModel, SparseGPModel
 
 __all__ = [
@@ -82,9 +82,16 @@ class GPFitConfig:
     learn_additional_noise: bool = True
     threads: int | None = None
     optimizer: str = "lbfgs"
+    basis: str = "none"
 
     def __post_init__(self) -> None:
         lr = 0.1 if self.lr is None else self.lr
+        basis_degree(self.basis)  # validates
+        if self.basis != "none" and self.sparse:
+            raise ConfigError(
+                f"basis: an explicit basis ({self.basis!r}) is available for the exact GP only; set sparse=False "
+                "or basis='none'"
+            )
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"optimizer: got {self.optimizer!r}, choose one of {OPTIMIZERS}")
         if self.kernel not in KERNELS:
@@ -123,6 +130,7 @@ def fit_gp(
     learn_additional_noise: bool = True,
     threads: int | None = None,
     optimizer: str = "lbfgs",
+    basis: str = "none",
 ) -> GPModel | SparseGPModel:
     """Fit a heteroscedastic GP to estimates ``y (N,)`` of Δ at ``X (N, n)`` with standard errors ``se (N,)``.
 
@@ -138,7 +146,10 @@ def fit_gp(
     subset of ``min(N, 300)`` points (100 Adam steps per restart), then ``iters`` minibatch Adam
     steps on all parameters (default 300, batches of
     ``batch_size``, ``lr`` default 0.01) on the variational ELBO; finally q(u) is set to its
-    closed-form optimum. ``sparse=False`` forces the exact path. ``threads``: intra-op threads
+    closed-form optimum. ``sparse=False`` forces the exact path. ``basis`` (``none``, ``linear``,
+    ``quadratic``; exact path, L-BFGS only): explicit polynomial basis functions with a vague Gaussian prior
+    on their coefficients (:data:`~ddscbf_gp.learners.kernels.BASES`, R&W §2.7) — the GP then models the
+    residual from a polynomial whose coefficients are learned, and their uncertainty is in the posterior SD. ``threads``: intra-op threads
     during the fit (default 1, see :func:`fit_threads`; restored afterwards).
 
     Raises :class:`ShapeError` (mismatched shapes), :class:`DataError` (non-finite data, se <= 0),
@@ -159,6 +170,7 @@ def fit_gp(
         learn_additional_noise=learn_additional_noise,
         threads=threads,
         optimizer=optimizer,
+        basis=basis,
     )
     return fit_gp_config(X, y, se, cfg)
 
@@ -199,6 +211,13 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
     noise = (se / y_scale) ** 2
     h = data_hash(X, y, se)
     use_sparse = (N > cfg.sparse_threshold) if cfg.sparse is None else bool(cfg.sparse)
+    degree = basis_degree(cfg.basis)
+    basis = (degree, BASIS_VARIANCE) if degree >= 0 else None
+    if basis is not None and use_sparse:
+        raise ConfigError(
+            f"basis: an explicit basis ({cfg.basis!r}) is available for the exact GP only, and N = {N} > "
+            f"sparse_threshold = {cfg.sparse_threshold}; pass sparse=False (or aggregate the data) or basis='none'"
+        )
     gen = torch.Generator().manual_seed(int(seed))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
@@ -215,10 +234,11 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
                 learn_additional_noise=learn_additional_noise,
                 gen=gen,
                 optimizer=optimizer,
+                basis=basis,
             )
             hyp = info.pop("_hypers", None)
             ls, os_, const, add = hyp if hyp is not None else get_hypers(mod, lik)
-            post = ExactPosterior(kernel, Z, yn, noise + add, ls, os_, const, jitter=None)
+            post = ExactPosterior(kernel, Z, yn, noise + add, ls, os_, const, jitter=None, basis=basis)
             info.update(
                 {
                     "path": "exact",
@@ -227,6 +247,7 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
                     "optimizer": optimizer,
                     "seed": int(seed),
                     "jitter": post.jitter,
+                    "basis": cfg.basis,
                 }
             )
             cls: type[GPModel] | type[SparseGPModel] = GPModel

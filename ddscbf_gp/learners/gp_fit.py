@@ -42,8 +42,9 @@ SPARSE_INIT_SUBSET, SPARSE_INIT_ITERS = 300, 100
 _TRAIN_ERRORS: tuple = (RuntimeError, ValueError)  # NotPSDError, LinAlgError are RuntimeErrors
 
 
-def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise):
+def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise, basis=None):
     from ._exact_mll import ExactMLL, Layout
+    from .kernels import basis_features
 
     # the bounds set_hypers clamps to (strictly inside gpytorch's constraints), so a fit moves to gpytorch exactly
     lay = Layout(
@@ -53,7 +54,11 @@ def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise):
         ls_bounds=(LENGTHSCALE_BOUNDS[0] * 1.001, LENGTHSCALE_BOUNDS[1] * 0.999),
         noise_floor=ADDITIONAL_NOISE_FLOOR * 1.01,
     )
-    return ExactMLL(kernel, Z, y, noise, lay)
+    extra = None
+    if basis is not None:
+        Phi = basis_features(Z, basis[0])
+        extra = basis[1] * Phi @ Phi.T
+    return ExactMLL(kernel, Z, y, noise, lay, extra=extra)
 
 
 def _train_exact(Z, y, noise, *, kernel, mean, ls0, iters, lr, learn_additional_noise, objective):
@@ -108,7 +113,7 @@ LBFGS_SCREEN_ITERS = 10
 OPTIMIZERS = ("lbfgs", "adam")
 
 
-def _fit_exact_lbfgs(Z, y, noise, *, kernel, mean, restarts, iters, learn_additional_noise, gen):
+def _fit_exact_lbfgs(Z, y, noise, *, kernel, mean, restarts, iters, learn_additional_noise, gen, basis=None):
     """L-BFGS-B on the analytic exact MLL: every restart screened for ``LBFGS_SCREEN_ITERS`` iterations (restarts
     after the first warm-start outputscale, mean and noise from the best so far, with their own lengthscales),
     then the best continued to convergence or ``iters`` iterations in all."""
@@ -130,12 +135,15 @@ def _fit_exact_lbfgs(Z, y, noise, *, kernel, mean, restarts, iters, learn_additi
             learn_additional_noise=learn_additional_noise,
             gen=gen,
             lbfgs=lbfgs,
+            basis=basis,
         )
 
 
-def _fit_exact_lbfgs_inner(Z, y, noise, *, kernel, mean, restarts, iters, learn_additional_noise, gen, lbfgs):
+def _fit_exact_lbfgs_inner(
+    Z, y, noise, *, kernel, mean, restarts, iters, learn_additional_noise, gen, lbfgs, basis=None
+):
     obj = _exact_objective(
-        Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise
+        Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise, basis=basis
     )
     lay = obj.layout
     runs, best = [], None
@@ -181,7 +189,19 @@ def _fit_exact_lbfgs_inner(Z, y, noise, *, kernel, mean, restarts, iters, learn_
 
 
 def fit_exact_hypers(
-    Z, y, noise, *, kernel, mean, restarts, iters, lr, learn_additional_noise, gen, optimizer="lbfgs"
+    Z,
+    y,
+    noise,
+    *,
+    kernel,
+    mean,
+    restarts,
+    iters,
+    lr,
+    learn_additional_noise,
+    gen,
+    optimizer="lbfgs",
+    basis=None,
 ):
     """Restarts of the exact-MLL fit (``optimizer`` ``"lbfgs"`` or ``"adam"``); returns the best ``(module, lik, info)``.
 
@@ -192,6 +212,11 @@ def fit_exact_hypers(
     import gpytorch
     from gpytorch.utils.warnings import NumericalWarning
 
+    if basis is not None and optimizer != "lbfgs":
+        raise ConfigError(
+            f"basis: an explicit basis is fitted by optimizer='lbfgs' only (got optimizer={optimizer!r}); "
+            "use optimizer='lbfgs' or basis='none'"
+        )
     if optimizer == "lbfgs":
         best, runs, obj = _fit_exact_lbfgs(
             Z,
@@ -203,6 +228,7 @@ def fit_exact_hypers(
             iters=iters,
             learn_additional_noise=learn_additional_noise,
             gen=gen,
+            basis=basis,
         )
         if best is None:
             raise NumericalError(
@@ -212,8 +238,10 @@ def fit_exact_hypers(
             )
         ls, os_, const, add = obj.layout.unpack(best["theta"])
         lik = make_likelihood(noise, learn_additional_noise)
-        mod = exact_module_class()(Z, y, lik, kernel, mean).to(torch.float64)
-        set_hypers(mod, lik, ls, os_, const, add if learn_additional_noise else None)
+        mod = None  # gpytorch's reference model has no explicit basis
+        if basis is None:
+            mod = exact_module_class()(Z, y, lik, kernel, mean).to(torch.float64)
+            set_hypers(mod, lik, ls, os_, const, add if learn_additional_noise else None)
         info = {
             "restarts": runs,
             "best_restart": best["restart"],

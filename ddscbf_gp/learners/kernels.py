@@ -12,13 +12,76 @@ from torch import Tensor
 
 from ..errors import ConfigError, NumericalError
 
-__all__ = ["KERNELS", "kernel_matrix", "robust_cholesky", "JITTER_START", "JITTER_GROWTH", "JITTER_TRIES"]
+__all__ = [
+    "KERNELS",
+    "BASES",
+    "BASIS_VARIANCE",
+    "basis_degree",
+    "basis_name",
+    "basis_features",
+    "basis_jacobian_bound",
+    "kernel_matrix",
+    "robust_cholesky",
+    "JITTER_START",
+    "JITTER_GROWTH",
+    "JITTER_TRIES",
+]
 
 KERNELS = ("rbf", "matern52")
+#: Explicit basis functions of the GP prior (Rasmussen & Williams 2006, §2.7): ``f = φᵀβ + g``,
+#: ``β ~ N(0, b I)`` independent of the stationary GP g, i.e. the kernel ``k + b φ(z)ᵀφ(z')``; φ = the
+#: monomials of degree ≤ 1 (``linear``) or ≤ 2 (``quadratic``) of the centred normalised input ``z − ½``.
+BASES = ("none", "linear", "quadratic")
+#: Prior variance b of each basis coefficient, in the normalised space (inputs in the unit cube, standardised
+#: targets, where fitted coefficients are O(1–10)): vague, so the fit is the limit b → ∞ of R&W eq. 2.41
+#: (generalised least squares of the coefficients, their uncertainty in the posterior variance) to a relative
+#: 1e-3 (measured: 10² / 10³ / 10⁴ change the posterior SD of a pendulum Σ fit by < 0.3 %).
+BASIS_VARIANCE = 1e3
 #: Jitter escalation: first jitter relative to the mean diagonal, growth factor, number of tries.
 JITTER_START, JITTER_GROWTH, JITTER_TRIES = 1e-10, 10.0, 6
 
 _SQRT5 = math.sqrt(5.0)
+
+
+def basis_degree(basis: str) -> int:
+    """Polynomial degree of a basis name (``none`` → −1)."""
+    if basis not in BASES:
+        raise ConfigError(f"basis: got {basis!r}, choose one of {BASES}")
+    return {"none": -1, "linear": 1, "quadratic": 2}[basis]
+
+
+def basis_name(degree: int | None) -> str:
+    """The basis name of a degree (None or −1 → ``none``)."""
+    return {None: "none", -1: "none", 1: "linear", 2: "quadratic"}[degree]
+
+
+def basis_features(z: Tensor, degree: int) -> Tensor:
+    """``φ(z) (B, p)``: the monomials of degree ≤ ``degree`` of ``c = z − ½`` (1, c_i, c_i c_j for i ≤ j)."""
+    c = z - 0.5
+    cols = [torch.ones_like(c[:, 0])]
+    n = c.shape[1]
+    if degree >= 1:
+        cols += [c[:, i] for i in range(n)]
+    if degree >= 2:
+        cols += [c[:, i] * c[:, j] for i in range(n) for j in range(i, n)]
+    return torch.stack(cols, -1)
+
+
+def basis_jacobian_bound(a, degree: int) -> tuple[float, float]:
+    """``(sup ‖φ(z)‖₂, sup ‖∂φ/∂z‖_F)`` over the box ``|z_i − ½| ≤ a_i`` (``a (n,)``; a = ½ is the unit cube).
+
+    Both squared norms are sums of squares of monomials in the |c_i| (``c = z − ½``), increasing in every
+    |c_i|, so the sup is at the corner c = a: ``∂c_i/∂c_k = δ_ik`` gives n (degree ≥ 1);
+    ``∂(c_i c_j)/∂c_k = δ_ik c_j + δ_jk c_i`` gives ``a_i² + a_j²`` per pair i < j and ``4a_i²`` per square.
+    """
+    a = torch.as_tensor(a, dtype=torch.float64).reshape(-1).abs()
+    n = a.shape[0]
+    phi = float(basis_features(a.unsqueeze(0) + 0.5, degree).norm())
+    jac2 = float(n) if degree >= 1 else 0.0
+    if degree >= 2:
+        a2 = a * a
+        jac2 += float((n - 1) * a2.sum() + 4.0 * a2.sum())
+    return phi, jac2**0.5
 
 
 def kernel_matrix(

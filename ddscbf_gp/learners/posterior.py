@@ -25,7 +25,7 @@ from .base import (
     load_dict,
     save_atomic,
 )
-from .kernels import kernel_matrix, robust_cholesky
+from .kernels import basis_features, basis_name, kernel_matrix, robust_cholesky
 
 __all__ = [
     "GPModel",
@@ -44,10 +44,15 @@ FORMAT_SPARSE = "ddscbf_gp.SparseGPModel"
 class ExactPosterior:
     """Cached exact posterior in normalised space: ``Z (N, n)``, ``y (N,)``, ``noise (N,)`` variances."""
 
-    def __init__(self, kind, Z, y, noise, lengthscale, outputscale, constant, *, jitter: float | None):
+    def __init__(
+        self, kind, Z, y, noise, lengthscale, outputscale, constant, *, jitter: float | None, basis=None
+    ):
         self.kind, self.Z, self.y, self.noise = kind, Z, y, noise
         self.lengthscale, self.outputscale, self.constant = lengthscale, float(outputscale), float(constant)
-        K = kernel_matrix(kind, Z, Z, lengthscale, self.outputscale)
+        # explicit basis (R&W §2.7): (degree, prior variance b) adds b φ(z)ᵀφ(z') to the kernel
+        self.basis = None if basis is None or int(basis[0]) < 0 else (int(basis[0]), float(basis[1]))
+        self.Phi = basis_features(Z, self.basis[0]) if self.basis else None
+        K = self.covariance(Z, Z, self.Phi)
         Kt = K + torch.diag(noise)
         if jitter is None:
             L, jitter, esc = robust_cholesky(Kt, what="training kernel matrix K̃ = K + diag(noise)")
@@ -58,7 +63,24 @@ class ExactPosterior:
         self.Ktilde = Kt if jitter == 0 else Kt + jitter * torch.eye(Kt.shape[0], dtype=Kt.dtype)
         self.L, self.jitter, self.escalations = L, float(jitter), esc
         self.alpha = torch.cholesky_solve((y - self.constant).unsqueeze(-1), L).squeeze(-1)
+        # the basis part of the mean: b φ(z)ᵀ Φᵀα = φ(z)ᵀ w (w: the posterior mean of the coefficients β)
+        self.basis_weights = self.basis[1] * (self.Phi.T @ self.alpha) if self.basis else None
         self._lam_min: float | None = None
+
+    def covariance(self, a: Tensor, b: Tensor, phi_b: Tensor | None = None) -> Tensor:
+        """Prior covariance ``(A, B)``: the stationary kernel plus, with a basis, ``b φ(a)ᵀφ(b)``."""
+        K = kernel_matrix(self.kind, a, b, self.lengthscale, self.outputscale)
+        if self.basis:
+            pb = basis_features(b, self.basis[0]) if phi_b is None else phi_b
+            K = K + self.basis[1] * basis_features(a, self.basis[0]) @ pb.T
+        return K
+
+    def prior_variance(self, z: Tensor) -> Tensor:
+        """``k(z, z) (B,)``: s² plus, with a basis, ``b ‖φ(z)‖²``."""
+        v = torch.full((z.shape[0],), self.outputscale, dtype=torch.float64)
+        if self.basis:
+            v = v + self.basis[1] * basis_features(z.to(torch.float64), self.basis[0]).square().sum(-1)
+        return v
 
     def min_eigenvalue(self) -> float:
         """λ_min(K̃) of the training matrix (computed once; ‖K̃⁻¹‖₂ = 1/λ_min for the Lederer margin)."""
@@ -67,16 +89,19 @@ class ExactPosterior:
         return self._lam_min
 
     def mean(self, z: Tensor) -> Tensor:
-        return (
+        m = (
             self.constant
             + kernel_matrix(self.kind, z, self.Z, self.lengthscale, self.outputscale) @ self.alpha
         )
+        if self.basis:
+            m = m + basis_features(z, self.basis[0]) @ self.basis_weights.to(z.dtype)
+        return m
 
     def mean_var(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        k = kernel_matrix(self.kind, z, self.Z, self.lengthscale, self.outputscale)
+        k = self.covariance(z, self.Z, self.Phi)
         mean = self.constant + k @ self.alpha
         v = torch.linalg.solve_triangular(self.L, k.T, upper=False)
-        var = (self.outputscale - (v * v).sum(0)).clamp_min(0.0)
+        var = (self.prior_variance(z) - (v * v).sum(0)).clamp_min(0.0)
         return mean, var
 
 
@@ -200,6 +225,8 @@ class _GPBase:
             "outputscale": self._post.outputscale * self.y_scale**2,
             "outputscale_normalised": self._post.outputscale,
             "mean_constant": self.y_offset + self.y_scale * self._post.constant,
+            "basis": _basis_name(self._post),
+            "basis_variance_normalised": self._post.basis[1] if getattr(self._post, "basis", None) else None,
             "additional_noise": self.additional_noise_normalised * self.y_scale**2,
             "additional_noise_normalised": self.additional_noise_normalised,
             "jitter_normalised": self._post.jitter,
@@ -249,8 +276,8 @@ class _GPBase:
         """gpytorch's own latent posterior at ``x (B, n)`` (for tests); only in the fitting process."""
         if self._gp_module is None:
             raise ModelError(
-                "reference_predict: this model was loaded from a file and holds no gpytorch module; "
-                "use predict(), or refit to compare against gpytorch"
+                "reference_predict: this model holds no gpytorch module (loaded from a file, or fitted with an "
+                "explicit basis, which gpytorch's reference model lacks); use predict(), or refit with basis='none'"
             )
         import gpytorch
 
@@ -292,6 +319,11 @@ class _GPBase:
         }
 
 
+def _basis_name(post) -> str:
+    b = getattr(post, "basis", None)
+    return basis_name(None if b is None else b[0])
+
+
 #: the constructor fields of a saved model (``_from_saved``); the file also holds the hyper-parameters
 _MODEL_KEYS = (
     "kernel_name",
@@ -329,7 +361,9 @@ class GPModel(_GPBase):
         In normalised space ``z = (x − x_low)/x_width``: ``Z (N, n)`` training inputs, ``alpha (N,) = K̃⁻¹(y − c)``,
         ``L (N, N)`` lower Cholesky factor of K̃, ``lengthscale (n,)``, ``outputscale``, ``constant`` c; and the
         affine maps back, so that ``μ(x) = y_offset + y_scale (c + k(z, Z) alpha)`` and
-        ``s(x) = y_scale √(outputscale − ‖L⁻¹k(z, Z)‖²)`` as in :meth:`predict`.
+        ``s(x) = y_scale √(outputscale − ‖L⁻¹k(z, Z)‖²)`` as in :meth:`predict`. With an explicit basis
+        (``basis = (degree, b)``, else None) k includes ``b φ(z)ᵀφ(Z)``, the prior variance ``b ‖φ(z)‖²`` and
+        the mean ``φ(z)ᵀ basis_weights`` (``k(z, Z) alpha`` then means the stationary part only).
         """
         p = self._post
         return {
@@ -340,6 +374,9 @@ class GPModel(_GPBase):
             "lengthscale": p.lengthscale.clone(),
             "outputscale": p.outputscale,
             "constant": p.constant,
+            "basis": p.basis,
+            "basis_weights": None if p.basis is None else p.basis_weights.clone(),
+            "Phi": None if p.basis is None else p.Phi.clone(),
             "x_low": self.x_low.clone(),
             "x_width": self.x_width.clone(),
             "y_offset": self.y_offset,
@@ -355,6 +392,7 @@ class GPModel(_GPBase):
                 "y": self._post.y.clone(),
                 "noise": self._post.noise.clone(),
                 "jitter": self._post.jitter,
+                "basis": None if self._post.basis is None else list(self._post.basis),
             }
         )
         return d
@@ -371,6 +409,7 @@ class GPModel(_GPBase):
             d["outputscale"],
             d["constant"],
             jitter=float(d["jitter"]),
+            basis=d.get("basis"),
         )
         return cls._from_saved(d, post)
 

@@ -26,7 +26,8 @@ correction are O(M·C).
 
 **Noise model (which and why).** ``noise="plugin"`` (default): the exact per-transition variance
 ``v_kl = Σ_kk Σ_ll + Σ_kl²`` evaluated at a pilot estimate Σ̂ — iteration 0 fits with a pooled
-(homoscedastic) variance, each further iteration (``plugin_iters``) plugs the previous GP means in
+(homoscedastic) variance — with a basis (the default) the pilot is instead the polynomial alone, fitted by
+IRLS (:func:`_poly_pilots`) — each further iteration (``plugin_iters``) plugs the previous means in
 (diagonals clamped at ≥ 0, a floor of 1e−8·max v) and refits. It is right for Gaussian innovations
 and stable in thin cells. The pilot's |Σ̂_kl| is taken at its upper value ``|μ| + plugin_upper·sd``
 (:data:`PLUGIN_UPPER` = 2): where the logs are thin an underestimated pilot would understate the
@@ -60,6 +61,7 @@ from ..errors import ConfigError, DataError, ModelError, ShapeError
 from ..provenance import plain
 from .base import Prediction, check_query, save_atomic
 from .gp import GPModel, fit_gp
+from .kernels import basis_degree, basis_features
 
 __all__ = [
     "CellData",
@@ -432,13 +434,27 @@ class SigmaDelta:
         return self.predict(x)
 
 
+#: The explicit basis of the Σ-entry (and logs Δ-mode) GPs: a quadratic polynomial with a vague prior on its
+#: coefficients plus the stationary GP for the residual (:func:`ddscbf_gp.learners.gp.fit_gp`, R&W §2.7).
+#: Why: Σ = b bᵀ is exactly quadratic in x when b is affine — additive plus state-multiplicative noise, the
+#: common noise models — and a stationary GP reverts to its constant mean where the logs thin out, so it
+#: flattens a growing Σ exactly at the edges of C. Measured (noise ×10, 10⁴ rollout transitions, rollout
+#: seeds 0/1/2, RMS relative error of Δ̂ where |Δ| > 10 % of its max on the 100×100 grid of C, without → with):
+#: pendulum 9.7 → 0.9 %, 10.7 → 4.5 %, 38 → 3.4 % (2-sd coverage 0.79/0.78/0.36 → 0.99/0.79/1.00);
+#: polynomial-s010 7.9 → 0.7 %, 31 → 3.2 %, 16 → 3.1 %. Where Σ is not a polynomial the residual GP carries
+#: the rest: pendulum with b₀ = sθ(1 + ½ sin 8θ), seeds 0/1: 56 → 10 %, 14 → 9.8 %, and the uniform margin
+#: holds (it failed without the basis on seed 0) — ``tests/test_basis.py``.
+DEFAULT_BASIS = "quadratic"
+
 #: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target. The pilot is
 #: least accurate where the logs are thin, and there an underestimated Σ̂ gives an underestimated noise
 #: variance 2Σ̂²/n — the GP then trusts a few low targets (χ²₁-distributed, skewed to small values) and is
 #: overconfident. Evaluating the variance at the upper value is pessimistic exactly there and changes
-#: little where the data are dense (sd ≪ μ). Measured (pendulum ×10, rollout logs, seeds 0–3, 2-sd
+#: little where the data are dense (sd ≪ μ). Measured without the basis (pendulum ×10, rollout logs, seeds 0–3, 2-sd
 #: coverage of |Δ − Δ̂| on a 100×100 grid of C): 10⁴ transitions 0.64–0.77 with 0, 0.73–0.85 with 2;
-#: 10⁵ transitions 0.69–1.00 with 0, 0.76–1.00 with 2; mean margin +9 % (10⁴) and +3 % (10⁵).
+#: 10⁵ transitions 0.69–1.00 with 0, 0.76–1.00 with 2; mean margin +9 % (10⁴) and +3 % (10⁵). With the
+#: quadratic basis and its IRLS pilot the choice matters less (seeds 0–3, both pinned systems, 10⁴ and 10⁵:
+#: 2-sd coverage within ±0.2 of each other for 0 and 2; the uniform margin held on all 16 fits with 2).
 PLUGIN_UPPER = 2.0
 
 
@@ -449,10 +465,59 @@ def _pooled_var(cells: CellData) -> Tensor:
     return (cells.sumsq.sum(0) / c.sum() - tot**2).clamp_min(1e-300) * c.sum() / (c.sum() - 1).clamp_min(1)
 
 
-def _fit_cells(x, y, var, count, *, kernel, restarts, seed) -> GPModel:
+#: Reweightings of the iteration-0 pilot with a basis (IRLS of the polynomial alone; converged well before).
+PILOT_IRLS_ITERS = 5
+
+
+class _PolyPilot:
+    """The polynomial pilot of one entry: ``μ = φ(z)ᵀc`` with its GLS standard deviation ``√(φᵀ V φ)``."""
+
+    def __init__(self, low, width, degree, coef, cov):
+        self.low, self.width, self.degree, self.coef, self.cov = low, width, degree, coef, cov
+
+    def predict(self, x: Tensor) -> Prediction:
+        P = basis_features((x.to(torch.float64) - self.low) / self.width, self.degree)
+        return Prediction(mean=P @ self.coef, sd=((P @ self.cov) * P).sum(-1).clamp_min(0.0).sqrt())
+
+
+def _poly_pilots(
+    cells: CellData, learn: list, ent: list, n: int, degree: int, *, signed: bool = False
+) -> dict:
+    """Iteration-0 pilots with a basis: per learned entry the polynomial of ``degree`` fitted to the cell means
+    by iteratively reweighted least squares with the plug-in variances ``(Σ_kkΣ_ll + Σ_kl²)/count`` (from a
+    pooled variance, :data:`PILOT_IRLS_ITERS` reweightings). Why not a GP with a pooled variance (the pilot
+    without a basis): where Σ → 0 the pooled variance is far too large and elsewhere too small, and the
+    pooled-variance GP then fitted a lengthscale ~0.02 to the χ² scatter on some logs (pendulum ×10, 10⁴
+    transitions, rollout seed 2: cell corrections of 0.17 against Σ ≤ 0.17, 2-sd coverage 0.29)."""
+    X, cnt = cells.x, cells.count.to(torch.float64)
+    low = X.min(0).values
+    width = (X.max(0).values - low).clamp_min(1e-12)
+    P = basis_features((X - low) / width, degree)
+    var = _pooled_var(cells).expand_as(cells.mean).clone()
+    out: dict = {}
+    for _ in range(PILOT_IRLS_ITERS):
+        S = torch.zeros(X.shape[0], n, n, dtype=torch.float64)
+        for i in learn:
+            v = var[:, i].clamp_min(VAR_FLOOR * float(var[:, i].max()) + 1e-300) / cnt
+            w = v.rsqrt()
+            coef = torch.linalg.lstsq(P * w[:, None], cells.mean[:, i] * w).solution
+            cov = torch.linalg.pinv((P * (w * w)[:, None]).T @ P, hermitian=True)
+            out[i] = _PolyPilot(low, width, degree, coef, cov)
+            mu = P @ coef
+            k, l_ = ent[i]
+            if k == l_ and not signed:  # a diagonal of Σ is ≥ 0 (``signed``: a Δ target, variance 2Δ²)
+                mu = mu.clamp_min(0.0)
+            S[:, k, l_] = S[:, l_, k] = mu
+        var = torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
+    return out
+
+
+def _fit_cells(x, y, var, count, *, kernel, restarts, seed, basis=DEFAULT_BASIS) -> GPModel:
     """Exact GP on cell means ``y (C,)`` with noise variances ``var/count`` (per-transition ``var`` floored)."""
     v = var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300)
-    return fit_gp(x, y, (v / count).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False)
+    return fit_gp(
+        x, y, (v / count).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False, basis=basis
+    )
 
 
 def fit_sigma(
@@ -467,12 +532,14 @@ def fit_sigma(
     zero_tol: float = 1e-16,
     cell_correction: bool = True,
     seed: int = 0,
+    basis: str = DEFAULT_BASIS,
 ) -> SigmaModel:
     """Fit one exact heteroscedastic GP per entry of Σ to aggregated targets (see the module docstring).
 
     ``system_spec``: ``System.spec()`` of the system (n, d and the state box X are stored).
     ``plugin_upper``: the plug-in variance Σ_kkΣ_ll + Σ_kl² of a cell is evaluated at the pilot's
-    ``|μ| + plugin_upper·sd`` (see :data:`PLUGIN_UPPER`).
+    ``|μ| + plugin_upper·sd`` (see :data:`PLUGIN_UPPER`). ``basis``: the explicit polynomial basis of every
+    entry's GP (:data:`DEFAULT_BASIS`).
     """
     if not isinstance(plugin_upper, int | float) or not math.isfinite(plugin_upper) or plugin_upper < 0:
         raise ConfigError(f"plugin_upper: got {plugin_upper!r}, need a finite number >= 0 (posterior SDs)")
@@ -510,6 +577,7 @@ def fit_sigma(
                 kernel=kernel,
                 restarts=restarts,
                 seed=seed + 97 * i,
+                basis=basis,
             )
         history.append(
             {
@@ -519,15 +587,23 @@ def fit_sigma(
             }
         )
 
+    degree = basis_degree(basis)
+    pilot_kind = None
     if noise == "empirical":
         fit_all(emp, 0)
     else:
-        fit_all(_pooled_var(cells).expand_as(mean).clone(), 0)
+        if degree >= 0 and plugin_iters >= 1:  # iteration 0: the basis alone by IRLS (no GP hyper-parameters)
+            pilots = _poly_pilots(cells, learn, ent, n, degree)
+            pilot_kind = f"{basis} IRLS ({PILOT_IRLS_ITERS} reweightings)"
+        else:  # iteration 0: a GP with one pooled variance
+            fit_all(_pooled_var(cells).expand_as(mean).clone(), 0)
+            pilots = {i: models[i] for i in learn}
+            pilot_kind = "GP, pooled variance"
         for it in range(1, plugin_iters + 1):
             S = torch.zeros(X.shape[0], n, n, dtype=torch.float64)
             for i in learn:
                 k, l_ = ent[i]
-                pr = models[i].predict(X)
+                pr = pilots[i].predict(X)
                 mu = pr.mean.to(torch.float64)
                 if k == l_:
                     mu = mu.clamp_min(0.0)
@@ -538,8 +614,9 @@ def fit_sigma(
             var = torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
             if cell_correction:
                 for i in learn:
-                    shift[:, i] = cells.correction(models[i])
+                    shift[:, i] = cells.correction(pilots[i])
             fit_all(var, it)
+            pilots = {i: models[i] for i in learn}
     info = {
         "target": "sigma",
         "entries": [list(e) for e in ent],
@@ -548,12 +625,14 @@ def fit_sigma(
         "noise": noise,
         "plugin_iters": plugin_iters if noise == "plugin" else 0,
         "plugin_upper": float(plugin_upper) if noise == "plugin" else None,
+        "plugin_pilot": pilot_kind,
         "cell_correction": bool(cell_correction and noise == "plugin" and cells.starts is not None),
         "cells": int(X.shape[0]),
         "cells_per_dim": cells.cells_per_dim,
         "transitions": int(cells.transitions),
         "max_cell_spread": float(cells.spread.max()),
         "kernel": kernel,
+        "basis": basis,
         "restarts": restarts,
         "seed": seed,
         "history": history,
@@ -581,8 +660,10 @@ def fit_delta_cells(
     plugin_upper: float = PLUGIN_UPPER,
     cell_correction: bool = True,
     seed: int = 0,
+    basis: str = DEFAULT_BASIS,
 ) -> GPModel:
-    """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt``.
+    """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt`` (with the explicit
+    basis ``basis``, :data:`DEFAULT_BASIS`: Δ_h = ½ tr(Σ∇²h) is quadratic when b is affine and ∇²h constant).
 
     Plug-in variance of one q: ``½ tr((∇²hΣ)²) ≤ 2Δ²`` when ∇²h is semi-definite (eigenvalues of
     ∇²hΣ share a sign, Σλ² ≤ (Σλ)²; equality for rank-one b), so ``2Δ̂²`` is used there; otherwise
@@ -596,15 +677,24 @@ def fit_delta_cells(
     emp = cells.empirical_var()[:, 0]
     used = noise if (noise == "empirical" or cells.hess_semidefinite) else "empirical (indefinite Hessian)"
     if used.startswith("empirical"):
-        gp = _fit_cells(cells.x, y, emp, cnt, kernel=kernel, restarts=restarts, seed=seed)
+        gp = _fit_cells(cells.x, y, emp, cnt, kernel=kernel, restarts=restarts, seed=seed, basis=basis)
     else:
         var = _pooled_var(cells)[0].expand_as(y)
         shift = torch.zeros_like(y)
-        for it in range(plugin_iters + 1):
-            gp = _fit_cells(cells.x, y - shift, var, cnt, kernel=kernel, restarts=restarts, seed=seed)
+        fits = plugin_iters + 1
+        if basis_degree(basis) >= 0 and plugin_iters >= 1:  # the IRLS pilot of fit_sigma (n = 1, Σ ≡ Δ)
+            pilot = _poly_pilots(cells, [0], [(0, 0)], 1, basis_degree(basis), signed=True)[0]
+            pr = pilot.predict(cells.x)
+            var = 2.0 * (pr.mean.abs() + plugin_upper * pr.sd) ** 2
+            shift = cells.correction(pilot) if cell_correction else shift
+            fits = plugin_iters
+        for it in range(fits):
+            gp = _fit_cells(
+                cells.x, y - shift, var, cnt, kernel=kernel, restarts=restarts, seed=seed, basis=basis
+            )
             pr = gp.predict(cells.x)  # pessimistic plug-in, as in fit_sigma: |Δ̂| + plugin_upper·sd
             var = 2.0 * (pr.mean.to(torch.float64).abs() + plugin_upper * pr.sd.to(torch.float64)) ** 2
-            if cell_correction and it < plugin_iters:
+            if cell_correction and it < fits - 1:
                 shift = cells.correction(gp)
     gp.fit_info.update(
         {

@@ -46,6 +46,7 @@ __all__ = [
     "kernel_lipschitz",
     "derivative_kernel_constants",
     "gp_sample_lipschitz",
+    "basis_constants",
     "log_covering_number",
     "lederer_terms",
     "gp_lipschitz_delta",
@@ -110,6 +111,44 @@ def log_covering_number(widths, tau: float) -> float:
     return sum(math.log(max(1.0, math.ceil(wi * math.sqrt(n) / (2.0 * tau)))) for wi in w)
 
 
+def basis_constants(model, delta_L: float, domain: Box) -> dict | None:
+    """Constants of an explicit basis part ``σ_y φ(z)ᵀβ``, ``β ~ N(0, b I_p)``, ``z = (x − x_low)/x_width``
+    (None without a basis), in original units; every sup is over the image of the domain box X in z
+    (:func:`ddscbf_gp.learners.kernels.basis_jacobian_bound`: ``Φ = sup‖φ‖``, ``J = sup‖∂φ/∂z‖_F``).
+
+    * ``max_k``: ``σ_y² b Φ²`` (the basis part of sup k(x, x)).
+    * ``L_k``: ``|∇_x σ_y² b φ(z)ᵀφ(z')| ≤ σ_y² b J Φ / w_min`` (w the data widths: ∂z/∂x = diag(1/w)).
+    * ``L_sample``: ``‖∇_x σ_y φᵀβ‖ ≤ σ_y ‖β‖ J / w_min``, and ``‖β‖² ≤ b χ²_p(1 − δ_L)`` with probability
+      ≥ 1 − δ_L (``δ_L`` is the share of Thm 3.2's confidence given to the basis part).
+    """
+    from scipy.stats import chi2
+
+    from ..learners.kernels import basis_jacobian_bound
+
+    post = getattr(model, "exact_posterior", None)
+    basis = getattr(post, "basis", None)
+    if basis is None:
+        return None
+    degree, b = basis
+    lo, hi = domain.tensors(dtype=torch.float64)
+    zc = [(v - model.x_low) / model.x_width - 0.5 for v in (lo, hi)]
+    phi, jac = basis_jacobian_bound(torch.maximum(zc[0].abs(), zc[1].abs()), degree)
+    p = int(post.Phi.shape[1])
+    sy2 = model.y_scale**2
+    wmin = float(model.x_width.min())
+    return {
+        "degree": degree,
+        "variance_normalised": b,
+        "features": p,
+        "sup_phi": phi,
+        "sup_jacobian": jac,
+        "max_k": sy2 * b * phi**2,
+        "L_k": sy2 * b * jac * phi / wmin,
+        "L_sample": math.sqrt(sy2 * b * float(chi2.ppf(1.0 - delta_L, p))) * jac / wmin,
+        "delta_L": delta_L,
+    }
+
+
 def lederer_terms(model) -> dict:
     """Quantities of Lederer et al. (2019) Thm 3.1 for an exact GP, in **original units** (inputs and targets).
 
@@ -135,12 +174,20 @@ def lederer_terms(model) -> dict:
 
 
 def gp_lipschitz_delta(model, domain: Box, delta_L: float) -> tuple[float, dict]:
+    """Thm 3.2's Lipschitz constant of a sample of the fitted prior (plus the basis part, δ_L split evenly)."""
     hp = model.hyperparameters
     diam = math.sqrt(sum(w * w for w in domain.widths))
+    bc = basis_constants(model, delta_L / 2.0, domain)
     L = gp_sample_lipschitz(
-        model.kernel_name, hp["lengthscale"], hp["outputscale"], diameter=diam, delta_L=delta_L
+        model.kernel_name,
+        hp["lengthscale"],
+        hp["outputscale"],
+        diameter=diam,
+        delta_L=delta_L / 2.0 if bc else delta_L,
     )
-    return L, {"diameter": diam, "delta_L": delta_L}
+    if bc:
+        L += bc["L_sample"]
+    return L, {"diameter": diam, "delta_L": delta_L, "basis": bc}
 
 
 def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0) -> Margin:
@@ -158,11 +205,18 @@ def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0
     t = lederer_terms(model)
     kern, ls, s2, N = t["kernel"], t["lengthscale"], t["outputscale"], t["N"]
     delta1 = delta_L = delta / 2.0
-    L_k = kernel_lipschitz(kern, ls, s2)
+    # an explicit basis (R&W §2.7) is an independent GP part: its constants add (kernel sum, sample sum), and
+    # Thm 3.2's δ_L is split evenly between the stationary sample and the basis coefficients
+    bc = basis_constants(model, delta_L / 2.0, domain)
+    L_k = kernel_lipschitz(kern, ls, s2) + (bc["L_k"] if bc else 0.0)
+    if bc:
+        t["max_k"] += bc["max_k"]
     L_mu = L_k * math.sqrt(N) * t["norm_alpha"]
     L_mu_grid = max_grad_norm(model, grid)
     diam = math.sqrt(sum(w * w for w in domain.widths))
-    L_delta = gp_sample_lipschitz(kern, ls, s2, diameter=diam, delta_L=delta_L)
+    L_delta = gp_sample_lipschitz(kern, ls, s2, diameter=diam, delta_L=delta_L / 2.0 if bc else delta_L)
+    if bc:
+        L_delta += bc["L_sample"]
     sd = model.predict(grid).sd.to(torch.float64)
     sd_max = float(sd.max())
     r = max(domain.widths)
@@ -206,9 +260,17 @@ def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0
         "estimator_bias": bias_max,
         "total": bound + bias_max + epsilon,
         "kernel": kern,
+        "basis": bc,
         "N": N,
         "notes": [
-            "Delta is assumed to be a sample of the fitted GP prior (hyper-parameters as fitted)",
+            "Delta is assumed to be a sample of the fitted GP prior (hyper-parameters as fitted"
+            + (
+                "; with the explicit basis: the stationary GP plus a polynomial with N(0, b) coefficients, whose "
+                "constants add to L_k, max k and the sample Lipschitz constant (delta_L split evenly)"
+                if bc
+                else ""
+            )
+            + ")",
             "delta split by a union bound: delta/2 for Thm 3.1, delta/2 for the Lipschitz constant (Thm 3.2)",
             "Thm 3.1 needs zero-mean noise: with a biased estimator the GP learns Delta + bias, so the sup over "
             "the grid of C of the estimator's bias |b(x)| is added (|Delta - mu| <= |Delta + b - mu| + sup_C|b|)",

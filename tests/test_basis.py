@@ -1,0 +1,202 @@
+"""Explicit polynomial basis of the GP prior (R&W §2.7): posterior, marginal likelihood, Lederer constants,
+save/load and fast paths, and what it buys the Σ-mode learner on logs (and where Σ is not a polynomial)."""
+
+import math
+
+import pytest
+import torch
+
+from ddscbf_gp.box import Box
+from ddscbf_gp.errors import ConfigError, ModelError
+from ddscbf_gp.learners import fit_gp
+from ddscbf_gp.learners._exact_mll import ExactMLL, Layout
+from ddscbf_gp.learners.gp import GPModel
+from ddscbf_gp.learners.kernels import basis_features, basis_jacobian_bound, kernel_matrix
+from ddscbf_gp.learners.sigma import fit_sigma, sigma_cells
+from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+from ddscbf_gp.margins import compute_margin, evaluate
+from ddscbf_gp.systems import make_system
+from ddscbf_gp.systems.pendulum import pendulum
+
+
+def _quadratic_data(seed=0, N=120, sd=0.02):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(N, 2, generator=g, dtype=torch.float64) * 2 - 1
+    f = lambda X: 0.3 + X[:, 0] ** 2 + 0.7 * X[:, 0] * X[:, 1]  # noqa: E731
+    se = torch.full((N,), sd, dtype=torch.float64)
+    return X, f(X) + se * torch.randn(N, generator=g, dtype=torch.float64), se, f
+
+
+def test_posterior_is_the_gp_with_the_summed_kernel(tmp_path):
+    """Mean and SD equal the dense GP with kernel k + b φφᵀ; ``mean()`` (autograd path), a saved and loaded
+    copy and the Shield's single-state fast path give the same numbers."""
+    X, y, se, _ = _quadratic_data()
+    m = fit_gp(X, y, se, basis="quadratic", restarts=1)
+    p = m.exact_posterior
+    assert p.basis == (2, 1e3) and m.hyperparameters["basis"] == "quadratic"
+    xq = torch.rand(300, 2, dtype=torch.float64) * 2.4 - 1.2  # also outside the data box
+    zq = m._to_z(xq)
+    P, Pq = basis_features(p.Z, 2), basis_features(zq, 2)
+    K = kernel_matrix(p.kind, p.Z, p.Z, p.lengthscale, p.outputscale) + 1e3 * P @ P.T + torch.diag(p.noise)
+    ks = kernel_matrix(p.kind, zq, p.Z, p.lengthscale, p.outputscale) + 1e3 * Pq @ P.T
+    mu = p.constant + ks @ torch.linalg.solve(K, p.y - p.constant)
+    var = p.outputscale + 1e3 * Pq.square().sum(-1) - (ks * torch.linalg.solve(K, ks.T).T).sum(-1)
+    pr = m.predict(xq)
+    scale = float(y.std())
+    assert torch.allclose(pr.mean, m.y_offset + m.y_scale * mu, atol=1e-8 * scale)
+    assert torch.allclose(pr.sd, m.y_scale * var.clamp_min(0).sqrt(), atol=1e-6 * scale)
+    assert torch.allclose(m.mean(xq), pr.mean, atol=1e-8 * scale)
+    m.save(tmp_path / "m.pt")
+    m2 = GPModel.load(tmp_path / "m.pt", data_hash=None)
+    assert torch.allclose(m2.predict(xq).mean, pr.mean, atol=1e-9 * scale)
+    assert m2.exact_posterior.basis == p.basis
+    from ddscbf_gp.shield import _FastGP
+
+    fast = _FastGP(m)
+    for i in range(5):
+        mu1, sd1 = fast(xq[i].tolist(), True)
+        assert abs(mu1 - float(pr.mean[i])) < 1e-8 * scale and abs(sd1 - float(pr.sd[i])) < 1e-6 * scale
+    with pytest.raises(ModelError, match="explicit basis"):
+        m.reference_predict(xq)
+
+
+def test_basis_is_validated():
+    X, y, se, _ = _quadratic_data(N=40)
+    with pytest.raises(ConfigError, match="basis"):
+        fit_gp(X, y, se, basis="cubic")
+    with pytest.raises(ConfigError, match="exact GP only"):
+        fit_gp(X, y, se, basis="quadratic", sparse=True)
+    with pytest.raises(ConfigError, match="lbfgs"):
+        fit_gp(X, y, se, basis="quadratic", optimizer="adam", restarts=1, iters=5)
+    from ddscbf_gp.experiments.schema import GPConfig
+
+    with pytest.raises(ConfigError, match="gp.basis"):
+        GPConfig(basis="cubic")
+
+
+@pytest.mark.parametrize("kind", ["rbf", "matern52"])
+def test_mll_gradient_with_a_basis_matches_finite_differences(kind):
+    """The basis adds a fixed matrix b ΦΦᵀ: the analytic gradient (stationary part only) matches central
+    differences of the loss (planted defect: differentiating the basis matrix as if it scaled with s² breaks
+    the log-outputscale component by ≫ the 1e-5 tolerance)."""
+    X, y, se, _ = _quadratic_data(N=60)
+    Z = (X - X.min(0).values) / (X.max(0).values - X.min(0).values)
+    yn = (y - y.mean()) / y.std()
+    Phi = basis_features(Z, 2)
+    lay = Layout(n=2, constant=True, learn_noise=True, ls_bounds=(1e-3, 1e3), noise_floor=1e-10)
+    f = ExactMLL(kind, Z, yn, (se / y.std()) ** 2, lay, extra=1e3 * Phi @ Phi.T)
+    th = lay.pack(torch.tensor([0.4, 0.9]), 0.7, 0.1, 1e-3)
+    loss, g = f(th)
+    for k in range(th.size):
+        e = 1e-6
+        tp, tm = th.copy(), th.copy()
+        tp[k] += e
+        tm[k] -= e
+        fd = (f(tp, grad=False)[0] - f(tm, grad=False)[0]) / (2 * e)
+        assert abs(fd - g[k]) <= 1e-5 * max(1.0, abs(fd)), (k, fd, g[k])
+
+
+def test_basis_jacobian_bound_is_the_sup():
+    """The bound is attained at the corner and no sampled point of the box exceeds it (planted defect: the
+    unit-cube constants, a = ½, are exceeded by the sampled box with a_i up to 1.3)."""
+    a = torch.tensor([0.7, 0.5, 1.3], dtype=torch.float64)
+    g = torch.Generator().manual_seed(3)
+    z = 0.5 + (torch.rand(20000, 3, generator=g, dtype=torch.float64) * 2 - 1) * a
+    z = torch.cat([z, (0.5 + a).unsqueeze(0)])
+    for deg in (1, 2):
+        phi = basis_features(z, deg).norm(dim=-1)
+        J = torch.func.vmap(torch.func.jacrev(lambda v, d=deg: basis_features(v.unsqueeze(0), d)[0]))(z)
+        jn = J.flatten(1).norm(dim=-1)
+        bphi, bj = basis_jacobian_bound(a, deg)
+        assert float(phi.max()) <= bphi * (1 + 1e-12) and float(jn.max()) <= bj * (1 + 1e-12)
+        assert float(phi[-1]) == pytest.approx(bphi) and float(jn[-1]) == pytest.approx(bj)
+        uphi, uj = basis_jacobian_bound(torch.full((3,), 0.5), deg)
+        assert float(phi.max()) > uphi and (deg == 1 or float(jn.max()) > uj)  # degree 1: J is constant
+
+
+@pytest.mark.parametrize("truth", ["quadratic", "sinusoidal"])
+def test_lederer_margin_with_a_basis_covers(truth):
+    """With the basis the Lederer bound (its basis constants included) holds at every point of a grid over X
+    (max excess ≤ 0), for a quadratic truth and for a truth the basis cannot represent; the bound is
+    loose (margins ≫ errors), so a failure is a defect, not chance."""
+    g = torch.Generator().manual_seed(1)
+    X = torch.rand(150, 2, generator=g, dtype=torch.float64) * 2 - 1
+    if truth == "quadratic":
+        f = lambda X: 0.3 + X[:, 0] ** 2 + 0.7 * X[:, 0] * X[:, 1]  # noqa: E731
+    else:
+        f = lambda X: 0.5 * torch.sin(3 * X[:, 0]) * torch.cos(2 * X[:, 1])  # noqa: E731
+    se = torch.full((150,), 0.01, dtype=torch.float64)
+    y = f(X) + se * torch.randn(150, generator=g, dtype=torch.float64)
+    dom = Box(low=(-1.0, -1.0), high=(1.0, 1.0))
+    grid = torch.stack(
+        torch.meshgrid(*[torch.linspace(-1, 1, 60, dtype=torch.float64)] * 2, indexing="ij"), -1
+    )
+    grid = grid.reshape(-1, 2)
+    m = fit_gp(X, y, se, basis="quadratic", restarts=2)
+    mg = compute_margin("lederer", m, grid=grid, domain=dom, delta=0.05)
+    ev = evaluate(m, mg, grid, f(grid))
+    assert ev["max_excess"] <= 0.0
+    assert mg.breakdown["basis"]["degree"] == 2 and mg.breakdown["basis"]["L_sample"] > 0
+
+
+def _wavy_system(noise_scale=10.0):
+    """The pendulum's f, g and barrier with a diffusion no polynomial represents: b₀ = s·θ·(1 + ½ sin 8θ)."""
+    base = pendulum(noise_scale)
+    s = 0.1 * noise_scale
+
+    def b(x):
+        out = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        out[:, 0, 0] = s * x[:, 0] * (1.0 + 0.5 * torch.sin(8.0 * x[:, 0]))
+        return out
+
+    return make_system(
+        name="pendulum-wavy",
+        f=base.dynamics.f,
+        g=base.dynamics.g,
+        b=b,
+        h=base.barrier.h,
+        domain=base.dynamics.domain,
+        inputs=base.dynamics.inputs,
+        nominal=base.nominal,
+    )
+
+
+def _sigma_fit(system, M, seed, basis):
+    log = collect_rollouts(
+        system,
+        RolloutConfig(episodes=3 * M // 50, episode_horizon=2.0, exploration=1.0, seed=seed, transitions=M),
+    )
+    cells = sigma_cells(log, system, cells_per_dim=24)
+    return fit_sigma(cells, system_spec=system.spec(), seed=0, basis=basis).for_barrier(system.barrier)
+
+
+def _rel_rmse(system, learner):
+    grid = system.barrier.grid(100)
+    true = system.oracle.delta(grid, system.barrier)
+    keep = true.abs() > 0.1 * true.abs().max()
+    return float(((learner.predict(grid).mean - true)[keep] / true[keep]).square().mean().sqrt())
+
+
+@pytest.mark.slow
+def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
+    """Pendulum ×10, 10⁴ rollout transitions, seeds 0–2: the relative RMS error of Δ̂ over C (|Δ| > 10 % of
+    its max) is below 0.6× the error without the basis (measured 9.7 → 0.9 %, 10.7 → 4.5 %, 38 → 3.4 %:
+    ratios 0.10, 0.42, 0.09; polynomial-s010 ×10: 0.09, 0.10, 0.19), and the uniform margin still holds at
+    every grid point. On the wavy
+    system (a diffusion the basis cannot represent) the uniform margin holds too and the error is no worse
+    than 1.25× the error without the basis. Deterministic given the seeds."""
+    system = pendulum(10.0)
+    for seed in range(3):
+        with_b = _sigma_fit(system, 10_000, seed, "quadratic")
+        without = _sigma_fit(system, 10_000, seed, "none")
+        assert _rel_rmse(system, with_b) < 0.6 * _rel_rmse(system, without)
+        grid = system.barrier.grid(100)
+        mg = compute_margin("lederer", with_b, grid=system.margin_grid(seed=0), domain=system.dynamics.domain)
+        assert evaluate(with_b, mg, grid, system.oracle.delta(grid, system.barrier))["max_excess"] <= 0.0
+    wavy = _wavy_system()
+    with_b, without = _sigma_fit(wavy, 10_000, 0, "quadratic"), _sigma_fit(wavy, 10_000, 0, "none")
+    assert _rel_rmse(wavy, with_b) <= 1.25 * _rel_rmse(wavy, without)
+    grid = wavy.barrier.grid(100)
+    mg = compute_margin("lederer", with_b, grid=wavy.margin_grid(seed=0), domain=wavy.dynamics.domain)
+    assert evaluate(with_b, mg, grid, wavy.oracle.delta(grid, wavy.barrier))["max_excess"] <= 0.0
+    assert not math.isnan(mg.global_value)
