@@ -184,7 +184,9 @@ def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
     ratios 0.10, 0.42, 0.09; polynomial-s010 ×10: 0.09, 0.10, 0.19), and the uniform margin still holds at
     every grid point. On the wavy
     system (a diffusion the basis cannot represent) the uniform margin holds too and the error is no worse
-    than 1.25× the error without the basis. Deterministic given the seeds."""
+    than 1.25× the error without the basis. Deterministic given the seeds. (It also caught a defect of the
+    L-BFGS convergence test: a continuation that stopped after one iteration was reported 'not converged',
+    because the loss before it was taken as +∞ — a FitWarning on seed 1's fit.)"""
     system = pendulum(10.0)
     for seed in range(3):
         with_b = _sigma_fit(system, 10_000, seed, "quadratic")

@@ -189,6 +189,7 @@ def lbfgs(fun: ExactMLL, th0: np.ndarray, *, maxiter: int, ftol: float = FTOL, g
         if not math.isfinite(loss):  # a non-PD K̃: a large value sends the line search back
             return 1e10, np.zeros_like(th)
         cache["last"] = (th.copy(), loss, g)
+        cache.setdefault("start", loss)  # the loss at th0 (scipy evaluates it first)
         return loss, g
 
     trace: list[float] = []
@@ -229,7 +230,9 @@ def lbfgs(fun: ExactMLL, th0: np.ndarray, *, maxiter: int, ftol: float = FTOL, g
             "message": "the final kernel matrix is not positive definite",
         }
     pg = projected_gradient_norm(th, g, lay)
-    prev = trace[-2] if len(trace) >= 2 else math.inf
+    # the loss before the last iteration: with a single iteration (a warm start next to the optimum) that is
+    # the loss at th0, so such a run can still be judged converged
+    prev = trace[-2] if len(trace) >= 2 else (cache.get("start", math.inf) if len(trace) == 1 else math.inf)
     # the line search finding no decrease with a small gradient is a stationary point to rounding
     stalled = pg <= gtol and "ABNORMAL" in str(res.message)
     conv = convergence(prev, loss, pg, ftol=ftol, gtol=gtol) or stalled
