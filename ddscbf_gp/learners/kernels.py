@@ -33,9 +33,11 @@ KERNELS = ("rbf", "matern52")
 #: monomials of degree ≤ 1 (``linear``) or ≤ 2 (``quadratic``) of the centred normalised input ``z − ½``.
 BASES = ("none", "linear", "quadratic")
 #: Prior variance b of each basis coefficient, in the normalised space (inputs in the unit cube, standardised
-#: targets, where fitted coefficients are O(1–10)): vague, so the fit is the limit b → ∞ of R&W eq. 2.41
-#: (generalised least squares of the coefficients, their uncertainty in the posterior variance) to a relative
-#: 1e-3 (measured: 10² / 10³ / 10⁴ change the posterior SD of a pendulum Σ fit by < 0.3 %).
+#: targets): vague — the fitted coefficients of the pinned Σ fits are ≤ 10.4 (pendulum θ²: 9.98), ≤ 0.33 prior
+#: SDs — so the fit is close to the limit b → ∞ of R&W eq. 2.41 (generalised least squares of the coefficients,
+#: their uncertainty in the posterior variance). Measured: b = 10² and 10³ give the same median relative
+#: posterior SD to 3 digits on the pendulum, polynomial-s010 and a sinusoidal-b pendulum; larger b only worsens
+#: the conditioning of K̃ (one FitWarning in 16 logs fits at 10³, none at 10²).
 BASIS_VARIANCE = 1e3
 #: Jitter escalation: first jitter relative to the mean diagonal, growth factor, number of tries.
 JITTER_START, JITTER_GROWTH, JITTER_TRIES = 1e-10, 10.0, 6

@@ -112,6 +112,15 @@ class CellData:
     starts: Tensor | None = field(default=None, repr=False)  # (M, n) transition starts (cells only)
     inv: Tensor | None = field(default=None, repr=False)  # (M,) cell of each transition
 
+    def average_over_starts(self, fn, per_start: bool = True) -> Tensor:
+        """``(C, ·)``: the cell averages of ``fn`` over the cells' transition start states (``per_start``; in
+        chunks of 65536), or ``fn`` at the centroids (exact replicates, or ``per_start=False``)."""
+        if not per_start or self.starts is None or self.inv is None:
+            return fn(self.x)
+        vals = torch.cat([fn(self.starts[s : s + 65536]) for s in range(0, self.starts.shape[0], 65536)])
+        out = torch.zeros(self.x.shape[0], *vals.shape[1:], dtype=torch.float64).index_add_(0, self.inv, vals)
+        return out / self.count.to(torch.float64).reshape(-1, *([1] * (vals.ndim - 1)))
+
     def correction(self, gp) -> Tensor:
         """Plug-in cell-average correction ``(C,)``: mean over a cell's starts of μ(x_i) minus μ(x̄_c).
 
@@ -465,6 +474,23 @@ def _pooled_var(cells: CellData) -> Tensor:
     return (cells.sumsq.sum(0) / c.sum() - tot**2).clamp_min(1e-300) * c.sum() / (c.sum() - 1).clamp_min(1)
 
 
+def _plugin_var(pilots: dict, x: Tensor, learn: list, ent: list, n: int, upper: float) -> Tensor:
+    """Per-transition plug-in variances ``(B, E)`` of the targets at ``x``: ``Σ̂_kkΣ̂_ll + Σ̂_kl²`` with the
+    pilots' means (diagonals clamped ≥ 0), each |Σ̂_kl| taken at its upper value ``|μ| + upper·sd``."""
+    S = torch.zeros(x.shape[0], n, n, dtype=torch.float64)
+    for i in learn:
+        k, l_ = ent[i]
+        pr = pilots[i].predict(x)
+        mu = pr.mean.to(torch.float64)
+        if k == l_:
+            mu = mu.clamp_min(0.0)
+        if upper:  # pessimistic plug-in: |Σ_kl| at its upper confidence value
+            mu = mu + upper * pr.sd.to(torch.float64) * (1.0 if k == l_ else torch.sign(mu))
+        S[:, k, l_] = mu
+        S[:, l_, k] = mu
+    return torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
+
+
 #: Reweightings of the iteration-0 pilot with a basis (IRLS of the polynomial alone; converged well before).
 PILOT_IRLS_ITERS = 5
 
@@ -533,13 +559,17 @@ def fit_sigma(
     cell_correction: bool = True,
     seed: int = 0,
     basis: str = DEFAULT_BASIS,
+    cell_variance: bool = True,
 ) -> SigmaModel:
     """Fit one exact heteroscedastic GP per entry of Σ to aggregated targets (see the module docstring).
 
     ``system_spec``: ``System.spec()`` of the system (n, d and the state box X are stored).
     ``plugin_upper``: the plug-in variance Σ_kkΣ_ll + Σ_kl² of a cell is evaluated at the pilot's
     ``|μ| + plugin_upper·sd`` (see :data:`PLUGIN_UPPER`). ``basis``: the explicit polynomial basis of every
-    entry's GP (:data:`DEFAULT_BASIS`).
+    entry's GP (:data:`DEFAULT_BASIS`). ``cell_variance``: the variance of a cell's mean target is the
+    average of the per-transition plug-in variances over its start states, divided by the count — exact
+    under the pilot; False evaluates it at the centroid, which understates it where v is convex (v ∝ Σ²
+    near Σ = 0, by Jensen), the cells where the closed loop is most sensitive.
     """
     if not isinstance(plugin_upper, int | float) or not math.isfinite(plugin_upper) or plugin_upper < 0:
         raise ConfigError(f"plugin_upper: got {plugin_upper!r}, need a finite number >= 0 (posterior SDs)")
@@ -600,18 +630,9 @@ def fit_sigma(
             pilots = {i: models[i] for i in learn}
             pilot_kind = "GP, pooled variance"
         for it in range(1, plugin_iters + 1):
-            S = torch.zeros(X.shape[0], n, n, dtype=torch.float64)
-            for i in learn:
-                k, l_ = ent[i]
-                pr = pilots[i].predict(X)
-                mu = pr.mean.to(torch.float64)
-                if k == l_:
-                    mu = mu.clamp_min(0.0)
-                if plugin_upper:  # pessimistic plug-in: |Σ_kl| at its upper confidence value
-                    mu = mu + plugin_upper * pr.sd.to(torch.float64) * (1.0 if k == l_ else torch.sign(mu))
-                S[:, k, l_] = mu
-                S[:, l_, k] = mu
-            var = torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
+            var = cells.average_over_starts(
+                lambda x, p=pilots: _plugin_var(p, x, learn, ent, n, plugin_upper), cell_variance
+            )
             if cell_correction:
                 for i in learn:
                     shift[:, i] = cells.correction(pilots[i])
@@ -626,6 +647,7 @@ def fit_sigma(
         "plugin_iters": plugin_iters if noise == "plugin" else 0,
         "plugin_upper": float(plugin_upper) if noise == "plugin" else None,
         "plugin_pilot": pilot_kind,
+        "cell_variance": "average over starts" if cell_variance and cells.starts is not None else "centroid",
         "cell_correction": bool(cell_correction and noise == "plugin" and cells.starts is not None),
         "cells": int(X.shape[0]),
         "cells_per_dim": cells.cells_per_dim,
@@ -661,6 +683,7 @@ def fit_delta_cells(
     cell_correction: bool = True,
     seed: int = 0,
     basis: str = DEFAULT_BASIS,
+    cell_variance: bool = True,
 ) -> GPModel:
     """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt`` (with the explicit
     basis ``basis``, :data:`DEFAULT_BASIS`: Δ_h = ½ tr(Σ∇²h) is quadratic when b is affine and ∇²h constant).
@@ -668,7 +691,8 @@ def fit_delta_cells(
     Plug-in variance of one q: ``½ tr((∇²hΣ)²) ≤ 2Δ²`` when ∇²h is semi-definite (eigenvalues of
     ∇²hΣ share a sign, Σλ² ≤ (Σλ)²; equality for rank-one b), so ``2Δ̂²`` is used there; otherwise
     (indefinite ∇²h) the cells' empirical variance is used and ``fit_info['noise']`` says so. As in
-    :func:`fit_sigma`, the pilot is taken at ``|Δ̂| + plugin_upper·sd`` (:data:`PLUGIN_UPPER`).
+    :func:`fit_sigma`, the pilot is taken at ``|Δ̂| + plugin_upper·sd`` (:data:`PLUGIN_UPPER`), averaged
+    over each cell's start states (``cell_variance``).
     """
     if noise not in NOISE_MODELS:
         raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
@@ -682,20 +706,27 @@ def fit_delta_cells(
         var = _pooled_var(cells)[0].expand_as(y)
         shift = torch.zeros_like(y)
         fits = plugin_iters + 1
+
+        def plug(model) -> Tensor:  # pessimistic plug-in, as in fit_sigma: 2(|Δ̂| + plugin_upper·sd)²
+            def v(x):
+                pr = model.predict(x)
+                return 2.0 * (pr.mean.to(torch.float64).abs() + plugin_upper * pr.sd.to(torch.float64)) ** 2
+
+            return cells.average_over_starts(v, cell_variance)
+
         if basis_degree(basis) >= 0 and plugin_iters >= 1:  # the IRLS pilot of fit_sigma (n = 1, Σ ≡ Δ)
             pilot = _poly_pilots(cells, [0], [(0, 0)], 1, basis_degree(basis), signed=True)[0]
-            pr = pilot.predict(cells.x)
-            var = 2.0 * (pr.mean.abs() + plugin_upper * pr.sd) ** 2
+            var = plug(pilot)
             shift = cells.correction(pilot) if cell_correction else shift
             fits = plugin_iters
         for it in range(fits):
             gp = _fit_cells(
                 cells.x, y - shift, var, cnt, kernel=kernel, restarts=restarts, seed=seed, basis=basis
             )
-            pr = gp.predict(cells.x)  # pessimistic plug-in, as in fit_sigma: |Δ̂| + plugin_upper·sd
-            var = 2.0 * (pr.mean.to(torch.float64).abs() + plugin_upper * pr.sd.to(torch.float64)) ** 2
-            if cell_correction and it < fits - 1:
-                shift = cells.correction(gp)
+            if it < fits - 1:
+                var = plug(gp)
+                if cell_correction:
+                    shift = cells.correction(gp)
     gp.fit_info.update(
         {
             "target": "delta",
