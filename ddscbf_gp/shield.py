@@ -89,11 +89,16 @@ class _FastGP:
         self.y_offset, self.y_scale = float(fac["y_offset"]), float(fac["y_scale"])
         self._q2 = np.empty(L.shape[0])
         self._d = np.empty(L.shape[0])
-        # explicit basis (R&W §2.7): k gains b φ(z)ᵀΦᵀ and the prior variance b‖φ‖²
+        # explicit basis (R&W eq. 2.41, ExactPosterior): mean + φᵀw, variance + ‖LM⁻¹(φ − Bᵀv)‖², v = L⁻¹k
         self.basis = fac.get("basis")
         if self.basis is not None:
-            self.degree, self.bvar = int(self.basis[0]), float(self.basis[1])
-            self.Phi_b = np.ascontiguousarray((self.bvar * fac["Phi"]).numpy())  # (N, p)
+            self.degree = int(self.basis[0])
+            self.w = np.ascontiguousarray(fac["basis_weights"].numpy())
+            self.BT = np.ascontiguousarray(fac["B"].T.numpy())  # (p, N)
+            LM = fac["LM"]
+            self.LMinv = np.ascontiguousarray(
+                torch.linalg.solve_triangular(LM, torch.eye(LM.shape[0], dtype=LM.dtype), upper=False).numpy()
+            )
 
     def _phi(self, x: list[float]) -> np.ndarray:
         c = [(xi - lo) / w - 0.5 for xi, lo, w in zip(x, self.x_low, self.x_width, strict=True)]
@@ -122,17 +127,17 @@ class _FastGP:
         else:  # matern52
             q = np.sqrt(np.maximum(q2, 1e-300))
             k = (1.0 + math.sqrt(5.0) * q + (5.0 / 3.0) * q2) * np.exp(q * -math.sqrt(5.0)) * self.outputscale
-        prior = self.outputscale
-        if self.basis is not None:  # k(z, Z) += b Φ φ(z): α·k then includes the basis mean φᵀw
-            phi = self._phi(x)
-            k = k + self.Phi_b @ phi
-            prior += self.bvar * float(phi @ phi)
+        phi = self._phi(x) if self.basis is not None else None
+        extra = 0.0 if phi is None else float(phi @ self.w)
         if not need_sd:
-            return self.y_offset + self.y_scale * (self.constant + float(self.alpha @ k)), 0.0
+            return self.y_offset + self.y_scale * (self.constant + float(self.alpha @ k) + extra), 0.0
         r = self.W @ k
         v = r[1:]
-        var = prior - float(v @ v)
-        mean = self.y_offset + self.y_scale * (self.constant + float(r[0]))
+        var = self.outputscale - float(v @ v)
+        if phi is not None:
+            q = self.LMinv @ (phi - self.BT @ v)
+            var += float(q @ q)
+        mean = self.y_offset + self.y_scale * (self.constant + float(r[0]) + extra)
         return mean, self.y_scale * math.sqrt(var if var > 0.0 else 0.0)
 
 

@@ -76,17 +76,25 @@ def test_basis_is_validated():
 
 @pytest.mark.parametrize("kind", ["rbf", "matern52"])
 def test_mll_gradient_with_a_basis_matches_finite_differences(kind):
-    """The basis adds a fixed matrix b ΦΦᵀ: the analytic gradient (stationary part only) matches central
-    differences of the loss (planted defect: differentiating the basis matrix as if it scaled with s² breaks
-    the log-outputscale component by ≫ the 1e-5 tolerance)."""
+    """The basis adds a fixed matrix b ΦΦᵀ (Woodbury): the loss equals the dense formula and the analytic
+    gradient (stationary part only) matches central differences of the loss (planted defect, run by hand:
+    dropping the HᵀH term of K̃⁻¹ breaks every component by ≫ the 1e-5 tolerance)."""
     X, y, se, _ = _quadratic_data(N=60)
     Z = (X - X.min(0).values) / (X.max(0).values - X.min(0).values)
     yn = (y - y.mean()) / y.std()
     Phi = basis_features(Z, 2)
     lay = Layout(n=2, constant=True, learn_noise=True, ls_bounds=(1e-3, 1e3), noise_floor=1e-10)
-    f = ExactMLL(kind, Z, yn, (se / y.std()) ** 2, lay, extra=1e3 * Phi @ Phi.T)
+    f = ExactMLL(kind, Z, yn, (se / y.std()) ** 2, lay, basis_phi=Phi, basis_var=1e3)
     th = lay.pack(torch.tensor([0.4, 0.9]), 0.7, 0.1, 1e-3)
     loss, g = f(th)
+    # the Woodbury loss equals the dense one with K̃ = K + diag(noise) + b ΦΦᵀ
+    ls, os_, c, add = lay.unpack(th)
+    Kd = kernel_matrix(kind, Z, Z, ls, os_) + 1e3 * Phi @ Phi.T + torch.diag((se / y.std()) ** 2 + add)
+    r = yn - c
+    dense = (0.5 * r @ torch.linalg.solve(Kd, r) + 0.5 * torch.linalg.slogdet(Kd)[1]) / 60 + 0.5 * math.log(
+        2 * math.pi
+    )
+    assert abs(loss - float(dense)) < 1e-8 * max(1.0, abs(loss))
     for k in range(th.size):
         e = 1e-6
         tp, tm = th.copy(), th.copy()

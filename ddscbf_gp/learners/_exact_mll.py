@@ -9,8 +9,9 @@ The loss is gpytorch's ``ExactMarginalLogLikelihood`` negated and divided by N::
 
     L(θ) = [½ rᵀ K̃⁻¹ r + ½ log|K̃| + (N/2) log 2π] / N,    r = y − c,  K̃ = K + diag(noise) + σ²_add I
 
-with one Cholesky ``K̃ = LLᵀ`` per evaluation (an explicit basis adds the fixed ``b ΦΦᵀ`` to K̃; it has no
-parameter, so every derivative below keeps K = the stationary part); ``α = K̃⁻¹ r`` and ``W = ααᵀ − K̃⁻¹`` give every partial
+with one Cholesky ``K̃ = LLᵀ`` per evaluation (an explicit basis adds the fixed ``b ΦΦᵀ`` to K̃, handled by
+Woodbury through a p × p matrix so that only the stationary part is factorised; it has no parameter, so every
+derivative below keeps K = the stationary part); ``α = K̃⁻¹ r`` and ``W = ααᵀ − K̃⁻¹`` give every partial
 derivative as a trace, ``∂L/∂θ_k = −½ tr(W ∂K̃/∂θ_k)/N`` (and ``∂L/∂c = −1ᵀα/N``):
 ``∂K/∂log ℓ_d = K ∘ D_d`` (RBF) or ``s²(5/3)(1 + √5 q)e^{−√5 q} ∘ D_d`` (Matérn-5/2) with
 ``D_d = (Δz_d/ℓ_d)²``, ``∂K/∂log s² = K``, ``∂K̃/∂log σ²_add = σ²_add I``.
@@ -94,10 +95,19 @@ class ExactMLL:
     """``L(θ)`` and ``∇L(θ)`` for fixed data ``Z (N, n)``, ``y (N,)`` and fixed noise variances ``noise (N,)``."""
 
     def __init__(
-        self, kind: str, Z: Tensor, y: Tensor, noise: Tensor, layout: Layout, *, extra: Tensor | None = None
+        self,
+        kind: str,
+        Z: Tensor,
+        y: Tensor,
+        noise: Tensor,
+        layout: Layout,
+        *,
+        basis_phi: Tensor | None = None,
+        basis_var: float = 0.0,
     ) -> None:
         self.kind, self.Z, self.y, self.noise, self.layout = kind, Z, y, noise, layout
-        self.extra = extra  # a fixed prior covariance added to K (an explicit basis, b ΦΦᵀ), or None
+        # an explicit basis: features Φ (N, p) with N(0, b) coefficients, i.e. K̃ = K_y + b ΦΦᵀ, or None
+        self.phi, self.bvar = basis_phi, float(basis_var)
         self.N = Z.shape[0]
         # squared coordinate differences per dimension, flattened to (n, N²), computed once
         self.sq = torch.stack(
@@ -122,15 +132,30 @@ class ExactMLL:
             lin = q.mul_(_SQRT5).add_(1.0)  # 1 + √5 q
             K = (lin + (5.0 / 3.0) * q2) * e * os_
             dK_base = lin.mul_(e).mul_(os_ * 5.0 / 3.0)
-        Kt = K.clone() if self.extra is None else K + self.extra
+        Kt = K.clone()
         Kt.diagonal().add_(self.noise + add)
         L, info = torch.linalg.cholesky_ex(Kt)
         if int(info) != 0:
             self.cholesky_failures += 1
             return math.inf, None
         r = (self.y - const).unsqueeze(-1)
-        alpha = torch.cholesky_solve(r, L).squeeze(-1)
         logdet = 2.0 * torch.log(L.diagonal()).sum()
+        H = None
+        if self.phi is None:
+            alpha = torch.cholesky_solve(r, L).squeeze(-1)
+        else:  # Woodbury with M = I/b + ΦᵀK_y⁻¹Φ: K̃⁻¹ = K_y⁻¹ − GM⁻¹Gᵀ (G = K_y⁻¹Φ), |K̃| = |K_y| bᵖ |M|
+            B = torch.linalg.solve_triangular(L, self.phi, upper=False)
+            Mm = B.T @ B
+            Mm.diagonal().add_(1.0 / self.bvar)
+            LM, info = torch.linalg.cholesky_ex(Mm)
+            if int(info) != 0:
+                self.cholesky_failures += 1
+                return math.inf, None
+            w = torch.cholesky_solve(B.T @ torch.linalg.solve_triangular(L, r, upper=False), LM)
+            alpha = torch.cholesky_solve(r - self.phi @ w, L).squeeze(-1)
+            logdet = logdet + self.phi.shape[1] * math.log(self.bvar) + 2.0 * torch.log(LM.diagonal()).sum()
+            if grad:
+                H = torch.linalg.solve_triangular(LM, torch.cholesky_solve(self.phi, L).T, upper=False)
         loss = (
             float(0.5 * (r.squeeze(-1) @ alpha) + 0.5 * logdet + 0.5 * self.N * math.log(2 * math.pi))
             / self.N
@@ -140,7 +165,10 @@ class ExactMLL:
             return math.inf, None
         if not grad:
             return loss, None
-        W = torch.cholesky_inverse(L).addr_(alpha, alpha, beta=-1.0)  # ααᵀ − K̃⁻¹
+        Kinv = torch.cholesky_inverse(L)
+        if H is not None:
+            Kinv = Kinv - H.T @ H  # K̃⁻¹ = K_y⁻¹ − GM⁻¹Gᵀ, GM⁻¹Gᵀ = HᵀH with H = L_M⁻¹Gᵀ
+        W = Kinv.addr_(alpha, alpha, beta=-1.0)  # ααᵀ − K̃⁻¹
         trW = float(W.diagonal().sum())
         trWK = float((W * K).sum())
         M = W.mul_(dK_base).reshape(-1)  # W ∘ ∂K-base (W is not needed afterwards)

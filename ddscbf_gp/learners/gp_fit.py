@@ -54,11 +54,9 @@ def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise, basis
         ls_bounds=(LENGTHSCALE_BOUNDS[0] * 1.001, LENGTHSCALE_BOUNDS[1] * 0.999),
         noise_floor=ADDITIONAL_NOISE_FLOOR * 1.01,
     )
-    extra = None
-    if basis is not None:
-        Phi = basis_features(Z, basis[0])
-        extra = basis[1] * Phi @ Phi.T
-    return ExactMLL(kernel, Z, y, noise, lay, extra=extra)
+    if basis is None:
+        return ExactMLL(kernel, Z, y, noise, lay)
+    return ExactMLL(kernel, Z, y, noise, lay, basis_phi=basis_features(Z, basis[0]), basis_var=basis[1])
 
 
 def _train_exact(Z, y, noise, *, kernel, mean, ls0, iters, lr, learn_additional_noise, objective):

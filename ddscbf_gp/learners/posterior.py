@@ -42,17 +42,24 @@ FORMAT_SPARSE = "ddscbf_gp.SparseGPModel"
 
 
 class ExactPosterior:
-    """Cached exact posterior in normalised space: ``Z (N, n)``, ``y (N,)``, ``noise (N,)`` variances."""
+    """Cached exact posterior in normalised space: ``Z (N, n)``, ``y (N,)``, ``noise (N,)`` variances.
+
+    With an explicit basis ``(degree, b)`` (R&W §2.7; the prior kernel is ``k + b φ(z)ᵀφ(z')``) the posterior
+    is computed in the form of R&W eq. 2.41 with ``B = b I``: only ``K_y = K + diag(noise)`` is factorised
+    (``L``), ``B_Φ = L⁻¹Φ``, ``M = I/b + B_Φᵀ B_Φ`` (``L_M``), the coefficients' posterior mean
+    ``w = M⁻¹ ΦᵀK_y⁻¹(y − c)`` and ``α = K_y⁻¹(y − c − Φw)`` (= K̃⁻¹(y − c), Woodbury), so that
+    ``mean = c + k(z, Z)α + φ(z)ᵀw`` and ``var = k(z, z) − ‖L⁻¹k‖² + ‖L_M⁻¹(φ(z) − B_Φᵀ L⁻¹k)‖²``. The
+    alternative, factorising K̃ with the b ΦΦᵀ term in it, loses the small variances to cancellation against
+    b‖φ‖² ~ 10³ and makes K̃ 10²× worse conditioned (it stalled L-BFGS short of convergence).
+    """
 
     def __init__(
         self, kind, Z, y, noise, lengthscale, outputscale, constant, *, jitter: float | None, basis=None
     ):
         self.kind, self.Z, self.y, self.noise = kind, Z, y, noise
         self.lengthscale, self.outputscale, self.constant = lengthscale, float(outputscale), float(constant)
-        # explicit basis (R&W §2.7): (degree, prior variance b) adds b φ(z)ᵀφ(z') to the kernel
         self.basis = None if basis is None or int(basis[0]) < 0 else (int(basis[0]), float(basis[1]))
-        self.Phi = basis_features(Z, self.basis[0]) if self.basis else None
-        K = self.covariance(Z, Z, self.Phi)
+        K = kernel_matrix(kind, Z, Z, lengthscale, self.outputscale)
         Kt = K + torch.diag(noise)
         if jitter is None:
             L, jitter, esc = robust_cholesky(Kt, what="training kernel matrix K̃ = K + diag(noise)")
@@ -60,30 +67,26 @@ class ExactPosterior:
             esc = 0
             Kj = Kt + jitter * torch.eye(Kt.shape[0], dtype=Kt.dtype) if jitter > 0 else Kt
             L, _, _ = robust_cholesky(Kj, what="training kernel matrix K̃ = K + diag(noise) (saved jitter)")
+        # K_y (the stationary part with noise); with a basis λ_min(K_y) ≤ λ_min(K̃), so 1/λ_min(K_y) bounds ‖K̃⁻¹‖
         self.Ktilde = Kt if jitter == 0 else Kt + jitter * torch.eye(Kt.shape[0], dtype=Kt.dtype)
         self.L, self.jitter, self.escalations = L, float(jitter), esc
-        self.alpha = torch.cholesky_solve((y - self.constant).unsqueeze(-1), L).squeeze(-1)
-        # the basis part of the mean: b φ(z)ᵀ Φᵀα = φ(z)ᵀ w (w: the posterior mean of the coefficients β)
-        self.basis_weights = self.basis[1] * (self.Phi.T @ self.alpha) if self.basis else None
+        r = (y - self.constant).unsqueeze(-1)
+        self.Phi = self.B = self.LM = self.basis_weights = None
+        if self.basis:
+            self.Phi = basis_features(Z, self.basis[0])
+            self.B = torch.linalg.solve_triangular(L, self.Phi, upper=False)  # L⁻¹Φ (N, p)
+            p = self.Phi.shape[1]
+            Mm = torch.eye(p, dtype=torch.float64) / self.basis[1] + self.B.T @ self.B
+            self.LM, _, _ = robust_cholesky(0.5 * (Mm + Mm.T), what="basis matrix I/b + ΦᵀK_y⁻¹Φ")
+            g = self.B.T @ torch.linalg.solve_triangular(L, r, upper=False)  # ΦᵀK_y⁻¹r (p, 1)
+            self.basis_weights = torch.cholesky_solve(g, self.LM).squeeze(-1)
+            r = r - (self.Phi @ self.basis_weights).unsqueeze(-1)
+        self.alpha = torch.cholesky_solve(r, L).squeeze(-1)
         self._lam_min: float | None = None
 
-    def covariance(self, a: Tensor, b: Tensor, phi_b: Tensor | None = None) -> Tensor:
-        """Prior covariance ``(A, B)``: the stationary kernel plus, with a basis, ``b φ(a)ᵀφ(b)``."""
-        K = kernel_matrix(self.kind, a, b, self.lengthscale, self.outputscale)
-        if self.basis:
-            pb = basis_features(b, self.basis[0]) if phi_b is None else phi_b
-            K = K + self.basis[1] * basis_features(a, self.basis[0]) @ pb.T
-        return K
-
-    def prior_variance(self, z: Tensor) -> Tensor:
-        """``k(z, z) (B,)``: s² plus, with a basis, ``b ‖φ(z)‖²``."""
-        v = torch.full((z.shape[0],), self.outputscale, dtype=torch.float64)
-        if self.basis:
-            v = v + self.basis[1] * basis_features(z.to(torch.float64), self.basis[0]).square().sum(-1)
-        return v
-
     def min_eigenvalue(self) -> float:
-        """λ_min(K̃) of the training matrix (computed once; ‖K̃⁻¹‖₂ = 1/λ_min for the Lederer margin)."""
+        """λ_min of the training matrix K_y (computed once; ‖K̃⁻¹‖₂ ≤ 1/λ_min for the Lederer margin, with
+        equality without a basis)."""
         if self._lam_min is None:
             self._lam_min = float(torch.linalg.eigvalsh(self.Ktilde)[0])
         return self._lam_min
@@ -98,11 +101,16 @@ class ExactPosterior:
         return m
 
     def mean_var(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        k = self.covariance(z, self.Z, self.Phi)
+        k = kernel_matrix(self.kind, z, self.Z, self.lengthscale, self.outputscale)
         mean = self.constant + k @ self.alpha
         v = torch.linalg.solve_triangular(self.L, k.T, upper=False)
-        var = (self.prior_variance(z) - (v * v).sum(0)).clamp_min(0.0)
-        return mean, var
+        var = self.outputscale - (v * v).sum(0)
+        if self.basis:
+            phi = basis_features(z.to(torch.float64), self.basis[0])
+            mean = mean + phi @ self.basis_weights
+            R = torch.linalg.solve_triangular(self.LM, phi.T - self.B.T @ v, upper=False)  # L_M⁻¹R (p, B)
+            var = var + (R * R).sum(0)
+        return mean, var.clamp_min(0.0)
 
 
 class SparsePosterior:
@@ -362,8 +370,8 @@ class GPModel(_GPBase):
         ``L (N, N)`` lower Cholesky factor of K̃, ``lengthscale (n,)``, ``outputscale``, ``constant`` c; and the
         affine maps back, so that ``μ(x) = y_offset + y_scale (c + k(z, Z) alpha)`` and
         ``s(x) = y_scale √(outputscale − ‖L⁻¹k(z, Z)‖²)`` as in :meth:`predict`. With an explicit basis
-        (``basis = (degree, b)``, else None) k includes ``b φ(z)ᵀφ(Z)``, the prior variance ``b ‖φ(z)‖²`` and
-        the mean ``φ(z)ᵀ basis_weights`` (``k(z, Z) alpha`` then means the stationary part only).
+        (``basis = (degree, b)``, else None) the mean adds ``φ(z)ᵀ basis_weights`` and the variance
+        ``‖LM⁻¹(φ(z) − Bᵀ L⁻¹k)‖²`` (``B = L⁻¹Φ``, :class:`ExactPosterior`).
         """
         p = self._post
         return {
@@ -376,7 +384,8 @@ class GPModel(_GPBase):
             "constant": p.constant,
             "basis": p.basis,
             "basis_weights": None if p.basis is None else p.basis_weights.clone(),
-            "Phi": None if p.basis is None else p.Phi.clone(),
+            "B": None if p.basis is None else p.B.clone(),
+            "LM": None if p.basis is None else p.LM.clone(),
             "x_low": self.x_low.clone(),
             "x_width": self.x_width.clone(),
             "y_offset": self.y_offset,
