@@ -189,8 +189,8 @@ def _rel_rmse(system, learner):
 def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
     """Pendulum ×10, 10⁴ rollout transitions, seeds 0–2: the relative RMS error of Δ̂ over C (|Δ| > 10 % of
     its max) is below 0.6× the error without the basis (measured 9.7 → 0.9 %, 10.7 → 4.5 %, 38 → 3.4 %:
-    ratios 0.10, 0.42, 0.09; polynomial-s010 ×10: 0.09, 0.10, 0.19), and the uniform margin still holds at
-    every grid point. On the wavy
+    ratios 0.10, 0.42, 0.09; seeds 3–7: 0.04–0.40; polynomial-s010 ×10: 0.09, 0.10, 0.19), and the uniform
+    margin still holds at every grid point. On the wavy
     system (a diffusion the basis cannot represent) the uniform margin holds too and the error is no worse
     than 1.25× the error without the basis. Deterministic given the seeds. (It also caught a defect of the
     L-BFGS convergence test: a continuation that stopped after one iteration was reported 'not converged',
