@@ -36,8 +36,9 @@ BASES = ("none", "linear", "quadratic")
 #: targets): vague — the fitted coefficients of the pinned Σ fits are ≤ 10.4 (pendulum θ²: 9.98), ≤ 0.33 prior
 #: SDs — so the fit is close to the limit b → ∞ of R&W eq. 2.41 (generalised least squares of the coefficients,
 #: their uncertainty in the posterior variance). Measured: b = 10² and 10³ give the same median relative
-#: posterior SD to 3 digits on the pendulum, polynomial-s010 and a sinusoidal-b pendulum; larger b only worsens
-#: the conditioning of K̃ (one FitWarning in 16 logs fits at 10³, none at 10²).
+#: posterior SD to 3 digits on the pendulum, polynomial-s010 and a sinusoidal-b pendulum. b enters only through
+#: the p × p matrix I/b + ΦᵀK_y⁻¹Φ (:class:`~ddscbf_gp.learners.posterior.ExactPosterior`), so a larger b costs
+#: no conditioning.
 BASIS_VARIANCE = 1e3
 #: Jitter escalation: first jitter relative to the mean diagonal, growth factor, number of tries.
 JITTER_START, JITTER_GROWTH, JITTER_TRIES = 1e-10, 10.0, 6
