@@ -225,3 +225,16 @@ def test_closed_form_mean_hessian_includes_the_basis():
         [torch.autograd.functional.hessian(lambda v: m.mean(v.unsqueeze(0)).sum(), xq[i]) for i in range(4)]
     )
     assert torch.allclose(H, Ha, atol=1e-9 * float(Ha.abs().max()))
+
+
+def test_sigma_fit_with_a_basis_is_bitwise_reproducible():
+    """The same cells and seed give the same model to the last bit (planted defect: the IRLS pilot with torch's
+    default CPU least-squares driver, gelsy, differed from run to run in the 6th digit of the margins)."""
+    system = pendulum(10.0)
+    log = collect_rollouts(
+        system, RolloutConfig(episodes=120, episode_horizon=2.0, exploration=1.0, seed=0, transitions=2000)
+    )
+    cells = sigma_cells(log, system, cells_per_dim=24)
+    x = system.barrier.grid(30)
+    a, b = (fit_sigma(cells, system_spec=system.spec(), seed=0).predict(x) for _ in range(2))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])

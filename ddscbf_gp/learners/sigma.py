@@ -474,15 +474,18 @@ def _pooled_var(cells: CellData) -> Tensor:
     return (cells.sumsq.sum(0) / c.sum() - tot**2).clamp_min(1e-300) * c.sum() / (c.sum() - 1).clamp_min(1)
 
 
-def _plugin_var(pilots: dict, x: Tensor, learn: list, ent: list, n: int, upper: float) -> Tensor:
+def _plugin_var(
+    pilots: dict, x: Tensor, learn: list, ent: list, n: int, upper: float, *, signed: bool = False
+) -> Tensor:
     """Per-transition plug-in variances ``(B, E)`` of the targets at ``x``: ``Σ̂_kkΣ̂_ll + Σ̂_kl²`` with the
-    pilots' means (diagonals clamped ≥ 0), each |Σ̂_kl| taken at its upper value ``|μ| + upper·sd``."""
+    pilots' means (diagonals clamped ≥ 0 unless ``signed``: a Δ target, variance 2Δ̂²), each |Σ̂_kl| taken at
+    its upper value ``|μ| + upper·sd``."""
     S = torch.zeros(x.shape[0], n, n, dtype=torch.float64)
     for i in learn:
         k, l_ = ent[i]
         pr = pilots[i].predict(x)
         mu = pr.mean.to(torch.float64)
-        if k == l_:
+        if k == l_ and not signed:
             mu = mu.clamp_min(0.0)
         if upper:  # pessimistic plug-in: |Σ_kl| at its upper confidence value
             mu = mu + upper * pr.sd.to(torch.float64) * (1.0 if k == l_ else torch.sign(mu))
@@ -522,19 +525,14 @@ def _poly_pilots(
     var = _pooled_var(cells).expand_as(cells.mean).clone()
     out: dict = {}
     for _ in range(PILOT_IRLS_ITERS):
-        S = torch.zeros(X.shape[0], n, n, dtype=torch.float64)
         for i in learn:
             v = var[:, i].clamp_min(VAR_FLOOR * float(var[:, i].max()) + 1e-300) / cnt
             w = v.rsqrt()
-            coef = torch.linalg.lstsq(P * w[:, None], cells.mean[:, i] * w).solution
+            # gelsd (SVD): CPU's default gelsy is not bitwise reproducible from run to run
+            coef = torch.linalg.lstsq(P * w[:, None], cells.mean[:, i] * w, driver="gelsd").solution
             cov = torch.linalg.pinv((P * (w * w)[:, None]).T @ P, hermitian=True)
             out[i] = _PolyPilot(low, width, degree, coef, cov)
-            mu = P @ coef
-            k, l_ = ent[i]
-            if k == l_ and not signed:  # a diagonal of Σ is ≥ 0 (``signed``: a Δ target, variance 2Δ²)
-                mu = mu.clamp_min(0.0)
-            S[:, k, l_] = S[:, l_, k] = mu
-        var = torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
+        var = _plugin_var(out, X, learn, ent, n, 0.0, signed=signed)
     return out
 
 
