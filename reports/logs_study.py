@@ -1,7 +1,7 @@
 """Issue 14 study outside the report: the ``logs`` stage's units at any sizes, into one JSON file.
 
 ``python -m reports.logs_study [--system pendulum|polynomial] [--sizes 1000 10000 ...] [--targets sigma delta]
-[--sources rollouts algorithm1] [--noise-scale S] [--trajectories K] [--no-price] [--out FILE]``
+[--sources rollouts algorithm1] [--noise-scale S] [--trajectories K] [--no-price] [--beta B] [--out FILE]``
 
 The same computations as ``make report``'s logs stage (:mod:`reports.logs_stage`): per source, size and
 target one fit and the closed loop with each margin on the experiment's initial states and Brownian paths,
@@ -43,12 +43,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-second-barrier", action="store_true")
     ap.add_argument("--no-price", action="store_true")
     ap.add_argument("--price-trajectories", type=int, default=5000)
+    ap.add_argument(
+        "--beta", type=float, default=None, help="β of the β·sd margin (default: the experiment's)"
+    )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
     def exp(source="rollouts", M=10_000, target="sigma", trajectories=None):
-        return logs_experiment(
+        e = logs_experiment(
             noise_scale=args.noise_scale,
             source=source,
             transitions=M,
@@ -56,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             trajectories=trajectories or args.trajectories,
             system=args.system,
         )
+        return e if args.beta is None else e.with_overrides(**{"gp.beta": args.beta})
 
     base = baselines(exp())
     scbf = unflag(base["methods"]["scbf"]["safe"])
