@@ -188,8 +188,8 @@ def _rel_rmse(system, learner):
 @pytest.mark.slow
 def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
     """Pendulum ×10, 10⁴ rollout transitions, seeds 0–2: the relative RMS error of Δ̂ over C (|Δ| > 10 % of
-    its max) is below 0.6× the error without the basis (measured 9.7 → 0.9 %, 10.7 → 4.5 %, 38 → 3.4 %:
-    ratios 0.10, 0.42, 0.09; seeds 3–7: 0.04–0.40; polynomial-s010 ×10: 0.09, 0.10, 0.19), and the uniform
+    its max) is below 0.6× the error without the basis (measured 9.7 → 0.7 %, 10.7 → 4.3 %, 19.5 → 3.3 %:
+    ratios 0.07, 0.41, 0.17; seeds 3–7: 0.04–0.40; polynomial-s010 ×10: 0.10, 0.11, 0.21), and the uniform
     margin still holds at every grid point. On the wavy
     system (a diffusion the basis cannot represent) the uniform margin holds too and the error is no worse
     than 1.25× the error without the basis. Deterministic given the seeds. (It also caught a defect of the

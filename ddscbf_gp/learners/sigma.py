@@ -449,10 +449,10 @@ class SigmaDelta:
 #: common noise models — and a stationary GP reverts to its constant mean where the logs thin out, so it
 #: flattens a growing Σ exactly at the edges of C. Measured (noise ×10, 10⁴ rollout transitions, rollout
 #: seeds 0/1/2, RMS relative error of Δ̂ where |Δ| > 10 % of its max on the 100×100 grid of C, without → with):
-#: pendulum 9.7 → 0.9 %, 10.7 → 4.5 %, 38 → 3.4 % (2-sd coverage 0.79/0.78/0.36 → 0.99/0.79/1.00);
-#: polynomial-s010 7.9 → 0.7 %, 31 → 3.2 %, 16 → 3.1 %. Where Σ is not a polynomial the residual GP carries
-#: the rest: pendulum with b₀ = sθ(1 + ½ sin 8θ), seeds 0/1: 56 → 10 %, 14 → 9.8 %, and the uniform margin
-#: holds (it failed without the basis on seed 0) — ``tests/test_basis.py``.
+#: pendulum 9.7 → 0.7 %, 10.7 → 4.3 %, 19.5 → 3.3 % (2-sd coverage 0.79/0.81/0.59 → 1.00/0.84/1.00);
+#: polynomial-s010 7.9 → 0.8 %, 28.7 → 3.1 %, 16.2 → 3.4 % (0.92/0.56/0.63 → 1.00/1.00/1.00). Where Σ is not
+#: a polynomial the residual GP carries the rest: pendulum with b₀ = sθ(1 + ½ sin 8θ), seeds 0/1: 23.6 → 10.3 %,
+#: 13.9 → 9.8 %, and the uniform margin holds — ``tests/test_basis.py``.
 DEFAULT_BASIS = "quadratic"
 
 #: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target. The pilot is
