@@ -164,9 +164,7 @@ def test_one_sigma_model_serves_a_second_barrier(pend10, tmp_path):
     back = SigmaModel.load(path)
     x = system.barrier.dense_points(500)
     for a, b in zip(back.predict(x), sm.predict(x), strict=True):
-        # to 1e-7 of each quantity's scale (measured 2e-9): the refactorised K̃ (cond ~1e9 with the vague basis prior) may
-        # round differently under another thread count than the fit's
-        assert torch.allclose(a, b, rtol=0.0, atol=1e-7 * float(b.abs().max()))
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
     s2 = second_barrier_system(10.0)
     back.check_compatible(s2)
     learner = back.for_barrier(s2.barrier)

@@ -86,12 +86,7 @@ class GPFitConfig:
 
     def __post_init__(self) -> None:
         lr = 0.1 if self.lr is None else self.lr
-        basis_degree(self.basis)  # validates
-        if self.basis != "none" and self.sparse:
-            raise ConfigError(
-                f"basis: an explicit basis ({self.basis!r}) is available for the exact GP only; set sparse=False "
-                "or basis='none'"
-            )
+        basis_degree(self.basis)  # validates (with the sparse path it is refused in _fit_gp, which knows N)
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"optimizer: got {self.optimizer!r}, choose one of {OPTIMIZERS}")
         if self.kernel not in KERNELS:
@@ -214,9 +209,10 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
     degree = basis_degree(cfg.basis)
     basis = (degree, BASIS_VARIANCE) if degree >= 0 else None
     if basis is not None and use_sparse:
+        why = "sparse=True" if cfg.sparse else f"N = {N} > sparse_threshold = {cfg.sparse_threshold}"
         raise ConfigError(
-            f"basis: an explicit basis ({cfg.basis!r}) is available for the exact GP only, and N = {N} > "
-            f"sparse_threshold = {cfg.sparse_threshold}; pass sparse=False (or aggregate the data) or basis='none'"
+            f"basis: an explicit basis ({cfg.basis!r}) is available for the exact GP only ({why} selects the "
+            "sparse GP); pass sparse=False (or aggregate the data) or basis='none'"
         )
     gen = torch.Generator().manual_seed(int(seed))
     with torch.random.fork_rng(devices=[]):
