@@ -428,7 +428,9 @@ def fit(
     learner: str = typer.Option("gp", help="gp | gp-sparse | mlp"),
     kernel: str = typer.Option("rbf", help="rbf | matern52"),
     margin: str = typer.Option("lederer", help="paper | lederer | beta | none"),
-    beta: float = typer.Option(2.0, help="β of the heuristic `beta` margin"),
+    beta: float | None = typer.Option(
+        None, help="β of the heuristic `beta` margin (unset: z_(1−δ), the one-sided pointwise bound)"
+    ),
     delta: float = typer.Option(0.05, help="confidence 1 − δ of the margins"),
     estimator: str | None = typer.Option(None, help="re-estimate the data with this estimator first"),
     seed: int = typer.Option(0, min=0),

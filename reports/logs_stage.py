@@ -106,7 +106,7 @@ def baselines(exp) -> dict:
 def margin_price(
     exp,
     *,
-    transitions=PRICE_TRANSITIONS,
+    transitions=None,
     relative=PRICE_RELATIVE,
     delta: float = PRICE_DELTA,
     learned: tuple[str, ...] = (),
@@ -136,6 +136,7 @@ def margin_price(
     z = NormalDist().inv_cdf(1.0 - delta)
     rank = min(system.n, system.d)
     scbf = simulate_methods(exp, system, nominal, x0, ("scbf",))["scbf"]
+    transitions = PRICE_TRANSITIONS if transitions is None else transitions
     cases = [("floor", int(M), z * relative_sd_floor(int(M), rank)) for M in transitions]
     cases += [("fixed", None, float(r)) for r in relative]
     rows = []

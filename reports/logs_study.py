@@ -1,7 +1,8 @@
 """Issue 14 study outside the report: the ``logs`` stage's units at any sizes, into one JSON file.
 
 ``python -m reports.logs_study [--system pendulum|polynomial] [--sizes 1000 10000 ...] [--targets sigma delta]
-[--sources rollouts algorithm1] [--noise-scale S] [--trajectories K] [--no-price] [--beta B] [--out FILE]``
+[--sources rollouts algorithm1] [--noise-scale S] [--trajectories K] [--no-price] [--beta B] [--seed S]
+[--out FILE]``
 
 The same computations as ``make report``'s logs stage (:mod:`reports.logs_stage`): per source, size and
 target one fit and the closed loop with each margin on the experiment's initial states and Brownian paths,
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m reports.logs_study")
     ap.add_argument("--system", choices=sorted(EXPERIMENTS), default="pendulum")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000, 1_000_000])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[1_000, 10_000, 100_000, 1_000_000])
     ap.add_argument("--targets", nargs="+", default=["sigma", "delta"])
     ap.add_argument("--sources", nargs="+", default=["rollouts"])
     ap.add_argument("--noise-scale", type=float, default=10.0)
@@ -45,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--price-trajectories", type=int, default=5000)
     ap.add_argument(
         "--beta", type=float, default=None, help="β of the β·sd margin (default: the experiment's)"
+    )
+    ap.add_argument(
+        "--seed", type=int, default=None, help="the experiment's seed (logs, initial states, Brownian paths)"
     )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
@@ -59,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
             trajectories=trajectories or args.trajectories,
             system=args.system,
         )
+        if args.seed is not None:
+            e = e.with_overrides(seed=args.seed)
         return e if args.beta is None else e.with_overrides(**{"gp.beta": args.beta})
 
     base = baselines(exp())
@@ -79,10 +85,15 @@ def main(argv: list[str] | None = None) -> int:
                         flush=True,
                     )
                 atomic_write_json(args.out, {**out, "provenance": provenance()})
-    if not args.no_price:
-        out["margin_price"] = price = margin_price(
-            exp(trajectories=args.price_trajectories), relative=(0.01, 0.02, 0.05), learned=("beta", "none")
+    for i, target in enumerate([] if args.no_price else args.targets):
+        # the floors once (with the first target); every target's DDSCBF-GP on the same states and paths
+        price = margin_price(
+            exp(target=target, trajectories=args.price_trajectories),
+            relative=(0.01, 0.02, 0.05) if i == 0 else (),
+            transitions=None if i == 0 else (),
+            learned=("beta", "none"),
         )
+        out.setdefault("margin_price", []).append(price)
         own = unflag(price["scbf"]["safe"])
         for r in price["runs"]:
             r["diff_vs_scbf"] = d = list(paired_difference(unflag(r["safe"]), own))
@@ -92,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                 else f"oracle + {100 * r['relative']:.2f}%|Δ|"
             )
             print(
-                f"{what} ({r['kind']}, M={r['transitions']}) vs SCBF {100 * d[0]:+.1f} pp "
+                f"{what} ({r['kind']}, {r.get('target', '')} M={r['transitions']}) vs SCBF {100 * d[0]:+.1f} pp "
                 f"[{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]",
                 flush=True,
             )

@@ -113,6 +113,7 @@ CASES = [
     ("run-invalid-toml", ["run", "bad.toml"], "not valid TOML"),
     ("run-unknown-key", ["run", "unknown_key.toml"], "unknown key 'kernal'"),
     ("run-wrong-type-in-toml", ["run", "wrongtype.toml"], "trajectories"),
+    ("run-beta-text-in-toml", ["run", "betatext.toml"], "gp.beta: got 'wide'"),
     ("verify-negative-in-toml", ["verify", "negative.toml", "--quick"], "trajectories: got -5"),
     # user systems
     (
@@ -202,6 +203,7 @@ def _make_files(d: Path) -> None:
     (d / "bad.toml").write_text('name = "x"\nsystem = \n')
     (d / "unknown_key.toml").write_text('name = "x"\nsystem = "pendulum"\n[gp]\nkernal = "rbf"\n')
     (d / "wrongtype.toml").write_text('name = "x"\nsystem = "pendulum"\ntrajectories = "many"\n')
+    (d / "betatext.toml").write_text('name = "x"\nsystem = "pendulum"\n[gp]\nbeta = "wide"\n')
     (d / "negative.toml").write_text('name = "x"\nsystem = "pendulum"\ntrajectories = -5\n')
     (d / "nan.toml").write_text(
         'name = "nan"\nsystem = "nan_sys.py:make"\nhorizon = 1.0\ntrajectories = 20\n'

@@ -155,6 +155,25 @@ def test_beta_and_none(gp, data, grid):
     assert ne.global_value == 0.5
 
 
+@pytest.mark.parametrize("delta", [0.05, 0.01])
+def test_beta_default_is_the_one_sided_normal_quantile(delta, gp, data, grid):
+    """Unset β is z_(1−δ) (1.645 at δ = 0.05, 2.326 at 0.01): the one-sided pointwise bound at the margin's δ.
+    Catches a fixed default (the former β = 2 fails both cases) and a two-sided z_(1−δ/2) (1.96 at 0.05)."""
+    from statistics import NormalDist
+
+    from ddscbf_gp.margins.core import resolve_beta
+
+    z = NormalDist().inv_cdf(1.0 - delta)
+    b = margin("beta", gp, data, grid, delta=delta)
+    sd = gp.predict(grid).sd
+    assert torch.allclose(b.pointwise(grid), z * sd, rtol=1e-12, atol=0)
+    assert b.breakdown["beta"] == pytest.approx(z, rel=1e-12) and b.breakdown["beta_rule"].startswith(
+        "z_(1-delta)"
+    )
+    assert margin("beta", gp, data, grid, beta=2.0, delta=delta).breakdown["beta_rule"] == "user"
+    assert resolve_beta(None, 0.05) == pytest.approx(1.6448536269514722, rel=1e-12)
+
+
 def test_mlp_margins(mlp, data, grid):
     m = margin("paper", mlp, data, grid)
     assert m.heuristic and m.breakdown["L_delta_source"] == "heuristic_max_grad_mu"

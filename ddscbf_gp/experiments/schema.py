@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,7 +69,7 @@ class GPConfig:
     mean: str = "constant"
     margin: str = "lederer"
     delta: float = 0.05
-    beta: float = 2.0
+    beta: float | None = None  # the `beta` margin's β; unset: z_(1−δ) (margins/core.py resolve_beta)
     epsilon: float = 0.0
     restarts: int = 3
     optimizer: str = (
@@ -86,6 +87,14 @@ class GPConfig:
             raise ConfigError(f"gp.optimizer: got {self.optimizer!r}, expected 'lbfgs' or 'adam'")
         if not isinstance(self.restarts, int) or self.restarts < 1:
             raise ConfigError(f"gp.restarts: got {self.restarts!r}, need an integer >= 1")
+        if self.beta is not None and (
+            isinstance(self.beta, bool)
+            or not isinstance(self.beta, int | float)
+            or not (math.isfinite(self.beta) and self.beta > 0)
+        ):
+            raise ConfigError(
+                f"gp.beta: got {self.beta!r}, need a finite number > 0 (or leave it unset: z_(1-delta))"
+            )
         if self.target not in ("delta", "sigma"):
             raise ConfigError(f"gp.target: got {self.target!r}, expected 'delta' or 'sigma'")
         if self.basis is not None and self.basis not in ("none", "linear", "quadratic"):

@@ -22,6 +22,7 @@ from .base import (
     check_hash,
     check_model_version,
     check_query,
+    fit_threads,
     load_dict,
     save_atomic,
 )
@@ -408,18 +409,24 @@ class GPModel(_GPBase):
 
     @classmethod
     def from_dict(cls, d: dict) -> GPModel:
-        """The model of a :meth:`to_dict` dict (already version-checked)."""
-        post = ExactPosterior(
-            d["kernel_name"],
-            d["Z"],
-            d["y"],
-            d["noise"],
-            d["lengthscale"],
-            d["outputscale"],
-            d["constant"],
-            jitter=float(d["jitter"]),
-            basis=d.get("basis"),
-        )
+        """The model of a :meth:`to_dict` dict (already version-checked).
+
+        The posterior is refactorised with the intra-op thread count of the fit (``fit_info["threads"]``,
+        1 by default): MKL's Cholesky differs in the last bits between thread counts (L by ~3e-12 on a
+        2-core machine), and a reloaded model must predict bitwise what the fitted one did."""
+        threads = (d.get("fit_info") or {}).get("threads")
+        with fit_threads(threads if isinstance(threads, int) and threads >= 1 else None):
+            post = ExactPosterior(
+                d["kernel_name"],
+                d["Z"],
+                d["y"],
+                d["noise"],
+                d["lengthscale"],
+                d["outputscale"],
+                d["constant"],
+                jitter=float(d["jitter"]),
+                basis=d.get("basis"),
+            )
         return cls._from_saved(d, post)
 
     def save(self, path) -> None:

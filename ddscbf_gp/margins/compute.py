@@ -11,7 +11,7 @@ from torch import Tensor
 
 from ..box import Box
 from ..errors import ConfigError, ShapeError
-from .core import Margin, MarginKind, as_points, as_vector, check_margin_options
+from .core import Margin, MarginKind, as_points, as_vector, check_margin_options, resolve_beta
 from .heuristic import beta_margin, none_margin
 from .lederer import lederer_margin
 from .paper import paper_margin
@@ -31,7 +31,7 @@ def compute_margin(
     grid: Tensor | None = None,
     domain: Box | None = None,
     delta: float = 0.05,
-    beta: float = 2.0,
+    beta: float | None = None,
     epsilon: float = 0.0,
     lipschitz_delta: float | None = None,
     bias_fn=None,
@@ -41,7 +41,8 @@ def compute_margin(
     ``X (N, n)``, ``y (N,)``, ``se (N,)``: the training data (``paper``); ``bias_bound (N,)``: a
     bound on each estimate's deterministic bias (default 0); ``grid (G, n)``: points of the safe set
     C (the sup is taken over them); ``domain``: the state box X (``paper`` with a GP's L_Δ, and
-    ``lederer``); ``delta`` ∈ (0, 1): failure probability; ``beta`` > 0 (``beta`` kind);
+    ``lederer``); ``delta`` ∈ (0, 1): failure probability; ``beta`` > 0 (``beta`` kind; ``None``: z_{1−δ}, the
+    one-sided pointwise (1 − δ) bound, :func:`~ddscbf_gp.margins.core.resolve_beta`);
     ``epsilon`` ≥ 0: Proposition 1's ε, added to every kind; ``lipschitz_delta``: a known
     Lipschitz constant of Δ (``paper``); ``bias_fn``: ``x (B, n) ↦ |bias(x)| (B,)``, the estimator's
     bias as a function of the state (:meth:`Dataset.bias_function`). ``lederer`` adds its sup over
@@ -59,13 +60,15 @@ def compute_margin(
     kind = check_margin_options(kind, delta=delta, beta=beta, epsilon=epsilon)
     if lipschitz_delta is not None and not (float(lipschitz_delta) >= 0.0 and math.isfinite(lipschitz_delta)):
         raise ConfigError(f"lipschitz_delta: got {lipschitz_delta!r}, need a finite value >= 0")
-    delta, beta, epsilon = float(delta), float(beta), float(epsilon)
+    delta, epsilon = float(delta), float(epsilon)
+    beta_rule = "z_(1-delta): one-sided pointwise (1 - delta) bound" if beta is None else "user"
+    beta = resolve_beta(beta, delta)
     n = getattr(model, "n", None)
 
     if kind is MarginKind.NONE:
         return none_margin(model, epsilon=epsilon)
     if getattr(model, "is_sigma_delta", False):  # Δ̂_h of a Σ model: per-entry bounds (margins/sigma.py)
-        return sigma_margin(
+        m = sigma_margin(
             kind,
             model,
             grid=as_points(grid, n, "grid"),
@@ -75,6 +78,9 @@ def compute_margin(
             epsilon=epsilon,
             compute_margin=compute_margin,
         )
+        if kind is MarginKind.BETA:
+            m.breakdown["beta_rule"] = beta_rule
+        return m
 
     grid = as_points(grid, n, "grid")
     if domain is not None:
@@ -84,7 +90,9 @@ def compute_margin(
             raise ConfigError("grid: some points lie outside the domain box; the grid must sample C ⊂ X")
 
     if kind is MarginKind.BETA:
-        return beta_margin(model, grid=grid, beta=beta, epsilon=epsilon)
+        m = beta_margin(model, grid=grid, beta=beta, epsilon=epsilon)
+        m.breakdown["beta_rule"] = beta_rule
+        return m
 
     if domain is None:
         raise ConfigError(f"domain: required for the {kind.value!r} margin (the state box X)")

@@ -18,6 +18,7 @@ __all__ = [
     "MarginKind",
     "Margin",
     "check_margin_options",
+    "resolve_beta",
     "as_points",
     "as_vector",
     "fill_distance",
@@ -80,7 +81,25 @@ class Margin:
         }
 
 
-def check_margin_options(kind, *, delta: float = 0.05, beta: float = 2.0, epsilon: float = 0.0) -> MarginKind:
+def resolve_beta(beta: float | None, delta: float) -> float:
+    """β of the ``beta`` margin: ``beta`` itself, or ``None`` → ``z_{1−δ} = Φ⁻¹(1 − δ)`` (1.645 at δ = 0.05).
+
+    Why that default: the filter needs only a *lower* bound on Δ (it enforces the condition with Δ̂ − m), so
+    under a Gaussian posterior ``Δ̂ − z_{1−δ}·s(x)`` is the one-sided (1 − δ) pointwise bound with the margin's
+    own δ — the same δ as the ``lederer``/``paper`` bounds and as the Cramér–Rao floor of the margin-price
+    study (:func:`ddscbf_gp.stats.relative_sd_floor`). A two-sided β = 2 (95.4 %) over-covers a one-sided
+    requirement and costs ≈ 0.3 pp safety at noise ×10 (README, "What a calibrated margin costs").
+    """
+    if beta is None:
+        from statistics import NormalDist
+
+        return NormalDist().inv_cdf(1.0 - float(delta))
+    return float(beta)
+
+
+def check_margin_options(
+    kind, *, delta: float = 0.05, beta: float | None = None, epsilon: float = 0.0
+) -> MarginKind:
     """Validate a margin's kind and numbers (before any fit); returns the :class:`MarginKind`."""
     try:
         kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
@@ -88,8 +107,10 @@ def check_margin_options(kind, *, delta: float = 0.05, beta: float = 2.0, epsilo
         raise ConfigError(f"kind: got {kind!r}, choose one of {[k.value for k in MarginKind]}") from None
     if not (isinstance(delta, (int, float)) and 0.0 < float(delta) < 1.0):
         raise ConfigError(f"delta: got {delta!r}, need 0 < delta < 1 (a failure probability)")
-    if not (isinstance(beta, (int, float)) and float(beta) > 0.0 and math.isfinite(beta)):
-        raise ConfigError(f"beta: got {beta!r}, need a finite beta > 0")
+    if beta is not None and not (
+        isinstance(beta, (int, float)) and float(beta) > 0.0 and math.isfinite(beta)
+    ):
+        raise ConfigError(f"beta: got {beta!r}, need a finite beta > 0 (or leave it unset: z_(1-delta))")
     if not (isinstance(epsilon, (int, float)) and float(epsilon) >= 0.0 and math.isfinite(epsilon)):
         raise ConfigError(f"epsilon: got {epsilon!r}, need a finite epsilon >= 0")
     return kind

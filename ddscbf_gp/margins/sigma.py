@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ..errors import ModelError, ShapeError
 from ..provenance import plain
-from .core import MarginKind
+from .core import MarginKind, resolve_beta
 
 if TYPE_CHECKING:
     from ..learners.sigma import SigmaDelta
@@ -78,7 +78,7 @@ def sigma_margin(
     grid: Tensor,
     domain,
     delta: float = 0.05,
-    beta: float = 2.0,
+    beta: float | None = None,
     epsilon: float = 0.0,
     compute_margin,
 ):
@@ -88,8 +88,9 @@ def sigma_margin(
     ``lederer``: per learned entry the Lederer et al. Thm 3.1 bound at δ/E (union bound over the
     E learned entries; each entry's own δ is split again between Thm 3.1 and its Lipschitz
     constant), combined as ½ Σ_kl |∇²h_kl| m_kl(x); structural zeros contribute 0.
-    ``beta``: β·sd(Δ̂_h) (heuristic). ``none``: ε.
+    ``beta``: β·sd(Δ̂_h) (heuristic; ``beta=None``: z_{1−δ}, :func:`.core.resolve_beta`). ``none``: ε.
     """
+    beta = resolve_beta(beta, delta)
     kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
     sig = model.sigma
     if kind is MarginKind.NONE:

@@ -93,7 +93,8 @@ def _price_block(price: dict) -> dict:
             f"with a margin r·|Δ(x)|. 'floor at M': r = z·√(2/(rank·M)), z = {price['z']:.3f} (one-sided "
             f"{100 * (1 - price['delta']):g}%), rank {price['rank']} — no unbiased estimator of Σ from M transitions, "
             "not even one that knows Σ up to a scale, justifies a smaller pointwise margin (Cramér–Rao, "
-            "ddscbf_gp.stats.relative_sd_floor), so no calibrated learner with M transitions beats that row."
+            "ddscbf_gp.stats.relative_sd_floor), so no calibrated learner with M transitions beats that row. "
+            "DDSCBF-GP's β·sd margin uses the same one-sided z as its β unless the experiment sets gp.beta."
         ),
         "header": ["controller", "r", "safe rate", "vs SCBF (pp)"],
         "rows": rows,
