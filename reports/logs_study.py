@@ -50,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--seed", type=int, default=None, help="the experiment's seed (logs, initial states, Brownian paths)"
     )
+    ap.add_argument(
+        "--basis-residual", choices=["test", "keep"], default=None, help="gp.basis_residual (default: the experiment's)"
+    )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -65,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         if args.seed is not None:
             e = e.with_overrides(seed=args.seed)
+        if args.basis_residual is not None:
+            e = e.with_overrides(**{"gp.basis_residual": args.basis_residual})
         return e if args.beta is None else e.with_overrides(**{"gp.beta": args.beta})
 
     base = baselines(exp())

@@ -43,6 +43,7 @@ def fit_sigma_model(exp, system: System, cells, *, seed: int | None = None) -> S
         noise=g.noise_model,
         seed=exp.seed if seed is None else seed,
         basis=g.basis or DEFAULT_BASIS,
+        basis_residual=g.basis_residual,
     )
 
 
@@ -107,6 +108,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
             noise=g.noise_model,
             seed=exp.seed,
             basis=g.basis or DEFAULT_BASIS,
+            basis_residual=g.basis_residual,
         )
         info["fit"] = learner.fit_info
         cells_x, cpd = cells.x, cells.cells_per_dim

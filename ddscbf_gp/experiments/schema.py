@@ -81,6 +81,8 @@ class GPConfig:
     # explicit polynomial basis of the GP prior: none | linear | quadratic; unset: quadratic for Σ-mode and
     # Δ-mode on logs (learners/sigma.py DEFAULT_BASIS), none for Δ-mode on Algorithm-1 data (the paper's GP)
     basis: str | None = None
+    # with a basis: "test" keeps the residual GP only where the evidence needs it, "keep" always (gp_fit.py)
+    basis_residual: str = "test"
 
     def __post_init__(self):
         if self.optimizer not in ("lbfgs", "adam"):
@@ -95,6 +97,8 @@ class GPConfig:
             raise ConfigError(
                 f"gp.beta: got {self.beta!r}, need a finite number > 0 (or leave it unset: z_(1-delta))"
             )
+        if self.basis_residual not in ("test", "keep"):
+            raise ConfigError(f"gp.basis_residual: got {self.basis_residual!r}, expected 'test' or 'keep'")
         if self.target not in ("delta", "sigma"):
             raise ConfigError(f"gp.target: got {self.target!r}, expected 'delta' or 'sigma'")
         if self.basis is not None and self.basis not in ("none", "linear", "quadratic"):

@@ -66,6 +66,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
         seed=exp.seed,
         optimizer=exp.gp.optimizer,
         basis=exp.gp.basis or "none",
+        basis_residual=exp.gp.basis_residual,
     )
     grid = system.margin_grid(seed=exp.seed)
     bias_fn = ds.bias_function(system)

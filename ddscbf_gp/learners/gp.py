@@ -34,6 +34,7 @@ in :mod:`.kernels`; the posteriors and the fitted :class:`GPModel` / :class:`Spa
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -42,7 +43,8 @@ from torch import Tensor
 
 from ..errors import ConfigError
 from .base import Prediction, data_hash, fit_threads, validate_training_data
-from .gp_fit import OPTIMIZERS, fit_exact_hypers, fit_sparse, warn_fit
+from ._exact_mll import LOG_OUTPUTSCALE_BOUNDS
+from .gp_fit import BASIS_RESIDUAL, OPTIMIZERS, fit_exact_hypers, fit_sparse, residual_test, warn_fit
 from .gpytorch_model import get_hypers
 from .kernels import BASIS_VARIANCE, KERNELS, basis_degree, kernel_matrix, robust_cholesky
 from .posterior import ExactPosterior, GPModel, SparseGPModel
@@ -83,10 +85,13 @@ class GPFitConfig:
     threads: int | None = None
     optimizer: str = "lbfgs"
     basis: str = "none"
+    basis_residual: str = "test"
 
     def __post_init__(self) -> None:
         lr = 0.1 if self.lr is None else self.lr
         basis_degree(self.basis)  # validates (with the sparse path it is refused in _fit_gp, which knows N)
+        if self.basis_residual not in BASIS_RESIDUAL:
+            raise ConfigError(f"basis_residual: got {self.basis_residual!r}, choose one of {BASIS_RESIDUAL}")
         if self.optimizer not in OPTIMIZERS:
             raise ConfigError(f"optimizer: got {self.optimizer!r}, choose one of {OPTIMIZERS}")
         if self.kernel not in KERNELS:
@@ -126,6 +131,7 @@ def fit_gp(
     threads: int | None = None,
     optimizer: str = "lbfgs",
     basis: str = "none",
+    basis_residual: str = "test",
 ) -> GPModel | SparseGPModel:
     """Fit a heteroscedastic GP to estimates ``y (N,)`` of Δ at ``X (N, n)`` with standard errors ``se (N,)``.
 
@@ -144,7 +150,11 @@ def fit_gp(
     closed-form optimum. ``sparse=False`` forces the exact path. ``basis`` (``none``, ``linear``,
     ``quadratic``; exact path, L-BFGS only): explicit polynomial basis functions with a vague Gaussian prior
     on their coefficients (:data:`~ddscbf_gp.learners.kernels.BASES`, R&W §2.7) — the GP then models the
-    residual from a polynomial whose coefficients are learned, and their uncertainty is in the posterior SD. ``threads``: intra-op threads
+    residual from a polynomial whose coefficients are learned, and their uncertainty is in the posterior SD.
+    ``basis_residual``: ``test`` (default) keeps the residual GP only where a likelihood-ratio test at level
+    :data:`~ddscbf_gp.learners.gp_fit.RESIDUAL_TEST_LEVEL` says the data need it (else its outputscale is set
+    to the lower bound: the polynomial alone; :func:`~ddscbf_gp.learners.gp_fit.residual_test`, reported as
+    ``fit_info["basis_residual"]``); ``keep`` always keeps the ML-II residual. ``threads``: intra-op threads
     during the fit (default 1, see :func:`fit_threads`; restored afterwards).
 
     Raises :class:`ShapeError` (mismatched shapes), :class:`DataError` (non-finite data, se <= 0),
@@ -166,6 +176,7 @@ def fit_gp(
         threads=threads,
         optimizer=optimizer,
         basis=basis,
+        basis_residual=basis_residual,
     )
     return fit_gp_config(X, y, se, cfg)
 
@@ -234,6 +245,20 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
             )
             hyp = info.pop("_hypers", None)
             ls, os_, const, add = hyp if hyp is not None else get_hypers(mod, lik)
+            if basis is not None and cfg.basis_residual == "test":
+                test = residual_test(
+                    Z,
+                    yn,
+                    noise,
+                    (ls, os_, const, add),
+                    kernel=kernel,
+                    mean=mean,
+                    learn_additional_noise=learn_additional_noise,
+                    basis=basis,
+                )
+                info["basis_residual"] = {**test, "fitted_outputscale": os_}
+                if not test["kept"]:
+                    os_ = math.exp(LOG_OUTPUTSCALE_BOUNDS[0])
             post = ExactPosterior(kernel, Z, yn, noise + add, ls, os_, const, jitter=None, basis=basis)
             info.update(
                 {

@@ -32,6 +32,9 @@ __all__ = [
     "SPARSE_INIT_SUBSET",
     "SPARSE_INIT_ITERS",
     "fit_exact_hypers",
+    "RESIDUAL_TEST_LEVEL",
+    "BASIS_RESIDUAL",
+    "residual_test",
     "fit_sparse",
     "warn_fit",
 ]
@@ -57,6 +60,45 @@ def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise, basis
     if basis is None:
         return ExactMLL(kernel, Z, y, noise, lay)
     return ExactMLL(kernel, Z, y, noise, lay, basis_phi=basis_features(Z, basis[0]), basis_var=basis[1])
+
+
+#: Level α of the evidence test that keeps a basis' residual GP (:func:`residual_test`), and the choices.
+RESIDUAL_TEST_LEVEL = 0.05
+BASIS_RESIDUAL = ("test", "keep")
+
+
+def residual_test(Z, y, noise, hypers, *, kernel, mean, learn_additional_noise, basis, level=RESIDUAL_TEST_LEVEL):
+    """Does the data support the stationary residual GP beside an explicit basis? A likelihood-ratio test.
+
+    ``hypers`` = ``(lengthscale, outputscale, constant, additional noise)`` of the ML-II fit with the residual.
+    The statistic is the log Bayes factor of type II, ``log p(y | fit) − log p(y | same, outputscale at its
+    lower bound 1e−6)`` (the polynomial alone, the residual switched off). The residual is kept when it exceeds
+    ``½ χ²_{n+1}(1 − level)``: the n lengthscales and the outputscale that the residual adds are fitted to the
+    data, so under "the polynomial suffices" twice the statistic is at most ≈ χ² with n + 1 degrees of freedom
+    (conservative: the null keeps the fit's additional noise instead of re-optimising it, which can only make
+    the null look worse and the residual more often kept). Why a test at all: ML-II always finds *some*
+    residual, and on a Σ the basis represents exactly (the pendulum's s²θ²) it picked outputscales of 10⁻³–4
+    with log Bayes factors of only 0.0–1.2 (8 rollout seeds, 10⁴ transitions), whose posterior variance
+    doubled the SD of Δ̂ at the rim of C on some seeds — and with it the price of a calibrated margin.
+    Where the basis cannot represent Σ (the wavy diffusion of ``tests/test_basis.py``) the factor is 45–470.
+    Returns ``{log_bayes_factor, threshold, level, dof, kept}``.
+    """
+    from scipy.stats import chi2
+
+    from ._exact_mll import LOG_OUTPUTSCALE_BOUNDS
+
+    obj = _exact_objective(
+        Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise, basis=basis
+    )
+    th = obj.layout.pack(*hypers)
+    alt, _ = obj(th, grad=False)
+    th0 = th.copy()
+    th0[obj.layout.n] = LOG_OUTPUTSCALE_BOUNDS[0]
+    null, _ = obj(th0, grad=False)
+    dof = int(Z.shape[1]) + 1
+    thr = 0.5 * float(chi2.ppf(1.0 - level, dof))
+    lbf = float(Z.shape[0] * (null - alt)) if math.isfinite(null) and math.isfinite(alt) else math.inf
+    return {"log_bayes_factor": lbf, "threshold": thr, "level": level, "dof": dof, "kept": bool(lbf > thr)}
 
 
 def _train_exact(Z, y, noise, *, kernel, mean, ls0, iters, lr, learn_additional_noise, objective):

@@ -536,11 +536,21 @@ def _poly_pilots(
     return out
 
 
-def _fit_cells(x, y, var, count, *, kernel, restarts, seed, basis=DEFAULT_BASIS) -> GPModel:
+def _fit_cells(
+    x, y, var, count, *, kernel, restarts, seed, basis=DEFAULT_BASIS, basis_residual="test"
+) -> GPModel:
     """Exact GP on cell means ``y (C,)`` with noise variances ``var/count`` (per-transition ``var`` floored)."""
     v = var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300)
     return fit_gp(
-        x, y, (v / count).sqrt(), kernel=kernel, restarts=restarts, seed=seed, sparse=False, basis=basis
+        x,
+        y,
+        (v / count).sqrt(),
+        kernel=kernel,
+        restarts=restarts,
+        seed=seed,
+        sparse=False,
+        basis=basis,
+        basis_residual=basis_residual,
     )
 
 
@@ -558,6 +568,7 @@ def fit_sigma(
     seed: int = 0,
     basis: str = DEFAULT_BASIS,
     cell_variance: bool = True,
+    basis_residual: str = "test",
 ) -> SigmaModel:
     """Fit one exact heteroscedastic GP per entry of Σ to aggregated targets (see the module docstring).
 
@@ -567,7 +578,9 @@ def fit_sigma(
     entry's GP (:data:`DEFAULT_BASIS`). ``cell_variance``: the variance of a cell's mean target is the
     average of the per-transition plug-in variances over its start states, divided by the count — exact
     under the pilot; False evaluates it at the centroid, which understates it where v is convex (v ∝ Σ²
-    near Σ = 0, by Jensen), the cells where the closed loop is most sensitive.
+    near Σ = 0, by Jensen), the cells where the closed loop is most sensitive. ``basis_residual``: keep each
+    entry's residual GP only where the evidence needs it (``test``, :func:`ddscbf_gp.learners.gp_fit.residual_test`)
+    or always (``keep``).
     """
     if not isinstance(plugin_upper, int | float) or not math.isfinite(plugin_upper) or plugin_upper < 0:
         raise ConfigError(f"plugin_upper: got {plugin_upper!r}, need a finite number >= 0 (posterior SDs)")
@@ -606,6 +619,7 @@ def fit_sigma(
                 restarts=restarts,
                 seed=seed + 97 * i,
                 basis=basis,
+                basis_residual=basis_residual,
             )
         history.append(
             {
@@ -653,6 +667,7 @@ def fit_sigma(
         "max_cell_spread": float(cells.spread.max()),
         "kernel": kernel,
         "basis": basis,
+        "basis_residual": [models[i].fit_info.get("basis_residual") for i in learn],
         "restarts": restarts,
         "seed": seed,
         "history": history,
@@ -682,6 +697,7 @@ def fit_delta_cells(
     seed: int = 0,
     basis: str = DEFAULT_BASIS,
     cell_variance: bool = True,
+    basis_residual: str = "test",
 ) -> GPModel:
     """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt`` (with the explicit
     basis ``basis``, :data:`DEFAULT_BASIS`: Δ_h = ½ tr(Σ∇²h) is quadratic when b is affine and ∇²h constant).
@@ -699,7 +715,17 @@ def fit_delta_cells(
     emp = cells.empirical_var()[:, 0]
     used = noise if (noise == "empirical" or cells.hess_semidefinite) else "empirical (indefinite Hessian)"
     if used.startswith("empirical"):
-        gp = _fit_cells(cells.x, y, emp, cnt, kernel=kernel, restarts=restarts, seed=seed, basis=basis)
+        gp = _fit_cells(
+            cells.x,
+            y,
+            emp,
+            cnt,
+            kernel=kernel,
+            restarts=restarts,
+            seed=seed,
+            basis=basis,
+            basis_residual=basis_residual,
+        )
     else:
         var = _pooled_var(cells)[0].expand_as(y)
         shift = torch.zeros_like(y)
@@ -719,7 +745,15 @@ def fit_delta_cells(
             fits = plugin_iters
         for it in range(fits):
             gp = _fit_cells(
-                cells.x, y - shift, var, cnt, kernel=kernel, restarts=restarts, seed=seed, basis=basis
+                cells.x,
+                y - shift,
+                var,
+                cnt,
+                kernel=kernel,
+                restarts=restarts,
+                seed=seed,
+                basis=basis,
+                basis_residual=basis_residual,
             )
             if it < fits - 1:
                 var = plug(gp)
@@ -741,16 +775,25 @@ def fit_delta_cells(
     return gp
 
 
+def _residual_prior_sd(gp) -> float:
+    """Prior SD of a GP's stationary part in original units — as ML-II fitted it, also where the residual test
+    then switched the residual off (its outputscale at the bound would make every point look unreached)."""
+    test = gp.fit_info.get("basis_residual")
+    if test and not test.get("kept", True):
+        return math.sqrt(float(test["fitted_outputscale"])) * gp.y_scale
+    return math.sqrt(gp.hyperparameters["outputscale"])
+
+
 def data_reach(
     model, grid: Tensor, *, domain, cells_x: Tensor, cells_per_dim: int | None, sd_ratio: float = 0.5
 ) -> dict:
     """Fraction of the grid of C within the data's reach: (a) grid points whose cell holds a transition,
-    (b) points where every learned GP's posterior SD is ≤ ``sd_ratio`` × its prior SD."""
+    (b) points where every learned GP's posterior SD is ≤ ``sd_ratio`` × its prior SD (:func:`_residual_prior_sd`)."""
     grid = torch.as_tensor(grid, dtype=torch.float64)
     gps = [model.sigma.models[i] for i in model.sigma.learned] if isinstance(model, SigmaDelta) else [model]
     ok = torch.ones(grid.shape[0], dtype=torch.bool)
     for gp in gps:
-        prior = math.sqrt(gp.hyperparameters["outputscale"])
+        prior = _residual_prior_sd(gp)
         ok &= gp.predict(grid).sd.to(torch.float64) <= sd_ratio * prior
     out = {"sd_ratio": sd_ratio, "fraction_sd_below_ratio_of_prior": float(ok.double().mean())}
     if cells_per_dim is not None:
