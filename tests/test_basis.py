@@ -147,6 +147,41 @@ def test_lederer_margin_with_a_basis_covers(truth):
     assert mg.breakdown["basis"]["degree"] == 2 and mg.breakdown["basis"]["L_sample"] > 0
 
 
+def test_residual_test_drops_a_residual_the_data_do_not_need():
+    """Quadratic truth (in the basis' span), 20 seeds: the residual GP is switched off unless the likelihood-ratio
+    test at level α = 0.05 rejects "the polynomial suffices". Under that null a seed keeps it with probability
+    ≲ α (χ²_{n+1} approximation, conservative), so ≥ 5 keeps of 20 has probability ≤ 0.003 (binomial;
+    measured: log Bayes factors 0.0–0.94, none kept). A sinusoidal truth the basis cannot represent keeps it
+    on every seed (measured log Bayes factors 2·10⁴–3·10⁴ against the threshold ½χ²₃(0.95) = 3.9).
+    With ``basis_residual="keep"`` the fitted outputscale stays. Negative control: a test that always keeps
+    (threshold −∞) fails the first assertion; one that never keeps fails the second."""
+    kept = 0
+    for seed in range(20):
+        X, y, se, _ = _quadratic_data(seed)
+        m = fit_gp(X, y, se, basis="quadratic", restarts=1, seed=seed)
+        t = m.fit_info["basis_residual"]
+        assert t["dof"] == 3 and t["threshold"] == pytest.approx(0.5 * 7.814727903251178, rel=1e-9)
+        kept += t["kept"]
+        if not t["kept"]:
+            assert m.hyperparameters["outputscale_normalised"] == pytest.approx(1e-6)
+    assert kept <= 4
+    for seed in range(5):
+        g = torch.Generator().manual_seed(100 + seed)
+        X = torch.rand(150, 2, generator=g, dtype=torch.float64) * 2 - 1
+        se = torch.full((150,), 0.01, dtype=torch.float64)
+        y = 0.5 * torch.sin(3 * X[:, 0]) * torch.cos(2 * X[:, 1]) + se * torch.randn(
+            150, generator=g, dtype=torch.float64
+        )
+        m = fit_gp(X, y, se, basis="quadratic", restarts=1, seed=seed)
+        assert m.fit_info["basis_residual"]["kept"] and m.fit_info["basis_residual"]["log_bayes_factor"] > 20
+    X, y, se, _ = _quadratic_data(0)
+    keep = fit_gp(X, y, se, basis="quadratic", restarts=1, basis_residual="keep")
+    assert "basis_residual" not in keep.fit_info
+    assert keep.hyperparameters["outputscale_normalised"] > 1e-6
+    with pytest.raises(ConfigError, match="basis_residual"):
+        fit_gp(X, y, se, basis="quadratic", basis_residual="always")
+
+
 def _wavy_system(noise_scale=10.0):
     """The pendulum's f, g and barrier with a diffusion no polynomial represents: b₀ = s·θ·(1 + ½ sin 8θ)."""
     base = pendulum(noise_scale)
@@ -198,6 +233,8 @@ def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
     system = pendulum(10.0)
     for seed in range(3):
         with_b = _sigma_fit(system, 10_000, seed, "quadratic")
+        # Σ₀₀ = s²θ² is in the basis' span: the residual test switches the residual off (log BF ≤ 1.2)
+        assert not any(t["kept"] for t in with_b.sigma.fit_info["basis_residual"])
         without = _sigma_fit(system, 10_000, seed, "none")
         assert _rel_rmse(system, with_b) < 0.6 * _rel_rmse(system, without)
         grid = system.barrier.grid(100)
@@ -205,6 +242,9 @@ def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
         assert evaluate(with_b, mg, grid, system.oracle.delta(grid, system.barrier))["max_excess"] <= 0.0
     wavy = _wavy_system()
     with_b, without = _sigma_fit(wavy, 10_000, 0, "quadratic"), _sigma_fit(wavy, 10_000, 0, "none")
+    assert all(
+        t["kept"] for t in with_b.sigma.fit_info["basis_residual"]
+    )  # not a polynomial: kept (log BF 471)
     assert _rel_rmse(wavy, with_b) <= 1.25 * _rel_rmse(wavy, without)
     grid = wavy.barrier.grid(100)
     mg = compute_margin("lederer", with_b, grid=wavy.margin_grid(seed=0), domain=wavy.dynamics.domain)

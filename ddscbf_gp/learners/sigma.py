@@ -452,7 +452,10 @@ class SigmaDelta:
 #: pendulum 9.7 → 0.7 %, 10.7 → 4.3 %, 19.5 → 3.3 % (2-sd coverage 0.79/0.81/0.59 → 1.00/0.84/1.00);
 #: polynomial-s010 7.9 → 0.8 %, 28.7 → 3.1 %, 16.2 → 3.4 % (0.92/0.56/0.63 → 1.00/1.00/1.00). Where Σ is not
 #: a polynomial the residual GP carries the rest: pendulum with b₀ = sθ(1 + ½ sin 8θ), seeds 0/1: 23.6 → 10.3 %,
-#: 13.9 → 9.8 %, and the uniform margin holds — ``tests/test_basis.py``.
+#: 13.9 → 9.8 %, and the uniform margin holds — ``tests/test_basis.py``. (Those figures keep the residual GP;
+#: with the residual test of :func:`ddscbf_gp.learners.gp_fit.residual_test`, the default, which switches it
+#: off on every pendulum and polynomial fit and keeps it on the wavy one: pendulum 0.7/4.1/1.1 %, polynomial
+#: 0.8/2.7/3.4 %, wavy unchanged; the uniform margin held on all eight fits.)
 DEFAULT_BASIS = "quadratic"
 
 #: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target. The pilot is
