@@ -51,7 +51,10 @@ def main(argv: list[str] | None = None) -> int:
         "--seed", type=int, default=None, help="the experiment's seed (logs, initial states, Brownian paths)"
     )
     ap.add_argument(
-        "--basis-residual", choices=["test", "keep"], default=None, help="gp.basis_residual (default: the experiment's)"
+        "--basis-residual",
+        choices=["test", "keep"],
+        default=None,
+        help="gp.basis_residual (default: the experiment's)",
     )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)

@@ -67,7 +67,9 @@ RESIDUAL_TEST_LEVEL = 0.05
 BASIS_RESIDUAL = ("test", "keep")
 
 
-def residual_test(Z, y, noise, hypers, *, kernel, mean, learn_additional_noise, basis, level=RESIDUAL_TEST_LEVEL):
+def residual_test(
+    Z, y, noise, hypers, *, kernel, mean, learn_additional_noise, basis, level=RESIDUAL_TEST_LEVEL
+):
     """Does the data support the stationary residual GP beside an explicit basis? A likelihood-ratio test.
 
     ``hypers`` = ``(lengthscale, outputscale, constant, additional noise)`` of the ML-II fit with the residual.
@@ -83,7 +85,7 @@ def residual_test(Z, y, noise, hypers, *, kernel, mean, learn_additional_noise, 
     Where the basis cannot represent Σ (the wavy diffusion of ``tests/test_basis.py``) the factor is 45–470.
     Returns ``{log_bayes_factor, threshold, level, dof, kept}``.
     """
-    from scipy.stats import chi2
+    from scipy.special import chdtri  # χ²_k(1 − α) = chdtri(k, α); scipy.stats costs 1.5 s to import
 
     from ._exact_mll import LOG_OUTPUTSCALE_BOUNDS
 
@@ -96,7 +98,7 @@ def residual_test(Z, y, noise, hypers, *, kernel, mean, learn_additional_noise, 
     th0[obj.layout.n] = LOG_OUTPUTSCALE_BOUNDS[0]
     null, _ = obj(th0, grad=False)
     dof = int(Z.shape[1]) + 1
-    thr = 0.5 * float(chi2.ppf(1.0 - level, dof))
+    thr = 0.5 * float(chdtri(dof, level))
     lbf = float(Z.shape[0] * (null - alt)) if math.isfinite(null) and math.isfinite(alt) else math.inf
     return {"log_bayes_factor": lbf, "threshold": thr, "level": level, "dof": dof, "kept": bool(lbf > thr)}
 

@@ -82,6 +82,13 @@ SIGMA_VERSION = 1
 NOISE_MODELS = ("plugin", "empirical")
 #: Relative variance floor of the plug-in noise model.
 VAR_FLOOR = 1e-8
+#: Cell refinement (:meth:`CellData.refine`): split a cell whose mean keeps less than this fraction of its
+#: transitions' information, with at least this many transitions, at most this many halvings per axis, while
+#: the cells number at most this factor times the original.
+REFINE_EFFICIENCY = 0.9
+REFINE_MIN_COUNT = 4
+REFINE_LEVELS = 4
+REFINE_GROWTH = 2
 
 
 def entries_for(n: int, structure=None) -> list[tuple[int, int]]:
@@ -111,6 +118,98 @@ class CellData:
     meta: dict = field(default_factory=dict)
     starts: Tensor | None = field(default=None, repr=False)  # (M, n) transition starts (cells only)
     inv: Tensor | None = field(default=None, repr=False)  # (M,) cell of each transition
+    targets: Tensor | None = field(default=None, repr=False)  # (M, E) per-transition targets (cells only)
+    box: tuple | None = field(default=None, repr=False)  # (low, high) of the state box X (cells only)
+    levels: Tensor | None = field(
+        default=None, repr=False
+    )  # (M, n) halvings of each transition's cell per axis
+
+    def refine(self, sd: Tensor) -> CellData:
+        """Split the cells where aggregation loses information, given per-transition target SDs ``sd (M, E)``.
+
+        Why: a cell's mean target weights its transitions equally, but their noise SDs s_i ∝ Σ(x_i) differ
+        wherever Σ changes by a large factor inside the cell — next to a zero of Σ (the pendulum's s²θ² at
+        θ = 0, exactly where a stabilising policy keeps the logs). For Σ = c·Σ₀ the cell mean then carries a
+        fraction ``eff = (Σ s_i)² / (count·Σ s_i²)`` of its transitions' information about c (Cauchy–Schwarz;
+        5/9 for the cell [0, w] of θ², whatever w). So each cell with ``eff <`` :data:`REFINE_EFFICIENCY`
+        (the smallest over entries) and at least :data:`REFINE_MIN_COUNT` transitions is halved along the axis
+        that best separates its s_i (largest between-halves sum of squares), the most lossy first (lost
+        information count·(1 − eff)), at most :data:`REFINE_LEVELS` times per cell and while the cells number
+        at most :data:`REFINE_GROWTH` × the original. Cells stay boxes of the grid refined by powers of two, so
+        the correction and the plug-in variances apply unchanged. Exact replicates are returned as they are.
+        """
+        if self.starts is None or self.inv is None or self.targets is None or self.box is None:
+            return self
+        sd = torch.as_tensor(sd, dtype=torch.float64)
+        M, n = self.starts.shape
+        if sd.ndim != 2 or sd.shape[0] != M or sd.shape[1] < 1:
+            raise ShapeError(
+                f"sd: got {tuple(sd.shape)}, expected ({M}, k): per-transition SDs of k ≥ 1 targets"
+            )
+        low, high = self.box
+        z = ((self.starts - low) / (high - low)).clamp(0.0, 1.0)
+        s = sd / sd.square().mean(0).sqrt().clamp_min(1e-300)  # each entry on its own scale
+        lev = torch.zeros(M, n, dtype=torch.long) if self.levels is None else self.levels.clone()
+        base = self.x.shape[0]
+        budget = REFINE_GROWTH * base
+        split = 0
+        for _ in range(REFINE_LEVELS * n):
+            inv, C = _refined_cells(z, lev, self.cells_per_dim)
+            cnt = torch.bincount(inv, minlength=C).to(torch.float64)
+            s1 = torch.zeros(C, s.shape[1], dtype=torch.float64).index_add_(0, inv, s)
+            s2 = torch.zeros(C, s.shape[1], dtype=torch.float64).index_add_(0, inv, s * s)
+            eff = (s1.square() / (cnt.unsqueeze(-1) * s2).clamp_min(1e-300)).min(-1).values
+            room = budget - C
+            cell_lev = torch.zeros(C, n, dtype=torch.long)
+            cell_lev[inv] = lev  # one level vector per cell (cells are keyed by it)
+            open_ = cell_lev < REFINE_LEVELS  # (C, n) axes that may still be halved
+            bad = (eff < REFINE_EFFICIENCY) & (cnt >= REFINE_MIN_COUNT) & open_.any(-1)
+            if room <= 0 or not bool(bad.any()):
+                break
+            loss = torch.where(bad, cnt * (1.0 - eff), torch.zeros_like(cnt))
+            order = torch.argsort(loss, descending=True, stable=True)[: min(int(bad.sum()), room)]
+            chosen = torch.zeros(C, dtype=torch.bool)
+            chosen[order] = True
+            # the axis of each chosen cell: largest between-halves sum of squares of s
+            best = torch.full((C,), -1.0, dtype=torch.float64)
+            axis = torch.zeros(C, dtype=torch.long)
+            for d in range(n):
+                half = (z[:, d] * self.cells_per_dim * 2.0 ** (lev[:, d] + 1)).floor().long() % 2
+                c1 = torch.zeros(C, dtype=torch.float64).index_add_(0, inv, half.to(torch.float64))
+                m1 = torch.zeros(C, s.shape[1], dtype=torch.float64).index_add_(
+                    0, inv, s * half.unsqueeze(-1)
+                )
+                c0 = cnt - c1
+                m0 = s1 - m1
+                ss = (c0 * c1 / cnt.clamp_min(1.0)).unsqueeze(-1) * (
+                    m0 / c0.clamp_min(1.0).unsqueeze(-1) - m1 / c1.clamp_min(1.0).unsqueeze(-1)
+                ).square()
+                ss = torch.where(open_[:, d], ss.sum(-1), torch.full_like(best, -1.0))
+                better = ss > best
+                best = torch.where(better, ss, best)
+                axis = torch.where(better, torch.full_like(axis, d), axis)
+            r = chosen[inv].nonzero().squeeze(-1)
+            lev[r, axis[inv[r]]] += 1
+            split += int(chosen.sum())
+        if split == 0:
+            return self
+        inv, _ = _refined_cells(z, lev, self.cells_per_dim)
+        out = _aggregate_by(
+            self.starts, self.targets, inv, entries=self.entries, cells_per_dim=self.cells_per_dim
+        )
+        meta = {
+            **self.meta,
+            "refined": {"splits": split, "cells_before": base, "cells_after": int(out.x.shape[0])},
+        }
+        return CellData(
+            **{
+                **out.__dict__,
+                "box": self.box,
+                "levels": lev,
+                "meta": meta,
+                "hess_semidefinite": self.hess_semidefinite,
+            }
+        )
 
     def average_over_starts(self, fn, per_start: bool = True) -> Tensor:
         """``(C, ·)``: the cell averages of ``fn`` over the cells' transition start states (``per_start``; in
@@ -175,6 +274,29 @@ def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, 
         low, high = domain.tensors(dtype=x.dtype)
         key = _cell_index(x, low, high - low, cells_per_dim)
         _, inv = torch.unique(key, return_inverse=True)
+    out = _aggregate_by(x, targets, inv, entries=entries, cells_per_dim=cells_per_dim)
+    if cells_per_dim is None:
+        return out
+    return CellData(**{**out.__dict__, "box": (low, high)})
+
+
+def _refined_cells(z: Tensor, lev: Tensor, per_dim: int) -> tuple[Tensor, int]:
+    """Cell of each point ``z (M, n)`` in [0, 1]ⁿ whose axis d is cut into ``per_dim·2^lev[:, d]`` parts."""
+    res = per_dim * 2**lev
+    idx = torch.minimum((z * res).floor().long(), res - 1)
+    span = int(per_dim * 2 ** int(lev.max())) if lev.numel() else per_dim
+    base = (int(lev.max()) + 1) * span  # codes lev·span + idx per axis are < base
+    if base ** z.shape[1] < 2**62:  # one int64 key per point (torch.unique over rows is ~50× slower)
+        mult = base ** torch.arange(z.shape[1], dtype=torch.long)
+        _, inv = torch.unique(((lev * span + idx) * mult).sum(-1), return_inverse=True)
+    else:
+        _, inv = torch.unique(torch.cat([lev, idx], -1), dim=0, return_inverse=True)
+    return inv, int(inv.max()) + 1
+
+
+def _aggregate_by(x: Tensor, targets: Tensor, inv: Tensor, *, entries: list, cells_per_dim) -> CellData:
+    """Cell means, sums of squares, centroids and spreads of ``x (M, n)``, ``targets (M, E)`` by cell ``inv``."""
+    M = x.shape[0]
     C = int(inv.max()) + 1
     count = torch.bincount(inv, minlength=C)
     cnt = count.to(x.dtype).unsqueeze(-1)
@@ -184,6 +306,7 @@ def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, 
     spread = torch.zeros(C, dtype=x.dtype).index_add_(0, inv, ((x - xbar[inv]) ** 2).sum(-1)) / count.to(
         x.dtype
     )
+    cells = cells_per_dim is not None
     return CellData(
         x=xbar,
         count=count,
@@ -193,8 +316,9 @@ def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, 
         entries=list(entries),
         cells_per_dim=cells_per_dim,
         transitions=M,
-        starts=None if cells_per_dim is None else x,
-        inv=None if cells_per_dim is None else inv,
+        starts=x if cells else None,
+        inv=inv if cells else None,
+        targets=targets if cells else None,
     )
 
 
@@ -572,6 +696,7 @@ def fit_sigma(
     basis: str = DEFAULT_BASIS,
     cell_variance: bool = True,
     basis_residual: str = "test",
+    refine: bool = True,
 ) -> SigmaModel:
     """Fit one exact heteroscedastic GP per entry of Σ to aggregated targets (see the module docstring).
 
@@ -583,7 +708,8 @@ def fit_sigma(
     under the pilot; False evaluates it at the centroid, which understates it where v is convex (v ∝ Σ²
     near Σ = 0, by Jensen), the cells where the closed loop is most sensitive. ``basis_residual``: keep each
     entry's residual GP only where the evidence needs it (``test``, :func:`ddscbf_gp.learners.gp_fit.residual_test`)
-    or always (``keep``).
+    or always (``keep``). ``refine``: after the polynomial pilot, split the cells whose mean target wastes
+    information (:meth:`CellData.refine`, the pilot's per-transition SDs); logs only, with a basis.
     """
     if not isinstance(plugin_upper, int | float) or not math.isfinite(plugin_upper) or plugin_upper < 0:
         raise ConfigError(f"plugin_upper: got {plugin_upper!r}, need a finite number >= 0 (posterior SDs)")
@@ -640,6 +766,11 @@ def fit_sigma(
         if degree >= 0 and plugin_iters >= 1:  # iteration 0: the basis alone by IRLS (no GP hyper-parameters)
             pilots = _poly_pilots(cells, learn, ent, n, degree)
             pilot_kind = f"{basis} IRLS ({PILOT_IRLS_ITERS} reweightings)"
+            if refine and cells.starts is not None:  # split the cells whose mean wastes information
+                sd = _plugin_var(pilots, cells.starts, learn, ent, n, 0.0)[:, learn].sqrt()
+                cells = cells.refine(sd)
+                X, mean, cnt = cells.x, cells.mean, cells.count.to(torch.float64)
+                shift = torch.zeros_like(mean)
         else:  # iteration 0: a GP with one pooled variance
             fit_all(_pooled_var(cells).expand_as(mean).clone(), 0)
             pilots = {i: models[i] for i in learn}
@@ -666,6 +797,7 @@ def fit_sigma(
         "cell_correction": bool(cell_correction and noise == "plugin" and cells.starts is not None),
         "cells": int(X.shape[0]),
         "cells_per_dim": cells.cells_per_dim,
+        "refined": cells.meta.get("refined"),
         "transitions": int(cells.transitions),
         "max_cell_spread": float(cells.spread.max()),
         "kernel": kernel,
@@ -701,6 +833,7 @@ def fit_delta_cells(
     basis: str = DEFAULT_BASIS,
     cell_variance: bool = True,
     basis_residual: str = "test",
+    refine: bool = True,
 ) -> GPModel:
     """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt`` (with the explicit
     basis ``basis``, :data:`DEFAULT_BASIS`: Δ_h = ½ tr(Σ∇²h) is quadratic when b is affine and ∇²h constant).
@@ -743,6 +876,10 @@ def fit_delta_cells(
 
         if basis_degree(basis) >= 0 and plugin_iters >= 1:  # the IRLS pilot of fit_sigma (n = 1, Σ ≡ Δ)
             pilot = _poly_pilots(cells, [0], [(0, 0)], 1, basis_degree(basis), signed=True)[0]
+            if refine and cells.starts is not None:  # as in fit_sigma; the SD of one q is √2|Δ̂|
+                cells = cells.refine(pilot.predict(cells.starts).mean.to(torch.float64).abs().unsqueeze(-1))
+                cnt, y = cells.count.to(torch.float64), cells.mean[:, 0]
+                shift = torch.zeros_like(y)
             var = plug(pilot)
             shift = cells.correction(pilot) if cell_correction else shift
             fits = plugin_iters
@@ -772,6 +909,7 @@ def fit_delta_cells(
             "cells": int(cells.x.shape[0]),
             "transitions": int(cells.transitions),
             "cells_per_dim": cells.cells_per_dim,
+            "refined": cells.meta.get("refined"),
             "max_cell_spread": float(cells.spread.max()),
         }
     )
