@@ -42,8 +42,8 @@ import torch
 from torch import Tensor
 
 from ..errors import ConfigError
-from .base import Prediction, data_hash, fit_threads, validate_training_data
 from ._exact_mll import LOG_OUTPUTSCALE_BOUNDS
+from .base import Prediction, data_hash, fit_threads, validate_training_data
 from .gp_fit import BASIS_RESIDUAL, OPTIMIZERS, fit_exact_hypers, fit_sparse, residual_test, warn_fit
 from .gpytorch_model import get_hypers
 from .kernels import BASIS_VARIANCE, KERNELS, basis_degree, kernel_matrix, robust_cholesky
