@@ -92,13 +92,13 @@ def test_gp_coverage_uniform_and_mutations(quick_ctx, quick_poly, system):
 def test_sigma_coverage_on_logs_and_mutations(quick_ctx, quick_poly, system):
     """The Σ model fitted on 10⁴ rollout-logged transitions (no resets) covers |Δ_h − Δ̂_h| at every grid point
     and along the local search, for the system's barrier and a second barrier it never saw; a wrong
-    noise_structure, the margin ÷ 30 and the margin 0 all leave points uncovered.
+    noise_structure, the margin ÷ 100 and the margin 0 all leave points uncovered.
 
     False-failure probability ≤ δ = 0.05 per system under Lederer's assumption (each entry of Σ a GP
-    sample); Σ is a fixed function here. Measured over seeds 0–3 (quick, 10⁴ transitions): max excess
-    −6.8e-5 … −8.3e-5 (pendulum), −1.1e-3 … −1.7e-3 (polynomial-s010), while every control exceeds 0 by
-    ≥ 3e-4, so the outcome is decided by the model, not by chance: it is the regression test of the Σ-mode
-    uniform bound on logs.
+    sample); Σ is a fixed function here. Measured (seed 0, 10⁴ transitions, with the residual test and the
+    cell refinement): max excess −1.6e-5 (pendulum), −1.6e-4 (polynomial-s010), while every control exceeds
+    0 by ≥ 1.4e-5 (the margin ÷ 100 covers 9 % / 41 % of C), so the outcome is decided by the model, not by
+    chance: it is the regression test of the Σ-mode uniform bound on logs.
     """
     ctx = quick_ctx if system == "pendulum" else quick_poly
     (res,) = run_checks(["sigma_coverage"], context=ctx)

@@ -11,11 +11,15 @@ its off-diagonal Hessian uses the off-diagonal entries of Σ̂. The rule, as in 
 of the excess over a grid of ≥ 10⁴ points of C and a local search from its worst points, for both
 barriers at every M. Negative controls (the same logs, the same rule; they must fail): a wrong
 ``noise_structure`` (the user declares only the row of b that carries the least noise over C, so the
-noisy entries are never learned), the margin ÷ 30 and the margin 0. The ``empirical`` noise model (each
+noisy entries are never learned), the margin ÷ 100 and the margin 0. (The posterior band 1·sd(Δ̂_h) in
+place of the bound is no control: on polynomial-s010 it covered every grid point — one draw of an error
+that is a smooth function, here within 1 sd everywhere.) The ``empirical`` noise model (each
 cell's sample variance of the targets, χ²-noisy and often far too small in thin cells) is not a control:
 its overconfidence is a matter of chance — measured at 2·10³ transitions, seeds 0–5, its margin failed on
 5 of 6 seeds on the pendulum and 2 of 6 on polynomial-s010. The bound is loose — ``tightness`` = max |Δ_h − Δ̂_h| / m_h over the grid
-is ≈ 0.1–0.3 on the pinned systems (Lederer's √β ≈ 11 posterior SDs) — so neither the margin ÷ 3 nor
+is ≈ 0.02–0.09 on the pinned systems (Lederer's √β ≈ 11 posterior SDs; 0.1–0.3 before the residual test and
+the cell refinement made Δ̂ more accurate, when the scaled control was the margin ÷ 30, which then
+stopped failing on polynomial-s010 at tightness 0.023–0.032 < 1/30) — so neither the margin ÷ 3 nor
 h's margin reused for h₂ (Hessian weights not recomputed; 1.2× too small on polynomial-s010) is
 caught, and neither is listed as a control.
 """
@@ -128,7 +132,7 @@ def sigma_coverage(ctx: Context) -> CheckResult:
                     r["tightness"] = float((err / m.pointwise(grid).clamp_min(1e-300)).max())
                     res[name] = {k: v for k, v in r.items() if k != "evaluation"}
                     worst = max(worst, r["max_excess"])
-                    plants["margin ÷ 30"] = (learner, _scaled(m, 1 / 30))
+                    plants["margin ÷ 100"] = (learner, _scaled(m, 1 / 100))
                     plants["margin 0"] = (learner, compute_margin("none", learner))
                 else:
                     plants[f"noise_structure = [{quiet}] (the quietest row of b only)"] = (learner, m)
