@@ -22,7 +22,12 @@ overconfident on logs (2-sd coverage ≈ 0.5, against ≈ 0.96 on replicates); s
 iteration also corrects the targets by the pilot GP's cell average minus its centroid value
 (:meth:`CellData.correction`, ``cell_correction=True``), leaving a second-order residual. The fit
 then costs O(C³) for C occupied cells, independent of the number of transitions; binning and the
-correction are O(M·C).
+correction are O(M·C). Where Σ changes by a large factor inside a cell (next to a zero of Σ — the
+pendulum's s²θ² at θ = 0, where a stabilising policy keeps most logged transitions) the equal-weight cell
+mean also wastes information (5/9 of it in the cell [0, w] of θ², whatever w): after the polynomial pilot
+such cells are halved along the axis that separates their noise SDs (:meth:`CellData.refine`; at 10⁴
+pendulum ×10 transitions 266 → 372 cells and the posterior SD of Δ̂ at the rim of C 1.45–1.74 → 1.28–1.44 ×
+the Cramér–Rao floor over 8 rollout seeds, RMS relative error 2.6 → 1.6 %).
 
 **Noise model (which and why).** ``noise="plugin"`` (default): the exact per-transition variance
 ``v_kl = Σ_kk Σ_ll + Σ_kl²`` evaluated at a pilot estimate Σ̂ — iteration 0 fits with a pooled
