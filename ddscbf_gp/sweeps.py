@@ -389,7 +389,9 @@ def dask_client(
             processes=True,
             host="127.0.0.1",
             dashboard_address="127.0.0.1:0",
-            silence_logs=logging.ERROR,
+            # CRITICAL, not ERROR: on Ctrl-C a worker logs "Failed to communicate with scheduler during
+            # heartbeat" with a traceback at ERROR (seen once in make test); task errors reach us via futures
+            silence_logs=logging.CRITICAL,
         )
         client = distributed.Client(owned)
     try:

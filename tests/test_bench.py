@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from ddscbf_gp.learners.sigma import REFINE_GROWTH
 from reports import bench
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -105,7 +106,7 @@ def test_quick_bench_writes_complete_json(tmp_path):
         assert lat[f"{k}_max_abs_u_difference_b1_vs_batched"] <= 1e-9
     sg = d["sigma"]
     assert list(sg["fit_seconds"]) == [str(M) for M in sg["transitions"]] and sg["predict_points"] == 1000
-    assert all(0 < sg["cells"][M] <= 8**2 for M in sg["cells"])
+    assert all(0 < sg["cells"][M] <= REFINE_GROWTH * 8**2 for M in sg["cells"])  # 8² cells, refined ≤ 2×
     sw = d["sweep"]
     assert set(sw["workers"]) == {"1", "2"} and all(
         w["computed"] == sw["points"] for w in sw["workers"].values()
