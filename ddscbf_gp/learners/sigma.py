@@ -855,18 +855,22 @@ def fit_delta_cells(
     y = cells.mean[:, 0]
     emp = cells.empirical_var()[:, 0]
     used = noise if (noise == "empirical" or cells.hess_semidefinite) else "empirical (indefinite Hessian)"
-    if used.startswith("empirical"):
-        gp = _fit_cells(
-            cells.x,
-            y,
-            emp,
-            cnt,
+
+    def fit(x, y_, v, c):
+        return _fit_cells(
+            x,
+            y_,
+            v,
+            c,
             kernel=kernel,
             restarts=restarts,
             seed=seed,
             basis=basis,
             basis_residual=basis_residual,
         )
+
+    if used.startswith("empirical"):
+        gp = fit(cells.x, y, emp, cnt)
     else:
         var = _pooled_var(cells)[0].expand_as(y)
         shift = torch.zeros_like(y)
@@ -889,17 +893,7 @@ def fit_delta_cells(
             shift = cells.correction(pilot) if cell_correction else shift
             fits = plugin_iters
         for it in range(fits):
-            gp = _fit_cells(
-                cells.x,
-                y - shift,
-                var,
-                cnt,
-                kernel=kernel,
-                restarts=restarts,
-                seed=seed,
-                basis=basis,
-                basis_residual=basis_residual,
-            )
+            gp = fit(cells.x, y - shift, var, cnt)
             if it < fits - 1:
                 var = plug(gp)
                 if cell_correction:
