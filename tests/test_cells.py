@@ -65,7 +65,7 @@ def test_refine_leaves_homoscedastic_cells_alone():
 def test_refine_makes_the_sigma_fit_on_logs_more_efficient():
     """Pendulum ×10, 10⁴ rollout transitions (the policy keeps them near θ = 0, where Σ₀₀ = s²θ² vanishes),
     seeds 0–3: the median posterior SD of Δ̂ where |Δ| > 20 % of its max, relative to |Δ|, is smaller with
-    refinement than without on every seed (measured 1.33/1.34/1.32/1.44 against 1.53/1.53/1.46/1.74 × the
+    refinement than without on every seed (measured 1.33/1.34/1.31/1.43 against 1.53/1.53/1.46/1.73 × the
     Cramér–Rao floor √(2/M)). Deterministic given the seeds; with a refinement that does nothing the ratio
     is 1 and the assertion fails."""
     system = pendulum(10.0)
