@@ -22,7 +22,7 @@ from .errors import (
     ShapeError,
     SystemLoadError,
 )
-from .learned import LearnedDelta, learn
+from .learned import Learned, LearnedDelta, learn
 from .shield import Shield, ShieldOutput
 from .single_state import SingleState
 from .systems import System, load_system, make_system
@@ -36,6 +36,7 @@ __all__ = [
     "DataError",
     "DomainError",
     "InfeasibleQPError",
+    "Learned",
     "LearnedDelta",
     "ModelError",
     "NumericalError",

@@ -1,7 +1,7 @@
-"""``learn``: data + learner + margin in one object, and the deployable bundle (``LearnedDelta.save/load``).
+"""``learn``: data + learner + margins in one object, and the deployable bundle (``Learned.save/load``).
 
-A :class:`LearnedDelta` holds the fitted learner of Δ(x) = ½ tr(b bᵀ ∇²h) and the margin computed *for
-that learner* (the margin is built here from the model and bound to it; a margin of another model is
+A :class:`Learned` holds the fitted learner — of Δ(x) = ½ tr(b bᵀ ∇²h) for one barrier, or of Σ = b bᵀ for
+every barrier of the system (``target = "sigma"``) — and the margins computed *for that learner* (the margin is built here from the model and bound to it; a margin of another model is
 refused), the fingerprint of the system it was fitted for (the known part only: f, g, h and ∇h on a fixed
 probe batch, n, p, d, the boxes X and U and the system's parameters — b stays hidden), the configuration
 and the package versions. ``predict(x)`` returns ``(Δ̂(x), m(x))`` for ``(n,)`` or ``(B, n)`` states,
@@ -25,9 +25,19 @@ from .barrier import Barrier
 from .errors import ConfigError, ModelError
 from .systems.base import ControlAffineDynamics, System
 
-__all__ = ["LearnedDelta", "learn", "system_fingerprint", "fingerprint_mismatches", "LEARNERS"]
+__all__ = [
+    "Learned",
+    "LearnedDelta",
+    "learn",
+    "TARGETS",
+    "system_fingerprint",
+    "fingerprint_mismatches",
+    "LEARNERS",
+]
 
 LEARNERS = ("gp", "gp-sparse", "mlp")
+#: What a learner models: Δ of one barrier, or Σ = b bᵀ (any barrier).
+TARGETS = ("delta", "sigma")
 _FORMAT = "ddscbf_gp.LearnedDelta"
 _VERSION = 1
 #: The fixed probe batch of a fingerprint: this many states uniform in X from a generator with this seed.
@@ -123,7 +133,7 @@ def fingerprint_mismatches(saved: Mapping, current: Mapping) -> list[str]:
 
 
 # --------------------------------------------------------------------------------------------------
-# LearnedDelta
+# Learned
 # --------------------------------------------------------------------------------------------------
 
 
@@ -135,21 +145,41 @@ class _Info:
     versions: dict
 
 
-class LearnedDelta:
-    """A fitted learner of Δ with its margin, for one system. Build it with :func:`learn` or :meth:`load`.
+class Learned:
+    """A fitted learner with its margins, for one system. Build it with :func:`learn` or :meth:`load`.
 
-    Attributes: ``model`` (the learner: ``GPModel``, ``SparseGPModel`` or ``MLPModel``), ``margin`` (a
-    :class:`~ddscbf_gp.margins.Margin` computed for ``model``), ``fingerprint`` (:func:`system_fingerprint` of
-    the system it was fitted for), ``config``, ``data`` (dataset summary) and ``versions``.
+    ``target = "delta"``: ``model`` learns Δ(x) of the system's barrier h (``GPModel``, ``SparseGPModel``
+    or ``MLPModel``) and ``margin`` is the :class:`~ddscbf_gp.margins.Margin` computed for it.
+    ``target = "sigma"``: ``model`` is a barrier-agnostic :class:`~ddscbf_gp.learners.sigma.SigmaModel` of
+    Σ = b bᵀ; its margins, one per barrier (and one for ψ̂ of each degree-2 barrier), computed when it was
+    fitted, are stored as plain numbers and rebound to the barriers by :meth:`barrier_terms` /
+    :meth:`delta_model`. Both carry ``fingerprint`` (:func:`system_fingerprint` of the system it was fitted
+    for), ``config``, ``data`` (data summary) and ``versions``, and save/load as one bundle.
     """
 
     def __init__(
-        self, *, model, margin, fingerprint: dict, learner: str, config: dict, data: dict, versions: dict
+        self,
+        *,
+        model,
+        margin=None,
+        fingerprint: dict,
+        learner: str,
+        config: dict,
+        data: dict,
+        versions: dict,
+        target: str = "delta",
+        margins: dict | None = None,
     ):
-        if getattr(margin, "model", None) is not model:
+        if target not in TARGETS:
+            raise ConfigError(f"target: got {target!r}, expected one of {', '.join(TARGETS)}")
+        if target == "delta" and getattr(margin, "model", None) is not model:
             raise ModelError(
                 "margin: was computed for another model than the one given; a margin is valid only for the "
                 "model it was computed for — build the pair with ddscbf_gp.learn(...)"
+            )
+        if target == "sigma" and not margins:
+            raise ModelError(
+                "margins: a Σ model needs its per-barrier margin states — build it with learn(...)"
             )
         n_model = getattr(model, "n", fingerprint["n"])
         if n_model != fingerprint["n"]:
@@ -157,7 +187,9 @@ class LearnedDelta:
                 f"model: has n={n_model} inputs, the system fingerprint has n={fingerprint['n']}"
             )
         self.model: Any = model
+        self.target = target
         self.margin = margin
+        self.margins = margins  # Σ mode: {barrier name: {"h": margin state, "psi": state | None}}
         self.fingerprint = fingerprint
         self._info = _Info(learner=learner, config=dict(config), data=dict(data), versions=dict(versions))
 
@@ -189,6 +221,11 @@ class LearnedDelta:
         ``m`` is the pointwise margin ``margin.pointwise(x)`` (``offset + sd_coefficient · s(x)``); outputs
         have the type of ``x`` (torch tensors of ``x``'s floating dtype, or numpy float64 arrays).
         """
+        if self.target != "delta":
+            raise ModelError(
+                "predict: a Σ model has no single Δ̂; use learned.delta_model(system) for one barrier's "
+                "(Δ̂_h, margin), or learned.model.matrix(x) for Σ̂(x)"
+            )
         t, single = as_state_or_batch(x, self.n, "x")
         pred = self.model.predict(t)
         mean = pred.mean.to(torch.float64)
@@ -198,13 +235,61 @@ class LearnedDelta:
             m = self.margin.offset + self.margin.sd_coefficient * pred.sd.to(torch.float64)
         return _like(mean, x, single), _like(m, x, single)
 
+    def delta_model(self, system):
+        """``(learner, margin)`` of Δ̂ for the single barrier h of ``system`` (its fingerprint is checked).
+
+        ``target = "delta"``: the model and margin as fitted. ``"sigma"``: Δ̂_h = ½ tr(Σ̂ ∇²h) of the Σ model for
+        ``system.barrier`` with the margin computed for it when fitted.
+        """
+        self.check_system(system)
+        if self.target == "delta":
+            return self.model, self.margin
+        from .margins import margin_from_state
+
+        _, bar, _ = _parts(system)
+        if bar.name not in self.margins or len(self.margins) != 1:
+            raise ModelError(
+                f"system: the Σ model's margins are for barriers {sorted(self.margins)}, not the single barrier "
+                f"{bar.name!r}; learn it for this system with learn(..., target='sigma')"
+            )
+        model = self.model.for_barrier(bar)
+        return model, margin_from_state(self.margins[bar.name]["h"], model)
+
+    def barrier_terms(self, system: System, *, scope: str = "pointwise") -> list:
+        """One :class:`~ddscbf_gp.multifilter.BarrierTerms` per barrier of ``system.barriers`` (Σ models only).
+
+        The stored margins are rebound to Δ̂_h and Δ̂_ψ̂ of each barrier (:func:`~ddscbf_gp.multifilter.sigma_terms`);
+        nothing is recomputed, so a loaded bundle filters exactly like the fitted one.
+        """
+        self.check_system(system)
+        if self.target != "sigma":
+            raise ModelError(
+                f"learned: a Δ model is fitted for one barrier h; system {system.name} has "
+                f"{len(system.barriers)} barriers — learn a Σ model with learn(..., target='sigma')"
+            )
+        from .margins import margin_from_state
+        from .multifilter import sigma_terms
+
+        names = [s.name for s in system.barriers]
+        if sorted(names) != sorted(self.margins):
+            raise ModelError(
+                f"system: has barriers {names}, the Σ model's margins were computed for {sorted(self.margins)}; "
+                "learn it for this system"
+            )
+
+        def margin_for(name, part, model):
+            return margin_from_state(self.margins[name][part], model)
+
+        terms, _ = sigma_terms(self.model, system, margin_for, scope=scope)
+        return terms
+
     def check_system(self, system) -> None:
         """Raise :class:`ModelError` naming the differing parts unless ``system`` matches the fingerprint."""
         current = system_fingerprint(system)
         bad = fingerprint_mismatches(self.fingerprint, current)
         if bad:
             raise ModelError(
-                f"system: does not match the system this LearnedDelta was fitted for (differs in {', '.join(bad)}; "
+                f"system: does not match the system this model was fitted for (differs in {', '.join(bad)}; "
                 f"fingerprint {self.fingerprint.get('digest')} saved, {current['digest']} given); refit with "
                 "ddscbf_gp.learn(system, ...) or load the bundle for this system"
             )
@@ -214,8 +299,10 @@ class LearnedDelta:
         return {
             "learner": self.learner,
             "n": self.n,
-            "model": self.model.summary(),
-            "margin": self.margin.to_dict(),
+            "target": self.target,
+            "model": self.model.summary() if self.target == "delta" else dict(self.model.fit_info),
+            "margin": self.margin.to_dict() if self.target == "delta" else None,
+            "margins": self.margins,
             "data": self.data,
             "config": self.config,
             "system": {
@@ -225,9 +312,16 @@ class LearnedDelta:
         }
 
     def __repr__(self) -> str:
+        name = self._info.data.get("system", "?")
+        if self.target == "sigma":
+            sups = ", ".join(f"{k}={v['h']['global_value']:.3g}" for k, v in self.margins.items())
+            kind = next(iter(self.margins.values()))["h"]["kind"]
+            return (
+                f"Learned(Σ model, {len(self.model.learned)} GP entries, {kind} margins sup: {sups}, "
+                f"system={name} [{self.fingerprint.get('digest')}])"
+            )
         kernel = getattr(self.model, "kernel_name", None)
         what = self.learner + (f" {kernel}" if kernel else "")
-        name = self._info.data.get("system", "?")
         return (
             f"LearnedDelta({what}, N={self._info.data.get('N')}, {self._info.data.get('estimator')} data, "
             f"{self.margin.kind.value} margin sup={self.margin.global_value:.4g}"
@@ -244,13 +338,14 @@ class LearnedDelta:
             f = Path(tmp) / "model.pt"
             self.model.save(f)
             model_state = torch.load(f, map_location="cpu", weights_only=True)
-            m = self.margin
             bundle = {
                 "format": _FORMAT,
                 "version": _VERSION,
+                "target": self.target,
                 "learner": self.learner,
                 "model": model_state,
-                "margin": margin_state(m),
+                "margin": None if self.margin is None else margin_state(self.margin),
+                "margins": self.margins,
                 "fingerprint": self.fingerprint,  # primitives and the probe tensors
                 "config": self.config,
                 "data": self.data,
@@ -261,7 +356,7 @@ class LearnedDelta:
             return atomic_write_bytes(path, out.read_bytes())
 
     @classmethod
-    def load(cls, path, *, system=None) -> LearnedDelta:
+    def load(cls, path, *, system=None) -> Learned:
         """Load a bundle written by :meth:`save` (``torch.load(weights_only=True)``: no code is unpickled).
 
         ``system``: the system it will filter (a :class:`System` or ``(dynamics, barrier)``); when given, a
@@ -288,14 +383,22 @@ class LearnedDelta:
             raise ModelError(
                 f"path: {str(path)!r} has bundle version {d.get('version')}, this library reads {_VERSION}"
             )
+        target = d.get("target", "delta")
         with tempfile.TemporaryDirectory() as tmp:
             f = Path(tmp) / "model.pt"
             torch.save(d["model"], f)
-            model = load_model(f, data_hash=None)
-        margin = margin_from_state(d["margin"], model)
+            if target == "sigma":
+                from .learners.sigma import SigmaModel
+
+                model = SigmaModel.load(f)
+            else:
+                model = load_model(f, data_hash=None)
+        margin = margin_from_state(d["margin"], model) if target == "delta" else None
         out = cls(
             model=model,
             margin=margin,
+            target=target,
+            margins=d.get("margins"),
             fingerprint=d["fingerprint"],
             learner=d["learner"],
             config=d["config"],
@@ -324,6 +427,7 @@ def _like(t: torch.Tensor, x, single: bool):
 def learn(
     source,
     *,
+    target: str = "delta",
     system: System | None = None,
     points: int = 200,
     draws: int = 50_000,
@@ -334,41 +438,88 @@ def learn(
     kernel: str = "rbf",
     margin: str = "lederer",
     delta: float = 0.05,
-    beta: float = 2.0,
+    beta: float | None = None,
     epsilon: float = 0.0,
     seed: int = 0,
     restarts: int = 3,
+    cells_per_dim: int | None = 24,
+    noise_structure=None,
+    noise_model: str = "plugin",
+    basis: str | None = None,
+    basis_residual: str = "test",
     progress: bool = False,
-) -> LearnedDelta:
-    """Collect (or take) data, fit a learner of Δ and its margin: one :class:`LearnedDelta`.
+) -> Learned:
+    """Collect (or take) data, fit a learner and its margins: one :class:`Learned`.
 
     Args:
         source: a :class:`System` (Algorithm 1 collects ``points`` × ``draws`` transitions through its sampler),
-            a :class:`~ddscbf_gp.data.Dataset`, or the path of a dataset ``.npz``.
-        system: the system of a dataset (default: loaded from the dataset's recorded spec); not used with a System.
-        estimator: ``quadratic_variation`` (default), ``drift_shifted`` or ``paper``.
-        learner: ``gp`` (exact, or sparse above 2 000 points), ``gp-sparse`` or ``mlp``.
-        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``paper``, ``beta`` or ``none``.
-        delta: failure probability of the margin; beta: the ``beta`` margin's factor; epsilon: Proposition 1's ε.
+            a :class:`~ddscbf_gp.data.Dataset` or the path of a dataset ``.npz`` (Δ estimates, ``target="delta"``),
+            or a :class:`~ddscbf_gp.logs.TransitionLog` of trajectories (cells of ``cells_per_dim`` per axis).
+        target: ``delta`` (a GP on Δ of the system's barrier h) or ``sigma`` (one GP per entry of Σ = b bᵀ, with
+            margins for every barrier of ``system.barriers`` and ψ̂ of each degree-2 barrier — one union bound
+            over the entries covers them all).
+        system: the system of a dataset (default: loaded from the dataset's recorded spec) or of a log
+            (required); not used with a System.
+        estimator: ``quadratic_variation`` (default), ``drift_shifted`` or ``paper`` (Δ on Algorithm-1 data).
+        learner: ``gp`` (exact, or sparse above 2 000 points), ``gp-sparse`` or ``mlp`` (Δ on Algorithm-1 data).
+        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``paper`` (Δ only), ``beta`` or ``none``.
+        delta: failure probability of the margin; beta: the ``beta`` margin's factor (unset: z_(1−δ), the
+            one-sided pointwise quantile — a heuristic band); epsilon: Proposition 1's ε.
+        noise_structure, noise_model, basis, basis_residual: the Σ / cell fit's settings
+            (:func:`~ddscbf_gp.learners.sigma.fit_sigma`; ``basis`` unset: quadratic on cells, none on Δ estimates).
         seed: seeds the collection, the fit and the margin grid (``System.margin_grid``).
 
-    With ``seed = s`` and the defaults this gives the GP and margin that ``ddscbf-gp run`` fits for a pinned
+    With ``seed = s`` and the defaults this gives the model and margin that ``ddscbf-gp run`` fits for an
     experiment with seed ``s`` (same collect settings, same grid).
     """
     from .data import CollectConfig, Dataset, collect
+    from .logs import TransitionLog, check_compatible_log
+
+    if target not in TARGETS:
+        raise ConfigError(f"target: got {target!r}, expected one of {', '.join(TARGETS)}")
+    if learner not in LEARNERS:
+        raise ConfigError(f"learner: got {learner!r}, expected one of {', '.join(LEARNERS)}")
+    if isinstance(source, System):
+        if system is not None and system is not source:
+            raise ConfigError("system: give the system once (as source), not a second one")
+        system = source
+    elif isinstance(source, TransitionLog):
+        if system is None:
+            raise ConfigError(
+                "system: a TransitionLog records states and inputs only; pass system=... (the System it was logged on)"
+            )
+        check_compatible_log(source, system)
+    cells_cfg = {
+        "kernel": kernel,
+        "restarts": restarts,
+        "noise": noise_model,
+        "seed": seed,
+        "basis_residual": basis_residual,
+    }
+    if target == "sigma" or isinstance(source, TransitionLog):
+        return _learn_cells(
+            source,
+            system,
+            target=target,
+            collect_cfg=CollectConfig(points=points, draws=draws, dt=dt, design=design, seed=seed),
+            fit_cfg=cells_cfg,
+            basis=basis,
+            cells_per_dim=cells_per_dim,
+            structure=noise_structure,
+            margin=margin,
+            delta=delta,
+            beta=beta,
+            epsilon=epsilon,
+            learner=learner,
+        )
     from .estimators import Estimator
     from .learners import fit_gp, fit_mlp
     from .margins import compute_margin
     from .provenance import versions as pkg_versions
     from .systems import load_system
 
-    if learner not in LEARNERS:
-        raise ConfigError(f"learner: got {learner!r}, expected one of {', '.join(LEARNERS)}")
     est = Estimator.parse(estimator).value
     if isinstance(source, System):
-        if system is not None and system is not source:
-            raise ConfigError("system: give the system once (as source), not a second one")
-        system = source
         cfg = CollectConfig(points=points, draws=draws, dt=dt, design=design, seed=seed)
         ds = collect(system, cfg, estimator=est, progress=progress)
     else:
@@ -376,7 +527,8 @@ def learn(
             source = Dataset.load(source)
         if not isinstance(source, Dataset):
             raise ConfigError(
-                f"source: got {type(source).__name__}, expected a System, a Dataset or the path of a dataset .npz"
+                f"source: got {type(source).__name__}, expected a System, a Dataset, the path of a dataset .npz "
+                "or a TransitionLog"
             )
         ds = source.with_estimator(est)
         if system is None:
@@ -401,6 +553,8 @@ def learn(
             restarts=restarts,
             seed=seed,
             sparse=True if learner == "gp-sparse" else None,
+            basis=basis or "none",
+            basis_residual=basis_residual,
         )
     bias_fn = ds.bias_function(system)
     m = compute_margin(
@@ -418,6 +572,7 @@ def learn(
         epsilon=epsilon,
     )
     config = {
+        "target": "delta",
         "learner": learner,
         "kernel": kernel if learner != "mlp" else None,
         "margin": margin,
@@ -438,7 +593,7 @@ def learn(
         "system": system.name,
         "collect": dict(ds.config),
     }
-    return LearnedDelta(
+    return Learned(
         model=model,
         margin=m,
         fingerprint=system_fingerprint(system),
@@ -447,3 +602,95 @@ def learn(
         data=data,
         versions=pkg_versions(),
     )
+
+
+def _learn_cells(
+    source,
+    system: System,
+    *,
+    target: str,
+    collect_cfg,
+    fit_cfg: dict,
+    basis: str | None,
+    cells_per_dim,
+    structure,
+    margin: str,
+    delta: float,
+    beta: float | None,
+    epsilon: float,
+    learner: str,
+) -> Learned:
+    """:func:`learn` on cells: a Σ model (from a log or Algorithm-1 replicates) or a Δ-GP on a log's cells."""
+    from .learners.sigma import (
+        DEFAULT_BASIS,
+        delta_cells,
+        fit_delta_cells,
+        fit_sigma,
+        sigma_cells,
+        sigma_cells_replicates,
+    )
+    from .logs import TransitionLog
+    from .margins import compute_margin, margin_state
+    from .multifilter import sigma_margin_fn, sigma_terms
+    from .provenance import versions as pkg_versions
+
+    if learner != "gp":
+        raise ConfigError(
+            f"learner: got {learner!r}; Σ models and logs are fitted with exact GPs on cells — use learner='gp'"
+        )
+    if not isinstance(source, (System, TransitionLog)):
+        raise ConfigError(
+            f"source: got {type(source).__name__}; target='sigma' needs a System (Algorithm 1) or a TransitionLog"
+        )
+    basis = basis or DEFAULT_BASIS
+    if isinstance(source, TransitionLog):
+        data = {
+            "source": "log",
+            "transitions": source.num_transitions,
+            "episodes": source.episodes,
+            "cells_per_dim": cells_per_dim,
+        }
+        if target == "sigma":
+            cells = sigma_cells(source, system, cells_per_dim=cells_per_dim, structure=structure)
+        else:
+            cells = delta_cells(source, system, cells_per_dim=cells_per_dim)
+    else:
+        data = {"source": "algorithm1", "collect": collect_cfg.to_dict()}
+        cells = sigma_cells_replicates(system, collect_cfg, structure=structure)
+    data["system"] = system.name
+    grid = system.margin_grid(seed=fit_cfg["seed"])
+    domain = system.dynamics.domain
+    opts = {"delta": delta, "beta": beta, "epsilon": epsilon}
+    margins: dict = {}
+    if target == "delta":
+        model = fit_delta_cells(cells, basis=basis, **fit_cfg)
+        m = compute_margin(margin, model, grid=grid, domain=domain, **opts)
+        fitted = {"model": model, "margin": m}
+    else:
+        model = fit_sigma(cells, system_spec=system.spec(), basis=basis, **fit_cfg)
+        if system.barriers:
+            _, parts = sigma_terms(model, system, sigma_margin_fn(margin, grid=grid, domain=domain, **opts))
+            for name, part in parts.items():
+                psi = part["margin_psi"]
+                margins[name] = {
+                    "h": margin_state(part["margin_h"]),
+                    "psi": None if psi is None else margin_state(psi),
+                }
+        else:
+            m = compute_margin(margin, model.for_barrier(system.barrier), grid=grid, domain=domain, **opts)
+            margins[system.barrier.name] = {"h": margin_state(m), "psi": None}
+        fitted = {"model": model, "margins": margins}
+    config = {"target": target, "learner": "gp", "margin": margin, "basis": basis, **opts, **fit_cfg}
+    return Learned(
+        **fitted,
+        target=target,
+        fingerprint=system_fingerprint(system),
+        learner="gp",
+        config=config,
+        data=data,
+        versions=pkg_versions(),
+    )
+
+
+#: The name of :class:`Learned` before Σ models joined it (kept: bundles and user code use it).
+LearnedDelta = Learned

@@ -48,24 +48,30 @@ from dataclasses import dataclass
 import numpy as np
 import piqp
 import torch
+from torch import Tensor
 
+from .barrier import Barrier
 from .controllers import Controller, checked
 from .errors import ConfigError
 from .filters import FilterConfig, Mode
 from .montecarlo import Action
-from .multibarrier import BarrierSpec
+from .multibarrier import BarrierSpec, psi_function
 from .qp import PIQP_SETTINGS, QPSpec, _most_safe, make_solver
 from .systems.base import System
 
 __all__ = [
     "BarrierTerms",
+    "ConstraintValues",
     "MultiBarrierFilter",
     "ElasticPiqpSolver",
     "cbf_terms",
     "oracle_terms",
     "learned_terms",
     "degree_warning",
+    "degree_problems",
     "make_multi_filter",
+    "sigma_margin_fn",
+    "sigma_terms",
 ]
 
 DiffFn = Callable[[torch.Tensor], torch.Tensor]  # differentiable (B, n) -> (B,)
@@ -84,6 +90,21 @@ class BarrierTerms:
     first: PairFn
     psi_delta: DiffFn | None = None
     second: Callable[[torch.Tensor, DiffFn], tuple[torch.Tensor, torch.Tensor]] | None = None
+
+
+@dataclass(frozen=True)
+class ConstraintValues:
+    """The m constraints ``a + c u ≥ 0`` at a batch of states, with their parts.
+
+    ``a (B, m)``, ``c (B, m, p)``; ``delta (B, m)`` and ``margin (B, m)`` the Itô term and margin in each
+    constraint (of Aψ for a degree-2 barrier); ``h (B, m)`` the barrier values.
+    """
+
+    a: torch.Tensor
+    c: torch.Tensor
+    delta: torch.Tensor
+    margin: torch.Tensor
+    h: torch.Tensor
 
 
 def _zeros(x: torch.Tensor) -> torch.Tensor:
@@ -183,6 +204,17 @@ def degree_warning(
     ``L_g h ≈ 0`` means ``‖L_g h‖ ≤ 1e-9·(1 + ‖∇h‖·‖g‖_F)``, tested at ``points`` uniform states of C.
     Returns the warning messages (also issued with :func:`warnings.warn`).
     """
+    msgs = degree_problems(system, specs, points=points, share=share, seed=seed)
+    for msg in msgs:
+        warnings.warn(msg, stacklevel=2)
+    return msgs
+
+
+def degree_problems(
+    system: System, specs: Sequence[BarrierSpec], *, points: int = 2000, share: float = 0.25, seed: int = 0
+) -> list[str]:
+    """The messages of :func:`degree_warning` without warning: one per degree-1 barrier whose ``L_g h``
+    vanishes on more than ``share`` of C (the :class:`~ddscbf_gp.Shield` refuses such a system)."""
     x = system.barrier.sample(points, torch.Generator().manual_seed(seed))
     g = system.dynamics.g(x)
     msgs = []
@@ -200,9 +232,222 @@ def degree_warning(
                 f"barrier {spec.name!r}: declared relative degree 1 but L_g h ≈ 0 on {100 * frac:.0f}% of C; "
                 "the constraint cannot act there — declare degree=2 (BarrierSpec(..., degree=2))"
             )
-            warnings.warn(msg, stacklevel=2)
             msgs.append(msg)
     return msgs
+
+
+class _SharedSigma:
+    """A :class:`~ddscbf_gp.learners.sigma.SigmaModel` whose ``predict(x)`` is computed once per state batch and
+    shared by every barrier's :class:`~ddscbf_gp.learners.sigma.SigmaDelta` (the filter evaluates all m
+    constraints at the same ``x`` object; an in-place change of ``x`` bumps its version and recomputes)."""
+
+    def __init__(self, sigma):
+        self._sigma = sigma
+        self._cache = None
+
+    def __getattr__(self, name):
+        return getattr(self._sigma, name)
+
+    def predict(self, x):
+        c = self._cache
+        if c is not None and c[0] is x and c[1] == x._version:
+            return c[2]
+        out = self._sigma.predict(x)
+        self._cache = (x, x._version, out)
+        return out
+
+
+def _rebind(first, model, grid):
+    """The margin of another barrier from the per-entry bounds of ``first`` (the same τ, β and event per entry):
+    ``½ Σ_kl |∇²h_kl| (offset_kl + coef_kl s_kl(x))``, its sup over ``grid`` as the global value."""
+    import dataclasses
+
+    m = dataclasses.replace(first, model=model, global_value=0.0)
+    g = float(m.pointwise(grid).max())
+    sd = float(model.predict(grid).sd.max())
+    return dataclasses.replace(m, global_value=g, breakdown={**first.breakdown, "total": g, "sd_max": sd})
+
+
+def _sparse_mean(model):
+    """Differentiable Δ̂_h(x) = Σ_e w_e(x) μ_e(x) over the entries whose weight is not zero at every state of x
+    (a disc's ∇²h touches only the two position entries: 2 of 10 GP means on ψ̂'s autograd path)."""
+
+    def mean(x):
+        w = model.weights(x)
+        used = (w != 0).any(0).tolist()
+        out = torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
+        for i, u in enumerate(used):
+            gp = model.sigma.models[i]
+            if u and gp is not None:
+                out = out + w[:, i] * gp.mean(x)
+        return out
+
+    return mean
+
+
+def _basis_hessian(post, n: int) -> Tensor:
+    """``∇²_z φ(z)ᵀw (n, n)`` of an explicit basis mean (constant: degree ≤ 2, features ordered as
+    :func:`~ddscbf_gp.learners.kernels.basis_features`: 1, c_i, then c_i c_j for i ≤ j)."""
+    H = torch.zeros(n, n, dtype=torch.float64)
+    if post.basis[0] < 2:
+        return H
+    w = post.basis_weights
+    k = 1 + n
+    for i in range(n):
+        for j in range(i, n):
+            if i == j:
+                H[i, i] = 2.0 * w[k]
+            else:
+                H[i, j] = H[j, i] = w[k]
+            k += 1
+    return H
+
+
+def _rbf_mean_hessian(gp, x):
+    """``∇²μ(x) (B, n, n)`` of an exact RBF GP's posterior mean in closed form, or None for other models.
+
+    ``μ(x) = y_off + y_scale (c + Σ_i α_i s² e^{−½|D^{½}(z − Z_i)|²})`` with ``z = (x − x_low)/x_width`` and
+    ``D = diag(ℓ⁻²)``: ``∇²_z k_i = k_i (D d_i d_iᵀ D − D)``, ``d_i = z − Z_i``, and ``∇²_x = W ∇²_z W``,
+    ``W = diag(1/x_width)``. One pass over the (B, N) kernel instead of n double-backward passes.
+    """
+    post = getattr(gp, "_post", None)
+    if post is None or getattr(post, "kind", None) != "rbf" or not hasattr(post, "alpha"):
+        return None
+    z = gp._to_z(x.to(torch.float64))
+    inv_l2 = post.lengthscale.to(z) ** -2  # (n,)
+    d = (z.unsqueeze(1) - post.Z.to(z).unsqueeze(0)) * inv_l2  # (B, N, n) = D d_i
+    k = post.outputscale * torch.exp(-0.5 * (d * d / inv_l2).sum(-1))  # (B, N)
+    ka = k * post.alpha.to(z)  # (B, N)
+    Hz = torch.einsum("bn,bni,bnj->bij", ka, d, d) - ka.sum(-1)[:, None, None] * torch.diag(inv_l2)
+    if getattr(post, "basis", None) is not None:
+        Hz = Hz + _basis_hessian(post, z.shape[1]).to(z)
+    w = 1.0 / gp.x_width.to(z)
+    return (gp.y_scale * Hz * w[:, None] * w[None, :]).to(x.dtype)
+
+
+#: States of X (uniform, fixed seed) on which :func:`_psi_hessian` decides once whether ∇²h is constant.
+CONSTANT_HESSIAN_PROBE = 64
+
+
+def _psi_hessian(spec, f, model):
+    """``∇²ψ̂ (B, n, n)``: autograd on ``∇h·f + α₁h`` (no learner in it) plus ``Σ_e w_e ∇²μ_e`` in closed form,
+    valid when ∇²h is constant (w constant, e.g. a disc); None when that does not apply (autograd then).
+
+    Whether ∇²h is constant is decided once, from the barrier — its weights at ``CONSTANT_HESSIAN_PROBE``
+    fixed states of X — never from the batch being filtered (a single state would always look constant).
+    """
+    H0 = spec.hessian
+    if H0 is None:
+        return None
+    domain = model.barrier.domain
+    probe = domain.uniform(CONSTANT_HESSIAN_PROBE, torch.Generator().manual_seed(0))
+    w_probe = model.weights(probe)
+    if not bool((w_probe == w_probe[:1]).all()):  # ∇²h varies with x: its derivatives enter ∇²Δ̂_h
+        return None
+    w0 = w_probe[0]
+
+    def cheap(x):
+        grad = (
+            spec.grad(x)
+            if spec.grad is not None
+            else torch.autograd.grad(spec.h(x).sum(), x, create_graph=True)[0]
+        )
+        return (grad * f(x)).sum(-1) + spec.alpha1 * spec.h(x)
+
+    cheap_bar = Barrier(cheap, domain=domain, name=f"{spec.name}.psi0")
+
+    def hess(x):
+        out = cheap_bar.autograd(x).hess
+        for i, used in enumerate((w0 != 0).tolist()):
+            gp = model.sigma.models[i]
+            if used and gp is not None:
+                Hi = _rbf_mean_hessian(gp, x)
+                if Hi is None:
+                    return None
+                out = out + w0[i].to(out) * Hi
+        return out
+
+    return hess
+
+
+def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms:
+    from .filters import learned_delta
+
+    first = learned_delta(model_h, margin_h, scope=scope)
+    mbar = 0.0 if margin_h is None else float(margin_h.global_value)
+    second = None
+    if model_psi is not None:
+        pair = learned_delta(model_psi, margin_psi, scope=scope)
+        second = lambda x, psi: pair(x)  # noqa: E731
+    delta_mean = _sparse_mean(model_h)
+    return BarrierTerms(first=first, psi_delta=lambda x: delta_mean(x) - mbar, second=second)
+
+
+MarginFn = Callable[[str, str, object], object]  # (barrier name, "h" | "psi", model) -> margin
+
+
+def sigma_margin_fn(kind: str, *, grid: torch.Tensor, domain, delta: float, beta, epsilon: float) -> MarginFn:
+    """The margins of every barrier's Δ̂_h and Δ̂_ψ̂ from one Σ model, over ``grid (G, n)``.
+
+    A ``lederer`` margin's per-entry bounds do not depend on the barrier: they are computed once (for the
+    first barrier) and re-combined for the others (:func:`_rebind`), so one event of probability ≥ 1 − δ
+    covers every barrier and every ψ̂ at once. Other kinds are computed per model.
+    """
+    from .margins import compute_margin
+
+    first: list = []
+
+    def margin(name, part, model):
+        if first and kind == "lederer":
+            return _rebind(first[0], model, grid)
+        out = compute_margin(kind, model, grid=grid, domain=domain, delta=delta, beta=beta, epsilon=epsilon)
+        first.append(out)
+        return out
+
+    return margin
+
+
+def sigma_terms(
+    sigma, system: System, margin_for: MarginFn, *, scope: str = "pointwise"
+) -> tuple[list[BarrierTerms], dict]:
+    """One :class:`BarrierTerms` per barrier of ``system.barriers`` from one Σ model (fitted once).
+
+    Per barrier, ``Δ̂_h = ½ tr(Σ̂ ∇²h)`` (a :class:`~ddscbf_gp.learners.sigma.SigmaDelta`) with the margin
+    ``margin_for(name, "h", model)``; for degree 2 also ψ̂ = L_f h + Δ̂_h − m̄_h + α₁h (m̄_h the global value of
+    Δ̂_h's margin) and ``Δ̂_ψ̂ = ½ tr(Σ̂ ∇²ψ̂)`` with ``margin_for(name, "psi", model)``. Σ̂ is evaluated once per
+    state batch for all barriers. Returns ``(terms, parts)``, ``parts[name]`` holding ``model_h``,
+    ``margin_h``, ``model_psi`` and ``margin_psi`` (``None`` for degree 1).
+    """
+    from .learners.sigma import SigmaDelta
+
+    domain, f = system.dynamics.domain, system.dynamics.f
+    shared = _SharedSigma(sigma)
+    terms, parts = [], {}
+    for spec in system.barriers:
+        model_h = SigmaDelta(shared, spec.barrier(domain))
+        margin_h = margin_for(spec.name, "h", model_h)
+        model_psi = margin_psi = None
+        if spec.degree == 2:
+            mbar = float(margin_h.global_value)
+            psi = psi_function(spec, f, _sparse_mean(model_h), mbar)
+            fast, auto = _psi_hessian(spec, f, model_h), Barrier(psi, domain=domain, name=f"{spec.name}.psi")
+
+            def psi_hess(x, fast=fast, auto=auto):
+                H = None if fast is None else fast(x)
+                return auto.autograd(x).hess if H is None else H
+
+            model_psi = SigmaDelta(
+                shared, Barrier(psi, domain=domain, hessian=psi_hess, name=f"{spec.name}.psi")
+            )
+            margin_psi = margin_for(spec.name, "psi", model_psi)
+        terms.append(_terms(model_h, margin_h, model_psi, margin_psi, scope))
+        parts[spec.name] = {
+            "model_h": model_h,
+            "margin_h": margin_h,
+            "model_psi": model_psi,
+            "margin_psi": margin_psi,
+        }
+    return terms, parts
 
 
 class ElasticPiqpSolver:
@@ -360,9 +605,17 @@ class MultiBarrierFilter:
 
     def constraints(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``a (B, m)``, ``c (B, m, p)`` of the constraints ``a + c u ≥ 0`` at ``x (B, n)``."""
+        ev = self.evaluate(x)
+        return ev.a, ev.c
+
+    def evaluate(self, x: torch.Tensor) -> ConstraintValues:
+        """The constraints at ``x (B, n)`` with the per-barrier Itô term, margin and barrier value.
+
+        For a degree-2 barrier ``delta``/``margin`` are those of Aψ (Δ̂_ψ, m_ψ) and ``h`` is ψ̂'s own barrier h.
+        """
         dyn = self.system.dynamics
         f, g = dyn.f(x), dyn.g(x)
-        cols_a, cols_c = [], []
+        cols_a, cols_c, cols_d, cols_m, cols_h = [], [], [], [], []
         for spec, t in zip(self.specs, self.terms, strict=True):
             if spec.degree == 1:
                 with torch.enable_grad():
@@ -370,7 +623,8 @@ class MultiBarrierFilter:
                     grad = _grad_h(spec, xr, create_graph=False).detach()
                 delta, margin = t.first(x)
                 alpha = self.config.alpha if spec.alpha is None else spec.alpha
-                a = (grad * f).sum(-1) + delta - margin + alpha * spec.h(x)
+                hx = spec.h(x)
+                a = (grad * f).sum(-1) + delta - margin + alpha * hx
                 c = torch.einsum("bn,bnp->bp", grad, g)
             else:
                 psi = self.psi(spec, t)
@@ -379,12 +633,22 @@ class MultiBarrierFilter:
                     pv = psi(xr)
                     (gpsi,) = torch.autograd.grad(pv.sum(), xr)
                 pv = pv.detach()
-                d2, m2 = t.second(x, psi)
-                a = (gpsi * f).sum(-1) + d2 - m2 + spec.alpha2 * pv
+                delta, margin = t.second(x, psi)
+                a = (gpsi * f).sum(-1) + delta - margin + spec.alpha2 * pv
                 c = torch.einsum("bn,bnp->bp", gpsi, g)
+                hx = spec.h(x)
             cols_a.append(a.detach())
             cols_c.append(c.detach())
-        return torch.stack(cols_a, -1), torch.stack(cols_c, 1)
+            cols_d.append(torch.as_tensor(delta).detach().expand(x.shape[0]))
+            cols_m.append(torch.as_tensor(margin).detach().expand(x.shape[0]))
+            cols_h.append(hx.detach())
+        return ConstraintValues(
+            a=torch.stack(cols_a, -1),
+            c=torch.stack(cols_c, 1),
+            delta=torch.stack(cols_d, -1),
+            margin=torch.stack(cols_m, -1),
+            h=torch.stack(cols_h, -1),
+        )
 
     def __call__(self, x: torch.Tensor) -> Action:
         u_nom = self.system.dynamics.inputs.clip(self.nominal(x))

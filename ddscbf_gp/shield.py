@@ -30,8 +30,13 @@ import torch
 from ._checks import as_inputs_like, as_state_or_batch
 from .errors import ConfigError
 from .filters import DeltaFn, FilterConfig, SafetyFilter, learned_delta, zero_delta
-from .learned import LearnedDelta, _parts
+from .learned import Learned, _parts
+from .margins import Margin
+from .multibarrier import BarrierSpec
+from .multifilter import MultiBarrierFilter, cbf_terms, degree_problems
 from .qp import QPStatus
+from .qp_enum import MAX_INPUTS as ENUM_MAX_INPUTS
+from .qp_enum import MAX_ROWS as ENUM_MAX_ROWS
 from .single_state import SingleState, check_single_state
 from .systems.base import System
 
@@ -53,6 +58,9 @@ class ShieldOutput:
         constraint: the constraint value ``a + cᵀu`` at the applied ``u`` (``≥ 0`` when satisfied).
         margin: m(x) (0 without a learned Δ). delta: Δ̂(x). h: h(x).
         fallback: the QP was not solved and the most-safe input was applied.
+        barriers: for a system with several barriers (or one of degree 2), their names; ``constraint``,
+            ``margin``, ``delta`` and ``h`` then have a last axis of that length, ``(m,)`` or ``(B, m)``, with
+            Δ̂ and m those of Aψ for a degree-2 barrier. Empty for the single-barrier filter.
     """
 
     u: object
@@ -62,6 +70,7 @@ class ShieldOutput:
     delta: object
     h: object
     fallback: object
+    barriers: tuple = ()
 
 
 class _FastGP:
@@ -162,15 +171,16 @@ class Shield:
     def __init__(
         self,
         system,
-        learned: LearnedDelta | None = None,
+        learned: Learned | None = None,
         *,
         alpha: float = 0.1,
         mode: str = "relaxed",
         epsilon: float = 0.0,
-        qp: str = "exact",
+        qp: str | None = None,
         margin_scope: str = "pointwise",
         R=None,
         single_state: SingleState | None = None,
+        elastic: bool = False,
     ) -> None:
         dyn, bar, _ = _parts(system)
         given = system
@@ -182,26 +192,94 @@ class Shield:
             system = System(name="user", dynamics=dyn, barrier=bar, oracle=None, single_state=single_state)
         elif single_state is None:
             single_state = system.single_state
+        if learned is not None and not isinstance(learned, Learned):
+            raise ConfigError(
+                f"learned: got {type(learned).__name__}, expected a ddscbf_gp.Learned (from ddscbf_gp.learn) or None"
+            )
+        self.system, self.learned = system, learned
+        self.n, self.p = dyn.n, dyn.p
+        specs = tuple(system.barriers)
+        if len(specs) > 1 or any(sp.degree == 2 for sp in specs):
+            self._init_several(specs, alpha, mode, epsilon, qp, margin_scope, R, elastic)
+            return
+        if elastic:
+            raise ConfigError("elastic: the slack QP is for several barriers; this system has one barrier")
+        qp = qp or "exact"
         if qp not in ("exact", "piqp"):
-            raise ConfigError(f"qp: got {qp!r}, expected 'exact' or 'piqp'")
+            raise ConfigError(f"qp: got {qp!r}, expected 'exact' or 'piqp' for one barrier")
+        spec = specs[0] if specs else BarrierSpec(h=bar.value, name=bar.name or "h")
+        problems = degree_problems(system, [spec])
+        if problems:
+            raise ConfigError(problems[0] + " and give the system barriers=[...] (ddscbf_gp.multibarrier)")
         config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
         fn: DeltaFn
+        self._model = self._margin = None
         if learned is None:
             fn, name = zero_delta, "cbf"
-        elif isinstance(learned, LearnedDelta):
-            learned.check_system(given)
-            fn, name = (
-                learned_delta(learned.model, learned.margin, scope=margin_scope),
-                "ddscbf-" + ("nn" if learned.learner == "mlp" else "gp"),
-            )
         else:
-            raise ConfigError(
-                f"learned: got {type(learned).__name__}, expected a ddscbf_gp.LearnedDelta (from ddscbf_gp.learn) or None"
-            )
-        self.system, self.learned, self.config, self.method = system, learned, config, name
-        self.n, self.p = dyn.n, dyn.p
+            self._model, self._margin = learned.delta_model(given)
+            fn = learned_delta(self._model, self._margin, scope=margin_scope)
+            name = "ddscbf-" + ("nn" if learned.learner == "mlp" else "gp")
+        self.config, self.method, self._several = config, name, None
         self._filter = SafetyFilter(system, _no_nominal, fn, config, name=name)  # u_nom comes with each call
         self._setup_fast_path(single_state)
+
+    def _init_several(self, specs, alpha, mode, epsilon, qp, margin_scope, R, elastic) -> None:
+        """The m-constraint filter (:class:`~ddscbf_gp.multifilter.MultiBarrierFilter`) for ``specs``."""
+        system, learned = self.system, self.learned
+        problems = degree_problems(system, specs)
+        if problems:
+            raise ConfigError(problems[0])
+        if mode != "relaxed":
+            raise ConfigError(
+                f"mode: got {mode!r}; with {len(specs)} barriers (or degree 2) the filter enforces the relaxed "
+                "form Ah ≥ −αh, use mode='relaxed'"
+            )
+        if learned is None:
+            terms, name = [cbf_terms(sp) for sp in specs], "cbf"
+        else:
+            terms, name = learned.barrier_terms(system, scope=margin_scope), "ddscbf-gp"
+        if qp is None:  # the exact batched enumeration where it applies, PIQP beyond
+            qp = "enum" if self.p <= ENUM_MAX_INPUTS and len(specs) + 2 * self.p <= ENUM_MAX_ROWS else "piqp"
+        if qp not in ("enum", "piqp"):
+            raise ConfigError(f"qp: got {qp!r}, expected 'enum' or 'piqp' for {len(specs)} barriers")
+        config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
+        self.config, self.method = config, name
+        self._several = MultiBarrierFilter(
+            system, _no_nominal, specs, terms, config, name=name, elastic=elastic, check_degree=False
+        )
+        self._fast = False
+        self._names = tuple(sp.name for sp in specs)
+
+    def _filter_several(self, x, u_nom) -> ShieldOutput:
+        xt, single = as_state_or_batch(x, self.n, "x")
+        un = self.system.dynamics.inputs.clip(as_inputs_like(u_nom, xt.shape[0], self.p, single))
+        filt = self._several
+        ev = filt.evaluate(xt)
+        if filt.elastic:
+            u, _, fallback = filt.solver.solve(un, ev.a, ev.c)
+            status = tuple("failed" if f else "solved" for f in fallback.tolist())
+        else:
+            res = filt.solver.solve(un, ev.a, ev.c)
+            u, fallback = res.u, res.fallback
+            status = tuple(_STATUS_NAMES[c] for c in res.code.tolist())
+        con = ev.a + (ev.c @ u.unsqueeze(-1)).squeeze(-1)
+        parts = (con, ev.margin, ev.delta, ev.h)
+        if single:
+            return ShieldOutput(
+                _out(u, x, True),
+                status[0],
+                *(_out(v, x, True) for v in parts),
+                bool(fallback[0]),
+                self._names,
+            )
+        return ShieldOutput(
+            _out(u, x, False),
+            status,
+            *(_out(v, x, False) for v in parts),
+            _out(fallback, x, False),
+            self._names,
+        )
 
     # -- set-up of the single-state path ---------------------------------------------------------
     def _setup_fast_path(self, single: SingleState | None) -> None:
@@ -219,14 +297,14 @@ class Shield:
         if self.learned is not None:
             from .learners.gp import GPModel
 
-            m = self.learned.margin
-            if cfg.margin_scope == "global":
-                self._offset = float(m.global_value)
-            else:
-                self._offset, self._coef = float(m.offset), float(m.sd_coefficient)
-            if isinstance(self.learned.model, GPModel):
-                self._gp = _FastGP(self.learned.model)
-            else:
+            m = self._margin
+            if isinstance(self._model, GPModel) and isinstance(m, Margin):
+                if cfg.margin_scope == "global":
+                    self._offset = float(m.global_value)
+                else:
+                    self._offset, self._coef = float(m.offset), float(m.sd_coefficient)
+                self._gp = _FastGP(self._model)
+            else:  # other learners (MLP, sparse GP, a Σ model's Δ̂_h): their own Δ̂ and margin functions
                 self._delta_fn = self._filter.delta_fn
 
     def _one(self, x1: torch.Tensor, xs: list[float], u_nom: list[float]) -> tuple:
@@ -319,6 +397,8 @@ class Shield:
     # -- the API -------------------------------------------------------------------------------
     def __call__(self, x, u_nom):
         """The filtered input ``u``: ``(p,)`` for ``x (n,)``, ``(B, p)`` for ``x (B, n)``, in the type of ``x``."""
+        if self._several is not None:
+            return self._filter_several(x, u_nom).u
         if self._fast:
             one = self._single(x, u_nom)
             if one is not None:
@@ -334,6 +414,8 @@ class Shield:
 
     def filter(self, x, u_nom) -> ShieldOutput:
         """The filtered input with the QP status, constraint value, margin, Δ̂, h and the fallback flag."""
+        if self._several is not None:
+            return self._filter_several(x, u_nom)
         if self._fast and getattr(x, "ndim", 0) == 1:
             one = self._single(x, u_nom)
             if one is not None:
@@ -380,9 +462,18 @@ class Shield:
 
     def __repr__(self) -> str:
         c = self.config
+        several = "" if self._several is None else f", barriers={list(self._names)}"
+        margin = ""
+        if self.learned is not None:
+            kind = (
+                self._margin.kind.value
+                if self._several is None
+                else next(iter(self.learned.margins.values()))["h"]["kind"]
+            )
+            margin = f", margin={kind} {c.margin_scope}"
         return (
-            f"Shield({self.method}, system={self.system.name}, alpha={c.alpha:g}, mode={c.mode}, qp={c.qp}"
-            f"{'' if self.learned is None else ', margin=' + self.learned.margin.kind.value + ' ' + c.margin_scope})"
+            f"Shield({self.method}, system={self.system.name}{several}, alpha={c.alpha:g}, mode={c.mode}, "
+            f"qp={c.qp}{margin})"
         )
 
 
