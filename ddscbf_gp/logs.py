@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from . import __version__
+from ._checks import checked
 from .errors import ConfigError, DataError, ShapeError
 from .provenance import atomic_write_bytes, provenance
 from .sde import check_dt, make_generator
@@ -382,10 +383,8 @@ class RolloutConfig:
 
 def load_policy(spec: str, system: System) -> Callable[[torch.Tensor], torch.Tensor]:
     """``nominal`` (the system's law), ``zero``, or ``file.py:function`` with ``function(x (B, n)) -> (B, p)``."""
-    from .controllers import checked, zero
-
     if spec == "zero":
-        return zero(system.p)
+        return checked(lambda x: x.new_zeros(x.shape[0], system.p), system.p, "zero policy")
     if spec == "nominal":
         if system.nominal is None:
             raise ConfigError(

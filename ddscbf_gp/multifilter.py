@@ -50,11 +50,10 @@ import piqp
 import torch
 from torch import Tensor
 
+from ._checks import Controller, checked
 from .barrier import Barrier
-from .controllers import Controller, checked
 from .errors import ConfigError
-from .filters import FilterConfig, Mode
-from .montecarlo import Action
+from .filters import Action, FilterConfig, Mode
 from .multibarrier import BarrierSpec, psi_function
 from .qp import PIQP_SETTINGS, QPSpec, _most_safe, make_solver
 from .systems.base import System

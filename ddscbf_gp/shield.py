@@ -42,6 +42,11 @@ from .systems.base import System
 
 __all__ = ["Shield", "ShieldOutput"]
 
+#: A degree-1 barrier whose L_g h vanishes on more than this share of C (an open set, not the isolated zeros
+#: of a smooth barrier) is refused: the one-constraint filter cannot act there. E.g. the composite min_j h_j
+#: of position obstacles and speed limits, where a position barrier is the minimum.
+DEGREE_SHARE = 0.01
+
 _SOLVED, _INFEASIBLE = QPStatus.SOLVED.value, QPStatus.INFEASIBLE.value
 _STATUS_NAMES = {s.code: s.value for s in QPStatus}
 
@@ -208,7 +213,7 @@ class Shield:
         if qp not in ("exact", "piqp"):
             raise ConfigError(f"qp: got {qp!r}, expected 'exact' or 'piqp' for one barrier")
         spec = specs[0] if specs else BarrierSpec(h=bar.value, name=bar.name or "h")
-        problems = degree_problems(system, [spec])
+        problems = degree_problems(system, [spec], share=DEGREE_SHARE)
         if problems:
             raise ConfigError(problems[0] + " and give the system barriers=[...] (ddscbf_gp.multibarrier)")
         config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
@@ -227,7 +232,7 @@ class Shield:
     def _init_several(self, specs, alpha, mode, epsilon, qp, margin_scope, R, elastic) -> None:
         """The m-constraint filter (:class:`~ddscbf_gp.multifilter.MultiBarrierFilter`) for ``specs``."""
         system, learned = self.system, self.learned
-        problems = degree_problems(system, specs)
+        problems = degree_problems(system, specs, share=DEGREE_SHARE)
         if problems:
             raise ConfigError(problems[0])
         if mode != "relaxed":

@@ -691,6 +691,42 @@ def bench_latency(sz: Sizes, system, model, margin) -> dict:
         "repeats divided by the calls or states"
     )
     out["timing"] = timing
+    out["obstacles_sigma"] = bench_latency_several(sz)
+    return out
+
+
+def bench_latency_several(sz: Sizes) -> dict:
+    """µs per ``Shield`` call on ``obstacles`` (6 barriers, two of degree 2) with a Σ model, at B = 1 and per
+    state at a batch: the m-constraint filter (enum QP, ψ̂ and its Itô term through autograd)."""
+    from ddscbf_gp import Shield, learn, load_system
+    from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+
+    system = load_system("obstacles", noise_scale=2.0)
+    log = collect_rollouts(system, RolloutConfig(episodes=40, episode_horizon=1.0, exploration=0.5, seed=0))
+    learned = learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1)
+    x = system.barrier.sample(max(sz.latency_old_states, sz.latency_batch), torch.Generator().manual_seed(52))
+    u_nom = system.dynamics.inputs.clip(system.nominal(x))
+    S, Bb = sz.latency_old_states, sz.latency_batch
+    xs, us = list(x[:S].numpy()), list(u_nom[:S].numpy())
+    out: dict = {"system": system.name, "barriers": len(system.barriers), "states_b1": S, "batch": Bb}
+    for key, lrn in (("cbf", None), ("ddscbf_gp_sigma", learned)):
+        shield = Shield(system, lrn, alpha=1.0)
+
+        def loop(shield=shield):
+            for xi, ui in zip(xs, us, strict=True):
+                shield(xi, ui)
+
+        def batch(shield=shield):
+            return shield(x[:Bb], u_nom[:Bb])
+
+        t1, _ = timed(loop, repeats=sz.repeats, warmup=sz.warmup)
+        tb, _ = timed(batch, repeats=sz.repeats, warmup=sz.warmup)
+        out[f"{key}_b1_us"] = t1["median"] / S * 1e6
+        out[f"{key}_b{Bb}_us_per_state"] = tb["median"] / Bb * 1e6
+    out["how"] = (
+        "Shield(system, learned) on obstacles (noise x2) with a Σ model from a 2 200-transition log (cells of 6 "
+        "per axis, 1 restart); numpy x (4,) per call over distinct states of C, and one (B, 4) batch call"
+    )
     return out
 
 
