@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import torch
 
-from . import qp_enum as _qp_enum  # noqa: F401 - registers the "enum" QP backend
 from ._checks import Controller, checked, last_fallback
 from .errors import ConfigError, DomainError
 from .qp import QPResult, make_solver

@@ -40,13 +40,10 @@ and reports the slacks.
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import numpy as np
-import piqp
 import torch
 from torch import Tensor
 
@@ -55,7 +52,7 @@ from .barrier import Barrier
 from .errors import ConfigError
 from .filters import Action, FilterConfig, Mode
 from .multibarrier import BarrierSpec, psi_function
-from .qp import PIQP_SETTINGS, QPSpec, _most_safe, make_solver
+from .qp import ElasticPiqpSolver, make_solver
 from .systems.base import System
 
 __all__ = [
@@ -447,75 +444,6 @@ def sigma_terms(
             "margin_psi": margin_psi,
         }
     return terms, parts
-
-
-class ElasticPiqpSolver:
-    """The always-feasible slack QP per state, PIQP set up once per constraint count m:
-
-    ``min ½(u−u_nom)ᵀR(u−u_nom) + ρ₁1ᵀs + ½ρ₂|s|²  s.t.  a + c u + s ≥ 0,  s ≥ 0,  lo ≤ u ≤ hi``.
-
-    With ``ρ₁`` above the largest constraint multiplier the slack is zero wherever the hard QP is
-    feasible (exact penalty). A state that PIQP does not solve falls back to the most-safe input.
-    Returns ``(u (B, p), slack (B, m), fallback (B,) bool)``.
-    """
-
-    name = "piqp-elastic"
-
-    def __init__(self, *, R=None, lo, hi, linear_weight: float = 1e4, quadratic_weight: float = 1.0) -> None:
-        for key, v in (("linear_weight", linear_weight), ("quadratic_weight", quadratic_weight)):
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"{key}: got {v!r}, the slack penalty weight must be a finite number > 0")
-        self.spec = QPSpec(R=R, lo=lo, hi=hi)
-        self.rho1, self.rho2 = float(linear_weight), float(quadratic_weight)
-        self._solvers: dict[int, piqp.DenseSolver] = {}
-
-    def _solver(self, m: int) -> piqp.DenseSolver:
-        if m not in self._solvers:
-            p = self.spec.p
-            P = np.zeros((p + m, p + m))
-            P[:p, :p] = self.spec.R.numpy()
-            P[p:, p:] = self.rho2 * np.eye(m)
-            s = piqp.DenseSolver()
-            s.settings.verbose = False
-            for key, value in PIQP_SETTINGS.items():
-                setattr(s.settings, key, value)
-            G = np.zeros((m, p + m))
-            G[:, p:] = -np.eye(m)
-            xl = np.r_[self.spec.lo.numpy(), np.zeros(m)]
-            xu = np.r_[self.spec.hi.numpy(), np.full(m, np.inf)]
-            s.setup(P=P, c=np.zeros(p + m), G=G, h_u=np.zeros(m), x_l=xl, x_u=xu)
-            self._solvers[m] = s
-        return self._solvers[m]
-
-    def solve(self, u_nom, a, c):
-        batch = self.spec.batch(u_nom, a, c)
-        q, Gu, h = batch.solver_form()  # G u <= h with G = −c, h = a
-        B, m, p = batch.B, batch.k, batch.p
-        solver = self._solver(m)
-        eye = -np.eye(m)
-        cz = np.empty(p + m)
-        cz[p:] = self.rho1
-        x = np.zeros((B, p + m))
-        ok = np.zeros(B, dtype=bool)
-        G = np.empty((m, p + m))
-        G[:, p:] = eye
-        for b in range(B):
-            cz[:p] = q[b]
-            G[:, :p] = Gu[b]
-            solver.update(c=cz, G=G, h_u=h[b])
-            if solver.solve() == piqp.PIQP_SOLVED:
-                x[b], ok[b] = solver.result.x, True
-        kw = {"dtype": batch.u_nom.dtype, "device": batch.u_nom.device}
-        u = torch.as_tensor(x[:, :p], **kw).clamp(
-            batch.lo, batch.hi
-        )  # interior-point iterates sit ~1e-10 outside
-        slack = torch.as_tensor(x[:, p:], **kw).clamp_min(0)
-        fallback = torch.as_tensor(~ok, device=kw["device"])
-        if bool(fallback.any()):
-            idx = fallback.nonzero().squeeze(-1)
-            u[idx] = _most_safe(batch.a[idx], batch.c[idx], batch.lo, batch.hi)
-            slack[idx] = (-batch.values(u)[idx]).clamp_min(0)
-        return u, slack, fallback
 
 
 class MultiBarrierFilter:

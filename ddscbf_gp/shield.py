@@ -34,9 +34,7 @@ from .learned import Learned, _parts
 from .margins import Margin
 from .multibarrier import BarrierSpec
 from .multifilter import MultiBarrierFilter, cbf_terms, degree_problems
-from .qp import QPStatus
-from .qp_enum import MAX_INPUTS as ENUM_MAX_INPUTS
-from .qp_enum import MAX_ROWS as ENUM_MAX_ROWS
+from .qp import ENUM_MAX_INPUTS, ENUM_MAX_ROWS, QPStatus
 from .single_state import SingleState, check_single_state
 from .systems.base import System
 

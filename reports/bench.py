@@ -786,7 +786,7 @@ def bench_multi_constraint(sz: Sizes) -> dict:
 
     The ``obstacles`` system with the CBF terms (no learning): m = 1 is disc 1 (relative degree 2), m = 2 both
     discs, m = 5 both discs and three affine speed faces |v_i| ≤ 1; the exact path solves the same m = 1 problem;
-    ``enum`` is the batched active-set enumeration (:mod:`ddscbf_gp.qp_enum`, no loop over states).
+    ``enum`` is the batched active-set enumeration (:mod:`ddscbf_gp.qp.enum`, no loop over states).
 
     Why PIQP at m = 5 is cheaper per state than at m = 2 (measured on the fixed states of ``split_us``: the
     constraint build is 1.3–2.5 µs for every m, the QP is the rest): PIQP's interior-point iteration count.

@@ -7,7 +7,7 @@ import torch
 
 from ddscbf_gp.errors import ConfigError
 from ddscbf_gp.qp import make_solver, most_safe_input
-from ddscbf_gp.qp_enum import EnumSolver
+from ddscbf_gp.qp import EnumSolver
 
 
 def _instances(gen, B, m, p, shift):

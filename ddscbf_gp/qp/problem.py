@@ -1,67 +1,30 @@
-"""Safety-filter QPs, batched: a least-distance problem per state, with a fail-closed fallback.
+"""The filter QP as data: its validated batch, statuses, result diagnostics and the fail-closed fallback.
 
 For each of ``B`` states the filter solves
 
     minimise   ½ (u − u_nom)ᵀ R (u − u_nom)        over u ∈ R^p
     subject to a_i + c_iᵀ u ≥ 0   (i = 1..k),    lo ≤ u ≤ hi.
 
-Three backends share the validation (:class:`QPSpec`, :meth:`QPSpec.batch`), the fallback and the
-diagnostics (:class:`QPResult`):
-
-* ``exact`` (:class:`ExactSolver`): batched closed form in torch, no loop over states; one constraint
-  (k = 1) and a diagonal ``R``;
-* ``piqp`` (:class:`PiqpSolver`): PIQP's dense interior-point solver, set up once per k and updated
-  state by state (the per-state reference path, any k and any ``R``);
-* ``cvxpy`` (:class:`CvxpySolver`): the reference model (DPP parameters, solved by PIQP through cvxpy),
-  about 100× slower than ``piqp``; for tests.
-
-Fail closed: a state whose QP is not SOLVED never gets ``u_nom``. It gets :func:`most_safe_input`
-(the input in the box that maximises the worst constraint value), and :attr:`QPResult.fallback` says so.
+Every backend (:mod:`ddscbf_gp.qp`) shares the validation (:class:`QPSpec`, :meth:`QPSpec.batch`), the
+fallback and the diagnostics (:class:`QPResult`) through :class:`_Solver`. Fail closed: a state whose QP is
+not SOLVED never gets ``u_nom``. It gets :func:`most_safe_input` (the input in the box that maximises the
+worst constraint value), and :attr:`QPResult.fallback` says so.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
-import piqp
 import torch
 from torch import Tensor
 
-from ._checks import check_finite
-from .errors import ConfigError, InfeasibleQPError, NumericalError, ShapeError
-
-__all__ = [
-    "QPStatus",
-    "QPSpec",
-    "QPBatch",
-    "QPResult",
-    "QPSolver",
-    "ExactSolver",
-    "PiqpSolver",
-    "CvxpySolver",
-    "make_solver",
-    "most_safe_input",
-    "kkt_residual",
-]
-
-#: PIQP settings of both backends that call it (``piqp`` directly, ``cvxpy`` as solver options).
-#: Tight tolerances, the duality gap included, make them agree with ``exact`` to ~1e-10: with the default
-#: gap tolerance (1e-8) a weakly active bound is off by up to ~1e-5. The Ruiz preconditioner is off because
-#: with it PIQP 0.6.4 cycles to MAX_ITER on some trivial problems (p = 1, a far-from-active constraint such as
-#: 0.109 u <= 2.6 inside the box [-0.56, 0.72]); without it none of 60 000 random test problems failed.
-PIQP_SETTINGS: dict[str, float | int] = {
-    "eps_abs": 1e-10,
-    "eps_rel": 1e-10,
-    "eps_duality_gap_abs": 1e-14,
-    "eps_duality_gap_rel": 1e-14,
-    "preconditioner_iter": 0,
-}
+from .._checks import check_finite
+from ..errors import ConfigError, InfeasibleQPError, NumericalError, ShapeError
 
 
 class QPStatus(enum.Enum):
@@ -484,235 +447,3 @@ class _Solver:
     def _solve(self, batch: QPBatch) -> tuple[Tensor, Tensor, Tensor]:
         """``(u (B, p), lam (B, k), code (B,) int8)``; rows that are not SOLVED may hold anything."""
         raise NotImplementedError
-
-
-class ExactSolver(_Solver):
-    """Batched closed-form solution for one constraint and a diagonal ``R`` (no loop over states).
-
-    With ``w = R⁻¹c``, the solution is ``u(λ) = clip(u_nom + λ w, lo, hi)`` for the smallest ``λ >= 0`` with
-    ``φ(λ) = a + cᵀu(λ) >= 0``. ``φ`` is piecewise linear and nondecreasing; its breakpoints are where a
-    component meets a bound, so sorting them and interpolating on the segment where ``φ`` crosses 0 gives
-    ``λ*`` exactly. The problem is infeasible iff ``max_box φ = a + Σ_j max(c_j lo_j, c_j hi_j) < 0``.
-    For p = 1 a short direct formula is used.
-    """
-
-    name = "exact"
-
-    def __init__(self, *, R=None, lo, hi, tol: float = 1e-9) -> None:
-        super().__init__(R=R, lo=lo, hi=hi, tol=tol)
-        if not self.spec.is_diagonal:
-            raise ConfigError(
-                "R: the exact backend needs a diagonal R (it has off-diagonal entries); "
-                "use make_solver('piqp', ...) for a general symmetric positive-definite R"
-            )
-
-    def _solve(self, batch: QPBatch) -> tuple[Tensor, Tensor, Tensor]:
-        if batch.k != 1:
-            raise ConfigError(
-                f"a: the exact backend solves one constraint per state (k = 1), got k = {batch.k}; "
-                "use make_solver('piqp', ...) for several constraints"
-            )
-        d, lo, hi = batch.R.diagonal(), batch.lo, batch.hi
-        a, c, u_nom = batch.a[:, 0], batch.c[:, 0, :], batch.u_nom
-        if batch.p == 1:
-            u, lam = self._solve_scalar(a, c[:, 0], u_nom[:, 0], d, lo, hi)
-            u, lam = u.unsqueeze(-1), lam.unsqueeze(-1)
-        else:
-            u, lam = self._solve_vector(a, c, u_nom, d, lo, hi)
-        return u, lam, batch.box_infeasible().to(torch.int8)  # INFEASIBLE is 1
-
-    @staticmethod
-    def _solve_scalar(a: Tensor, c: Tensor, u_nom: Tensor, d: Tensor, lo: Tensor, hi: Tensor):
-        """p = 1, all ``(B,)``: ``u = clip(u_nom)`` if that satisfies ``a + c u >= 0``, else the root ``−a/c``.
-
-        Returns ``u``, ``λ`` (both ``(B,)``; meaningless where infeasible). ``λ = d (u − u_nom) / c`` from
-        stationarity, floored at 0 for the degenerate case where the root is also a bound (then ``λ = 0`` and
-        the bound multiplier carries stationarity).
-        """
-        u0 = u_nom.clamp(lo, hi)
-        phi0 = torch.addcmul(a, c, u0)
-        need = phi0 < 0
-        u = torch.where(need, torch.addcdiv(u0, phi0, c, value=-1).clamp(lo, hi), u0)  # u0 − φ(u0)/c = −a/c
-        lam = torch.where(need, ((u - u_nom) * d / c).clamp_min(0), 0)
-        return u, lam
-
-    @staticmethod
-    def _solve_vector(a: Tensor, c: Tensor, u_nom: Tensor, d: Tensor, lo: Tensor, hi: Tensor):
-        """p >= 2: ``a (B,)``, ``c (B, p)``, ``u_nom (B, p)`` → ``u (B, p)``, ``λ (B, 1)`` (junk where infeasible)."""
-        u0 = u_nom.clamp(lo, hi)
-        phi0 = a + (c * u0).sum(-1)
-        w = c / d
-        # Component j is free for λ in [t_in, t_out] (clipped to λ >= 0), where it leaves the bound it starts
-        # at and reaches the other one; while free it adds s_j = c_j w_j >= 0 to the slope of φ.
-        # Components with w_j = 0 never move: their events sit at 0 and change nothing.
-        inv = torch.where(w == 0, 0, 1 / w)
-        start = torch.where(w > 0, lo, hi)
-        events = torch.cat([(start - u_nom) * inv, (lo + hi - start - u_nom) * inv], -1).clamp_min(0)
-        s = c * w
-        events, order = events.sort(-1)  # (B, 2p): the breakpoints of φ, ascending
-        # Slope of φ after each breakpoint: +s_j where component j starts moving, −s_j where it stops.
-        slope = torch.cat([s, -s], -1).gather(-1, order).cumsum(-1).clamp_min(0)
-        # φ at the breakpoints (nondecreasing): φ(events[0]) = φ(0), since nothing moves before the first one.
-        rise = (slope[:, :-1] * events.diff(dim=-1)).cumsum(-1)
-        phi = torch.cat([phi0.unsqueeze(-1), phi0.unsqueeze(-1) + rise], -1)
-        # Where needed φ(0) < 0 <= φ(last) = max φ: interpolate on the segment where φ crosses 0.
-        m = torch.searchsorted(phi, phi0.new_zeros(phi0.shape[0], 1)).clamp(1, phi.shape[1] - 1) - 1
-        rate = slope.gather(-1, m)
-        lam = events.gather(-1, m) - phi.gather(-1, m) / torch.where(rate > 0, rate, 1)
-        lam = torch.where((phi0 < 0).unsqueeze(-1), lam, 0)
-        return (u_nom + lam * w).clamp(lo, hi), lam
-
-
-class _Workspace:
-    """A per-state solver set up for fixed dimensions ``(p, k)``; solves a batch in solver form state by state."""
-
-    def __init__(self, R: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> None:
-        self.p, self.k = R.shape[0], k
-
-    def solve_all(
-        self, q: np.ndarray, G: np.ndarray, h: np.ndarray, skip: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Solve ``min ½uᵀRu + q_bᵀu  s.t.  G_b u <= h_b, lo <= u <= hi`` for each row b.
-
-        Args: ``q (B, p)``, ``G (B, k, p)``, ``h (B, k)`` float64; ``skip (B,)`` bool: rows known to be
-        infeasible, reported INFEASIBLE without a solve. Shapes are checked before any update (PIQP ignores
-        a wrong-dimension update and silently returns the previous answer).
-        Returns ``x (B, p)``, ``lam (B, k)`` (multipliers of ``G u <= h``) and ``code (B,)`` int8.
-        """
-        B, p, k = q.shape[0] if q.ndim == 2 else "B", self.p, self.k
-        for name, arr, shape in (("q", q, (B, p)), ("G", G, (B, k, p)), ("h", h, (B, k))):
-            if arr.shape != shape:
-                raise ShapeError(
-                    f"{name}: got shape {arr.shape}, expected ({', '.join(map(str, shape))}) "
-                    f"for a solver set up with p={p}, k={k}"
-                )
-        x, lam = np.zeros((B, p)), np.zeros((B, k))
-        code = np.full(B, _INFEASIBLE, dtype=np.int8)
-        for b in range(B) if skip is None else np.flatnonzero(~skip):
-            code[b] = self._solve_one(q[b], G[b], h[b], x[b], lam[b])
-        return x, lam, code
-
-    def _solve_one(self, q: np.ndarray, G: np.ndarray, h: np.ndarray, x: np.ndarray, lam: np.ndarray) -> int:
-        """Solve one state, write the solution into ``x (p,)`` and ``lam (k,)``, return the status code."""
-        raise NotImplementedError
-
-
-class _PiqpWorkspace(_Workspace):
-    def __init__(self, R: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> None:
-        super().__init__(R, lo, hi, k)
-        self.solver = piqp.DenseSolver()
-        self.solver.settings.verbose = False
-        for key, value in PIQP_SETTINGS.items():
-            setattr(self.solver.settings, key, value)
-        p = self.p
-        self.solver.setup(P=R, c=np.zeros(p), G=np.zeros((k, p)), h_u=np.zeros(k), x_l=lo, x_u=hi)
-
-    def _solve_one(self, q, G, h, x, lam) -> int:
-        self.solver.update(c=q, G=G, h_u=h)
-        status = self.solver.solve()
-        if status == piqp.PIQP_SOLVED:
-            x[:], lam[:] = self.solver.result.x, self.solver.result.z_u
-            return _SOLVED
-        return _INFEASIBLE if status == piqp.PIQP_PRIMAL_INFEASIBLE else _FAILED
-
-
-class _CvxpyWorkspace(_Workspace):
-    def __init__(self, R: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> None:
-        import cvxpy as cp
-
-        super().__init__(R, lo, hi, k)
-        self._cp = cp
-        p = self.p
-        self.u = cp.Variable(p)
-        self.q, self.G, self.h = cp.Parameter(p), cp.Parameter((k, p)), cp.Parameter(k)
-        self.constraint = self.G @ self.u <= self.h
-        objective = cp.Minimize(0.5 * cp.quad_form(self.u, cp.psd_wrap(R)) + self.q @ self.u)
-        self.problem = cp.Problem(objective, [self.constraint, self.u >= lo, self.u <= hi])
-
-    def _solve_one(self, q, G, h, x, lam) -> int:
-        cp = self._cp
-        self.q.value, self.G.value, self.h.value = q, G, h
-        try:
-            with warnings.catch_warnings():  # "Solution may be inaccurate": reported as FAILED below
-                warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=cp.PIQP, **PIQP_SETTINGS)
-        except cp.SolverError:
-            return _FAILED
-        if self.problem.status == cp.OPTIMAL:
-            x[:], lam[:] = self.u.value, self.constraint.dual_value
-            return _SOLVED
-        return _INFEASIBLE if self.problem.status == cp.INFEASIBLE else _FAILED
-
-
-class _PerStateSolver(_Solver):
-    """A backend that loops over states with one :class:`_Workspace` per constraint count k."""
-
-    workspace_type: ClassVar[type[_Workspace]]
-
-    def __init__(self, *, R=None, lo, hi, tol: float = 1e-9) -> None:
-        super().__init__(R=R, lo=lo, hi=hi, tol=tol)
-        self._workspaces: dict[int, _Workspace] = {}
-
-    def workspace(self, k: int) -> _Workspace:
-        """The workspace for ``k`` constraints, set up on first use."""
-        if k not in self._workspaces:
-            s = self.spec
-            self._workspaces[k] = self.workspace_type(s.R.numpy(), s.lo.numpy(), s.hi.numpy(), k)
-        return self._workspaces[k]
-
-    def _solve(self, batch: QPBatch) -> tuple[Tensor, Tensor, Tensor]:
-        skip = batch.box_infeasible().cpu().numpy()
-        x, lam, code = self.workspace(batch.k).solve_all(*batch.solver_form(), skip=skip)
-        kw = {"dtype": batch.u_nom.dtype, "device": batch.u_nom.device}
-        return (
-            torch.as_tensor(x, **kw),
-            torch.as_tensor(lam, **kw),
-            torch.as_tensor(code, device=kw["device"]),
-        )
-
-
-class PiqpSolver(_PerStateSolver):
-    """PIQP's dense solver, set up once per constraint count k and updated per state (any k, any SPD ``R``).
-
-    The constraint ``a + c u >= 0`` is passed as ``G u <= h_u`` with ``G = −c``, ``h_u = a``; the objective as
-    ``P = R``, linear term ``−R u_nom``. PIQP_PRIMAL_INFEASIBLE → INFEASIBLE; any other status but
-    PIQP_SOLVED → FAILED.
-    """
-
-    name = "piqp"
-    workspace_type = _PiqpWorkspace
-
-
-class CvxpySolver(_PerStateSolver):
-    """Reference model in cvxpy (DPP parameters, ``solver=cp.PIQP``), one solve per state (~0.7 ms each).
-
-    cvxpy status ``optimal`` → SOLVED, ``infeasible`` → INFEASIBLE, anything else (including
-    ``optimal_inaccurate`` and solver errors) → FAILED.
-    """
-
-    name = "cvxpy"
-    workspace_type = _CvxpyWorkspace
-
-
-_BACKENDS: dict[str, type[_Solver]] = {"exact": ExactSolver, "piqp": PiqpSolver, "cvxpy": CvxpySolver}
-
-
-def register_backend(name: str, cls: type[_Solver]) -> None:
-    """Add a solver class under ``name`` for :func:`make_solver` (``qp_enum`` registers ``"enum"``: it is
-    built on this module's classes, so it sits one layer above and registers itself when imported)."""
-    _BACKENDS[name] = cls
-
-
-def make_solver(name: str, *, R=None, lo, hi, tol: float = 1e-9) -> QPSolver:
-    """Build a filter-QP solver.
-
-    Args:
-        name: ``"exact"`` (batched closed form; k = 1, diagonal R), ``"piqp"``, ``"cvxpy"`` (reference) or a
-            registered backend (``"enum"``, :mod:`ddscbf_gp.qp_enum`, once imported — the filters import it).
-        R: ``(p, p)`` symmetric positive-definite weight; identity if ``None``.
-        lo, hi: ``(p,)`` finite input bounds, ``lo < hi`` (tensors or sequences).
-        tol: tolerance of the active-set flags in the result.
-    """
-    if name not in _BACKENDS:
-        raise ConfigError(f"name: unknown QP backend {name!r}; choose one of {sorted(_BACKENDS)}")
-    return _BACKENDS[name](R=R, lo=lo, hi=hi, tol=tol)

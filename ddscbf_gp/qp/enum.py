@@ -24,8 +24,8 @@ import itertools
 import torch
 from torch import Tensor
 
-from .errors import ConfigError
-from .qp import QPBatch, _Solver, register_backend
+from ..errors import ConfigError
+from .problem import QPBatch, _Solver
 
 __all__ = ["EnumSolver", "MAX_ROWS", "MAX_INPUTS"]
 
@@ -109,6 +109,3 @@ class EnumSolver(_Solver):
         u = best_u.clamp(batch.lo, batch.hi)
         code = torch.where(solved, 0, 1).to(torch.int8)  # no feasible candidate: INFEASIBLE
         return u, best_lam[:, :k], code
-
-
-register_backend("enum", EnumSolver)
