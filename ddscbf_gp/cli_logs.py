@@ -115,9 +115,10 @@ def fit_log_command(
     noise_model,
     basis=None,
 ) -> None:
-    from .learners.sigma import data_reach, delta_cells, fit_delta_cells, fit_sigma, sigma_cells
+    from .learned import learn
+    from .learners.sigma import DEFAULT_BASIS, data_reach
     from .logs import LOG_FORMAT, load_log
-    from .margins import compute_margin, evaluate
+    from .margins import evaluate
     from .provenance import atomic_write_json, provenance
     from .systems import load_system
 
@@ -134,26 +135,26 @@ def fit_log_command(
     spec = sysinfo.get("spec", sysinfo.get("name"))
     system = load_system(spec, noise_scale=sysinfo.get("params", {}).get("noise_scale", 1.0))
     log = load_log(data, system)
-    from .learners.sigma import DEFAULT_BASIS
-
     basis = basis or DEFAULT_BASIS
     t0 = time.perf_counter()
-    if target == "sigma":
-        cells = sigma_cells(log, system, cells_per_dim=cells_per_dim)
-        sm = fit_sigma(
-            cells, system_spec=system.spec(), kernel=kernel, noise=noise_model, seed=seed, basis=basis
-        )
-        sm.fit_info["system"] = {**system.spec(), "spec": spec}
-        model = sm.for_barrier(system.barrier)
-        fit_seconds = time.perf_counter() - t0
-        sm.save(out)
-    else:
-        cells = delta_cells(log, system, cells_per_dim=cells_per_dim)
-        model = fit_delta_cells(cells, kernel=kernel, noise=noise_model, seed=seed, basis=basis)
-        fit_seconds = time.perf_counter() - t0
-        model.save(out)
+    learned = learn(
+        log,
+        system=system,
+        target=target,
+        kernel=kernel,
+        margin=margin,
+        beta=beta,
+        delta=delta,
+        seed=seed,
+        cells_per_dim=cells_per_dim,
+        noise_model=noise_model,
+        basis=basis,
+    )
+    fit_seconds = time.perf_counter() - t0
+    learned.save(out)  # one bundle: `Shield(system, Learned.load(out))`, `run --model out`
+    cells = learned.cells
+    model, m = learned.delta_model(system)
     grid = system.margin_grid(seed=seed)
-    m = compute_margin(margin, model, grid=grid, domain=system.dynamics.domain, delta=delta, beta=beta)
     reach = data_reach(
         model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells_per_dim
     )

@@ -23,6 +23,7 @@ import torch
 from ._checks import as_state_or_batch
 from .barrier import Barrier
 from .errors import ConfigError, ModelError
+from .provenance import plain
 from .systems.base import ControlAffineDynamics, System
 
 __all__ = [
@@ -189,8 +190,12 @@ class Learned:
         self.model: Any = model
         self.target = target
         self.margin = margin
-        self.margins = margins  # Σ mode: {barrier name: {"h": margin state, "psi": state | None}}
+        #: Σ mode: {barrier name: {"h": margin state, "psi": state | None}}; empty for a Δ model
+        self.margins: dict[str, dict] = dict(margins or {})
         self.fingerprint = fingerprint
+        self.cells: Any = (
+            None  # the CellData a cell fit was made on (in memory only, for diagnostics; not saved)
+        )
         self._info = _Info(learner=learner, config=dict(config), data=dict(data), versions=dict(versions))
 
     # -- read-only views -----------------------------------------------------------------------
@@ -300,7 +305,7 @@ class Learned:
             "learner": self.learner,
             "n": self.n,
             "target": self.target,
-            "model": self.model.summary() if self.target == "delta" else dict(self.model.fit_info),
+            "model": self.model.summary() if self.target == "delta" else plain(self.model.fit_info),
             "margin": self.margin.to_dict() if self.target == "delta" else None,
             "margins": self.margins,
             "data": self.data,
@@ -384,6 +389,7 @@ class Learned:
                 f"path: {str(path)!r} has bundle version {d.get('version')}, this library reads {_VERSION}"
             )
         target = d.get("target", "delta")
+        model: Any
         with tempfile.TemporaryDirectory() as tmp:
             f = Path(tmp) / "model.pt"
             torch.save(d["model"], f)
@@ -497,6 +503,7 @@ def learn(
         "basis_residual": basis_residual,
     }
     if target == "sigma" or isinstance(source, TransitionLog):
+        assert system is not None  # the source itself, or system= (checked above)
         return _learn_cells(
             source,
             system,
@@ -521,7 +528,7 @@ def learn(
     est = Estimator.parse(estimator).value
     if isinstance(source, System):
         cfg = CollectConfig(points=points, draws=draws, dt=dt, design=design, seed=seed)
-        ds = collect(system, cfg, estimator=est, progress=progress)
+        ds = collect(source, cfg, estimator=est, progress=progress)
     else:
         if isinstance(source, (str, Path)):
             source = Dataset.load(source)
@@ -538,8 +545,9 @@ def learn(
                     "system: the dataset records no system; pass system=... (the System it was collected on)"
                 )
             system = load_system(spec, noise_scale=ds.system.get("params", {}).get("noise_scale", 1.0))
-        if system.n != ds.points.shape[1]:
+        if system.n != ds.points.shape[1]:  # system: given, or loaded from the dataset's spec
             raise ConfigError(f"system: has n={system.n}, the dataset's points have n={ds.points.shape[1]}")
+    assert system is not None
     y, se = ds.estimate()
     model: Any
     if learner == "mlp":
@@ -660,8 +668,10 @@ def _learn_cells(
     data["system"] = system.name
     grid = system.margin_grid(seed=fit_cfg["seed"])
     domain = system.dynamics.domain
-    opts = {"delta": delta, "beta": beta, "epsilon": epsilon}
+    opts: dict[str, Any] = {"delta": delta, "beta": beta, "epsilon": epsilon}
     margins: dict = {}
+    model: Any
+    fitted: dict[str, Any]
     if target == "delta":
         model = fit_delta_cells(cells, basis=basis, **fit_cfg)
         m = compute_margin(margin, model, grid=grid, domain=domain, **opts)
@@ -681,7 +691,8 @@ def _learn_cells(
             margins[system.barrier.name] = {"h": margin_state(m), "psi": None}
         fitted = {"model": model, "margins": margins}
     config = {"target": target, "learner": "gp", "margin": margin, "basis": basis, **opts, **fit_cfg}
-    return Learned(
+    data.update(cells=int(cells.x.shape[0]), cell_transitions=int(cells.transitions))
+    out = Learned(
         **fitted,
         target=target,
         fingerprint=system_fingerprint(system),
@@ -690,6 +701,8 @@ def _learn_cells(
         data=data,
         versions=pkg_versions(),
     )
+    out.cells = cells
+    return out
 
 
 #: The name of :class:`Learned` before Σ models joined it (kept: bundles and user code use it).

@@ -34,7 +34,7 @@ from .learned import Learned, _parts
 from .margins import Margin
 from .multibarrier import BarrierSpec
 from .multifilter import MultiBarrierFilter, cbf_terms, degree_problems
-from .qp import ENUM_MAX_INPUTS, ENUM_MAX_ROWS, QPStatus
+from .qp import ENUM_MAX_INPUTS, ENUM_MAX_ROWS, ElasticPiqpSolver, QPStatus
 from .single_state import SingleState, check_single_state
 from .systems.base import System
 
@@ -201,6 +201,7 @@ class Shield:
             )
         self.system, self.learned = system, learned
         self.n, self.p = dyn.n, dyn.p
+        self._several: MultiBarrierFilter | None = None
         specs = tuple(system.barriers)
         if len(specs) > 1 or any(sp.degree == 2 for sp in specs):
             self._init_several(specs, alpha, mode, epsilon, qp, margin_scope, R, elastic)
@@ -223,7 +224,7 @@ class Shield:
             self._model, self._margin = learned.delta_model(given)
             fn = learned_delta(self._model, self._margin, scope=margin_scope)
             name = "ddscbf-" + ("nn" if learned.learner == "mlp" else "gp")
-        self.config, self.method, self._several = config, name, None
+        self.config, self.method = config, name
         self._filter = SafetyFilter(system, _no_nominal, fn, config, name=name)  # u_nom comes with each call
         self._setup_fast_path(single_state)
 
@@ -255,11 +256,12 @@ class Shield:
         self._names = tuple(sp.name for sp in specs)
 
     def _filter_several(self, x, u_nom) -> ShieldOutput:
+        filt = self._several
+        assert filt is not None  # set by _init_several
         xt, single = as_state_or_batch(x, self.n, "x")
         un = self.system.dynamics.inputs.clip(as_inputs_like(u_nom, xt.shape[0], self.p, single))
-        filt = self._several
         ev = filt.evaluate(xt)
-        if filt.elastic:
+        if isinstance(filt.solver, ElasticPiqpSolver):
             u, _, fallback = filt.solver.solve(un, ev.a, ev.c)
             status = tuple("failed" if f else "solved" for f in fallback.tolist())
         else:
@@ -267,21 +269,15 @@ class Shield:
             u, fallback = res.u, res.fallback
             status = tuple(_STATUS_NAMES[c] for c in res.code.tolist())
         con = ev.a + (ev.c @ u.unsqueeze(-1)).squeeze(-1)
-        parts = (con, ev.margin, ev.delta, ev.h)
-        if single:
-            return ShieldOutput(
-                _out(u, x, True),
-                status[0],
-                *(_out(v, x, True) for v in parts),
-                bool(fallback[0]),
-                self._names,
-            )
         return ShieldOutput(
-            _out(u, x, False),
-            status,
-            *(_out(v, x, False) for v in parts),
-            _out(fallback, x, False),
-            self._names,
+            u=_out(u, x, single),
+            status=status[0] if single else status,
+            constraint=_out(con, x, single),
+            margin=_out(ev.margin, x, single),
+            delta=_out(ev.delta, x, single),
+            h=_out(ev.h, x, single),
+            fallback=bool(fallback[0]) if single else _out(fallback, x, False),
+            barriers=self._names,
         )
 
     # -- set-up of the single-state path ---------------------------------------------------------
@@ -469,9 +465,9 @@ class Shield:
         margin = ""
         if self.learned is not None:
             kind = (
-                self._margin.kind.value
-                if self._several is None
-                else next(iter(self.learned.margins.values()))["h"]["kind"]
+                next(iter(self.learned.margins.values()))["h"]["kind"]
+                if self._several is not None or self._margin is None
+                else self._margin.kind.value
             )
             margin = f", margin={kind} {c.margin_scope}"
         return (

@@ -47,6 +47,23 @@ def fit_sigma_model(exp, system: System, cells, *, seed: int | None = None) -> S
     )
 
 
+def load_sigma_model(path) -> SigmaModel:
+    """The Σ model of a :class:`~ddscbf_gp.learned.Learned` bundle (``fit --target sigma``) or of a bare
+    :meth:`SigmaModel.save` file."""
+    from ..errors import ModelError
+    from ..learned import Learned
+
+    try:
+        learned = Learned.load(path)
+    except ModelError:
+        return SigmaModel.load(path)
+    if learned.target != "sigma":
+        raise ModelError(
+            f"model: {str(path)!r} holds a Δ model; --model needs a Σ model (fit --target sigma)"
+        )
+    return learned.model
+
+
 def episodes_for(transitions: int) -> int:
     """Episodes to collect for a log truncated to ``transitions``: 3 per 50 transitions (≥ 100), enough for
     the pinned systems, whose episodes under nominal + exploration last ≈ 50 steps before leaving C."""
@@ -82,7 +99,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
     info: dict = {"target": g.target, "source": d.source}
     data = None
     if model is not None:
-        sm = SigmaModel.load(model)
+        sm = load_sigma_model(model)
         sm.check_compatible(system)
         learner = sm.for_barrier(system.barrier)
         info.update({"model": str(model), "target": "sigma", "source": "model"})
