@@ -9,7 +9,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from .barrier import Barrier, BarrierEval
+from .barriers import Barrier, BarrierEval
 from .box import Box
 from .errors import (
     ConfigError,

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ._checks import as_state_or_batch
-from .barrier import Barrier
+from .barriers import Barrier
 from .errors import ConfigError, ModelError
 from .provenance import plain
 from .systems.base import ControlAffineDynamics, System
@@ -261,9 +261,9 @@ class Learned:
         return model, margin_from_state(self.margins[bar.name]["h"], model)
 
     def barrier_terms(self, system: System, *, scope: str = "pointwise") -> list:
-        """One :class:`~ddscbf_gp.multifilter.BarrierTerms` per barrier of ``system.barriers`` (Σ models only).
+        """One :class:`~ddscbf_gp.filters.BarrierTerms` per barrier of ``system.barriers`` (Σ models only).
 
-        The stored margins are rebound to Δ̂_h and Δ̂_ψ̂ of each barrier (:func:`~ddscbf_gp.multifilter.sigma_terms`);
+        The stored margins are rebound to Δ̂_h and Δ̂_ψ̂ of each barrier (:func:`~ddscbf_gp.filters.sigma_terms`);
         nothing is recomputed, so a loaded bundle filters exactly like the fitted one.
         """
         self.check_system(system)
@@ -272,8 +272,8 @@ class Learned:
                 f"learned: a Δ model is fitted for one barrier h; system {system.name} has "
                 f"{len(system.barriers)} barriers — learn a Σ model with learn(..., target='sigma')"
             )
+        from .filters import sigma_terms
         from .margins import margin_from_state
-        from .multifilter import sigma_terms
 
         names = [s.name for s in system.barriers]
         if sorted(names) != sorted(self.margins):
@@ -629,6 +629,7 @@ def _learn_cells(
     learner: str,
 ) -> Learned:
     """:func:`learn` on cells: a Σ model (from a log or Algorithm-1 replicates) or a Δ-GP on a log's cells."""
+    from .filters import sigma_margin_fn, sigma_terms
     from .learners.sigma import (
         DEFAULT_BASIS,
         delta_cells,
@@ -639,7 +640,6 @@ def _learn_cells(
     )
     from .logs import TransitionLog
     from .margins import compute_margin, margin_state
-    from .multifilter import sigma_margin_fn, sigma_terms
     from .provenance import versions as pkg_versions
 
     if learner != "gp":

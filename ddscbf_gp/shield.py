@@ -28,12 +28,20 @@ import numpy as np
 import torch
 
 from ._checks import as_inputs_like, as_state_or_batch
+from .barriers import BarrierSpec
 from .errors import ConfigError
-from .filters import DeltaFn, FilterConfig, SafetyFilter, learned_delta, zero_delta
+from .filters import (
+    DeltaFn,
+    FilterConfig,
+    MultiBarrierFilter,
+    SafetyFilter,
+    cbf_terms,
+    degree_problems,
+    learned_delta,
+    zero_delta,
+)
 from .learned import Learned, _parts
 from .margins import Margin
-from .multibarrier import BarrierSpec
-from .multifilter import MultiBarrierFilter, cbf_terms, degree_problems
 from .qp import ENUM_MAX_INPUTS, ENUM_MAX_ROWS, ElasticPiqpSolver, QPStatus
 from .single_state import SingleState, check_single_state
 from .systems.base import System
@@ -214,7 +222,7 @@ class Shield:
         spec = specs[0] if specs else BarrierSpec(h=bar.value, name=bar.name or "h")
         problems = degree_problems(system, [spec], share=DEGREE_SHARE)
         if problems:
-            raise ConfigError(problems[0] + " and give the system barriers=[...] (ddscbf_gp.multibarrier)")
+            raise ConfigError(problems[0] + " and give the system barriers=[...] (ddscbf_gp.barriers)")
         config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
         fn: DeltaFn
         self._model = self._margin = None
@@ -229,7 +237,7 @@ class Shield:
         self._setup_fast_path(single_state)
 
     def _init_several(self, specs, alpha, mode, epsilon, qp, margin_scope, R, elastic) -> None:
-        """The m-constraint filter (:class:`~ddscbf_gp.multifilter.MultiBarrierFilter`) for ``specs``."""
+        """The m-constraint filter (:class:`~ddscbf_gp.filters.MultiBarrierFilter`) for ``specs``."""
         system, learned = self.system, self.learned
         problems = degree_problems(system, specs, share=DEGREE_SHARE)
         if problems:

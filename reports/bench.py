@@ -797,10 +797,9 @@ def bench_multi_constraint(sz: Sizes) -> dict:
     """
     import dataclasses
 
-    from ddscbf_gp.filters import FilterConfig
+    from ddscbf_gp.barriers import box_limits, composite_barrier
+    from ddscbf_gp.filters import FilterConfig, make_multi_filter
     from ddscbf_gp.montecarlo import rollout
-    from ddscbf_gp.multibarrier import box_limits, composite_barrier
-    from ddscbf_gp.multifilter import make_multi_filter
     from ddscbf_gp.systems.obstacles import obstacles, start_states
 
     full = obstacles(noise_scale=1.0)

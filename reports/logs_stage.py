@@ -50,7 +50,7 @@ def logs_experiment(
 ):
     """The experiment of one unit: the logs experiment of ``system`` with the source, size and target set."""
     from ddscbf_gp.experiments import load_experiment
-    from ddscbf_gp.experiments.logged import episodes_for
+    from ddscbf_gp.experiments.logs import episodes_for
 
     base = load_experiment(EXPERIMENTS[system])
     over: dict = {
@@ -177,7 +177,7 @@ def margin_price(
 
 def fit(exp, system):
     """``(learner, margin, info, log)``: Algorithm-1 Δ-mode through the pinned pipeline, everything else through
-    :func:`ddscbf_gp.experiments.logged.fit_logged`; ``log`` is the :class:`TransitionLog` fitted on (``None``
+    :func:`ddscbf_gp.experiments.logs.fit_logged`; ``log`` is the :class:`TransitionLog` fitted on (``None``
     for Algorithm-1 data), so the figure reuses it instead of collecting it again."""
     if exp.data.source == "algorithm1" and exp.gp.target == "delta":
         from ddscbf_gp.data import collect
@@ -186,7 +186,7 @@ def fit(exp, system):
         ds = collect(system, exp.collect_config(), estimator=exp.data.estimator)
         gp, margin = fit_gp_model(exp, system, ds)
         return gp, margin, {"transitions": exp.data.points * exp.data.draws, "points": exp.data.points}, None
-    from ddscbf_gp.experiments.logged import fit_logged
+    from ddscbf_gp.experiments.logs import fit_logged
 
     learner, margin, data, info = fit_logged(exp, system)
     if exp.data.source == "algorithm1":
@@ -309,7 +309,7 @@ def second_barrier(exp, *, margins=MARGINS) -> dict:
     """One Σ model fitted on the pendulum's logs (its own barrier), then used unchanged for a second barrier
     written afterwards (a tilted ellipse with an off-diagonal Hessian), against that barrier's SCBF."""
     from ddscbf_gp.experiments import simulate_methods
-    from ddscbf_gp.experiments.logged import fit_logged
+    from ddscbf_gp.experiments.logs import fit_logged
     from ddscbf_gp.margins import compute_margin, evaluate
     from ddscbf_gp.systems import load_system
 

@@ -18,8 +18,8 @@ PORTRAIT = 40  # trajectories per method kept for the figure (and the first RRD 
 
 def noise_free(run, count: int) -> dict:
     """Every method's filter on the noise-free system (b = 0) from the first ``count`` starts: unsafe count and first hits."""
+    from ddscbf_gp.barriers import first_violated
     from ddscbf_gp.montecarlo import rollout
-    from ddscbf_gp.multibarrier import first_violated
 
     exp, system = run.experiment, run.system
     x0 = run.x0[:count]
@@ -37,9 +37,9 @@ def noise_free(run, count: int) -> dict:
 
 
 def compute(spec: dict, unit) -> tuple[dict, dict]:
-    from ddscbf_gp.experiments.multi import run_multi_experiment
+    from ddscbf_gp.experiments.barriers import run_multi_experiment
     from ddscbf_gp.montecarlo import rollout
-    from ddscbf_gp.recording.multi import plane_boundaries, record_multi_run
+    from ddscbf_gp.recording.barriers import plane_boundaries, record_multi_run
 
     from .stages import resolve
 

@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from ddscbf_gp.experiments import load_experiment
-    from ddscbf_gp.experiments.multi import run_multi_experiment
+    from ddscbf_gp.experiments.barriers import run_multi_experiment
     from ddscbf_gp.provenance import atomic_write_json, provenance
 
     ap = argparse.ArgumentParser(

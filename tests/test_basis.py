@@ -255,7 +255,7 @@ def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
 def test_closed_form_mean_hessian_includes_the_basis():
     """The closed-form ∇²μ used for ψ̂ of degree-2 barriers (multi_sigma) equals autograd's with a quadratic
     basis (planted defect: leaving out the basis Hessian is off by ≈ 2, the θ² curvature of the truth)."""
-    from ddscbf_gp.multifilter import _rbf_mean_hessian
+    from ddscbf_gp.filters.several import _rbf_mean_hessian
 
     X, y, se, _ = _quadratic_data(N=80)
     m = fit_gp(X, y, se, basis="quadratic", restarts=1)

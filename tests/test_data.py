@@ -243,7 +243,7 @@ def test_bias_function_over_C_and_non_quadratic_refused():
     ``paper`` and ``drift_shifted`` with an error naming the estimator."""
     from types import SimpleNamespace
 
-    from ddscbf_gp.barrier import Barrier
+    from ddscbf_gp.barriers import Barrier
     from ddscbf_gp.box import Box
 
     s = load_system("pendulum")

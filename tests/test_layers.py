@@ -72,9 +72,8 @@ LAYERS = [
     "provenance",
     "box",
     "stats",
-    "barrier",
+    "barriers",
     "single_state",
-    "multibarrier",
     "sde",
     "systems",
     "estimators",
@@ -84,7 +83,6 @@ LAYERS = [
     "margins",
     "qp",
     "filters",
-    "multifilter",
     "learned",
     "shield",
     "colors",
@@ -94,7 +92,6 @@ LAYERS = [
     "sweeps",
     "gym",
     "recording",
-    "cli_logs",
     "cli",
 ]
 
@@ -112,10 +109,13 @@ SUBLAYERS = {
         "sigma",
     ],
     "margins": ["core", "heuristic", "lederer", "paper", "sigma", "serialise", "compute"],
+    "barriers": ["core", "specs"],
+    "filters": ["single", "several"],
+    "cli": ["log_commands"],
     "qp": ["problem", "exact", "enum", "per_state", "piqp_backend", "cvxpy_backend"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles"],
-    "experiments": ["schema", "results", "steps", "logged", "multi_sigma", "multi", "run"],
-    "recording": ["validate", "blueprint", "recorder", "read", "run", "multi"],
+    "experiments": ["schema", "results", "steps", "logs", "sigma", "barriers", "run"],
+    "recording": ["validate", "blueprint", "recorder", "read", "run", "barriers"],
 }
 
 
@@ -189,7 +189,7 @@ def test_mlp_imports_no_private_name_of_gp():
 def test_the_library_does_not_import_verification():
     """Only the command line (``ddscbf-gp verify``, the application on top) runs the checks."""
     for path in sorted((ROOT / "ddscbf_gp").rglob("*.py")):
-        if path.name == "cli.py":
+        if "cli" in path.relative_to(ROOT / "ddscbf_gp").parts[:1]:
             continue
         assert not any(d.split(".")[0] == "verification" for d in _imports_any(path)), path
 
@@ -224,5 +224,7 @@ def test_the_loop_api_imports_no_higher_layer():
     pkg = ROOT / "ddscbf_gp"
     for mod in ("filters", "learned", "shield", "gym", "colors"):
         rank = LAYERS.index(mod)
-        for dep in _imports(pkg / f"{mod}.py"):
-            assert LAYERS.index(dep) < rank, f"ddscbf_gp.{mod} imports the higher layer {dep}"
+        paths = sorted((pkg / mod).rglob("*.py")) if (pkg / mod).is_dir() else [pkg / f"{mod}.py"]
+        for path in paths:
+            for dep in _imports(path) - {mod, *SUBLAYERS.get(mod, [])}:  # its own sub-modules
+                assert LAYERS.index(dep) < rank, f"ddscbf_gp.{mod} imports the higher layer {dep}"

@@ -130,7 +130,7 @@ def test_irregular_dt_and_truncate(pend):
 
 def test_experiment_data_keys_and_relative_log(pend, log, tmp_path):
     from ddscbf_gp.experiments import experiment_from_dict, load_experiment
-    from ddscbf_gp.experiments.logged import collect_log
+    from ddscbf_gp.experiments.logs import collect_log
 
     log.to_csv(tmp_path / "robot.csv")
     (tmp_path / "e.toml").write_text(

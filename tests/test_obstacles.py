@@ -12,8 +12,8 @@ import torch
 
 from ddscbf_gp.errors import ConfigError
 from ddscbf_gp.experiments import experiment_from_dict, load_experiment, nominal_controller
-from ddscbf_gp.experiments.multi import run_multi_experiment
-from ddscbf_gp.multifilter import make_multi_filter, oracle_terms
+from ddscbf_gp.experiments.barriers import run_multi_experiment
+from ddscbf_gp.filters import make_multi_filter, oracle_terms
 from ddscbf_gp.systems import load_system
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -22,7 +22,7 @@ SMALL = {"data.points": 60, "data.draws": 4000, "gp.restarts": 1, "gp.target": "
 
 @pytest.fixture(scope="module")
 def sigma_fit():
-    from ddscbf_gp.experiments.multi_sigma import fit_sigma_barrier_terms
+    from ddscbf_gp.experiments.sigma import fit_sigma_barrier_terms
 
     exp = load_experiment("obstacles").with_overrides(**SMALL)
     system = load_system(exp.system, noise_scale=exp.noise_scale)
@@ -124,7 +124,7 @@ def test_elastic_mode_from_toml_reports_slacks_per_constraint():
 
 def test_record_multi_run_writes_a_valid_recording(tmp_path):
     from ddscbf_gp.recording import read_entities, verify_file
-    from ddscbf_gp.recording.multi import plane_boundaries, record_multi_run
+    from ddscbf_gp.recording.barriers import plane_boundaries, record_multi_run
 
     run = run_multi_experiment(_short(), record=5)
     path = record_multi_run(run, tmp_path / "o.rrd", max_trajectories=4)
@@ -167,10 +167,10 @@ def test_cli_run_obstacles_with_record(tmp_path):
 
 
 def test_psi_hessian_closed_form_matches_autograd(sigma_fit):
-    """The closed-form ∇²ψ̂ of the Σ path (RBF GP-mean Hessians, experiments/multi_sigma.py) equals autograd's
+    """The closed-form ∇²ψ̂ of the Σ path (RBF GP-mean Hessians, experiments/sigma.py) equals autograd's
     double backward through ψ̂ to 1e-9 at 300 states. Catches a dropped chain-rule factor 1/x_width² or a wrong
     sign of the −D term (errors of the size of ∇²μ itself)."""
-    from ddscbf_gp.barrier import Barrier
+    from ddscbf_gp.barriers import Barrier
 
     exp, system, terms, _, learners = sigma_fit
     filt = make_multi_filter("ddscbf-gp", system, nominal_controller(exp, system), exp.filter, learned=terms)

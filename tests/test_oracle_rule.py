@@ -22,22 +22,22 @@ ALLOWED_FILES = (
 )
 ALLOWED_DIRS = ("verification/",)
 ALLOWED_FUNCTIONS = {  # (file, top-level function): why
-    ("ddscbf_gp/filters.py", "oracle_delta"): "the SCBF oracle baseline",
+    ("ddscbf_gp/filters/single.py", "oracle_delta"): "the SCBF oracle baseline",
     (
-        "ddscbf_gp/multifilter.py",
+        "ddscbf_gp/filters/several.py",
         "oracle_terms",
     ): "the SCBF oracle baseline of several barriers (Δ_h and Δ_ψ)",
     (
-        "ddscbf_gp/cli.py",
+        "ddscbf_gp/cli/__init__.py",
         "_true_error",
     ): "evaluation: collect/inspect error of the estimates against the true Δ",
-    ("ddscbf_gp/cli.py", "fit"): "evaluation: the fitted Δ̂ against the true Δ on a grid of C",
+    ("ddscbf_gp/cli/__init__.py", "fit"): "evaluation: the fitted Δ̂ against the true Δ on a grid of C",
     ("ddscbf_gp/recording/run.py", "record_run"): "evaluation: the true Δ drawn beside Δ̂ in a recording",
     ("reports/stages.py", "learned_stats"): "evaluation: report statistics of Δ̂ against the true Δ",
     ("reports/stages.py", "estimator_stats"): "evaluation: report errors of the estimators",
     ("reports/stages.py", "learning_arrays"): "evaluation: the true Δ in Figs. 1-2",
     (
-        "ddscbf_gp/cli_logs.py",
+        "ddscbf_gp/cli/log_commands.py",
         "fit_log_command",
     ): "evaluation: fit --target sigma / logs, Δ̂ against the true Δ",
     ("reports/logs_stage.py", "learned_run"): "evaluation: the logs stage's errors of Δ̂ against the true Δ",
@@ -135,7 +135,7 @@ def test_only_allowed_modules_read_the_true_diffusion():
         ),
         ("ddscbf_gp/montecarlo.py", "def leak(s):\n    return getattr(s, 'oracle').b\n"),
         (
-            "ddscbf_gp/cli.py",
+            "ddscbf_gp/cli/__init__.py",
             "def inspect(s, x):\n    return s.oracle.delta(x, s.barrier)\n",
         ),  # inspect is no evaluation point
         ("reports/bench.py", "from ddscbf_gp.systems import DiffusionOracle\n"),
@@ -151,4 +151,5 @@ def test_existence_checks_and_allowed_places_pass():
     assert oracle_reads("verification/base.py", "def ok(s, x):\n    return s.oracle.b(x)\n") == []
     readme = (ROOT / "README.md").read_text()
     for (rel, func), _why in ALLOWED_FUNCTIONS.items():  # the README names every allowed reader
-        assert f"{Path(rel).stem}.{func}" in readme or f"`{func}`" in readme, (rel, func)
+        stem = Path(rel).parent.name if Path(rel).stem == "__init__" else Path(rel).stem  # a package: its name
+        assert f"{stem}.{func}" in readme or f"`{func}`" in readme, (rel, func)

@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from ddscbf_gp.errors import ConfigError
-from ddscbf_gp.qp import make_solver, most_safe_input
-from ddscbf_gp.qp import EnumSolver
+from ddscbf_gp.qp import EnumSolver, make_solver, most_safe_input
 
 
 def _instances(gen, B, m, p, shift):

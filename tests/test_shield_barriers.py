@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from ddscbf_gp import ConfigError, Learned, ModelError, Shield, learn, load_system
+from ddscbf_gp.barriers import composite_barrier, half_space
 from ddscbf_gp.logs import RolloutConfig, collect_rollouts
-from ddscbf_gp.multibarrier import composite_barrier, half_space
 from ddscbf_gp.systems import make_system
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -125,9 +125,8 @@ def test_degree_two_half_space_wall_with_cbf_terms():
 def test_psi_hessian_at_one_state_matches_autograd_on_a_curved_face(obstacles_sigma):
     """∇²ψ̂ of a degree-2 barrier with a non-constant ∇²h (an exponential face of the positions) at B = 1 and at
     B = 40 equals autograd's: the constant-Hessian shortcut is decided from the barrier, not from the batch."""
-    from ddscbf_gp.barrier import Barrier
-    from ddscbf_gp.multibarrier import BarrierSpec
-    from ddscbf_gp.multifilter import sigma_margin_fn, sigma_terms
+    from ddscbf_gp.barriers import Barrier, BarrierSpec
+    from ddscbf_gp.filters import sigma_margin_fn, sigma_terms
 
     system, learned = obstacles_sigma
 

@@ -20,7 +20,7 @@ from ddscbf_gp import (
     load_system,
     make_system,
 )
-from ddscbf_gp.barrier import Barrier
+from ddscbf_gp.barriers import Barrier
 from ddscbf_gp.cli import app
 from ddscbf_gp.montecarlo import nominal_policy, rollout
 from ddscbf_gp.sde import check_dt, em_step, make_generator

@@ -22,18 +22,18 @@ def run_experiment(
     saved Σ ``model`` (skips collection and fitting) run through :func:`.logged.run_logged`.
     """
     if model is None and exp.data.source == "algorithm1" and load_system(exp.system).barriers:
-        from .multi import run_multi_experiment  # several barriers (Δ- or Σ-mode): experiments/multi.py
+        from .barriers import run_multi_experiment  # several barriers (Δ- or Σ-mode): experiments/barriers.py
 
         return run_multi_experiment(exp, record=record, progress=progress)
     if model is not None or exp.data.source != "algorithm1" or exp.gp.target != "delta":
-        from .logged import run_logged
+        from .logs import run_logged
 
         return run_logged(exp, record=record, model=model)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     system = load_system(exp.system, noise_scale=exp.noise_scale)
     if system.barriers:  # several barriers: per-barrier models and the m-constraint filter
-        from .multi import run_multi_experiment
+        from .barriers import run_multi_experiment
 
         return run_multi_experiment(exp, system=system, record=record, progress=progress)
     d = exp.data

@@ -26,7 +26,7 @@ PINNED = ("pendulum", "polynomial-s010", "polynomial-s015")
 class X0Config:
     """Initial states: ``uniform`` in {h ≥ h_min} ∩ X, or ``nominal_unsafe``: uniform in C among the
     states from which the noise-free nominal controller alone leaves C within ``horizon`` seconds, or
-    ``start``: a multi-barrier system's own start distribution (see ``experiments.multi``)."""
+    ``start``: a multi-barrier system's own start distribution (see ``experiments.barriers``)."""
 
     kind: str = "uniform"
     h_min: float = 0.0
@@ -45,7 +45,7 @@ class DataConfig:
     design: str = "uniform"
     h_min: float = 0.0
     memory_mb: float = 32.0
-    # trajectory logs (issue 14; see ddscbf_gp/logs.py and experiments/logged.py)
+    # trajectory logs (issue 14; see ddscbf_gp/logs.py and experiments/logs.py)
     source: str = "algorithm1"  # or "rollouts" | "log"
     policy: str = "nominal"
     exploration: float = 0.0

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .._checks import as_state, check_shape
-from ..barrier import Barrier
+from ..barriers import Barrier
 from ..box import Box
 from ..errors import ConfigError, DomainError, ShapeError
 from ..sde import em_step
@@ -156,7 +156,7 @@ class System:
     load_spec: str | None = None
     load_noise_scale: float | None = None
     #: the barriers of a multi-barrier system (``barrier`` is then their composite ``min_j h_j``); empty
-    #: for a single-barrier system. See :mod:`ddscbf_gp.multibarrier`.
+    #: for a single-barrier system. See :mod:`ddscbf_gp.barriers`.
     barriers: tuple = ()
     #: optional float versions of f, g, h, ∇h at one state for the control-loop hot path
     #: (:class:`~ddscbf_gp.single_state.SingleState`, checked against the torch functions when built)
@@ -248,7 +248,7 @@ def make_system(
     (a :class:`Box` or a ``(low, high)`` pair). Every callable is probed on a dummy batch of X;
     a wrong shape, a non-finite output or a missing piece raises an error naming the function.
 
-    ``barriers``: instead of ``h``, several :class:`~ddscbf_gp.multibarrier.BarrierSpec` (safe where every
+    ``barriers``: instead of ``h``, several :class:`~ddscbf_gp.barriers.BarrierSpec` (safe where every
     ``h_j >= 0``); each is probed like ``h`` and ``System.barrier`` becomes their composite ``min_j h_j``.
 
     ``single_state``: optional float versions of f, g, h, ∇h at one state (:class:`SingleState`), used by
@@ -285,7 +285,7 @@ def make_system(
         _probe(nominal, probe, ("B", inputs.dim), "nominal")
     specs = _barrier_specs(barriers, h, (h_grad, h_hessian, sup_h), probe, domain.dim)
     if specs:
-        from ..multibarrier import composite_barrier
+        from ..barriers import composite_barrier
 
         barrier = composite_barrier(specs, domain, name=f"{name}.min")
     else:
@@ -319,7 +319,7 @@ def _barrier_specs(barriers, h, single_extras, probe: torch.Tensor, n: int) -> t
     """Validate ``barriers`` (or ``()`` for the single-``h`` path); probe every h_j and analytic derivative."""
     if barriers is None:
         return ()
-    from ..multibarrier import BarrierSpec
+    from ..barriers import BarrierSpec
 
     if h is not None or any(e is not None for e in single_extras):
         raise ConfigError(
@@ -331,7 +331,7 @@ def _barrier_specs(barriers, h, single_extras, probe: torch.Tensor, n: int) -> t
     for j, spec in enumerate(specs):
         if not isinstance(spec, BarrierSpec):
             raise ConfigError(
-                f"barriers[{j}]: got {type(spec).__name__}, expected a ddscbf_gp.multibarrier.BarrierSpec"
+                f"barriers[{j}]: got {type(spec).__name__}, expected a ddscbf_gp.barriers.BarrierSpec"
             )
         _probe(spec.h, probe, ("B",), f"barrier {spec.name} h")
         if spec.grad is not None:

@@ -22,8 +22,8 @@ import math
 
 import torch
 
+from ..barriers import ball, box_limits
 from ..box import Box
-from ..multibarrier import ball, box_limits
 from .base import System, make_system
 
 #: the layout (positions in metres, speeds in m/s)

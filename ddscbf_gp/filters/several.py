@@ -47,13 +47,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._checks import Controller, checked
-from .barrier import Barrier
-from .errors import ConfigError
-from .filters import Action, FilterConfig, Mode
-from .multibarrier import BarrierSpec, psi_function
-from .qp import ElasticPiqpSolver, make_solver
-from .systems.base import System
+from .._checks import Controller, checked
+from ..barriers import Barrier, BarrierSpec, psi_function
+from ..errors import ConfigError
+from ..qp import ElasticPiqpSolver, make_solver
+from ..systems.base import System
+from .single import Action, FilterConfig, Mode
 
 __all__ = [
     "BarrierTerms",
@@ -168,7 +167,7 @@ def oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
 
 
 def _pair(model, margin, scope: str) -> PairFn:
-    from .filters import learned_delta
+    from .single import learned_delta
 
     return learned_delta(model, margin, scope=scope)
 
@@ -367,7 +366,7 @@ def _psi_hessian(spec, f, model):
 
 
 def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms:
-    from .filters import learned_delta
+    from .single import learned_delta
 
     first = learned_delta(model_h, margin_h, scope=scope)
     mbar = 0.0 if margin_h is None else float(margin_h.global_value)
@@ -389,7 +388,7 @@ def sigma_margin_fn(kind: str, *, grid: torch.Tensor, domain, delta: float, beta
     first barrier) and re-combined for the others (:func:`_rebind`), so one event of probability ≥ 1 − δ
     covers every barrier and every ψ̂ at once. Other kinds are computed per model.
     """
-    from .margins import compute_margin
+    from ..margins import compute_margin
 
     first: list = []
 
@@ -414,7 +413,7 @@ def sigma_terms(
     state batch for all barriers. Returns ``(terms, parts)``, ``parts[name]`` holding ``model_h``,
     ``margin_h``, ``model_psi`` and ``margin_psi`` (``None`` for degree 1).
     """
-    from .learners.sigma import SigmaDelta
+    from ..learners.sigma import SigmaDelta
 
     domain, f = system.dynamics.domain, system.dynamics.f
     shared = _SharedSigma(sigma)

@@ -9,7 +9,7 @@ and, for a relative-degree-2 barrier, the Itô term of the learned auxiliary fun
 ψ̂ = L_f h + Δ̂_h − m̄_h + α₁h (a known function once Σ̂ is fixed) as ``½ tr(Σ̂ ∇²ψ̂)`` with ∇²ψ̂ by
 autograd through Σ̂'s mean, and the same per-entry bound with the weights |∇²ψ̂_kl|.
 
-Why this and not one Δ-GP per barrier (:func:`ddscbf_gp.experiments.multi.fit_barrier_models`):
+Why this and not one Δ-GP per barrier (:func:`ddscbf_gp.experiments.barriers.fit_barrier_models`):
 (1) the barrier's known curvature ∇²h enters analytically, so the GP learns only the unknown Σ(x) —
 on ``obstacles`` a smooth bump in p_x — instead of Δ_h, which for an exponential speed face varies as
 e^{k(v−1)} (a factor e^{2k·v_box} ≈ 3000 across C) and needs a short length scale, i.e. a large posterior
@@ -21,10 +21,10 @@ simultaneously — no further split over the m barriers, and no second, noisier 
 
 from __future__ import annotations
 
+from ..filters import BarrierTerms, sigma_margin_fn, sigma_terms
 from ..learners.sigma import sigma_cells_replicates
-from ..multifilter import BarrierTerms, sigma_margin_fn, sigma_terms
 from ..systems import System
-from .logged import fit_sigma_model
+from .logs import fit_sigma_model
 
 __all__ = ["fit_sigma_barrier_terms"]
 

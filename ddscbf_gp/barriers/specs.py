@@ -3,7 +3,7 @@
 A :class:`BarrierSpec` is one barrier ``h_j`` of a specification ``C = ∩_j {h_j ≥ 0} ∩ X``: a batched
 function with optional analytic ``∇h_j``/``∇²h_j``, a name, a relative degree (1 or 2) and its
 class-K gains (``alpha`` for degree 1; ``alpha1``, ``alpha2`` for degree 2, see
-:mod:`ddscbf_gp.multifilter`). The factories build the usual shapes with analytic derivatives:
+:mod:`ddscbf_gp.filters`). The factories build the usual shapes with analytic derivatives:
 
 - :func:`half_space`: ``h = bᵀ − aᵀx_S`` style affine constraint ``h = offset − normalᵀ x_S``;
 - :func:`ellipsoid`: ``h = ±((x_S − c)ᵀ Q (x_S − c) − 1)`` — an obstacle (keep out, ``inside=False``)
@@ -11,7 +11,7 @@ class-K gains (``alpha`` for degree 1; ``alpha1``, ``alpha2`` for degree 2, see
 - :func:`box_limits`: one affine barrier per face of a box on chosen coordinates.
 
 ``x_S`` are chosen state coordinates (e.g. the positions of a double integrator). The composite
-:class:`~ddscbf_gp.barrier.Barrier` of :func:`composite_barrier` is ``min_j h_j``: the rollout's safety
+:class:`~ddscbf_gp.barriers.Barrier` of :func:`composite_barrier` is ``min_j h_j``: the rollout's safety
 test (safe while every ``h_j > 0``) and the sampling of C use it, nothing differentiates it.
 """
 
@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .barrier import Barrier
-from .box import Box
-from .errors import ConfigError, ShapeError
+from ..box import Box
+from ..errors import ConfigError, ShapeError
+from .core import Barrier
 
 TensorFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -49,7 +49,7 @@ class BarrierSpec:
         h: ``(B, n) -> (B,)``, safe where ``h >= 0``.
         name: unique label (used in the per-barrier reports).
         degree: relative degree, 1 (``L_g h ≠ 0``: constraint ``Ah ≥ −αh``) or 2 (``L_g h ≡ 0``: the
-            stochastic high-order CBF of :mod:`ddscbf_gp.multifilter`).
+            stochastic high-order CBF of :mod:`ddscbf_gp.filters`).
         alpha: class-K gain of a degree-1 barrier (``None``: the filter's ``alpha``).
         alpha1, alpha2: gains of a degree-2 barrier, ``ψ = L_f h + Δ_h + α₁h``, ``Aψ ≥ −α₂ψ``.
         grad, hessian: optional analytic ``(B, n)`` / ``(B, n, n)`` derivatives (autograd otherwise).
@@ -79,7 +79,7 @@ class BarrierSpec:
                 )
 
     def barrier(self, domain: Box) -> Barrier:
-        """This barrier as a :class:`~ddscbf_gp.barrier.Barrier` on the state box (value, ∇h, ∇²h, sampling)."""
+        """This barrier as a :class:`~ddscbf_gp.barriers.Barrier` on the state box (value, ∇h, ∇²h, sampling)."""
         return Barrier(self.h, domain=domain, grad=self.grad, hessian=self.hessian, name=self.name)
 
     def to_dict(self) -> dict:

@@ -19,12 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..barrier import Barrier
+from ..barriers import Barrier, first_violated, psi_function
 from ..data import collect
 from ..errors import ConfigError
+from ..filters import BarrierTerms, MultiBarrierFilter, learned_terms, make_multi_filter
 from ..montecarlo import RolloutResult, rollout
-from ..multibarrier import first_violated, psi_function
-from ..multifilter import BarrierTerms, MultiBarrierFilter, learned_terms, make_multi_filter
 from ..provenance import provenance
 from ..sde import make_generator
 from ..stats import paired_difference
@@ -123,10 +122,8 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
     specs, domain, d = system.barriers, system.dynamics.domain, exp.data
     kinds = [k for k, m in (("gp", "ddscbf-gp"), ("mlp", "ddscbf-nn")) if m in methods]
     out: dict = {"summary": {}}
-    if (
-        "gp" in kinds and exp.gp.target == "sigma"
-    ):  # one Σ model for every barrier (experiments/multi_sigma.py)
-        from .multi_sigma import fit_sigma_barrier_terms
+    if "gp" in kinds and exp.gp.target == "sigma":  # one Σ model for every barrier (experiments/sigma.py)
+        from .sigma import fit_sigma_barrier_terms
 
         out["ddscbf-gp"], out["summary"] = fit_sigma_barrier_terms(exp, system)
         kinds.remove("gp")

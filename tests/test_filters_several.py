@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from ddscbf_gp.multifilter import ElasticPiqpSolver
+from ddscbf_gp.filters import ElasticPiqpSolver
 from ddscbf_gp.qp import make_solver, most_safe_input
 
 

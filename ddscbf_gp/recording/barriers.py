@@ -1,4 +1,4 @@
-"""Rerun recordings of multi-barrier runs (:class:`ddscbf_gp.experiments.multi.MultiExperimentRun`).
+"""Rerun recordings of multi-barrier runs (:class:`ddscbf_gp.experiments.barriers.MultiExperimentRun`).
 
 Uses :class:`ddscbf_gp.recording.Recorder` (the module that talks to rerun). The phase plane shows the
 first two state coordinates (for ``obstacles`` the positions): the zero level sets of the barriers that

@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import Controller, checked, last_fallback
-from .errors import ConfigError, DomainError
-from .qp import QPResult, make_solver
-from .systems.base import System
+from .._checks import Controller, checked, last_fallback
+from ..errors import ConfigError, DomainError
+from ..qp import QPResult, make_solver
+from ..systems.base import System
 
 __all__ = [
     "Action",

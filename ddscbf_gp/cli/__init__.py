@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from .errors import ConfigError, DDSCBFError
+from ..errors import ConfigError, DDSCBFError
 
 warnings.filterwarnings("ignore", message=".*torch.jit.script.*is deprecated", category=DeprecationWarning)
 
@@ -102,7 +102,7 @@ def _warnings_to_console():
 
 def _check_outputs(**paths) -> None:
     """Check every output path (``--out``, ``--json``, ``--record``) before any work; one-line error naming the option."""
-    from .provenance import check_writable
+    from ..provenance import check_writable
 
     for option, path in paths.items():
         if path is not None:
@@ -113,7 +113,7 @@ def _check_outputs(**paths) -> None:
 @_interruptible
 def systems() -> None:
     """List the built-in systems with n, p, d, domain and sup_C h."""
-    from .systems import BUILTIN
+    from ..systems import BUILTIN
 
     table = Table(title="built-in systems")
     for col in ("name", "n", "p", "d", "state box X", "input box U", "sup_C h"):
@@ -157,10 +157,10 @@ def simulate(
     json_path: Path | None = typer.Option(None, "--json"),
 ) -> None:
     """Open-loop / nominal closed-loop Monte Carlo; prints the safe rate with a 95% Wilson interval."""
-    from .montecarlo import nominal_policy, rollout
-    from .provenance import atomic_write_json, provenance
-    from .sde import make_generator
-    from .systems import load_system
+    from ..montecarlo import nominal_policy, rollout
+    from ..provenance import atomic_write_json, provenance
+    from ..sde import make_generator
+    from ..systems import load_system
 
     try:
         _check_outputs(json=json_path)
@@ -218,8 +218,8 @@ def resolve_system(
     """The system a data/model file belongs to: ``override`` (``--system``) if given, else the load spec the
     file records, else its name when that is a built-in. An unresolvable system raises ``SystemLoadError``
     saying so and showing ``--system``; a system whose n/p differ from the file's raises too."""
-    from .errors import SystemLoadError
-    from .systems import BUILTIN, load_system
+    from ..errors import SystemLoadError
+    from ..systems import BUILTIN, load_system
 
     recorded = recorded if isinstance(recorded, dict) else {}
     scale = recorded.get("noise_scale", recorded.get("params", {}).get("noise_scale", 1.0))
@@ -288,7 +288,7 @@ def collect(
 ) -> None:
     """Algorithm 1 (default), or a trajectory log: `--source rollouts` or `--from-log FILE`."""
     if source != "algorithm1" or from_log is not None:
-        from .cli_logs import collect_log_command
+        from .log_commands import collect_log_command
 
         try:
             collect_log_command(
@@ -310,10 +310,10 @@ def collect(
         except DDSCBFError as exc:
             _fail(exc)
         return
-    from .data import CollectConfig
-    from .data import collect as collect_data
-    from .provenance import atomic_write_json, provenance
-    from .systems import load_system
+    from ..data import CollectConfig
+    from ..data import collect as collect_data
+    from ..provenance import atomic_write_json, provenance
+    from ..systems import load_system
 
     try:
         _check_outputs(out=out, json=json_path)
@@ -362,9 +362,9 @@ def inspect(
     """Per-point SE and signal-to-noise of a dataset, and its error against the true Δ when an oracle exists."""
     import numpy as np
 
-    from .data import Dataset
-    from .estimators import ESTIMATORS
-    from .provenance import atomic_write_json, provenance
+    from ..data import Dataset
+    from ..estimators import ESTIMATORS
+    from ..provenance import atomic_write_json, provenance
 
     try:
         _check_outputs(json=json_path)
@@ -448,12 +448,12 @@ def fit(
     ),
 ) -> None:
     """Fit a learner of Δ (or of Σ with --target sigma) and its margin; with the oracle, evaluate on a grid of C."""
-    from .logs import LOG_FORMAT
+    from ..logs import LOG_FORMAT
 
     if target not in ("delta", "sigma"):
         _fail(DDSCBFError(f"target: got {target!r}, expected delta or sigma"))
     if target == "sigma" or _is_log(data, LOG_FORMAT):
-        from .cli_logs import fit_log_command
+        from .log_commands import fit_log_command
 
         try:
             fit_log_command(
@@ -474,16 +474,16 @@ def fit(
         except DDSCBFError as exc:
             _fail(exc)
         return
-    from .data import Dataset
-    from .learners import fit_gp, fit_mlp
-    from .margins import compute_margin, evaluate
-    from .provenance import atomic_write_json, provenance
+    from ..data import Dataset
+    from ..learners import fit_gp, fit_mlp
+    from ..margins import compute_margin, evaluate
+    from ..provenance import atomic_write_json, provenance
 
     if learner not in ("gp", "gp-sparse", "mlp"):
         _fail(DDSCBFError(f"learner: got {learner!r}, expected gp, gp-sparse or mlp"))
     try:
         _check_outputs(out=out, json=json_path)
-        from .margins import check_margin_options
+        from ..margins import check_margin_options
 
         check_margin_options(margin, delta=delta, beta=beta)  # before the (slow) fit
         ds = Dataset.load(data)
@@ -542,7 +542,7 @@ def fit(
         f"{fit_seconds:.2f}s → {out}; {margin} margin: global {m.global_value:.3g}"
         + (" [heuristic]" if m.heuristic else "")
     )
-    from .experiments import fit_report
+    from ..experiments import fit_report
 
     conv = fit_report(model) if learner != "mlp" else None
     if conv:
@@ -660,8 +660,8 @@ def run(
     ),
 ) -> None:
     """collect → fit (GP and MLP) → closed-loop Monte Carlo of cbf, scbf, ddscbf-nn, ddscbf-gp; prints the table."""
-    from .experiments import load_experiment, run_experiment
-    from .provenance import atomic_write_json
+    from ..experiments import load_experiment, run_experiment
+    from ..provenance import atomic_write_json
 
     try:
         _check_outputs(json=json_path, record=record)
@@ -688,10 +688,10 @@ def run(
     if json_path:
         atomic_write_json(json_path, summary)
     if record:
-        if hasattr(result, "filters"):  # several barriers (experiments/multi.py)
-            from .recording.multi import record_multi_run as record_run
+        if hasattr(result, "filters"):  # several barriers (experiments/barriers.py)
+            from ..recording.barriers import record_multi_run as record_run
         else:
-            from .recording import record_run
+            from ..recording import record_run
 
         record_run(result, record)
         console.print(f"recording → {record}  (open with `rerun {record}`)")
@@ -712,7 +712,7 @@ def verify(
     """Empirical checks of the theory (LLN L1 rate, estimator bias, GP coverage, E sup error ≤ σ, certificates)."""
     from verification import Context, run_checks
 
-    from .provenance import atomic_write_json, provenance
+    from ..provenance import atomic_write_json, provenance
 
     try:
         _check_outputs(json=json_path, record=record)
@@ -794,7 +794,7 @@ def sweep(
     """Run a grid of experiments as Dask tasks (LocalCluster by default); resumable, failures reported."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .sweeps import load_sweep, run_sweep
+    from ..sweeps import load_sweep, run_sweep
 
     try:
         spec = load_sweep(sweep_file)

@@ -8,18 +8,17 @@ import pytest
 import torch
 
 from ddscbf_gp import Box, make_system
-from ddscbf_gp.barrier import Barrier
+from ddscbf_gp.barriers import Barrier, BarrierSpec, ball, box_limits, ellipsoid, first_violated, half_space
 from ddscbf_gp.errors import ConfigError, ShapeError
-from ddscbf_gp.filters import FilterConfig
-from ddscbf_gp.montecarlo import nominal_policy, rollout
-from ddscbf_gp.multibarrier import BarrierSpec, ball, box_limits, ellipsoid, first_violated, half_space
-from ddscbf_gp.multifilter import (
+from ddscbf_gp.filters import (
+    FilterConfig,
     MultiBarrierFilter,
     cbf_terms,
     degree_warning,
     make_multi_filter,
     oracle_terms,
 )
+from ddscbf_gp.montecarlo import nominal_policy, rollout
 from ddscbf_gp.systems.obstacles import obstacles, start_states
 
 DOM = Box(low=(-2.0, -2.0, -1.5, -1.5), high=(3.0, 2.0, 1.5, 1.5))
@@ -211,7 +210,7 @@ def test_obstacles_experiment_summary_reports_per_barrier_outcomes():
     """The pinned TOML loads; a short CBF/SCBF run of it reports, per method, which barrier was hit first
     (the counts add up to the unsafe trajectories) and the per-constraint filter diagnostics."""
     from ddscbf_gp.experiments import PINNED, load_experiment
-    from ddscbf_gp.experiments.multi import run_multi_experiment
+    from ddscbf_gp.experiments.barriers import run_multi_experiment
 
     exp = load_experiment("obstacles").with_overrides(
         trajectories=12, horizon=3.0, methods=("cbf", "scbf"), noise_scale=4.0

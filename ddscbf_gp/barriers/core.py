@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ._checks import as_state, check_finite, check_shape
-from .box import Box
-from .errors import ConfigError, DomainError, NumericalError
+from .._checks import as_state, check_finite, check_shape
+from ..box import Box
+from ..errors import ConfigError, DomainError, NumericalError
 
 BarrierFn = Callable[[torch.Tensor], torch.Tensor]
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 
 
 def _log_meta(path: Path) -> dict:
@@ -45,10 +45,10 @@ def collect_log_command(
     out,
     json_path,
 ) -> None:
-    from .errors import ConfigError
-    from .logs import RolloutConfig, collect_rollouts, load_log
-    from .provenance import atomic_write_json, provenance
-    from .systems import load_system
+    from ..errors import ConfigError
+    from ..logs import RolloutConfig, collect_rollouts, load_log
+    from ..provenance import atomic_write_json, provenance
+    from ..systems import load_system
 
     sys_ = load_system(system, noise_scale=noise_scale)
     t0 = time.perf_counter()
@@ -115,12 +115,12 @@ def fit_log_command(
     noise_model,
     basis=None,
 ) -> None:
-    from .learned import learn
-    from .learners.sigma import DEFAULT_BASIS, data_reach
-    from .logs import LOG_FORMAT, load_log
-    from .margins import evaluate
-    from .provenance import atomic_write_json, provenance
-    from .systems import load_system
+    from ..learned import learn
+    from ..learners.sigma import DEFAULT_BASIS, data_reach
+    from ..logs import LOG_FORMAT, load_log
+    from ..margins import evaluate
+    from ..provenance import atomic_write_json, provenance
+    from ..systems import load_system
 
     data = Path(data)
     if not data.is_file():
