@@ -210,12 +210,8 @@ def learned_delta(model, margin=None, *, scope: str = "pointwise") -> DeltaFn:
             m = torch.zeros_like(mean)
         elif scope == "global":
             m = torch.full_like(mean, float(margin.global_value))
-        elif getattr(margin, "pointwise_override", False):  # e.g. the Σ-model margin (learners/sigma.py)
-            m = margin.pointwise(x).to(x.dtype)
-        elif margin.sd_coefficient == 0.0:
-            m = torch.full_like(mean, float(margin.offset))
-        else:  # m(x) = offset + coefficient·s(x), from the same prediction (one GP call per step)
-            m = margin.offset + margin.sd_coefficient * pred.sd.to(x.dtype)
+        else:  # the margin at x from the same prediction (one learner call per step)
+            m = margin.at(x, pred).to(x.dtype)
         return mean, m
 
     return fn

@@ -540,8 +540,6 @@ class SigmaDelta:
     ``weights(x)`` → ``w (B, E)`` (``½∇²h_kk`` on the diagonal, ``∇²h_kl`` off it).
     """
 
-    is_sigma_delta = True
-
     def __init__(self, sigma: SigmaModel, barrier):
         self.sigma, self.barrier, self.n = sigma, barrier, sigma.n
         self._cache: tuple | None = None

@@ -11,6 +11,7 @@ from torch import Tensor
 
 from ..box import Box
 from ..errors import ConfigError, ShapeError
+from ..learners.sigma import SigmaDelta
 from .core import Margin, MarginKind, as_points, as_vector, check_margin_options, resolve_beta
 from .heuristic import beta_margin, none_margin
 from .lederer import lederer_margin
@@ -67,7 +68,7 @@ def compute_margin(
 
     if kind is MarginKind.NONE:
         return none_margin(model, epsilon=epsilon)
-    if getattr(model, "is_sigma_delta", False):  # Δ̂_h of a Σ model: per-entry bounds (margins/sigma.py)
+    if isinstance(model, SigmaDelta):  # Δ̂_h of a Σ model: per-entry bounds (margins/sigma.py)
         m = sigma_margin(
             kind,
             model,

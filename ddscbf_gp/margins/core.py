@@ -70,6 +70,13 @@ class Margin:
         sd = self.model.predict(x).sd
         return (self.offset + self.sd_coefficient * sd).to(dt)
 
+    def at(self, x: Tensor, pred) -> Tensor:
+        """m(x) ``(B,)`` given the learner's prediction ``pred`` at ``x (B, n)`` (no second learner call):
+        ``offset + sd_coefficient · pred.sd``. Every margin type has it; the filters call it."""
+        if self.sd_coefficient == 0.0:
+            return torch.full_like(pred.mean, float(self.offset))
+        return self.offset + self.sd_coefficient * pred.sd
+
     def to_dict(self) -> dict:
         return {
             "kind": self.kind.value,

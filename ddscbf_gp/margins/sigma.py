@@ -29,9 +29,8 @@ __all__ = ["SigmaMargin", "sigma_margin"]
 class SigmaMargin:
     """m(x) for Δ̂_h of a Σ model: ``Σ_e |w_e(x)| (offset_e + coef_e s_e(x)) + ε`` (uniform) or ``β·sd(Δ̂_h) + ε``.
 
-    Duck-types :class:`ddscbf_gp.margins.Margin` (``kind``, ``global_value``, ``breakdown``,
-    ``heuristic``, ``pointwise``, ``to_dict``); ``pointwise_override`` tells the filter to call
-    :meth:`pointwise`.
+    Has the interface of :class:`ddscbf_gp.margins.Margin` (``kind``, ``global_value``, ``breakdown``,
+    ``heuristic``, ``pointwise``, ``at``, ``to_dict``).
     """
 
     kind: object
@@ -43,7 +42,6 @@ class SigmaMargin:
     coefs: tuple = ()
     beta: float | None = None
     epsilon: float = 0.0
-    pointwise_override: bool = True
     offset: float = 0.0
     sd_coefficient: float = float("nan")
 
@@ -59,6 +57,10 @@ class SigmaMargin:
             co = torch.tensor(self.coefs, dtype=torch.float64)
             m = (w.abs() * (off + co * sd)).sum(-1)
         return (m + self.epsilon).to(x.dtype if x.is_floating_point() else torch.float64)
+
+    def at(self, x: Tensor, pred) -> Tensor:
+        """m(x) ``(B,)`` at ``x (B, n)``: from the entries' prediction (cached by the model for this ``x``)."""
+        return self.pointwise(x)
 
     def to_dict(self) -> dict:
         return {
