@@ -255,12 +255,10 @@ def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
 def test_closed_form_mean_hessian_includes_the_basis():
     """The closed-form ∇²μ used for ψ̂ of degree-2 barriers (multi_sigma) equals autograd's with a quadratic
     basis (planted defect: leaving out the basis Hessian is off by ≈ 2, the θ² curvature of the truth)."""
-    from ddscbf_gp.filters.several import _rbf_mean_hessian
-
     X, y, se, _ = _quadratic_data(N=80)
     m = fit_gp(X, y, se, basis="quadratic", restarts=1)
     xq = torch.rand(4, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * 2 - 1
-    H = _rbf_mean_hessian(m, xq)
+    H = m.mean_hessian(xq)
     Ha = torch.stack(
         [torch.autograd.functional.hessian(lambda v: m.mean(v.unsqueeze(0)).sum(), xq[i]) for i in range(4)]
     )

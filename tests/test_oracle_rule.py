@@ -151,5 +151,7 @@ def test_existence_checks_and_allowed_places_pass():
     assert oracle_reads("verification/base.py", "def ok(s, x):\n    return s.oracle.b(x)\n") == []
     readme = (ROOT / "README.md").read_text()
     for (rel, func), _why in ALLOWED_FUNCTIONS.items():  # the README names every allowed reader
-        stem = Path(rel).parent.name if Path(rel).stem == "__init__" else Path(rel).stem  # a package: its name
+        stem = (
+            Path(rel).parent.name if Path(rel).stem == "__init__" else Path(rel).stem
+        )  # a package: its name
         assert f"{stem}.{func}" in readme or f"`{func}`" in readme, (rel, func)

@@ -45,7 +45,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
 
 from .._checks import Controller, checked
 from ..barriers import Barrier, BarrierSpec, psi_function
@@ -280,46 +279,6 @@ def _sparse_mean(model):
     return mean
 
 
-def _basis_hessian(post, n: int) -> Tensor:
-    """``∇²_z φ(z)ᵀw (n, n)`` of an explicit basis mean (constant: degree ≤ 2, features ordered as
-    :func:`~ddscbf_gp.learners.kernels.basis_features`: 1, c_i, then c_i c_j for i ≤ j)."""
-    H = torch.zeros(n, n, dtype=torch.float64)
-    if post.basis[0] < 2:
-        return H
-    w = post.basis_weights
-    k = 1 + n
-    for i in range(n):
-        for j in range(i, n):
-            if i == j:
-                H[i, i] = 2.0 * w[k]
-            else:
-                H[i, j] = H[j, i] = w[k]
-            k += 1
-    return H
-
-
-def _rbf_mean_hessian(gp, x):
-    """``∇²μ(x) (B, n, n)`` of an exact RBF GP's posterior mean in closed form, or None for other models.
-
-    ``μ(x) = y_off + y_scale (c + Σ_i α_i s² e^{−½|D^{½}(z − Z_i)|²})`` with ``z = (x − x_low)/x_width`` and
-    ``D = diag(ℓ⁻²)``: ``∇²_z k_i = k_i (D d_i d_iᵀ D − D)``, ``d_i = z − Z_i``, and ``∇²_x = W ∇²_z W``,
-    ``W = diag(1/x_width)``. One pass over the (B, N) kernel instead of n double-backward passes.
-    """
-    post = getattr(gp, "_post", None)
-    if post is None or getattr(post, "kind", None) != "rbf" or not hasattr(post, "alpha"):
-        return None
-    z = gp._to_z(x.to(torch.float64))
-    inv_l2 = post.lengthscale.to(z) ** -2  # (n,)
-    d = (z.unsqueeze(1) - post.Z.to(z).unsqueeze(0)) * inv_l2  # (B, N, n) = D d_i
-    k = post.outputscale * torch.exp(-0.5 * (d * d / inv_l2).sum(-1))  # (B, N)
-    ka = k * post.alpha.to(z)  # (B, N)
-    Hz = torch.einsum("bn,bni,bnj->bij", ka, d, d) - ka.sum(-1)[:, None, None] * torch.diag(inv_l2)
-    if getattr(post, "basis", None) is not None:
-        Hz = Hz + _basis_hessian(post, z.shape[1]).to(z)
-    w = 1.0 / gp.x_width.to(z)
-    return (gp.y_scale * Hz * w[:, None] * w[None, :]).to(x.dtype)
-
-
 #: States of X (uniform, fixed seed) on which :func:`_psi_hessian` decides once whether ∇²h is constant.
 CONSTANT_HESSIAN_PROBE = 64
 
@@ -356,7 +315,7 @@ def _psi_hessian(spec, f, model):
         for i, used in enumerate((w0 != 0).tolist()):
             gp = model.sigma.models[i]
             if used and gp is not None:
-                Hi = _rbf_mean_hessian(gp, x)
+                Hi = gp.mean_hessian(x)
                 if Hi is None:
                     return None
                 out = out + w0[i].to(out) * Hi

@@ -178,3 +178,33 @@ def robust_cholesky(A: Tensor, *, what: str) -> tuple[Tensor, float, int]:
         "matrix is not positive definite. Fix: enable learn_additional_noise=True, remove duplicate inputs, "
         "or check that the standard errors are not far below the target scale"
     )
+
+
+def rbf_mean_hessian(z: Tensor, Z: Tensor, alpha: Tensor, lengthscale: Tensor, outputscale: float) -> Tensor:
+    """``∇²_z (Σ_i α_i k(z, Z_i)) (B, n, n)`` of an RBF kernel mean at ``z (B, n)``, in closed form.
+
+    With ``D = diag(ℓ⁻²)`` and ``d_i = z − Z_i``: ``∇²_z k_i = k_i (D d_i d_iᵀ D − D)``; one pass over the
+    ``(B, N)`` kernel (instead of n double-backward passes). ``Z (N, n)``, ``alpha (N,)``, ``lengthscale (n,)``.
+    """
+    inv_l2 = lengthscale.to(z) ** -2  # (n,)
+    d = (z.unsqueeze(1) - Z.to(z).unsqueeze(0)) * inv_l2  # (B, N, n) = D d_i
+    k = outputscale * torch.exp(-0.5 * (d * d / inv_l2).sum(-1))  # (B, N)
+    ka = k * alpha.to(z)  # (B, N)
+    return torch.einsum("bn,bni,bnj->bij", ka, d, d) - ka.sum(-1)[:, None, None] * torch.diag(inv_l2)
+
+
+def basis_mean_hessian(weights: Tensor, degree: int, n: int) -> Tensor:
+    """``∇²_z φ(z)ᵀw (n, n)`` of an explicit basis mean (constant in z: degree ≤ 2), features ordered as
+    :func:`basis_features` (1, z_i, then z_i z_j for i ≤ j)."""
+    H = torch.zeros(n, n, dtype=torch.float64)
+    if degree < 2:
+        return H
+    k = 1 + n
+    for i in range(n):
+        for j in range(i, n):
+            if i == j:
+                H[i, i] = 2.0 * weights[k]
+            else:
+                H[i, j] = H[j, i] = weights[k]
+            k += 1
+    return H

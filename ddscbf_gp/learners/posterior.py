@@ -26,7 +26,14 @@ from .base import (
     load_dict,
     save_atomic,
 )
-from .kernels import basis_features, basis_name, kernel_matrix, robust_cholesky
+from .kernels import (
+    basis_features,
+    basis_mean_hessian,
+    basis_name,
+    kernel_matrix,
+    rbf_mean_hessian,
+    robust_cholesky,
+)
 
 __all__ = [
     "GPModel",
@@ -171,6 +178,10 @@ class _GPBase:
     """Shared normalisation, prediction and bookkeeping of the exact and sparse GP models."""
 
     is_sparse: bool = False
+
+    def mean_hessian(self, x: Tensor) -> Tensor | None:
+        """``∇²μ(x) (B, n, n)`` in closed form where the model has one (an exact RBF GP), else None (autograd)."""
+        return None
 
     @classmethod
     def _from_saved(cls, d: dict, post):
@@ -363,6 +374,22 @@ class GPModel(_GPBase):
         """The cached exact posterior in normalised space (read it, do not change it; e.g. the Lederer margin's
         ‖K̃⁻¹‖ and ‖α‖ in :mod:`ddscbf_gp.margins.lederer`)."""
         return self._post
+
+    def mean_hessian(self, x: Tensor) -> Tensor | None:
+        """``∇²μ(x) (B, n, n)`` of the posterior mean at ``x (B, n)`` in closed form (RBF kernel), else None.
+
+        ``μ(x) = y_off + y_scale (c + Σ_i α_i k(z, Z_i) + φ(z)ᵀw)`` with ``z = (x − x_low)/x_width``, so
+        ``∇²_x μ = y_scale W (∇²_z Σ_i α_i k_i + ∇²_z φᵀw) W``, ``W = diag(1/x_width)``.
+        """
+        post = self._post
+        if post.kind != "rbf":
+            return None
+        z = self._to_z(x.to(torch.float64))
+        Hz = rbf_mean_hessian(z, post.Z, post.alpha, post.lengthscale, post.outputscale)
+        if post.basis is not None:
+            Hz = Hz + basis_mean_hessian(post.basis_weights, post.basis[0], z.shape[1]).to(z)
+        w = 1.0 / self.x_width.to(z)
+        return (self.y_scale * Hz * w[:, None] * w[None, :]).to(x.dtype)
 
     def posterior_factors(self) -> dict:
         """The cached exact posterior, for single-state fast paths (``ddscbf_gp.shield``); tensors are copies.
