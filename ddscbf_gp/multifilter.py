@@ -20,15 +20,24 @@ i.e. ``a = L_fψ + Δ̂_ψ − m_ψ + α₂ψ``, ``c = L_gψ``. ∇ψ comes from
 Hessian-vector products of ψ along the columns of b; for the CBF Σ ≡ 0; for a learner Δ̂_ψ is a second
 model fitted on quadratic-variation estimates for the (known, learned) function ψ as a barrier.
 
-What is guaranteed and when. ``Aψ ≥ −α₂ψ`` makes ψ a stochastic "zeroing" barrier of the relaxed kind:
-in expectation ``d E ψ ≥ −α₂ E ψ dt`` on the region, and ψ ≥ 0 together with ``Ah ≥ L_f h + Δ_h`` gives
-``Ah ≥ −α₁h`` *where Δ̂_h − m_h ≤ Δ_h* (the margin covers the learning error). When ``∇h·b = 0`` (h's value
-carries no diffusion: e.g. a position barrier of a system whose noise enters only the velocities) h is
-C¹ along paths, ``dh = (L_f h) dt`` and the pathwise argument of Sarkar et al. applies: ψ ≥ 0 for all t
-implies ``ḣ ≥ −α₁ h + (Δ_h − Δ̂_h)``, hence h ≥ 0 pathwise when Δ_h = 0 there. When ``∇h·b ≠ 0``
-(noise in the positions, as in the ``obstacles`` experiment) only the expectation-level (relaxed,
-finite-horizon) statements hold; nothing pathwise is claimed, and safety rates are measured by Monte
-Carlo. Noise-free (b = 0), both conditions are the deterministic HOCBF and forward invariance of
+What is guaranteed and when. ``Aψ ≥ −α₂ψ`` is a stochastic *zeroing* condition on ψ (here ψ̂, the ψ the
+filter uses: ``ψ̂ = L_f h + Δ̂_h − m̄_h + α₁h``), and ψ̂ has its own diffusion ``∇ψ̂·b`` (it contains ``∇h·f``,
+which depends on the velocities), so ψ̂ ≥ 0 for all t has probability → 0 over long horizons even when
+``∇h·b = 0``; nothing almost-sure or pathwise is claimed (So, Clark and Fan, arXiv 2312.02430, show why almost-sure
+claims for stochastic zeroing conditions fail).
+What holds is a finite-horizon Kushner-type bound: where the true ``Aψ̂ ≥ −α₂ψ̂`` holds on a region D (the
+states where the QP is solved, i.e. no fallback, and the learned ``Δ̂_ψ − m_ψ`` is below the true
+``½tr(Σ∇²ψ̂)``), ``e^{α₂t}ψ̂(X_t)`` is a submartingale until X leaves D, and for ``λ_ψ ≥ sup_D ψ̂``
+
+    P[ψ̂(X_t) ≥ 0 for all t ∈ [0, T] (until X leaves D)] ≥ (ψ̂(x₀)/λ_ψ)·e^{−α₂T}.
+
+On that event, if ``∇h·b = 0`` (h's value carries no diffusion: e.g. a position barrier of a system whose
+noise enters only the velocities) h is C¹ along paths with ``dh = (L_f h + Δ_h) dt`` (``∇h·b ≡ 0`` does
+not make ``Δ_h = ½tr(bbᵀ∇²h)`` vanish), and if the margin covers Δ_h (``Δ̂_h − m̄_h ≤ Δ_h`` along the
+path), ``ψ̂ ≥ 0`` gives ``ḣ ≥ −α₁h``, hence h ≥ 0 on [0, T]. When ``∇h·b ≠ 0`` (noise in the positions, as
+in the ``obstacles`` experiment) the ψ̂-bound still holds but h ≥ 0 does not follow from it; safety rates
+are then measured by Monte Carlo. The bound is checked by ``verification/checks/degree2_bound.py``.
+Noise-free (b = 0), both conditions are the deterministic HOCBF and forward invariance of
 {h ≥ 0} ∩ {ψ ≥ 0} holds in continuous time (up to the Euler step).
 
 Fail-closed as in :mod:`ddscbf_gp.qp`: a state whose QP is not SOLVED gets the input in U that maximises
