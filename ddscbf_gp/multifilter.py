@@ -146,9 +146,11 @@ def oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
     def second(x, psi):
         with torch.enable_grad():
             xr = x.detach().clone().requires_grad_(True)
-            (gpsi,) = torch.autograd.grad(psi(xr).sum(), xr, create_graph=True)
-            b = oracle.b(x).detach()
+            (gpsi,) = torch.autograd.grad(psi(xr).sum(), xr, create_graph=True, allow_unused=True)
             total = _zeros(x)
+            if gpsi is None or not gpsi.requires_grad:  # ∇ψ constant in x (affine ψ): ∇²ψ = 0, no Itô term
+                return total, _zeros(x)
+            b = oracle.b(x).detach()
             for k in range(b.shape[2]):  # ½ Σ_k b_kᵀ ∇²ψ b_k by Hessian-vector products
                 v = b[:, :, k]
                 (hv,) = torch.autograd.grad((gpsi * v).sum(), xr, retain_graph=True, allow_unused=True)

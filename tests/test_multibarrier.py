@@ -20,6 +20,7 @@ from ddscbf_gp.multifilter import (
     make_multi_filter,
     oracle_terms,
 )
+from ddscbf_gp.systems import load_system
 from ddscbf_gp.systems.obstacles import obstacles, start_states
 
 DOM = Box(low=(-2.0, -2.0, -1.5, -1.5), high=(3.0, 2.0, 1.5, 1.5))
@@ -229,3 +230,59 @@ def test_obstacles_experiment_summary_reports_per_barrier_outcomes():
     assert (
         s["methods"]["cbf"]["safe_rate"] < 1.0
     )  # noise ×4 breaks some trajectories, so the counts are exercised
+
+
+def test_oracle_degree_two_affine_psi_half_space():
+    """A degree-2 ``half_space`` (the textbook HOCBF: ψ = ∇h·f + α₁h is affine in x, so ∇ψ is constant and
+    ∇²ψ = 0): the oracle SCBF builds its constraint (it used to raise "element 0 of tensors does not
+    require grad"), its Itô terms are exactly 0, so its constraint equals the CBF's, and noise-free it
+    keeps p ≥ 0 on every trajectory while the unfiltered nominal law crosses the wall."""
+    sysm = load_system("wall")
+    hs = half_space([-1.0], 0.0, n=2, coords=[0], name="hs", degree=2, alpha1=2.0, alpha2=5.0)
+    kw = dict(config=FilterConfig(qp="exact"), check_degree=False)
+    scbf = MultiBarrierFilter(sysm, sysm.nominal, [hs], [oracle_terms(sysm, hs)], name="scbf", **kw)
+    cbf = MultiBarrierFilter(sysm, sysm.nominal, [hs], [cbf_terms(hs)], name="cbf", **kw)
+    x = sysm.barrier.sample(50, torch.Generator().manual_seed(2))
+    a_s, c_s = scbf.constraints(x)
+    a_c, c_c = cbf.constraints(x)
+    assert torch.equal(a_s, a_c) and torch.equal(c_s, c_c)
+    psi = scbf.psi(hs, scbf.terms[0])
+    assert torch.equal(scbf.terms[0].second(x, psi)[0], torch.zeros(50, dtype=x.dtype))
+    x0 = torch.tensor([[0.5, 0.0], [1.0, -1.0], [2.0, 0.5]], dtype=torch.float64)
+    free = rollout(sysm, nominal_policy(sysm), x0, dt=0.01, horizon=5.0, seed=0, noise=False)
+    assert not free.safe.any()
+    res = rollout(sysm, scbf, x0, dt=0.01, horizon=5.0, seed=0, noise=False)
+    assert bool(res.safe.all()) and scbf.stats["fallback"] == 0
+
+
+def test_wall_oracle_terms_vanish_and_noise_free_hocbf_is_safe():
+    """Double integrator with a position wall (``ball([-1], 1, coords=[0], degree=2)``, noise on v only):
+    ∇h·b = 0, Δ_h = ½tr(bbᵀ∇²h) = 0 and ½tr(bbᵀ∇²ψ) = 0, so the oracle SCBF is the CBF; noise-free it keeps
+    h > 0 for 10 s from x₀ = (0.5, 0) against u_nom = −1 (which alone hits the wall)."""
+    sysm = load_system("wall")
+    spec = sysm.barriers[0]
+    scbf = make_multi_filter("scbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
+    cbf = make_multi_filter("cbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
+    x = sysm.barrier.sample(80, torch.Generator().manual_seed(4))
+    assert torch.allclose(scbf.constraints(x)[0], cbf.constraints(x)[0], rtol=0, atol=1e-12)
+    b = sysm.oracle.b(x)
+    assert float(torch.einsum("bn,bnd->bd", spec.grad(x), b).abs().max()) == 0.0
+    x0 = torch.tensor([[0.5, 0.0]], dtype=torch.float64).repeat(4, 1)
+    assert not rollout(sysm, nominal_policy(sysm), x0, dt=0.01, horizon=10.0, seed=0, noise=False).safe.any()
+    res = rollout(sysm, scbf, x0, dt=0.01, horizon=10.0, seed=0, noise=False)
+    assert bool(res.safe.all()) and float(res.min_h.min()) > 0
+
+
+@pytest.mark.statistical
+def test_wall_oracle_is_not_pathwise_safe_under_noise(stat_seed):
+    """The degree-2 guarantee is not pathwise: with ∇h·b = 0 and Δ_h = 0 the oracle SCBF on the wall at
+    s = 0.12 is safe on [0, 3 s] for only about half of K = 400 trajectories from x₀ = (0.5, 0) (measured
+    0.51 at K = 2 000, seed 1), because ψ = 2(p + 1)v + α₁h has the diffusion 2(p + 1)s and the active
+    constraint makes it an Ornstein–Uhlenbeck-like process around 0. Asserted: safe rate ≤ 0.75 and ≥ 0.25
+    (false failure: a Binomial(400, 0.51) outside [100, 300] is > 9 SDs away, probability < 1e-15)."""
+    sysm = load_system("wall")
+    scbf = make_multi_filter("scbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
+    x0 = torch.tensor([[0.5, 0.0]], dtype=torch.float64).repeat(400, 1)
+    res = rollout(sysm, scbf, x0, dt=0.01, horizon=3.0, seed=stat_seed)
+    assert 0.25 <= res.safe.mean() <= 0.75, res.safe.mean()
+    assert scbf.stats["fallback"] == 0

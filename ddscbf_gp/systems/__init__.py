@@ -17,6 +17,7 @@ from .benchmark import benchmark_nd
 from .obstacles import obstacles
 from .pendulum import pendulum
 from .polynomial import clf_nominal, polynomial
+from .wall import wall
 
 BUILTIN: dict[str, Callable[..., System]] = {
     "pendulum": pendulum,
@@ -25,6 +26,7 @@ BUILTIN: dict[str, Callable[..., System]] = {
     "benchmark4d": lambda noise_scale=1.0: benchmark_nd(4, noise_scale),
     "benchmark8d": lambda noise_scale=1.0: benchmark_nd(8, noise_scale),
     "obstacles": obstacles,
+    "wall": wall,
 }
 
 __all__ = [
@@ -40,6 +42,7 @@ __all__ = [
     "obstacles",
     "pendulum",
     "polynomial",
+    "wall",
 ]
 
 
