@@ -11,6 +11,7 @@ from ddscbf_gp.errors import ConfigError
 
 from .base import CheckFn, CheckResult, Context
 from .checks import (
+    degree2_bound,
     estimator_bias,
     estimator_l1,
     gp_coverage,
@@ -33,6 +34,7 @@ REGISTRY: dict[str, CheckFn] = {
     "sup_error_vs_sigma": sup_error_vs_sigma.sup_error_vs_sigma,
     "prob_bound_strict": prob_bound_strict.prob_bound_strict,
     "prob_bound_finite": prob_bound_finite.prob_bound_finite,
+    "degree2_bound": degree2_bound.degree2_bound,
 }
 
 
