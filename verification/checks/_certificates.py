@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ddscbf_gp.filters import FilterConfig, make_filter
-from ddscbf_gp.margins import compute_margin
+from ddscbf_gp.filters import FilterConfig, SafetyFilter, make_filter
 from ddscbf_gp.montecarlo import rollout
 from ddscbf_gp.stats import wilson
 
@@ -22,24 +21,39 @@ GATE_INFEASIBLE = (
 # included, where ∇h = 0 on the pendulum) makes the strict check inconclusive (a full run with a 1% tolerance judged the
 # pendulum's level 0.95, whose states start next to that maximiser, as a failure of the certificate) …
 GATE_FALLBACK = 0.01  # … and at most this share of the simulated steps may fall back, else the strict check is inconclusive
-CONTROLS = ("cbf", "ddscbf-gp without margin")
+PLANTED = "Δ̂ = Δ + c (planted learning error)"
+PLANTED_FACTOR = 2.0  # the planted c is twice the size at which the certificate's error-corrected form is ≤ 0
+CONTROLS = ("cbf", PLANTED)
+POSITIVE = "scbf"
+
+
+def planted_filter(system, nominal, config: FilterConfig, c: float) -> SafetyFilter:
+    """The filter of a learner whose Δ̂ over-estimates the true Δ by the constant ``c`` everywhere, margin 0:
+    a plausible learning error (verification may read the oracle). The true generator then only gives
+    ``Ah ≥ −αh − c`` (relaxed) or ``Ah ≥ ε − c`` (strict)."""
+    oracle, barrier = system.oracle, system.barrier
+
+    def fn(x):
+        return oracle.delta(x, barrier) + c, torch.zeros(x.shape[0], dtype=x.dtype)
+
+    return SafetyFilter(system, nominal, fn, config, name=PLANTED)
 
 
 def level_set_rates(
-    ctx: Context, config: FilterConfig, levels, K: int, horizon: float, check: str
+    ctx: Context, config: FilterConfig, levels, K: int, horizon: float, check: str, planted_c: float
 ) -> tuple[dict, object]:
     """Safe rates with Wilson intervals, fallbacks and box exits per level set ``h(x₀) = c·sup_C h`` for the
-    DDSCBF-GP filter and its negative controls (the plain CBF, Δ̂ ≡ 0 and no margin; the same GP without its
-    margin), on common random numbers: ``({filter: rows}, margin)``."""
+    DDSCBF-GP filter, the oracle SCBF (positive control) and the negative controls (the plain CBF, Δ̂ ≡ 0 and
+    no margin: a filter that ignores its model; the planted learning error Δ̂ = Δ + ``planted_c``), on
+    common random numbers: ``({filter: rows}, margin)``."""
     s = ctx.system
     _, gp, margin = fitted(ctx)
     nom = nominal(ctx)
     filters = {
         "ddscbf-gp": make_filter("ddscbf-gp", s, nom, config, model=gp, margin=margin),
+        POSITIVE: make_filter("scbf", s, nom, config),
         "cbf": make_filter("cbf", s, nom, config),
-        "ddscbf-gp without margin": make_filter(
-            "ddscbf-gp", s, nom, config, model=gp, margin=compute_margin("none", gp)
-        ),
+        PLANTED: planted_filter(s, nom, config, planted_c),
     }
     steps = int(round(horizon / ctx.experiment.dt))
     out = {name: [] for name in filters}
@@ -77,13 +91,18 @@ def run_settings(
     check: str,
     certificate,
     confidence: float,
+    planted_c: float,
     gate=None,
 ) -> dict:
-    """The certificate judged for the filter and its controls at the pinned noise and at ``DISCRIMINATING_NOISE``."""
+    """The certificate judged for the filter and its controls at the pinned noise and at ``DISCRIMINATING_NOISE``.
+
+    ``planted_c``: the constant over-estimate of the planted-learning-error control (sized by the caller from
+    the certificate's own slack). The oracle SCBF meets the theorem's hypothesis; if it falls below the
+    certificate the setting is inconclusive with that reason (``gate_reason``)."""
     out = {}
     for label, factor in (("pinned noise", 1.0), (f"noise ×{DISCRIMINATING_NOISE:g}", DISCRIMINATING_NOISE)):
         sub = ctx.with_noise(factor)
-        rows, margin = level_set_rates(sub, config, levels, K, horizon, check)
+        rows, margin = level_set_rates(sub, config, levels, K, horizon, check, planted_c)
         held = {name: judge(r, certificate, confidence) for name, r in rows.items()}
         res = {
             "noise_factor": factor,
@@ -98,7 +117,16 @@ def run_settings(
             "exits_via_box": {n: sum(r["exits_via_box"] for r in rs) for n, rs in rows.items()},
         }
         res["controls_fail"] = all(not held[c] for c in CONTROLS)
-        res["gate_reason"] = gate(sub, margin, rows["ddscbf-gp"]) if gate else ""
+        res["positive_control_passes"] = bool(held[POSITIVE])
+        res["planted_c"] = planted_c
+        why = [gate(sub, margin, rows["ddscbf-gp"])] if gate else []
+        if not held[POSITIVE]:
+            worst = res["worst"][POSITIVE]
+            why.append(
+                f"positive control failed: the oracle SCBF falls below the certificate (worst upper − certificate "
+                f"{worst:.3g}), so the certificate or its hypothesis does not hold in this setting"
+            )
+        res["gate_reason"] = "; ".join(w for w in why if w)
         res["conclusive"] = res["controls_fail"] and not res["gate_reason"]
         out[label] = res
     return out

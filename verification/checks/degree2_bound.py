@@ -26,8 +26,9 @@ theory does not say it fails; not a control).
 
 Settings: the double integrator with a wall (:func:`ddscbf_gp.systems.wall.wall` with ``WALL``, noise on
 v only, so ∇h·b = 0), all K paths from ``WALL_START`` for ``WALL_HORIZON``; and, when the context's system
-has degree-2 barriers (``obstacles``), each of them from the system's start distribution for
-``T = ln 3/α₂`` (``e^{−α₂T} = ⅓``; a longer horizon makes the bound vacuous). Inconclusive when a control
+has degree-2 barriers (``obstacles``), each of them from uniform states of C where the nominal input
+violates that barrier's constraint (from the system's own start region nothing reaches a disc within a
+non-vacuous horizon), for ``T = ln 3/α₂`` (``e^{−α₂T} = ⅓``; a longer horizon makes the bound vacuous). Inconclusive when a control
 holds, when the bound is below the upper confidence bound of 0 successes (vacuous), or when more than
 1 % of the steps of DDSCBF-GP or the oracle fall back (the condition is then not enforced).
 """
@@ -98,15 +99,36 @@ WALL_START = (1.0, 0.0)
 WALL_HORIZON = 1.5
 
 
-def _starts(label: str, system, K: int, gen: torch.Generator) -> tuple[torch.Tensor, float | None]:
-    """``(K, n)`` initial states and the horizon (None: ln 3/α₂ per barrier) of a setting."""
+def _starts(label: str, system, j: int, K: int, gen: torch.Generator) -> tuple[torch.Tensor, float | None]:
+    """``(K, n)`` initial states and the horizon (None: ln 3/α₂) of barrier ``j`` in a setting: the wall's
+    fixed start, else uniform states of C where the nominal input violates barrier j's oracle constraint
+    (the filter acts there, so a wrong Itô term matters within the short horizon) and ψ(x₀) > 0."""
     if label == "wall":
         return torch.tensor([WALL_START], dtype=torch.float64).repeat(K, 1), WALL_HORIZON
-    if system.name == "obstacles":
-        from ddscbf_gp.systems.obstacles import start_states
-
-        return start_states(K, gen), None
-    return system.barrier.sample(K, gen, h_min=1e-3 * system.barrier.sup()), None
+    spec = system.barriers[j]
+    probe = MultiBarrierFilter(
+        system,
+        system.nominal,
+        [spec],
+        [oracle_terms(system, spec)],
+        FilterConfig(qp="exact"),
+        name="probe",
+        check_degree=False,
+    )
+    kept, have = [], 0
+    for _ in range(200):
+        cand = system.barrier.sample(20_000, gen, h_min=1e-3 * system.barrier.sup())
+        a, c = probe.constraints(cand)
+        u = system.dynamics.inputs.clip(system.nominal(cand))
+        active = (a + (c @ u.unsqueeze(-1)).squeeze(-1))[:, 0] < 0
+        sel = cand[active & (_psi_values(probe, 0, cand) > 0)]
+        kept.append(sel)
+        have += sel.shape[0]
+        if have >= K:
+            return torch.cat(kept)[:K], None
+    raise RuntimeError(
+        f"degree2_bound: found fewer than {K} states of C where barrier {spec.name!r} is active"
+    )
 
 
 def _filters(system, j: int, learned, x0: torch.Tensor, T: float, qp: str) -> tuple[dict, dict]:
@@ -166,7 +188,7 @@ def _setting(label: str, system, learned, ctx: Context, K: int, dt: float, qp: s
     for j, spec in enumerate(system.barriers):
         if spec.degree != 2:
             continue
-        x0, T = _starts(label, system, K, ctx.generator("degree2_bound", _task(label, j)))
+        x0, T = _starts(label, system, j, K, ctx.generator("degree2_bound", _task(label, j)))
         T = T or math.log(3.0) / spec.alpha2
         filters, sizes = _filters(system, j, learned, x0, T, qp)
         b = system.oracle.b(grid)

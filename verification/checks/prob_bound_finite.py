@@ -10,11 +10,13 @@ is reported beside it with its own controls (there the certificate usually canno
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from ..base import CheckResult, Context
 from ._certificates import (
     DISCRIMINATING_NOISE,
     EXITS_NOTE,
+    PLANTED_FACTOR,
     control_list,
     kushner_finite,
     rate_curve,
@@ -31,6 +33,9 @@ def prob_bound_finite(ctx: Context) -> CheckResult:
     K = 500  # quick and full: at K = 200 the CBF control held on 1 seed of 20 (its shortfall is ~1.5 SE there)
     alpha, T = exp.filter.alpha, exp.horizon
     cfg = dataclasses.replace(exp.filter, mode="relaxed")
+    # with a constant over-estimate c, e^{αt}h is a submartingale only up to c(e^{αT} − 1)/α, so the certificate
+    # weakens to (h₀ − c(e^{αT} − 1)/α)/sup h·e^{−αT}: ≤ 0 at every level once c ≥ α·h₀/(e^{αT} − 1)
+    c_star = alpha * max(levels) * ctx.system.barrier.sup() / math.expm1(alpha * T)
     runs = run_settings(
         ctx,
         cfg,
@@ -40,6 +45,7 @@ def prob_bound_finite(ctx: Context) -> CheckResult:
         "prob_bound_finite",
         lambda r: kushner_finite(r["h0_over_sup"], alpha, T),
         CONFIDENCE,
+        PLANTED_FACTOR * c_star,
     )
     label = f"noise ×{DISCRIMINATING_NOISE:g}"
     primary = runs[label]

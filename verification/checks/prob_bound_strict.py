@@ -18,6 +18,7 @@ from ._certificates import (
     EXITS_NOTE,
     GATE_FALLBACK,
     GATE_INFEASIBLE,
+    PLANTED_FACTOR,
     control_list,
     rate_curve,
     run_settings,
@@ -62,6 +63,9 @@ def prob_bound_strict(ctx: Context) -> CheckResult:
         hyps[sub.tag or "pinned"] = gate.last
         return why
 
+    # with a constant over-estimate c the true generator gives only Ah ≥ ε − c, and the c-martingale form of
+    # the certificate weakens to (h₀ − (c − ε)T)/sup h: ≤ 0 at every level once c ≥ ε + h₀/T
+    c_star = eps + max(levels) * ctx.system.barrier.sup() / exp.horizon
     runs = run_settings(
         ctx,
         cfg,
@@ -71,6 +75,7 @@ def prob_bound_strict(ctx: Context) -> CheckResult:
         "prob_bound_strict",
         lambda r: r["h0_over_sup"],
         CONFIDENCE,
+        PLANTED_FACTOR * c_star,
         gate=recorded_gate,
     )
     label = f"noise ×{DISCRIMINATING_NOISE:g}"
