@@ -18,6 +18,7 @@ EXPECTED = [
     "sup_error_vs_sigma",
     "prob_bound_strict",
     "prob_bound_finite",
+    "degree2_bound",
 ]
 
 

@@ -40,12 +40,23 @@ def planted_filter(system, nominal, config: FilterConfig, c: float) -> SafetyFil
 
 
 def level_set_rates(
-    ctx: Context, config: FilterConfig, levels, K: int, horizon: float, check: str, planted_c: float
+    ctx: Context,
+    config: FilterConfig,
+    levels,
+    K: int,
+    horizon: float,
+    check: str,
+    planted_c: float,
+    top: float | None = None,
 ) -> tuple[dict, object]:
     """Safe rates with Wilson intervals, fallbacks and box exits per level set ``h(x₀) = c·sup_C h`` for the
     DDSCBF-GP filter, the oracle SCBF (positive control) and the negative controls (the plain CBF, Δ̂ ≡ 0 and
     no margin: a filter that ignores its model; the planted learning error Δ̂ = Δ + ``planted_c``), on
-    common random numbers: ``({filter: rows}, margin)``."""
+    common random numbers: ``({filter: rows}, margin)``.
+
+    ``top``: the band ``{0 < h < top}`` of Proposition 1 restricted to where its hypothesis holds: a path
+    then counts as safe when h stays > 0 until T or until h first reaches ``top`` (the exit of the band at
+    the top is a success of Kushner's argument; counted as ``reached_top``)."""
     s = ctx.system
     _, gp, margin = fitted(ctx)
     nom = nominal(ctx)
@@ -61,8 +72,19 @@ def level_set_rates(
         x0 = level_set_states(ctx, c, K, check, i)
         h0 = float((s.barrier.value(x0) / s.barrier.sup()).mean())
         for name, filt in filters.items():
-            res = rollout(s, filt, x0, dt=ctx.experiment.dt, horizon=horizon, seed=ctx.seed_for(check, i))
-            prop = wilson(int(res.safe.sum()), K)
+            res = rollout(
+                s,
+                filt,
+                x0,
+                dt=ctx.experiment.dt,
+                horizon=horizon,
+                seed=ctx.seed_for(check, i),
+                record=K if top is not None else 0,
+            )
+            safe, reached, fb = res.safe, None, int(res.fallbacks.sum())
+            if top is not None:
+                safe, reached, fb = band_safe(res, top, steps)
+            prop = wilson(int(safe.sum()), K)
             alive = np.where(np.isfinite(res.exit_time), np.round(res.exit_time / ctx.experiment.dt), steps)
             out[name].append(
                 {
@@ -72,14 +94,28 @@ def level_set_rates(
                     "safe_rate": prop.rate,
                     "ci95": [prop.lo, prop.hi],
                     "trajectories": K,
-                    "fallbacks": int(res.fallbacks.sum()),
+                    "fallbacks": fb,
                     "steps": int(alive.sum()),
-                    "fallback_share": float(res.fallbacks.sum() / max(alive.sum(), 1)),
+                    "fallback_share": float(fb / max(alive.sum(), 1)),
                     "trajectories_with_fallback": int((res.fallbacks > 0).sum()),
                     "exits_via_box": int(res.left_domain.sum()),
+                    **({} if reached is None else {"reached_top": int(reached.sum())}),
                 }
             )
     return out, margin
+
+
+def band_safe(res, top: float, steps: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per path ``(K,)``: no step with h ≤ 0 before the first step with h ≥ ``top`` — the event Kushner's
+    argument bounds on the band {0 < h < top}; exits through the box X are exits of the band, successes of
+    the argument, counted in ``exits_via_box`` — whether h reached ``top``, and the QP fallbacks before
+    the first visit of ``top`` (the steps where the band's condition was not enforced)."""
+    hp = res.h_paths  # (K, S+1), frozen after the exit
+    first_top = np.where((hp >= top).any(1), np.argmax(hp >= top, axis=1), steps + 1)
+    exit_step = np.where(np.isfinite(res.exit_time), np.round(res.exit_time / res.dt), steps + 1).astype(int)
+    bad_before = (exit_step < first_top) & ~res.left_domain  # left C through h ≤ 0 before reaching the top
+    in_band = np.arange(res.fallback_paths.shape[1])[None, :] < first_top[:, None]
+    return ~bad_before, first_top <= steps, int((res.fallback_paths & in_band).sum())
 
 
 def run_settings(
@@ -178,8 +214,15 @@ def strict_hypothesis(ctx: Context, margin_value: float, epsilon: float) -> dict
     lo, hi = dyn.inputs.tensors(grid)
     best = lf + torch.maximum(lg * lo, lg * hi).sum(-1) + gp.predict(grid).mean
     fails = best < margin_value + epsilon
+    oracle_fails = lf + torch.maximum(lg * lo, lg * hi).sum(-1) + s.oracle.delta(grid, s.barrier) < epsilon
     gnorm = grad.norm(dim=-1)
+    hv = s.barrier.value(grid)
+    either = fails | oracle_fails
     return {
+        # the largest band {0 < h < top} on whose grid points both the learned (σ + ε) and the oracle (ε)
+        # forms of the hypothesis hold: Proposition 1's argument applies there (checked on the grid only)
+        "band_top": float(hv[either].min()) if either.any() else float(s.barrier.sup()),
+        "fraction_infeasible_oracle": float(oracle_fails.double().mean()),
         "grid_points": int(grid.shape[0]),
         "fraction_infeasible": float(fails.double().mean()),
         "infeasible_at_argmax_h": bool(fails[-1]),

@@ -24,6 +24,7 @@ from ._certificates import (
 )
 
 CONFIDENCE = 0.999
+E_FLOOR = 0.25  # the horizon is cut where e^{−αT} falls below this
 VACUOUS = 0.05  # a certificate below this everywhere cannot be evidence: inconclusive
 
 
@@ -31,7 +32,10 @@ def prob_bound_finite(ctx: Context) -> CheckResult:
     exp = ctx.experiment
     levels = [0.5, 0.75, 0.95]
     K = 500  # quick and full: at K = 200 the CBF control held on 1 seed of 20 (its shortfall is ~1.5 SE there)
-    alpha, T = exp.filter.alpha, exp.horizon
+    alpha = exp.filter.alpha
+    # the horizon: the experiment's, shortened so that e^{−αT} ≥ E_FLOOR (polynomial: α = 1, T = 10 s gives
+    # e^{−10}, a vacuous certificate that any controller meets; the pendulum's 6.5 s is kept)
+    T = min(exp.horizon, math.log(1 / E_FLOOR) / alpha)
     cfg = dataclasses.replace(exp.filter, mode="relaxed")
     # with a constant over-estimate c, e^{αt}h is a submartingale only up to c(e^{αT} − 1)/α, so the certificate
     # weakens to (h₀ − c(e^{αT} − 1)/α)/sup h·e^{−αT}: ≤ 0 at every level once c ≥ α·h₀/(e^{αT} − 1)
@@ -74,6 +78,8 @@ def prob_bound_finite(ctx: Context) -> CheckResult:
             "levels": rows,
             "alpha": alpha,
             "horizon": T,
+            "experiment_horizon": exp.horizon,
+            "horizon_rule": f"min(experiment horizon, ln(1/{E_FLOOR:g})/α): longer horizons make the certificate vacuous",
             "trajectories": K,
             "largest_certificate": cert_max,
             "pinned_noise": {
