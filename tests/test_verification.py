@@ -123,31 +123,71 @@ def test_sup_error_mutation(quick_ctx):
 
 @pytest.mark.statistical
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["prob_bound_strict", "prob_bound_finite"])
 @pytest.mark.filterwarnings(
     "ignore::ddscbf_gp.errors.FitWarning"
 )  # a lost GP restart (seed 17) is reported, not fatal
-def test_certificate_mutation(quick_ctx, name):
-    """At noise ×10 on the pendulum the plain CBF (Δ̂ ≡ 0, no margin) falls below the certificate: its
-    shortfall (one-sided Wilson upper bound minus certificate at the worst level) at K = 500 was measured
-    at −0.051 to −0.081 over seeds 1, 2, 3, 5, 8, 13 (mean −0.066, SD 0.013), so the control holds with
-    probability ≈ Φ(−5) under a normal approximation (at K = 200 it was ≈ 1.5 SE and held on seed 8 of
-    20, which is why K = 500 now in quick mode too); the relaxed-mode
-    DDSCBF-GP meets the finite-time certificate (false failure ≤ 3e-3 if it holds: one-sided 99.9%
-    Wilson over 3 levels). DDSCBF-GP without its margin is reported, not asserted: its margin is
-    ~1e-4–1e-2 against Δ ~ 0.1, so that control does not fail and the finite-time check is honestly
-    inconclusive. The strict check is gated: Proposition 1's hypothesis fails at the maximiser of h
-    (∇h = 0, Δ̂ ≈ 0 < σ), so it must be inconclusive with that reason, whatever the rates."""
-    (res,) = run_checks([name], context=quick_ctx)
+def test_finite_certificate_conclusive(quick_ctx):
+    """At noise ×10 on the pendulum the finite-time Kushner certificate is conclusive and passes: DDSCBF-GP
+    and the oracle SCBF (positive control) meet it, the plain CBF (Δ̂ ≡ 0, margin 0: a filter that ignores
+    its model) and the planted learning error Δ̂ = Δ + c (c twice the size at which the error-corrected
+    certificate is ≤ 0) fall below it.
+
+    False failure: DDSCBF-GP and the SCBF each ≤ 1.5e-3 if the certificate holds (one-sided 99.9% Wilson
+    upper bounds over 3 levels). The CBF's shortfall (upper bound − certificate at the worst level, K = 500)
+    was measured at −0.051 to −0.096 over seeds 0, 1, 2, 3, 5, 8, 13 (SD ≈ 0.013), so it holds with
+    probability ≈ Φ(−4); the planted control's shortfall was −0.27 (seed 0), > 10 SDs. Total ≤ 4e-3."""
+    (res,) = run_checks(["prob_bound_finite"], context=quick_ctx)
     by = {c.name: c for c in res.negative_controls}
     assert not by["cbf (noise ×10)"].passed, _brief(res)
+    assert not by["Δ̂ = Δ + c (planted learning error) (noise ×10)"].passed, _brief(res)
+    run = res.details["runs"]["noise ×10"]
+    assert run["positive_control_passes"] and run["holds"]["scbf"], run["worst"]
+    assert res.passed and res.conclusive and res.verdict == "pass", _brief(res)
     assert "pinned_noise" in res.details and "exits_via_box" in res.details
-    if name == "prob_bound_strict":
-        assert res.verdict == "inconclusive" and "maximiser of h" in res.gate_reason, _brief(res)
-        return
-    assert res.passed, _brief(res)
-    if by["ddscbf-gp without margin (noise ×10)"].passed:
-        assert res.verdict == "inconclusive" and "ddscbf-gp without margin" in res.reason
+
+
+@pytest.mark.statistical
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::ddscbf_gp.errors.FitWarning")
+def test_strict_certificate_on_the_band_where_the_hypothesis_holds(quick_ctx):
+    """On all of C the pendulum's strict check stays gated (Proposition 1's hypothesis fails at the maximiser
+    of h, where ∇h = 0, and at ×10 also near the boundary on the line L_g h = 0); the certificate is then
+    judged on the band {0 < h < top} below the lowest failing grid point, at the largest noise of the scan
+    with a band ≥ 20% of sup h (×5: top ≈ 0.98 sup h). There DDSCBF-GP and the oracle SCBF meet h(x₀)/top and
+    the planted learning error falls far below it (measured −0.37 at the worst level, seed 0). The plain CBF
+    is within about one SE of the certificate at K = 500 (measured upper − certificate +0.027), so the
+    verdict may be inconclusive, never a fail. False failure ≤ 3e-3 (two one-sided 99.9% Wilson families
+    over 3 levels); the planted control holding needs a > 10 SD deviation."""
+    (res,) = run_checks(["prob_bound_strict"], context=quick_ctx)
+    assert "maximiser of h" in res.details["full_C"]["gate_reason"], res.details["full_C"]
+    assert res.details["verdict_from"] == "band", res.details["band"].get("why")
+    band = res.details["band"]["run"]
+    assert band["holds"]["ddscbf-gp"] and band["positive_control_passes"], band["worst"]
+    assert not band["holds"]["Δ̂ = Δ + c (planted learning error)"], band["worst"]
+    assert res.passed and res.verdict in ("pass", "inconclusive"), _brief(res)
+    if res.verdict == "inconclusive":
+        assert "cbf" in res.reason and not res.gate_reason, _brief(res)
+
+
+@pytest.mark.statistical
+def test_degree2_bound_on_the_wall(quick_ctx):
+    """The degree-2 bound P[ψ̂ ≥ 0 on [0, T]] ≥ (ψ̂(x₀)/λ)e^{−α₂T} on the double-integrator wall (the pendulum
+    has no degree-2 barrier, so only the wall runs): DDSCBF-GP and the oracle SCBF meet it and its h
+    consequence (no path reaches h ≤ 0 while ψ̂ ≥ 0), the planted Δ̂_ψ + c fails the bound (measured 0 of
+    1 000 successes against a bound 0.048) and the planted Δ̂_h + c_h breaks the implication (≈ 600 paths).
+
+    False failure ≤ 1e-3 per filter if the bound holds (one-sided Wilson at 99.95%, union over the ψ̂ and h
+    rates); a control holding would need ≥ 20 successes where 0 were measured, or 0 implication violations
+    where ~600 were (both > 10 SDs)."""
+    (res,) = run_checks(["degree2_bound"], context=quick_ctx)
+    (row,) = res.details["rows"]
+    assert row["setting"] == "wall" and row["no_diffusion_in_h"]
+    f = row["filters"]
+    for name in ("ddscbf-gp", "scbf"):
+        assert f[name]["holds"] and f[name]["h_holds"] and f[name]["implication_violations"] == 0, f[name]
+    assert f["Δ̂_h + c_h"]["implication_violations"] > 0
+    assert res.conclusive and res.verdict == "pass", _brief(res)
+    assert {c.name for c in res.negative_controls} == {"Δ̂_ψ + c (wall:wall)", "Δ̂_h + c_h (wall:wall)"}
 
 
 @pytest.mark.statistical
