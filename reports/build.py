@@ -86,6 +86,7 @@ COST = {
     "verify/sup_error_vs_sigma": 45,
     "verify/prob_bound_strict": 40,
     "verify/prob_bound_finite": 45,
+    "verify/degree2_bound": 15,
     "verify/gp_coverage": 25,
     "verify/sigma_coverage": 20,
     "pinned": 25,

@@ -64,6 +64,7 @@ CHECKS = (
     "sup_error_vs_sigma",
     "prob_bound_strict",
     "prob_bound_finite",
+    "degree2_bound",
 )
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -255,6 +255,20 @@ def _learned(ctx: Context, system, name: str):
     return fit_barrier_models(exp.with_overrides(**over), system, ["ddscbf-gp"])["ddscbf-gp"]
 
 
+def _curve(r: dict) -> Curve:
+    """Measured P[ψ̂ ≥ 0 on [0, T]] per filter (x = index in the order of the label) beside each one's bound."""
+    names = [n for n in FILTERS if n in r["filters"]]
+    return Curve(
+        name=f"degree2_bound.{r['setting']}.{r['barrier']}",
+        x=list(range(len(names))),
+        y=[r["filters"][n]["rate"] for n in names],
+        bound=[r["filters"][n]["bound"] for n in names],
+        xlabel="filter: " + ", ".join(f"{i} {n}" for i, n in enumerate(names)),
+        ylabel="P[ψ̂ ≥ 0 on [0, T]]",
+        bound_label="(E ψ̂₀/λ)·e^{−α₂T}",
+    )
+
+
 def _meets(f: dict, row: dict) -> bool:
     """The bound holds for filter ``f``; where ∇h·b ≡ 0 also its consequence for h (rate and implication)."""
     if not f["holds"]:
@@ -337,18 +351,7 @@ def degree2_bound(ctx: Context) -> CheckResult:
             "implication is deterministic given the hypothesis (exact on the Euler grid for convex h)",
             "not_claimed": "nothing almost-sure or pathwise (So, Clark & Fan, arXiv 2312.02430)",
         },
-        curves=tuple(
-            Curve(
-                name=f"degree2_bound.{r['setting']}.{r['barrier']}",
-                x=list(range(len(FILTERS))),
-                y=[r["filters"][n]["rate"] for n in FILTERS if n in r["filters"]],
-                bound=[r["filters"][n]["bound"] for n in FILTERS if n in r["filters"]],
-                xlabel="filter: " + ", ".join(n for n in FILTERS if n in r["filters"]),
-                ylabel="P[ψ̂ ≥ 0 on [0, T]]",
-                bound_label="(E ψ̂₀/λ)·e^{−α₂T}",
-            )
-            for r in rows
-        ),
+        curves=tuple(_curve(r) for r in rows),
         negative_controls=tuple(controls),
         gate_reason="; ".join(gates),
     )

@@ -1,10 +1,15 @@
 """Relaxed mode: safe rate on [0, T] against Kushner's finite-time certificate (h(x₀)/sup_C h)·e^{−αT}.
 
 A lower-bound certificate is met by any safe-enough controller, so the check is judged where the
-theory discriminates: at the noise scale ×10 (DESIGN.md §4's largest sweep scale), where the
-plain CBF can fall below the certificate. Negative controls, same states and Brownian paths: the
-plain CBF (Δ̂ ≡ 0, no margin) and DDSCBF-GP with its margin removed must fail. The pinned-noise run
-is reported beside it with its own controls (there the certificate usually cannot discriminate).
+theory discriminates: at the noise scale ×10 (DESIGN.md §4's largest sweep scale), where the plain CBF
+can fall below the certificate, over a horizon cut where e^{−αT} < ``E_FLOOR`` (beyond it the
+certificate is vacuous). Same states and Brownian paths for: DDSCBF-GP (the verdict); the oracle SCBF,
+a positive control (it meets the theorem's hypothesis, so it must pass, else the setting is
+inconclusive with that reason); and the negative controls, which must fail — the plain CBF (Δ̂ ≡ 0,
+margin 0: a filter that ignores its model) and a planted learning error Δ̂ = Δ + c (margin 0) with c
+twice the size at which the error-corrected certificate (h₀ − c(e^{αT} − 1)/α)/sup h·e^{−αT} is ≤ 0 at
+every level. (DDSCBF-GP without its margin is no control: with Δ̂ ≈ Δ the theory says it should pass.)
+The pinned-noise run is reported beside it with its own controls (there the CBF usually meets it).
 """
 
 from __future__ import annotations
