@@ -168,6 +168,7 @@ def prob_bound_strict(ctx: Context) -> CheckResult:
     band = _band(ctx, cfg, K, eps) if full["gate_reason"] else {"run": None, "why": "not needed"}
     use_band = bool(full["gate_reason"]) and band.get("run") is not None
     primary = band["run"] if use_band else full
+    ctrl_label = f"noise ×{band['run']['noise_factor']:g}, band" if use_band else label
     rows = primary["rows"]["ddscbf-gp"]
     return CheckResult(
         name="prob_bound_strict",
@@ -201,7 +202,11 @@ def prob_bound_strict(ctx: Context) -> CheckResult:
                 "gate_reason": runs["pinned noise"]["gate_reason"],
                 "label": "pinned noise: reported, not the verdict",
             },
-            "statistic_is": f"min over levels of (safe rate − h(x₀)/sup_C h) of DDSCBF-GP at {label}",
+            "statistic_is": (
+                f"min over levels of (safe rate − h(x₀)/top) of DDSCBF-GP on the band at noise ×{band['run']['noise_factor']:g}"
+                if use_band
+                else f"min over levels of (safe rate − h(x₀)/sup_C h) of DDSCBF-GP at {label}"
+            ),
             "pass_rule": f"no {100 * CONFIDENCE:g}% Wilson upper bound falls below h(x₀)/sup_C h",
             "exits_via_box": primary["exits_via_box"],
             "exits_note": EXITS_NOTE,
@@ -218,6 +223,6 @@ def prob_bound_strict(ctx: Context) -> CheckResult:
                 f"safe rate (strict mode, {label}{', band' if use_band else ''})",
             ),
         ),
-        negative_controls=control_list(primary, label),
+        negative_controls=control_list(primary, ctrl_label),
         gate_reason=primary["gate_reason"],
     )
