@@ -37,14 +37,9 @@ from ._certificates import (
 from ._common import fitted
 
 CONFIDENCE = 0.999
+BAND_LEVELS = (0.5, 0.75, 0.95)  # start levels as fractions of top
 MIN_BAND = 0.2  # a band {0 < h < top} thinner than this share of sup_C h is not tested (the gate stays)
-BAND_NOISE = (
-    DISCRIMINATING_NOISE,
-    8.0,
-    5.0,
-    3.0,
-    2.0,
-)  # the band is tested at the largest of these with a band
+BAND_NOISE = (DISCRIMINATING_NOISE, 5.0, 3.0, 2.0)  # the band is tested at the largest of these with a band
 
 
 def _band(ctx: Context, cfg, K: int, eps: float) -> dict:
@@ -73,7 +68,7 @@ def _band(ctx: Context, cfg, K: int, eps: float) -> dict:
             "band_top_over_sup": scanned,
             "why": "the hypothesis fails near h = 0 at every noise scanned",
         }
-    fr = [0.5, 0.75, 0.95]
+    fr = list(BAND_LEVELS)
     levels = [c * top / sup for c in fr]
     T = sub.experiment.horizon
     planted = PLANTED_FACTOR * (eps + max(fr) * top / T)
