@@ -102,7 +102,7 @@ class FilterConfig:
     margin_scope: str = "pointwise"  # or "global"
     R: tuple | None = None
     slack: str = (
-        "none"  # or "elastic": the always-feasible slack QP of the multi-barrier filter (multifilter.py)
+        "none"  # or "elastic": the always-feasible slack QP of the multi-barrier filter (filters/several.py)
     )
     slack_weight: float = 1e4  # ρ₁ of the elastic penalty ρ₁1ᵀs + ½|s|² (above the largest multiplier)
 
