@@ -249,14 +249,14 @@ def execute(
     """
     from .stages import init_worker, unit_task
 
-    t0 = time.perf_counter()
+    t0, t0_unix = time.perf_counter(), time.time()
     units = {f"{s['stage']}/{s['id']}": Unit(cache_dir, s) for s in specs}
-    payloads, log = {}, {"units": {}, "stages": {}}
+    payloads, log = {}, {"units": {}, "stages": {}, "stage_times": {}}
     pending = []
     for key, u in units.items():
         if not fresh and u.done():
             payloads[key] = u.load()
-            log["units"][key] = "cached"
+            log["units"][key] = {"status": "cached", **_unit_times(payloads[key])}
         else:
             pending.append(key)
     pending.sort(key=lambda k: -cost(units[k].spec))
@@ -281,10 +281,10 @@ def execute(
             s = units[key].stage
             if error is None:
                 payloads[key] = payload
-                log["units"][key] = f"computed in {payload['seconds']:.1f} s"
+                log["units"][key] = {"status": "computed", **_unit_times(payload, t0_unix)}
             else:
                 errors[key] = error
-                log["units"][key] = f"FAILED: {error}"
+                log["units"][key] = {"status": "failed", "error": error}
             left[s] -= 1
             prog.advance(tasks[s])
             prog.update(tasks[s], note=key.split("/", 1)[1])
@@ -294,9 +294,19 @@ def execute(
         def stage_summary(s):
             keys = [k for k, u in units.items() if u.stage == s]
             done = [k for k in keys if k in payloads]
-            computed = [k for k in done if not log["units"][k] == "cached"]
+            computed = [k for k in done if log["units"][k]["status"] == "computed"]
             comp = sum(payloads[k]["seconds"] for k in computed)
             wall = time.perf_counter() - start[s] if computed else 0.0
+            log["stage_times"][s] = {
+                "units": len(keys),
+                "computed": len(computed),
+                "cached": len(done) - len(computed),
+                "failed": sum(k in errors for k in keys),
+                "compute_seconds": comp,  # the sum of its computed units' wall times
+                "cpu_seconds": sum(payloads[k].get("cpu_seconds", 0.0) for k in computed),
+                "wall_seconds": wall,  # from the build's start to the stage's last unit
+                "cached_compute_seconds": sum(payloads[k]["seconds"] for k in done if k not in computed),
+            }
             line = (
                 f"{s}: {len(keys)} units, {len(keys) - len(computed) - len([k for k in keys if k in errors])} cached, "
                 f"{len(computed)} computed ({comp:.1f} s of compute, {wall:.1f} s wall)"
@@ -331,7 +341,57 @@ def execute(
                     finished(pending[i], res.get("payload"), res.get("error"))
     log["compute_wall_seconds"] = time.perf_counter() - t0
     log["errors"] = errors
+    log["critical_path"] = critical_path(log["units"], jobs=max(1, jobs))
     return payloads, log
+
+
+def _unit_times(payload: dict, t0_unix: float | None = None) -> dict:
+    """A unit's times for build.json: wall and CPU seconds as measured when it was computed, its worker and,
+    for a unit computed by this build, its start and end in seconds after the build began."""
+    out = {
+        "wall_seconds": payload.get("seconds"),
+        "cpu_seconds": payload.get("cpu_seconds"),
+        "worker": payload.get("worker"),
+    }
+    if t0_unix is not None and payload.get("started") is not None:
+        out["start"] = payload["started"] - t0_unix
+        out["end"] = out["start"] + payload["seconds"]
+    return out
+
+
+def critical_path(units: dict, *, jobs: int) -> dict:
+    """What bounds this build's wall time, from the build log's units (``{"stage/id": {...}}``).
+
+    ``chain``: the units computed in this build on the worker that finished last, in order (the path that
+    ended the compute phase: with units started longest-first, the wall time is this chain plus its idle gaps).
+    ``longest_unit``: the unit with the largest wall time (cached ones by their recorded time), and
+    ``lower_bound_seconds`` = max(that time, total compute / workers): no schedule on ``jobs`` workers of
+    these units (at their recorded times) finishes faster; ``startup_seconds``: the wait before the first
+    computed unit began. A fully cached build has an empty chain.
+    """
+    timed = {k: u for k, u in units.items() if u.get("wall_seconds") is not None}
+    total = sum(u["wall_seconds"] for u in timed.values())
+    longest = max(timed, key=lambda k: timed[k]["wall_seconds"], default=None)
+    run = {k: u for k, u in timed.items() if u["status"] == "computed" and "end" in u}
+    chain: list[str] = []
+    if run:
+        last = max(run, key=lambda k: run[k]["end"])
+        chain = sorted(
+            (k for k, u in run.items() if u["worker"] == run[last]["worker"]), key=lambda k: run[k]["start"]
+        )
+    return {
+        "jobs": jobs,
+        "chain": chain,
+        "chain_compute_seconds": sum(run[k]["wall_seconds"] for k in chain),
+        "chain_end_seconds": run[chain[-1]]["end"] if chain else 0.0,
+        "longest_unit": longest,
+        "longest_unit_seconds": timed[longest]["wall_seconds"] if longest else 0.0,
+        "total_compute_seconds": total,
+        "total_cpu_seconds": sum(u.get("cpu_seconds") or 0.0 for u in timed.values()),
+        "lower_bound_seconds": max(timed[longest]["wall_seconds"] if longest else 0.0, total / max(jobs, 1)),
+        # the time before the first computed unit started (the worker processes' start, imports, the plan)
+        "startup_seconds": min((u["start"] for u in run.values()), default=0.0),
+    }
 
 
 # -- outputs --------------------------------------------------------------------------------------

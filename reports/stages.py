@@ -24,6 +24,8 @@ import torch
 
 from .cache import Unit
 
+#: payload keys that are measurements of the run, not results (they differ between equal runs)
+TIMING_KEYS = ("seconds", "cpu_seconds", "started", "worker", "torch_threads")
 LEARNING_POINTS = 400  # validation points of Fig. 1/2 (the paper's "red dots")
 PORTRAIT_TRAJECTORIES = 8  # trajectories per panel of Fig. 3
 
@@ -316,14 +318,20 @@ def unit_task(spec: dict, cache_dir: str) -> dict:
 
 def run_unit(spec: dict, cache_dir: str) -> dict:
     """Compute one unit and write its cache entry (arrays and recording first, the JSON last)."""
+    import os
+    import socket
+
     unit = Unit(cache_dir, spec)
-    t = time.perf_counter()
+    started, t, c = time.time(), time.perf_counter(), time.process_time()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         warnings.filterwarnings("ignore", category=DeprecationWarning)
         payload, arrays = COMPUTE[spec["stage"]](spec, unit)
     msgs = sorted({f"{w.category.__name__}: {w.message}" for w in caught})
     payload["warnings"] = msgs[:20]
-    payload["seconds"] = time.perf_counter() - t
+    payload["seconds"] = time.perf_counter() - t  # wall
+    payload["cpu_seconds"] = time.process_time() - c  # this worker process's CPU time (all its threads)
+    payload["started"] = started  # Unix time: build.json places the unit on its worker's timeline
+    payload["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     payload["torch_threads"] = torch.get_num_threads()
     return unit.save(payload, arrays)

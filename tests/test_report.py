@@ -155,6 +155,17 @@ def test_build_log_records_its_wall_time_and_the_dask_path(report):
     """The build's time is a measurement in build.json (never a timed assertion: machines are shared)."""
     log = json.loads((report["out"] / "build.json").read_text())
     assert log["wall_seconds"] > 0 and log["jobs"] >= 1 and not log["errors"]
+    # per unit: wall and CPU seconds and its place on its worker's timeline; per stage: totals; the critical path
+    for key, u in log["units"].items():
+        assert u["status"] == "computed" and u["wall_seconds"] > 0 and u["cpu_seconds"] > 0, (key, u)
+        assert 0 <= u["start"] <= u["end"] <= log["wall_seconds"] and u["worker"], (key, u)
+    assert set(log["stage_times"]) == {k.split("/")[0] for k in log["units"]}
+    for st in log["stage_times"].values():
+        assert st["computed"] == st["units"] and st["compute_seconds"] > 0 and st["cpu_seconds"] > 0
+    cp = log["critical_path"]
+    assert cp["chain"] and set(cp["chain"]) <= set(log["units"])
+    assert cp["lower_bound_seconds"] >= cp["longest_unit_seconds"] > 0
+    assert cp["total_compute_seconds"] == pytest.approx(sum(u["wall_seconds"] for u in log["units"].values()))
 
 
 def test_every_section_in_order(report):
@@ -252,7 +263,8 @@ def test_second_build_reuses_the_cache(report):
     results = {p.name: p.read_bytes() for p in (out / "results").glob("*.json")}
     seconds = build(out)
     log = json.loads((out / "build.json").read_text())
-    assert set(log["units"].values()) == {"cached"}, log["units"]
+    assert {u["status"] for u in log["units"].values()} == {"cached"}, log["units"]
+    assert log["critical_path"]["chain"] == [] and log["critical_path"]["longest_unit"] in log["units"]
     assert seconds > 0  # its time is in build.json, not asserted (a shared machine is noisy)
     assert (out / "report.html").read_text() == report["html"]
     assert (out / "report.md").read_text() == report["md"]

@@ -261,6 +261,7 @@ def test_real_multiprocess_cluster_gives_the_local_cluster_results(tmp_path):
 @pytest.mark.slow
 def test_report_units_on_dask_equal_the_serial_run(tmp_path):
     from reports.build import execute, plan
+    from reports.stages import TIMING_KEYS
 
     specs = [
         s
@@ -275,7 +276,7 @@ def test_report_units_on_dask_equal_the_serial_run(tmp_path):
     assert not log["errors"]
 
     def strip(p):
-        return {k: v for k, v in p.items() if k not in ("seconds", "torch_threads")} | {
+        return {k: v for k, v in p.items() if k not in TIMING_KEYS} | {
             "check": {k: v for k, v in p["check"].items() if k != "seconds"}
         }
 
