@@ -34,12 +34,14 @@ report: setup
 record: setup
 	$(BIN)/python -m reports.build --only record
 
-# The data-efficiency study: a resumable Dask sweep (STUDY=quick for the reduced grid; SCHEDULER=tcp://host:8786
-# or WORKERS=N to choose the cluster), then the report, which reads reports/out/study.
+# The long studies: the data-efficiency study, a resumable Dask sweep (STUDY=quick for the reduced grid;
+# SCHEDULER=tcp://host:8786 or WORKERS=N to choose the cluster), then the report with --study: it also computes the
+# long report units (10⁶-transition logs, the K = 5000 margin price; cached, so resumable) and reads
+# reports/out/study. A plain `make report` reads all of these when present and builds reduced versions otherwise.
 STUDY_FILE = reports/sweeps/data-efficiency$(if $(filter quick,$(STUDY)),-quick,).toml
 study: setup
 	$(BIN)/ddscbf-gp sweep $(STUDY_FILE) --out reports/out/study --resume $(if $(SCHEDULER),--scheduler $(SCHEDULER),) $(if $(WORKERS),--workers $(WORKERS),)
-	$(BIN)/python -m reports.build $(if $(REPORT_SIZE),--size $(REPORT_SIZE),)
+	$(BIN)/python -m reports.build --study $(if $(REPORT_SIZE),--size $(REPORT_SIZE),)
 
 bench: setup
 	$(BIN)/python -m reports.bench

@@ -27,7 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from .cache import Unit, code_version
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("pinned", "sweep", "estimators", "verify", "obstacles", "logs")
+STAGES = ("pinned", "sweep", "estimators", "verify", "obstacles", "logs", "efficiency")
 ONLY = (*STAGES, "record", "report")
 NEEDS = {"record": ("pinned", "verify", "obstacles"), "report": STAGES}
 SEED = 0
@@ -49,7 +49,7 @@ SIZES = {
         # issue asks; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
         "logs": (
             ("pendulum", 10.0, "rollouts", (10_000,), ("sigma", "delta")),
-            ("pendulum", 10.0, "rollouts", (1_000, 100_000, 1_000_000), ("sigma",)),
+            ("pendulum", 10.0, "rollouts", (1_000, 100_000), ("sigma",)),
             ("pendulum", 10.0, "algorithm1", (10_000,), ("sigma", "delta")),
             ("pendulum", 10.0, "algorithm1", (1_000, 100_000), ("delta",)),
             ("pendulum", 1.0, "rollouts", (10_000,), ("sigma",)),
@@ -63,9 +63,16 @@ SIZES = {
             ),  # ×1: CBF ≈ SCBF, coverage in sigma_coverage
         ),
         # (system, noise scale, trajectories, DDSCBF-GP margins) of the margin-price units: the oracle with the
-        # Cramér–Rao margin and, on the same K states, DDSCBF-GP from 10⁴ logs (K = 5000: ±0.4 pp intervals)
-        "logs_price": (("pendulum", 10.0, 5000, ("beta",)), ("polynomial", 10.0, 1000, ())),
+        # Cramér–Rao margin and, on the same K states, DDSCBF-GP from 10⁴ logs
+        "logs_price": (("pendulum", 10.0, 1000, ("beta",)), ("polynomial", 10.0, 1000, ())),
         "logs_trajectories": 1000,
+        # the long variants (`make study`, see STUDY_NOTE): the 10⁶-transition logs unit, and the pendulum's
+        # margin price at K = 5000 (±0.4 pp intervals) in place of the report's K = 1000
+        # the reduced data-efficiency sweep of the report (its tasks are units of the `efficiency` stage), and
+        # overrides of it (none at full size)
+        "efficiency": ("data-efficiency-report.toml", {}),
+        "study_logs": (("pendulum", 10.0, "rollouts", (1_000_000,), ("sigma",)),),
+        "study_logs_price": (("pendulum", 10.0, 5000, ("beta",)),),
     },
     "quick": {
         "trajectories": 100,
@@ -78,8 +85,17 @@ SIZES = {
         ),
         "logs_price": (("pendulum", 10.0, 100, ("beta",)),),
         "logs_trajectories": 100,
+        "efficiency": ("data-efficiency-report.toml", {"trajectories": 50, "cases": 2, "replicates": 2}),
+        "study_logs": (),
+        "study_logs_price": (("pendulum", 10.0, 200, ("beta",)),),
     },
 }
+#: what `make study` adds to the report (the long variants of plan(size, study=True); read when present)
+STUDY_NOTE = (
+    "the 10⁶-transition logs unit and the pendulum's margin price at K = 5000 are long variants computed by "
+    "`make study` (python -m reports.build --study, resumable); a plain build uses them when they are in the cache "
+    "and otherwise its own reduced units (no 10⁶ row; the margin price at K = 1000)"
+)
 LOGS_FIGURE = ("pendulum", 10.0, "rollouts", 10_000, "sigma")  # the unit whose fit the logs figure shows
 # Rough compute seconds per unit (one thread, full size): the longest are started first.
 COST = {
@@ -94,6 +110,7 @@ COST = {
     "verify": 10,
     "obstacles": 150,
     "logs": 15,
+    "efficiency": 6,
 }
 
 console = Console(stderr=True, highlight=False)
@@ -102,8 +119,11 @@ console = Console(stderr=True, highlight=False)
 # -- the plan -------------------------------------------------------------------------------------
 
 
-def plan(size: str) -> list[dict]:
-    """The units of a report of this size (specs: JSON-able, hashed into the cache keys)."""
+def plan(size: str, *, study: bool = False) -> list[dict]:
+    """The units of a report of this size (specs: JSON-able, hashed into the cache keys).
+
+    ``study``: only the long variants of ``make study`` (:data:`STUDY_NOTE`) instead, each marked
+    ``"study": True``; a variant has the id of the report unit it replaces, or a new id."""
     from ddscbf_gp.experiments import PINNED, load_experiment
     from verification import REGISTRY
 
@@ -155,22 +175,52 @@ def plan(size: str) -> list[dict]:
     for name in VERIFY:
         for check in REGISTRY:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
-    K = sz["logs_trajectories"]
-    for system, ns in sorted({row[:2] for row in sz["logs"]}, key=lambda r: (r[0], -r[1])):
-        logs_units.append(
-            {
-                "stage": "logs",
-                "id": f"{system}-x{ns:g}-baselines",
-                "part": "baselines",
-                "system": system,
-                "noise_scale": ns,
-                "target": "sigma",
-            }
+    specs += efficiency_units(size)
+    if study:
+        specs.clear()
+        logs_units = [
+            {**u, "study": True}
+            for u in _logs_units(sz["study_logs"], sz["study_logs_price"], baselines=False)
+        ]
+    else:
+        logs_units += _logs_units(sz["logs"], sz["logs_price"], baselines=True)
+    from .logs_stage import logs_experiment
+
+    for u in logs_units:
+        u = {"trajectories": sz["logs_trajectories"], **u}
+        exp = logs_experiment(
+            noise_scale=u["noise_scale"],
+            source=u.get("source", "rollouts"),
+            transitions=u.get("transitions", 10_000),
+            target=u["target"],
+            trajectories=u["trajectories"],
+            system=u["system"],
         )
-    for system, ns, source, sizes, targets in sz["logs"]:
+        specs.append({**u, "size": size, "experiment": exp.name, "config": exp.to_dict()})
+    return specs
+
+
+def _logs_units(rows, price_rows, *, baselines: bool) -> list[dict]:
+    """Specs (before :func:`plan` adds the config) of the logs stage: one ``baselines`` unit per (system, noise)
+    of ``rows`` (if ``baselines``, which also adds the second-barrier unit), one ``learned`` unit per (system,
+    noise, source, M, target) of ``rows``, one ``margin-price`` unit per row of ``price_rows``."""
+    units: list[dict] = []
+    if baselines:
+        for system, ns in sorted({row[:2] for row in rows}, key=lambda r: (r[0], -r[1])):
+            units.append(
+                {
+                    "stage": "logs",
+                    "id": f"{system}-x{ns:g}-baselines",
+                    "part": "baselines",
+                    "system": system,
+                    "noise_scale": ns,
+                    "target": "sigma",
+                }
+            )
+    for system, ns, source, sizes, targets in rows:
         for M in sizes:
             for target in targets:
-                logs_units.append(
+                units.append(
                     {
                         "stage": "logs",
                         "id": f"{system}-x{ns:g}-{source}-{M}-{target}",
@@ -183,8 +233,8 @@ def plan(size: str) -> list[dict]:
                         "figure": (system, ns, source, M, target) == LOGS_FIGURE,
                     }
                 )
-    for system, ns, k_price, learned in sz["logs_price"]:
-        logs_units.append(
+    for system, ns, k_price, learned in price_rows:
+        units.append(
             {
                 "stage": "logs",
                 "id": f"{system}-x{ns:g}-margin-price",
@@ -197,30 +247,76 @@ def plan(size: str) -> list[dict]:
                 "learned": list(learned),
             }
         )
-    logs_units.append(
-        {
-            "stage": "logs",
-            "id": "pendulum-second-barrier",
-            "part": "second-barrier",
-            "system": "pendulum",
-            "noise_scale": 10.0,
-            "target": "sigma",
-        }
-    )
-    from .logs_stage import logs_experiment
-
-    for u in logs_units:
-        u = {"trajectories": K, **u}
-        exp = logs_experiment(
-            noise_scale=u["noise_scale"],
-            source=u.get("source", "rollouts"),
-            transitions=u.get("transitions", 10_000),
-            target=u["target"],
-            trajectories=u["trajectories"],
-            system=u["system"],
+    if baselines:
+        units.append(
+            {
+                "stage": "logs",
+                "id": "pendulum-second-barrier",
+                "part": "second-barrier",
+                "system": "pendulum",
+                "noise_scale": 10.0,
+                "target": "sigma",
+            }
         )
-        specs.append({**u, "size": size, "experiment": exp.name, "config": exp.to_dict()})
-    return specs
+    return units
+
+
+def efficiency_units(size: str) -> list[dict]:
+    """The tasks of the report's reduced data-efficiency sweep (``SIZES[size]["efficiency"]``) as units of the
+    ``efficiency`` stage: each runs :func:`ddscbf_gp.sweeps.run_task` and returns the sweep's result payload, so
+    the section summarises them exactly as it summarises a ``make study`` folder."""
+    from ddscbf_gp.sweeps import expand, load_sweep
+
+    name, over = SIZES[size]["efficiency"]
+    sweep = load_sweep(HERE / "sweeps" / name)
+    if over:
+        import dataclasses
+
+        sweep = dataclasses.replace(
+            sweep,
+            overrides={
+                **sweep.overrides,
+                **({"trajectories": over["trajectories"]} if "trajectories" in over else {}),
+            },
+            cases=sweep.cases[: over.get("cases", len(sweep.cases))],
+            replicates=over.get("replicates", sweep.replicates),
+        )
+    units = []
+    for task in expand(sweep):
+        cfg = task["config"]
+        units.append(
+            {
+                "stage": "efficiency",
+                "id": f"{task['experiment']}-N{cfg['data']['points']}-n{cfg['data']['draws']}-r{task['replicate']}",
+                "experiment": task["experiment"],
+                "size": size,
+                "sweep": sweep.name,
+                "task": {k: task[k] for k in ("experiment", "point", "replicate", "keep", "threads")},
+                "config": cfg,
+            }
+        )
+    return units
+
+
+def with_study(specs: list[dict], long: list[dict], cache_dir: Path, *, compute: bool) -> tuple[list, dict]:
+    """The report's units with the long variants of ``make study`` in place: each variant of ``long`` replaces
+    the report unit of its stage and id (or joins the plan) when ``compute`` or when it is already in the cache,
+    so a plain build reads what ``make study`` computed and otherwise keeps its own reduced unit.
+
+    Returns ``(specs, {"stage/id": True if the variant is used, False if the reduced unit stands})``."""
+    out = list(specs)
+    index = {f"{s['stage']}/{s['id']}": i for i, s in enumerate(out)}
+    used = {}
+    for spec in long:
+        key = f"{spec['stage']}/{spec['id']}"
+        used[key] = compute or Unit(cache_dir, spec).done()
+        if not used[key]:
+            continue
+        if key in index:
+            out[index[key]] = spec
+        else:
+            out.append(spec)
+    return out, used
 
 
 def cost(spec: dict) -> float:
@@ -497,11 +593,24 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)
     study_dir = cache_dir.parent / "study"
     study: dict = {"folder": str(study_dir)}
-    if (study_dir / "sweep.json").is_file():
-        from . import study as study_mod
+    from . import study as study_mod
 
+    results = study_mod.load(study_dir) if (study_dir / "sweep.json").is_file() else []
+    reduced = [payloads[k] for k in payloads if k.startswith("efficiency/")]
+    if not results and reduced:  # no `make study` results: the report's own reduced sweep
+        first_spec = next(s for s in specs if s["stage"] == "efficiency")
+        study.update(
+            {
+                "name": first_spec["sweep"],
+                "reduced": True,
+                "tasks": sum(s["stage"] == "efficiency" for s in specs),
+                "results": len(reduced),
+                "code": code_version(),
+                "summary": study_mod.summarise(reduced),
+            }
+        )
+    elif results:
         manifest = json.loads((study_dir / "sweep.json").read_text())
-        results = study_mod.load(study_dir)
         study.update(
             {
                 "name": manifest["sweep"]["name"],
@@ -544,11 +653,15 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     }
 
 
-def render(out: Path, specs: list[dict], payloads: dict, cache_dir: Path, size: str) -> dict:
+def render(
+    out: Path, specs: list[dict], payloads: dict, cache_dir: Path, size: str, study_used: dict | None = None
+) -> dict:
     from .render import Report, write
 
     t = time.perf_counter()
-    rep = Report(report_data(specs, payloads, cache_dir, size)).build()
+    data = report_data(specs, payloads, cache_dir, size)
+    data["study_units"] = dict(study_used or {})
+    rep = Report(data).build()
     for name, png in rep.figures.items():
         write_if_changed(out / "figures" / f"{name}.png", png)
     meta = {
@@ -575,6 +688,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--out", type=Path, default=HERE / "out")
     ap.add_argument(
+        "--study",
+        action="store_true",
+        help="also compute the long variants of `make study` (the 10⁶-transition logs unit, the K = 5000 margin price)",
+    )
+    ap.add_argument(
         "--jobs",
         type=int,
         default=os.cpu_count() or 1,
@@ -587,7 +705,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     out = args.out.resolve()
     cache_dir = out / "cache"
-    specs = plan(args.size)
+    specs, study_used = with_study(
+        plan(args.size), plan(args.size, study=True), cache_dir, compute=args.study
+    )
     stages = NEEDS.get(args.only, (args.only,))
     specs = [s for s in specs if s["stage"] in stages]
     console.print(
@@ -615,7 +735,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only == "report" or args.only in STAGES:
         write_results(out, specs, payloads, args.size)
     if args.only == "report":
-        info = render(out, specs, payloads, cache_dir, args.size)
+        info = render(out, specs, payloads, cache_dir, args.size, study_used)
         log["stages"]["render"] = (
             f"render: {info['figures']} figures, report.html {info['html_bytes'] / 1e6:.1f} MB in {info['seconds']:.1f} s"
         )
@@ -624,6 +744,7 @@ def main(argv: list[str] | None = None) -> int:
         {
             "size": args.size,
             "only": args.only,
+            "study_units": study_used,
             "fresh": args.fresh,
             "jobs": args.jobs,
             "code_version": code_version(),

@@ -292,6 +292,16 @@ def _obstacles(spec: dict, unit: Unit):
     return compute(spec, unit)
 
 
+def _efficiency(spec: dict, unit: Unit):
+    """One task of the report's reduced data-efficiency sweep: the sweep's own worker function and payload."""
+    from ddscbf_gp.sweeps import run_task
+
+    res = run_task({**spec["task"], "key": unit.key, "config": spec["config"], "system_file": None})
+    if not res["ok"]:
+        raise RuntimeError(res["error"])
+    return res["payload"], None
+
+
 COMPUTE = {
     "pinned": _pinned,
     "sweep": _sweep,
@@ -299,6 +309,7 @@ COMPUTE = {
     "verify": _verify,
     "obstacles": _obstacles,
     "logs": _logs,
+    "efficiency": _efficiency,
 }
 
 

@@ -34,6 +34,8 @@ TABLES = (
     "table-1",
     "table-2",
     "table-sweep",
+    "table-data-efficiency",
+    "table-data-efficiency-budget",
     "table-estimators",
     "table-estimator-effect",
     "table-2x2",
@@ -52,6 +54,7 @@ FIGURES = (
     "fig2_polynomial-s010_learning",
     "fig3_phase_portraits",
     "noise_sweep",
+    "data_efficiency",
     "logs_margin_density",
     "obstacles_portrait",
 )

@@ -48,22 +48,33 @@ def data_efficiency(rep: Report) -> None:
         ]
         for r in summ["rows"]
     ]
+    top = max(r["budget"] for r in summ["rows"])  # the largest budget of this sweep
     best = [
         [
             b["group"]["experiment"],
             f"×{b['group']['noise_scale']:g}",
             "QV" if b["group"]["data.estimator"] == "quadratic_variation" else b["group"]["data.estimator"],
             b["group"]["gp.margin"],
-            "none ≤ 10⁷" if b["within_1pp"] is None else f"{b['within_1pp']:.0e}",
-            "none ≤ 10⁷" if b["within_3pp"] is None else f"{b['within_3pp']:.0e}",
+            f"none ≤ {top:.0e}" if b["within_1pp"] is None else f"{b['within_1pp']:.0e}",
+            f"none ≤ {top:.0e}" if b["within_3pp"] is None else f"{b['within_3pp']:.0e}",
         ]
         for b in summ["budgets"]
     ]
     seeds = sorted({r["seeds"] for r in summ["rows"]})
+    reduced = (
+        "This is the reduced sweep that `make report` computes within its budget (reports/sweeps/"
+        f"{st['name']}.toml: one system, noise, estimator and margin, K = {rows[0][8]} trajectories per method, "
+        f"{'/'.join(map(str, seeds))} seeds per budget); the full study (both systems, noise ×1 and ×10, both estimators and margins, 9 budgets, "
+        "5 seeds) is `make study` (resumable, or `make study STUDY=quick`), whose results the next `make report` "
+        f"reads from `{st.get('folder', 'reports/out/study')}` in place of this one. "
+        if st.get("reduced")
+        else ""
+    )
     blocks = [
         {
             "kind": "p",
-            "text": (
+            "text": reduced
+            + (
                 f"Sweep `{st['name']}` ({st['results']} of {st['tasks']} points finished, code {st['code']}): the safe-rate gap "
                 "DDSCBF-GP − SCBF against the number of one-step transitions N·n (the paper uses 10⁷). Each seed draws its own "
                 f"data, GP and Monte Carlo on common random numbers; the interval is a 95% Student-t interval over the {seeds} "

@@ -273,4 +273,19 @@ def section(report) -> None:
                 "logs are thin.",
             )
         )
+    study = {
+        k.split("/", 1)[1]: v for k, v in report.d.get("study_units", {}).items() if k.startswith("logs/")
+    }
+    if study:
+        read = [k for k, v in study.items() if v]
+        missing = [k for k, v in study.items() if not v]
+        text = "Long variants (`make study`, resumable): " + (
+            f"read from its results: {', '.join(read)}. " if read else ""
+        )
+        if missing:
+            text += (
+                f"Not computed yet, so this build shows its own reduced units instead: {', '.join(missing)} "
+                "(a margin-price unit at the report's K; no 10⁶-transition row)."
+            )
+        blocks.append({"kind": "p", "text": text})
     report.section("Trajectory logs and Σ models", blocks)
