@@ -267,6 +267,32 @@ def test_closed_form_mean_hessian_includes_the_basis():
     assert torch.allclose(H, Ha, atol=1e-9 * float(Ha.abs().max()))
 
 
+def test_expanded_mean_hessian_equals_the_direct_form():
+    """The expanded closed form (two (B, N) products) equals the direct (B, N, n) form to rounding, with and without
+    a basis, at states inside and outside the data's box (planted defect: the expansion without its cross terms
+    −z mᵀ − m zᵀ is off by O(1) relative)."""
+    from ddscbf_gp.experiments import multi_sigma as ms
+
+    X, y, se, _ = _quadratic_data(N=80)
+    xq = torch.rand(300, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64) * 3 - 1.5
+    for basis in ("none", "quadratic"):
+        m = fit_gp(X, y, se, basis=basis, restarts=1)
+        H, R = ms._rbf_mean_hessian(m, xq), ms._rbf_mean_hessian_reference(m, xq)
+        scale = float(R.abs().max())
+        assert torch.allclose(H, R, rtol=0, atol=1e-10 * scale), float((H - R).abs().max()) / scale
+        assert torch.allclose(H, H.transpose(1, 2), rtol=0, atol=1e-12 * scale)
+    post = m._post  # the defect: Σ a_i D d_i d_iᵀ D without the cross terms is far outside that tolerance
+    z, inv_l2 = m._to_z(xq), post.lengthscale**-2
+    d = (z.unsqueeze(1) - post.Z) * inv_l2
+    a = post.outputscale * torch.exp(-0.5 * (d * d / inv_l2).sum(-1)) * post.alpha
+    direct = torch.einsum("bn,bni,bnj->bij", a, d, d)
+    S2 = torch.einsum("bn,ni,nj->bij", a, post.Z, post.Z)
+    no_cross = (
+        inv_l2[:, None] * (a.sum(-1)[:, None, None] * (z.unsqueeze(-1) * z.unsqueeze(-2)) + S2) * inv_l2
+    )
+    assert float((no_cross - direct).abs().max()) > 0.1 * float(direct.abs().max())
+
+
 def test_sigma_fit_with_a_basis_is_bitwise_reproducible():
     """The same cells and seed give the same model to the last bit (planted defect: the IRLS pilot with torch's
     default CPU least-squares driver, gelsy, differed from run to run in the 6th digit of the margins)."""

@@ -107,8 +107,35 @@ def _rbf_mean_hessian(gp, x):
 
     ``μ(x) = y_off + y_scale (c + Σ_i α_i s² e^{−½|D^{½}(z − Z_i)|²})`` with ``z = (x − x_low)/x_width`` and
     ``D = diag(ℓ⁻²)``: ``∇²_z k_i = k_i (D d_i d_iᵀ D − D)``, ``d_i = z − Z_i``, and ``∇²_x = W ∇²_z W``,
-    ``W = diag(1/x_width)``. One pass over the (B, N) kernel instead of n double-backward passes.
+    ``W = diag(1/x_width)``. With ``a_i = α_i k_i`` the sum ``Σ_i a_i d_i d_iᵀ`` is expanded as
+    ``s zzᵀ − z mᵀ − m zᵀ + S₂`` (``s = Σ a_i``, ``m = Σ a_i Z_i``, ``S₂ = Σ a_i Z_i Z_iᵀ``): two ``(B, N)``
+    matrix products instead of a ``(B, N, n)`` tensor (the reference form is :func:`_rbf_mean_hessian_reference`;
+    the two agree to rounding, an absolute error of a few ulp of ``Σ|a_i|``).
     """
+    post = getattr(gp, "_post", None)
+    if post is None or getattr(post, "kind", None) != "rbf" or not hasattr(post, "alpha"):
+        return None
+    z = gp._to_z(x.to(torch.float64))
+    B, n = z.shape
+    inv_l2 = post.lengthscale.to(z) ** -2  # (n,)
+    Z = post.Z.to(z)  # (N, n)
+    zs, Zs = z * inv_l2, Z * inv_l2
+    sq = ((z * zs).sum(-1, keepdim=True) - 2.0 * zs @ Z.T + (Z * Zs).sum(-1)).clamp_min(0.0)  # (B, N)
+    a = post.outputscale * torch.exp(-0.5 * sq) * post.alpha.to(z)  # (B, N) = α_i k_i
+    s = a.sum(-1)  # (B,)
+    m = a @ Z  # (B, n)
+    S2 = (a @ (Z.unsqueeze(-1) * Z.unsqueeze(-2)).reshape(-1, n * n)).reshape(B, n, n)
+    M = s[:, None, None] * (z.unsqueeze(-1) * z.unsqueeze(-2)) - z.unsqueeze(-1) * m.unsqueeze(-2)
+    M = M - m.unsqueeze(-1) * z.unsqueeze(-2) + S2
+    Hz = inv_l2[:, None] * M * inv_l2[None, :] - s[:, None, None] * torch.diag(inv_l2)
+    if getattr(post, "basis", None) is not None:
+        Hz = Hz + _basis_hessian(post, n).to(z)
+    w = 1.0 / gp.x_width.to(z)
+    return (gp.y_scale * Hz * w[:, None] * w[None, :]).to(x.dtype)
+
+
+def _rbf_mean_hessian_reference(gp, x):
+    """The direct form of :func:`_rbf_mean_hessian` (a ``(B, N, n)`` tensor of ``D d_i``): tests and the bench."""
     post = getattr(gp, "_post", None)
     if post is None or getattr(post, "kind", None) != "rbf" or not hasattr(post, "alpha"):
         return None
