@@ -255,12 +255,26 @@ def _estimators(spec: dict, unit: Unit):
     return {"summary": run.summary(), "behaviour": behaviour(run), "learned": learned_stats(run)}, None
 
 
+#: the verification Context of each (experiment, quick, seed) in this worker process (see :func:`_verify`)
+_CONTEXTS: dict[tuple, object] = {}
+
+
 def _verify(spec: dict, unit: Unit):
+    """One check, on the worker's Context of its (experiment, size, seed).
+
+    The checks of one experiment share that Context, as ``ddscbf-gp check`` runs them: its cache holds what
+    several checks need — the experiment's dataset and GP fit (``verification.checks._common.fitted``), test
+    points, grids — each drawn from a stream named by what it is, not by the check that asks first, so a
+    check's result is the same whichever checks ran before it in the process; the collect and the fit are paid
+    once per worker instead of once per check."""
     import sys
 
     from verification import REGISTRY, Context, run_checks
 
-    ctx = Context.build(spec["experiment"], quick=spec["quick"], seed=spec["seed"])
+    key = (spec["experiment"], bool(spec["quick"]), int(spec["seed"]))
+    if key not in _CONTEXTS:
+        _CONTEXTS[key] = Context.build(spec["experiment"], quick=spec["quick"], seed=spec["seed"])
+    ctx = _CONTEXTS[key]
     (res,) = run_checks([spec["check"]], context=ctx)
     doc = (sys.modules[REGISTRY[spec["check"]].__module__].__doc__ or "").strip().split("\n\n")[0]
     return {"check": res.to_dict(), "doc": " ".join(doc.split()), "experiment": spec["experiment"]}, None
