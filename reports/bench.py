@@ -60,6 +60,7 @@ TOP_LEVEL_KEYS = (
     "sigma",
     "sweep",
     "multi_constraint",
+    "budget",
     "machine",
     "targets",
     "provenance",
@@ -130,6 +131,19 @@ class Sizes:
     # 9. several constraints (bench_multi_constraint)
     mc_trajectories: int = 1_000
     mc_steps: int = 20
+    # 10. the report's budget (reports/bench_budget.py)
+    budget_report_size: str | None = "full"  # a fresh report build of this size (None: none)
+    budget_experiment: str = "pendulum"
+    budget_checks: tuple[str, ...] = (
+        "gp_coverage",
+        "sup_error_vs_sigma",
+        "prob_bound_strict",
+        "prob_bound_finite",
+    )
+    budget_verify_size: str = "quick"  # the report size whose verify units are timed (quick: --quick checks)
+    budget_hessian_states: int = 1_000
+    budget_hessian_points: int = 200
+    budget_hessian_repeats: int = 20
 
     @classmethod
     def full(cls) -> Sizes:
@@ -173,6 +187,11 @@ class Sizes:
             sweep_trajectories=20,
             mc_trajectories=40,
             mc_steps=2,
+            budget_report_size=None,
+            budget_checks=("estimator_bias", "estimator_l1"),
+            budget_hessian_states=100,
+            budget_hessian_points=40,
+            budget_hessian_repeats=3,
         )
 
 
@@ -898,6 +917,15 @@ def targets(result: dict, sz: Sizes) -> dict:
         ),
         "latency.cbf_b1_us": ("latency", "Shield B=1, CBF (us)", result["latency"]["cbf_b1_us"], "<=", 50.0),
     }
+    rep = result.get("budget", {}).get("report", {})
+    if "wall_seconds" in rep:  # the budget: a fresh `make report` (setup aside) within 10 minutes
+        rows["budget.report_wall"] = (
+            "budget",
+            f"fresh report build, size {rep['size']} (s)",
+            rep["wall_seconds"],
+            "<=",
+            600.0,
+        )
     out = {}
     for key, (stage, figure, value, op, thr) in rows.items():
         met = value <= thr if op == "<=" else value >= thr
@@ -1171,6 +1199,10 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         result["sweep"] = bench_sweep(sz)
         log("multi constraint")
         result["multi_constraint"] = bench_multi_constraint(sz)
+        log("budget")
+        from reports.bench_budget import bench_budget
+
+        result["budget"] = bench_budget(sz, timed)
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     machine["note"] = "timings are wall-clock medians; the machine may be shared (see loadavg)"
     result["machine"] = machine
