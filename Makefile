@@ -4,6 +4,10 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.stamp-setup
 PYTEST_ARGS ?=
+# pytest-xdist workers of `make test` / `make test-fast` (one per core; --dist loadfile keeps a module's
+# fixtures, e.g. the report build of tests/test_report.py, in one worker); TEST_WORKERS=0 runs in-process
+TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 .PHONY: setup test test-fast lint report record bench study clean
 
@@ -18,10 +22,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: setup
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(XDIST) $(PYTEST_ARGS)
 
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not statistical and not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(XDIST) -m "not statistical and not slow" $(PYTEST_ARGS)
 
 lint: setup
 	$(BIN)/ruff format --check ddscbf_gp verification reports tests examples

@@ -3,7 +3,10 @@ import os
 import pytest
 import torch
 
-torch.set_num_threads(int(os.environ.get("DDSCBF_TEST_THREADS", "2")))
+# One torch thread per pytest-xdist worker (`make test` runs one worker per core; two threads each would
+# oversubscribe the cores, and torch with 2 threads is erratic on small tensors, DESIGN.md §5); 2 otherwise.
+_THREADS = "1" if os.environ.get("PYTEST_XDIST_WORKER") else "2"
+torch.set_num_threads(int(os.environ.get("DDSCBF_TEST_THREADS", _THREADS)))
 
 
 def pytest_addoption(parser):
