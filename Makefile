@@ -4,6 +4,10 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.stamp-setup
 PYTEST_ARGS ?=
+# pytest-xdist workers of `make test` / `make test-fast` (one per core; --dist loadfile keeps a module's
+# fixtures, e.g. the report build of tests/test_report.py, in one worker); TEST_WORKERS=0 runs in-process
+TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 .PHONY: setup test test-fast lint report record bench study clean
 
@@ -18,10 +22,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: setup
-	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(XDIST) $(PYTEST_ARGS)
 
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not statistical and not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(XDIST) -m "not statistical and not slow" $(PYTEST_ARGS)
 
 lint: setup
 	$(BIN)/ruff format --check ddscbf_gp verification reports tests examples
@@ -34,12 +38,14 @@ report: setup
 record: setup
 	$(BIN)/python -m reports.build --only record
 
-# The data-efficiency study: a resumable Dask sweep (STUDY=quick for the reduced grid; SCHEDULER=tcp://host:8786
-# or WORKERS=N to choose the cluster), then the report, which reads reports/out/study.
+# The long studies: the data-efficiency study, a resumable Dask sweep (STUDY=quick for the reduced grid;
+# SCHEDULER=tcp://host:8786 or WORKERS=N to choose the cluster), then the report with --study: it also computes the
+# long report units (10⁶-transition logs, the K = 5000 margin price; cached, so resumable) and reads
+# reports/out/study. A plain `make report` reads all of these when present and builds reduced versions otherwise.
 STUDY_FILE = reports/sweeps/data-efficiency$(if $(filter quick,$(STUDY)),-quick,).toml
 study: setup
 	$(BIN)/ddscbf-gp sweep $(STUDY_FILE) --out reports/out/study --resume $(if $(SCHEDULER),--scheduler $(SCHEDULER),) $(if $(WORKERS),--workers $(WORKERS),)
-	$(BIN)/python -m reports.build $(if $(REPORT_SIZE),--size $(REPORT_SIZE),)
+	$(BIN)/python -m reports.build --study $(if $(REPORT_SIZE),--size $(REPORT_SIZE),)
 
 bench: setup
 	$(BIN)/python -m reports.bench

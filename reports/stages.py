@@ -24,6 +24,8 @@ import torch
 
 from .cache import Unit
 
+#: payload keys that are measurements of the run, not results (they differ between equal runs)
+TIMING_KEYS = ("seconds", "cpu_seconds", "started", "worker", "torch_threads")
 LEARNING_POINTS = 400  # validation points of Fig. 1/2 (the paper's "red dots")
 PORTRAIT_TRAJECTORIES = 8  # trajectories per panel of Fig. 3
 
@@ -253,12 +255,26 @@ def _estimators(spec: dict, unit: Unit):
     return {"summary": run.summary(), "behaviour": behaviour(run), "learned": learned_stats(run)}, None
 
 
+#: the verification Context of each (experiment, quick, seed) in this worker process (see :func:`_verify`)
+_CONTEXTS: dict[tuple, object] = {}
+
+
 def _verify(spec: dict, unit: Unit):
+    """One check, on the worker's Context of its (experiment, size, seed).
+
+    The checks of one experiment share that Context, as ``ddscbf-gp check`` runs them: its cache holds what
+    several checks need — the experiment's dataset and GP fit (``verification.checks._common.fitted``), test
+    points, grids — each drawn from a stream named by what it is, not by the check that asks first, so a
+    check's result is the same whichever checks ran before it in the process; the collect and the fit are paid
+    once per worker instead of once per check."""
     import sys
 
     from verification import REGISTRY, Context, run_checks
 
-    ctx = Context.build(spec["experiment"], quick=spec["quick"], seed=spec["seed"])
+    key = (spec["experiment"], bool(spec["quick"]), int(spec["seed"]))
+    if key not in _CONTEXTS:
+        _CONTEXTS[key] = Context.build(spec["experiment"], quick=spec["quick"], seed=spec["seed"])
+    ctx = _CONTEXTS[key]
     (res,) = run_checks([spec["check"]], context=ctx)
     doc = (sys.modules[REGISTRY[spec["check"]].__module__].__doc__ or "").strip().split("\n\n")[0]
     return {"check": res.to_dict(), "doc": " ".join(doc.split()), "experiment": spec["experiment"]}, None
@@ -290,6 +306,16 @@ def _obstacles(spec: dict, unit: Unit):
     return compute(spec, unit)
 
 
+def _efficiency(spec: dict, unit: Unit):
+    """One task of the report's reduced data-efficiency sweep: the sweep's own worker function and payload."""
+    from ddscbf_gp.sweeps import run_task
+
+    res = run_task({**spec["task"], "key": unit.key, "config": spec["config"], "system_file": None})
+    if not res["ok"]:
+        raise RuntimeError(res["error"])
+    return res["payload"], None
+
+
 COMPUTE = {
     "pinned": _pinned,
     "sweep": _sweep,
@@ -297,6 +323,7 @@ COMPUTE = {
     "verify": _verify,
     "obstacles": _obstacles,
     "logs": _logs,
+    "efficiency": _efficiency,
 }
 
 
@@ -316,14 +343,20 @@ def unit_task(spec: dict, cache_dir: str) -> dict:
 
 def run_unit(spec: dict, cache_dir: str) -> dict:
     """Compute one unit and write its cache entry (arrays and recording first, the JSON last)."""
+    import os
+    import socket
+
     unit = Unit(cache_dir, spec)
-    t = time.perf_counter()
+    started, t, c = time.time(), time.perf_counter(), time.process_time()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         warnings.filterwarnings("ignore", category=DeprecationWarning)
         payload, arrays = COMPUTE[spec["stage"]](spec, unit)
     msgs = sorted({f"{w.category.__name__}: {w.message}" for w in caught})
     payload["warnings"] = msgs[:20]
-    payload["seconds"] = time.perf_counter() - t
+    payload["seconds"] = time.perf_counter() - t  # wall
+    payload["cpu_seconds"] = time.process_time() - c  # this worker process's CPU time (all its threads)
+    payload["started"] = started  # Unix time: build.json places the unit on its worker's timeline
+    payload["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     payload["torch_threads"] = torch.get_num_threads()
     return unit.save(payload, arrays)

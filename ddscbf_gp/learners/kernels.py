@@ -183,9 +183,29 @@ def robust_cholesky(A: Tensor, *, what: str) -> tuple[Tensor, float, int]:
 def rbf_mean_hessian(z: Tensor, Z: Tensor, alpha: Tensor, lengthscale: Tensor, outputscale: float) -> Tensor:
     """``∇²_z (Σ_i α_i k(z, Z_i)) (B, n, n)`` of an RBF kernel mean at ``z (B, n)``, in closed form.
 
-    With ``D = diag(ℓ⁻²)`` and ``d_i = z − Z_i``: ``∇²_z k_i = k_i (D d_i d_iᵀ D − D)``; one pass over the
-    ``(B, N)`` kernel (instead of n double-backward passes). ``Z (N, n)``, ``alpha (N,)``, ``lengthscale (n,)``.
+    With ``D = diag(ℓ⁻²)``, ``d_i = z − Z_i`` and ``a_i = α_i k_i``: ``∇²_z k_i = k_i (D d_i d_iᵀ D − D)``, and
+    ``Σ_i a_i d_i d_iᵀ`` is expanded as ``s zzᵀ − z mᵀ − m zᵀ + S₂`` (``s = Σ a_i``, ``m = Σ a_i Z_i``,
+    ``S₂ = Σ a_i Z_i Z_iᵀ``): two ``(B, N)`` matrix products instead of a ``(B, N, n)`` tensor (the direct form
+    is :func:`rbf_mean_hessian_direct`; they agree to rounding). ``Z (N, n)``, ``alpha (N,)``, ``lengthscale (n,)``.
     """
+    B, n = z.shape
+    inv_l2 = lengthscale.to(z) ** -2  # (n,)
+    Z = Z.to(z)  # (N, n)
+    zs, Zs = z * inv_l2, Z * inv_l2
+    sq = ((z * zs).sum(-1, keepdim=True) - 2.0 * zs @ Z.T + (Z * Zs).sum(-1)).clamp_min(0.0)  # (B, N)
+    a = outputscale * torch.exp(-0.5 * sq) * alpha.to(z)  # (B, N) = α_i k_i
+    s = a.sum(-1)  # (B,)
+    m = a @ Z  # (B, n)
+    S2 = (a @ (Z.unsqueeze(-1) * Z.unsqueeze(-2)).reshape(-1, n * n)).reshape(B, n, n)
+    M = s[:, None, None] * (z.unsqueeze(-1) * z.unsqueeze(-2)) - z.unsqueeze(-1) * m.unsqueeze(-2)
+    M = M - m.unsqueeze(-1) * z.unsqueeze(-2) + S2
+    return inv_l2[:, None] * M * inv_l2[None, :] - s[:, None, None] * torch.diag(inv_l2)
+
+
+def rbf_mean_hessian_direct(
+    z: Tensor, Z: Tensor, alpha: Tensor, lengthscale: Tensor, outputscale: float
+) -> Tensor:
+    """The direct form of :func:`rbf_mean_hessian` (a ``(B, N, n)`` tensor of ``D d_i``): the reference."""
     inv_l2 = lengthscale.to(z) ** -2  # (n,)
     d = (z.unsqueeze(1) - Z.to(z).unsqueeze(0)) * inv_l2  # (B, N, n) = D d_i
     k = outputscale * torch.exp(-0.5 * (d * d / inv_l2).sum(-1))  # (B, N)

@@ -32,6 +32,7 @@ from .kernels import (
     basis_name,
     kernel_matrix,
     rbf_mean_hessian,
+    rbf_mean_hessian_direct,
     robust_cholesky,
 )
 
@@ -375,17 +376,19 @@ class GPModel(_GPBase):
         ‖K̃⁻¹‖ and ‖α‖ in :mod:`ddscbf_gp.margins.lederer`)."""
         return self._post
 
-    def mean_hessian(self, x: Tensor) -> Tensor | None:
+    def mean_hessian(self, x: Tensor, *, direct: bool = False) -> Tensor | None:
         """``∇²μ(x) (B, n, n)`` of the posterior mean at ``x (B, n)`` in closed form (RBF kernel), else None.
 
         ``μ(x) = y_off + y_scale (c + Σ_i α_i k(z, Z_i) + φ(z)ᵀw)`` with ``z = (x − x_low)/x_width``, so
-        ``∇²_x μ = y_scale W (∇²_z Σ_i α_i k_i + ∇²_z φᵀw) W``, ``W = diag(1/x_width)``.
+        ``∇²_x μ = y_scale W (∇²_z Σ_i α_i k_i + ∇²_z φᵀw) W``, ``W = diag(1/x_width)``. ``direct``: the
+        reference form of the kernel term (:func:`~ddscbf_gp.learners.kernels.rbf_mean_hessian_direct`).
         """
         post = self._post
         if post.kind != "rbf":
             return None
         z = self._to_z(x.to(torch.float64))
-        Hz = rbf_mean_hessian(z, post.Z, post.alpha, post.lengthscale, post.outputscale)
+        form = rbf_mean_hessian_direct if direct else rbf_mean_hessian
+        Hz = form(z, post.Z, post.alpha, post.lengthscale, post.outputscale)
         if post.basis is not None:
             Hz = Hz + basis_mean_hessian(post.basis_weights, post.basis[0], z.shape[1]).to(z)
         w = 1.0 / self.x_width.to(z)
