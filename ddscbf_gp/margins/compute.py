@@ -11,6 +11,7 @@ from torch import Tensor
 
 from ..box import Box
 from ..errors import ConfigError, ShapeError
+from .band import band_margin
 from .core import Margin, MarginKind, as_points, as_vector, check_margin_options, resolve_beta
 from .heuristic import beta_margin, none_margin
 from .lederer import lederer_margin
@@ -35,6 +36,8 @@ def compute_margin(
     epsilon: float = 0.0,
     lipschitz_delta: float | None = None,
     bias_fn=None,
+    seed: int = 0,
+    band_hyper: str = "laplace",
 ) -> Margin:
     """The margin of the given ``kind`` for a fitted learner.
 
@@ -55,7 +58,9 @@ def compute_margin(
     ``lederer``: tau, beta, gamma, L_k, L_mu (rigorous, used), L_mu_grid (max ‖∇μ‖, reported),
     L_delta, omega, norm_Kinv, norm_alpha, delta, delta_thm31, delta_L, log_covering, sd_max,
     tau_at_grid_edge (True when the best τ is an end of the τ grid),
-    epsilon, total.
+    epsilon, total; ``band`` (:mod:`.band`; ``seed`` names its draws' streams, ``band_hyper`` ``laplace`` or
+    ``none``): c, c_plugin, c_hyper, draws, rank_k, delta_split, grid_nodes, cells, claim, claim_text, …
+    (a per-cell table; Δ-mode GPs and Σ models alike).
     """
     kind = check_margin_options(kind, delta=delta, beta=beta, epsilon=epsilon)
     if lipschitz_delta is not None and not (float(lipschitz_delta) >= 0.0 and math.isfinite(lipschitz_delta)):
@@ -67,6 +72,28 @@ def compute_margin(
 
     if kind is MarginKind.NONE:
         return none_margin(model, epsilon=epsilon)
+    if kind is MarginKind.BAND:
+        grid_b = as_points(grid, n, "grid")
+        if domain is not None and domain.dim != grid_b.shape[1]:
+            raise ShapeError(f"domain: has dimension {domain.dim}, grid has {grid_b.shape[1]}")
+        bias_max = 0.0
+        if bias_fn is not None:
+            bias_max = float(torch.as_tensor(bias_fn(grid_b), dtype=torch.float64).abs().max())
+        elif bias_bound is not None and float(torch.as_tensor(bias_bound).abs().max()) > 0.0:
+            raise ConfigError(
+                "bias_fn: the band margin needs the estimator's bias as a function of x (its sup over C), "
+                "not bias_bound at the training points"
+            )
+        return band_margin(
+            model,
+            grid=grid_b,
+            domain=domain,
+            delta=delta,
+            epsilon=epsilon,
+            bias_max=bias_max,
+            seed=seed,
+            hyper=band_hyper,
+        )
     if getattr(model, "is_sigma_delta", False):  # Δ̂_h of a Σ model: per-entry bounds (margins/sigma.py)
         m = sigma_margin(
             kind,

@@ -31,14 +31,18 @@ class MarginKind(enum.Enum):
     LEDERER = "lederer"
     BETA = "beta"
     NONE = "none"
+    BAND = "band"
 
 
 @dataclass(frozen=True, kw_only=True)
 class Margin:
-    """A margin m(x) = ``offset + sd_coefficient · s(x)`` (s the learner's posterior SD).
+    """A margin m(x) = ``offset + sd_coefficient · s(x)`` (s the learner's posterior SD), or a per-cell table.
 
     ``global_value``: sup over the grid of C (Proposition 1's σ + ε). ``breakdown``: the components
-    (see :func:`compute_margin`). ``heuristic``: True when no guarantee backs the value.
+    (see :func:`compute_margin`). ``heuristic``: True when no guarantee backs the value. ``table``: a
+    :class:`~ddscbf_gp.margins.band.CellTable` (the ``band`` kind): then m(x) is looked up per cell,
+    ``offset``/``sd_coefficient`` are NaN (they do not describe it) and ``pointwise_override`` is True, which
+    tells the filters to call :meth:`pointwise` (or :meth:`lookup_one`) instead of reading the two numbers.
     """
 
     kind: MarginKind
@@ -48,6 +52,15 @@ class Margin:
     offset: float = 0.0
     sd_coefficient: float = 0.0
     model: object = field(default=None, repr=False, compare=False)
+    table: object = field(default=None, repr=False, compare=False)
+
+    @property
+    def pointwise_override(self) -> bool:
+        return self.table is not None
+
+    def lookup_one(self, xs) -> float:
+        """m at one state given as n floats (a table margin's single-state path)."""
+        return self.table.lookup_one(xs)
 
     def __repr__(self) -> str:
         tag = ", heuristic" if self.heuristic else ""
@@ -57,7 +70,7 @@ class Margin:
         )
 
     def pointwise(self, x: Tensor) -> Tensor:
-        """m(x) ``(B,)`` at ``x (B, n)``; a constant for ``paper``/``none``."""
+        """m(x) ``(B,)`` at ``x (B, n)``; a constant for ``paper``/``none``, a table lookup for ``band``."""
         if not isinstance(x, Tensor) or x.ndim != 2:
             shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise ShapeError(f"x: got {shape}, expected (B, n)")
@@ -65,6 +78,8 @@ class Margin:
         if n is not None and x.shape[1] != n:
             raise ShapeError(f"x: got shape {tuple(x.shape)}, expected (B, {n})")
         dt = x.dtype if x.is_floating_point() else torch.float64
+        if self.table is not None:
+            return self.table.lookup(x).to(dt)
         if self.sd_coefficient == 0.0:
             return torch.full((x.shape[0],), float(self.offset), dtype=dt, device=x.device)
         sd = self.model.predict(x).sd
@@ -75,8 +90,8 @@ class Margin:
             "kind": self.kind.value,
             "global_value": self.global_value,
             "heuristic": self.heuristic,
-            "offset": self.offset,
-            "sd_coefficient": self.sd_coefficient,
+            "offset": None if self.table is not None else self.offset,
+            "sd_coefficient": None if self.table is not None else self.sd_coefficient,
             "breakdown": plain(self.breakdown),
         }
 

@@ -1,0 +1,690 @@
+r"""The ``band`` margin: a posterior-sampled simultaneous one-sided band, stored as a per-cell lookup table.
+
+What it bounds. The filter needs ``Δ(x) ≥ μ(x) − m(x)`` at **every** x of C, simultaneously, with probability
+≥ 1 − δ. This module builds such an m from the fitted GP's own posterior (design notes
+``notes/valid-tight-margins.md`` §The primary construction):
+
+1. **Grid.** A tensor grid over the cells that cover C (the cells within the spacing of the given points of C,
+   which must sample C densely: ``System.margin_grid``), spacing ``h_i = min(ℓ_i, data spacing)/12`` widened
+   uniformly until at most ``max_nodes`` nodes remain (the continuum term below pays for a coarser grid).
+2. **Rank argument.** The posterior error ``e = Δ − μ`` on the nodes G is ``N(0, K_G)``. With ``L Lᵀ = K_G + jI``
+   (dense Cholesky, jitter ``j`` escalated from ``1e-8·min σ²``) draw ``e_s = L z_s`` (s = 1..S) and take
+   ``T_s = max_g (−e_s(g))/σ(g)``, ``c = T_(k)``, ``k = ⌈(1 − δ₁)(S + 1)⌉``. The true error plus an
+   independent ``√j ξ₀`` is exchangeable with the S draws, so ``P(μ − Δ ≤ c σ + √j|ξ₀| on G) ≥ 1 − δ₁`` for
+   every S (the Monte-Carlo-test argument); ``√j|ξ₀(g)| ≤ √j Φ⁻¹(1 − δ₃/(2|G|))`` on all of G with probability
+   ≥ 1 − δ₃ bounds the jitter's effect (an absolute term).
+3. **Continuum.** On a cell Q the multilinear interpolant ``I_Q e`` of the corner errors is a convex
+   combination of them, and ``|e − I_Q e| ≤ Σ_i (h_i²/8) sup_Q |∂_ii e|``. ``sup_Q |∂_ii e|`` is bounded by the
+   posterior SD of ``∂_ii e`` at the corners at the two-sided union quantile over corners × dimensions (δ₂/2),
+   plus half the cell diagonal times a Lipschitz constant of ``∂_ii e``: the **crude** higher-order term, the
+   prior SD of ``∇∂_ii f`` at the union quantile over cells × dimensions (δ₂/2) — a plug-in, not a proven sup
+   (it multiplies h², so its crudeness costs little). RBF kernels only; with Matérn-5/2 (no third derivative)
+   the term is left out and the claim is on the grid.
+4. **Table.** ``m(x) = c · max_{g ∈ corners(Q)} σ(g) + η_Q + jitter term (+ sup_C|estimator bias| + ε)`` per
+   cell, looked up by index arithmetic (:class:`CellTable`: batched, no GP call). Outside the tabulated cells
+   (outside C) the table returns its largest value, which carries no guarantee there.
+5. **Hyper-parameters** (``hyper="laplace"``, default): a Laplace approximation of p(θ | y) in the fit's
+   log-hyper-parameters (:mod:`ddscbf_gp.learners._exact_mll`; parameters at a bound stay fixed, SDs capped at
+   :data:`HYPER_SD_CAP`); ``hyper_samples`` values θ_m, S/M draws each, ``e_s = (μ_θm − μ̂) + L_θm z_s``,
+   standardised by the ML-II σ; c is then the quantile under the mixture over those θ_m (an approximation of
+   the hierarchical posterior). The plug-in c (θ fixed at ML-II) is computed beside it and reported.
+6. **Σ-mode** (a :class:`~ddscbf_gp.learners.sigma.SigmaDelta`): one band on ``e_h = Σ_e w_e e_e``
+   (``w_kk = ½∂_kk h``, ``w_kl = ∂_kl h``), entry errors independent, standardised by ``√(Σ_e w_e² σ_e²)``; the
+   per-entry draws are cached on the Σ model (:func:`entry_draws`) so a second barrier reuses them. The
+   continuum term treats w as constant on a cell: exact for a quadratic barrier; when ∇²h varies over a cell
+   the claim is stated on the grid.
+
+Assumptions (the same as the Lederer margin's): Δ (each Σ entry) is a draw of the fitted GP prior (with the
+hyper-parameters as fitted, or from the Laplace hyperposterior), the noise is Gaussian with the stated
+variances, each input depends only on earlier data; the given points sample C densely (every point of C lies
+within their spacing of one of them); plus the crude higher-order term of step 3. Under these the claim is
+"uniform on C" (``breakdown["claim"] == "continuum"``) or "on the grid nodes" (``"grid"``).
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import ConfigError, ModelError, ShapeError
+from .core import Margin, MarginKind
+
+__all__ = [
+    "BAND_DRAWS",
+    "BAND_MAX_NODES",
+    "BAND_HYPER_SAMPLES",
+    "BAND_DELTA_SPLIT",
+    "HYPER_SD_CAP",
+    "CellTable",
+    "BandGrid",
+    "band_grid",
+    "band_margin",
+    "band_constant",
+    "posterior_covariance",
+    "laplace_hypers",
+    "entry_draws",
+]
+
+#: Posterior error draws S (the rank argument holds for any S ≥ 1/δ₁ − 1; more draws only steady c).
+BAND_DRAWS = 1999
+#: Largest number of grid nodes (one dense G × G Cholesky per hyper-parameter value).
+BAND_MAX_NODES = 4000
+#: Laplace hyper-parameter values θ_m (each costs one Cholesky of K_G).
+BAND_HYPER_SAMPLES = 8
+#: δ = δ₁ (the band on the grid) + δ₂ (the continuum term) + δ₃ (the jitter term), as shares of δ.
+BAND_DELTA_SPLIT = {"grid": 0.89, "continuum": 0.10, "jitter": 0.01}
+#: Cap on the Laplace SD of each log-hyper-parameter (a flat likelihood direction would otherwise give
+#: hyper-parameters many orders of magnitude away).
+HYPER_SD_CAP = 1.0
+_NORMAL = NormalDist()
+
+
+def _generator(seed: int, name: str) -> torch.Generator:
+    """A torch generator from the ``SeedSequence`` child of ``seed`` named ``name``."""
+    ss = np.random.SeedSequence(int(seed), spawn_key=(zlib.crc32(name.encode()),))
+    return torch.Generator().manual_seed(int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)))
+
+
+# ------------------------------------------------------------------------------------------------
+# the lookup table
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class CellTable:
+    """m(x) per cell of a tensor grid: ``low (n,)``, ``step (n,)``, ``shape`` (cells per dimension),
+    ``values (prod(shape),)`` (row-major) and ``outside`` (the value off the tabulated cells)."""
+
+    low: Tensor
+    step: Tensor
+    shape: tuple
+    values: Tensor
+    outside: float
+
+    def __post_init__(self) -> None:
+        strides, s = [], 1
+        for m in reversed(self.shape):
+            strides.append(s)
+            s *= int(m)
+        object.__setattr__(self, "_strides", torch.tensor(list(reversed(strides)), dtype=torch.long))
+        object.__setattr__(self, "_shape_t", torch.tensor([int(m) for m in self.shape], dtype=torch.long))
+        object.__setattr__(self, "_py", (self.low.tolist(), self.step.tolist(), list(self.shape)))
+        object.__setattr__(self, "_vals_py", None)
+
+    @property
+    def n(self) -> int:
+        return int(self.low.shape[0])
+
+    def lookup(self, x: Tensor) -> Tensor:
+        """m at ``x (B, n)`` → ``(B,)`` float64: index arithmetic, no GP call."""
+        if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[1] != self.n:
+            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ShapeError(f"x: got {shape}, expected (B, {self.n})")
+        idx = torch.floor((x.to(torch.float64) - self.low) / self.step).long()
+        inside = ((idx >= 0) & (idx < self._shape_t)).all(dim=1)
+        flat = (idx.clamp(min=0) .minimum(self._shape_t - 1) * self._strides).sum(dim=1)
+        return torch.where(inside, self.values[flat], torch.full_like(self.values[flat], self.outside))
+
+    def lookup_one(self, xs) -> float:
+        """m at one state given as n floats (the single-state hot path)."""
+        if self._vals_py is None:
+            object.__setattr__(self, "_vals_py", self.values.tolist())
+        low, step, shape = self._py
+        flat = 0
+        for v, lo, st, m in zip(xs, low, step, shape, strict=True):
+            i = math.floor((v - lo) / st)
+            if i < 0 or i >= m:
+                return self.outside
+            flat = flat * m + i
+        return self._vals_py[flat]
+
+    def state(self) -> dict:
+        return {
+            "low": self.low.clone(),
+            "step": self.step.clone(),
+            "shape": [int(m) for m in self.shape],
+            "values": self.values.clone(),
+            "outside": float(self.outside),
+        }
+
+    @classmethod
+    def from_state(cls, d: dict) -> CellTable:
+        return cls(
+            low=torch.as_tensor(d["low"], dtype=torch.float64),
+            step=torch.as_tensor(d["step"], dtype=torch.float64),
+            shape=tuple(int(m) for m in d["shape"]),
+            values=torch.as_tensor(d["values"], dtype=torch.float64),
+            outside=float(d["outside"]),
+        )
+
+
+# ------------------------------------------------------------------------------------------------
+# the grid of C
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class BandGrid:
+    """Cells covering C and their nodes: ``nodes (G, n)``, ``corners (Q, 2ⁿ)`` node indices of each active
+    cell, ``cells (Q,)`` their flat indices in the full tensor grid, ``low``, ``step``, ``shape``."""
+
+    nodes: Tensor
+    corners: Tensor
+    cells: Tensor
+    low: Tensor
+    step: Tensor
+    shape: tuple
+    rule_step: Tensor
+    sample_spacing: float
+
+
+def _dilate(mask: Tensor, k: list[int]) -> Tensor:
+    """Separable max filter of a bool tensor: ``k[i]`` cells either side along dimension i."""
+    out = mask.clone()
+    for d, kd in enumerate(k):
+        acc = out.clone()
+        for s in range(1, kd + 1):
+            if s >= out.shape[d]:
+                break
+            a = out.narrow(d, s, out.shape[d] - s)
+            acc.narrow(d, 0, out.shape[d] - s).logical_or_(a)
+            b = out.narrow(d, 0, out.shape[d] - s)
+            acc.narrow(d, s, out.shape[d] - s).logical_or_(b)
+        out = acc
+    return out
+
+
+def _sample_spacing(points: Tensor, chunk: int = 2048) -> float:
+    """Max over the points of the distance to their nearest other point (the spacing of the sample of C)."""
+    if points.shape[0] < 2:
+        return 0.0
+    best = 0.0
+    for s in range(0, points.shape[0], chunk):
+        d = torch.cdist(points[s : s + chunk], points)
+        d[torch.arange(d.shape[0]), torch.arange(s, s + d.shape[0])] = math.inf
+        best = max(best, float(d.min(dim=1).values.max()))
+    return best
+
+
+def band_grid(points: Tensor, domain, lengthscale: Tensor, data_spacing: float, *, max_nodes: int) -> BandGrid:
+    """The tensor grid of the band over the cells within the spacing of ``points (P, n)`` (a dense sample of C).
+
+    ``lengthscale (n,)`` in original units, ``data_spacing`` (the typical distance between training inputs):
+    the rule ``h_i = min(ℓ_i, data_spacing)/12``, widened by a common factor until ≤ ``max_nodes`` nodes.
+    """
+    n = points.shape[1]
+    r0 = _sample_spacing(points)
+    lo = points.min(dim=0).values - r0
+    hi = points.max(dim=0).values + r0
+    if domain is not None:
+        dlo, dhi = domain.tensors(dtype=torch.float64)
+        lo, hi = torch.maximum(lo, dlo), torch.minimum(hi, dhi)
+    width = (hi - lo).clamp_min(1e-12)
+    rule = torch.minimum(torch.as_tensor(lengthscale, dtype=torch.float64), torch.tensor(float(data_spacing))) / 12
+    step = rule.clone()
+    for _ in range(200):
+        shape = [max(1, int(math.ceil(float(w / s) - 1e-9))) for w, s in zip(width, step, strict=True)]
+        if math.prod(shape) > 50 * max_nodes:
+            step = step * (math.prod(shape) / (50 * max_nodes)) ** (1 / n)
+            continue
+        st = width / torch.tensor(shape, dtype=torch.float64)
+        idx = torch.floor((points - lo) / st).long().clamp(min=0)
+        idx = torch.minimum(idx, torch.tensor(shape) - 1)
+        mask = torch.zeros(shape, dtype=torch.bool)
+        mask[tuple(idx.T)] = True
+        mask = _dilate(mask, [int(math.ceil(r0 / float(s) - 1e-9)) for s in st])
+        nodes_mask = torch.zeros([m + 1 for m in shape], dtype=torch.bool)
+        for corner in range(2**n):
+            sl = tuple(slice(1, None) if (corner >> d) & 1 else slice(0, -1) for d in range(n))
+            nodes_mask[sl] |= mask
+        G = int(nodes_mask.sum())
+        if G <= max_nodes:
+            break
+        step = st * (G / max_nodes) ** (1 / n) * 1.01
+    else:  # pragma: no cover - the loop shrinks geometrically
+        raise ConfigError(f"max_nodes: got {max_nodes}, too few nodes for a grid of C")
+    node_id = torch.full(nodes_mask.shape, -1, dtype=torch.long)
+    node_id[nodes_mask] = torch.arange(G)
+    grids = torch.meshgrid(*[lo[d] + st[d] * torch.arange(shape[d] + 1, dtype=torch.float64) for d in range(n)],
+                           indexing="ij")
+    nodes = torch.stack([g[nodes_mask] for g in grids], -1)
+    cell_idx = mask.nonzero()  # (Q, n)
+    corners = []
+    for corner in range(2**n):
+        off = torch.tensor([(corner >> d) & 1 for d in range(n)], dtype=torch.long)
+        corners.append(node_id[tuple((cell_idx + off).T)])
+    flat = torch.zeros(cell_idx.shape[0], dtype=torch.long)
+    for d in range(n):
+        flat = flat * shape[d] + cell_idx[:, d]
+    return BandGrid(
+        nodes=nodes,
+        corners=torch.stack(corners, -1),
+        cells=flat,
+        low=lo,
+        step=st,
+        shape=tuple(shape),
+        rule_step=rule,
+        sample_spacing=r0,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# posterior quantities of one exact GP on the grid (normalised space)
+# ------------------------------------------------------------------------------------------------
+
+
+def posterior_covariance(post, Zg: Tensor) -> tuple[Tensor, Tensor]:
+    """``(mean (G,), K_G (G, G))`` of the exact posterior ``post`` at ``Zg (G, n)`` (normalised units; the
+    explicit basis' posterior coefficient covariance included, R&W eq. 2.41)."""
+    from ..learners.kernels import basis_features, kernel_matrix
+
+    K = kernel_matrix(post.kind, Zg, Zg, post.lengthscale, post.outputscale)
+    k = kernel_matrix(post.kind, post.Z, Zg, post.lengthscale, post.outputscale)  # (N, G)
+    mean = post.constant + k.T @ post.alpha
+    V = torch.linalg.solve_triangular(post.L, k, upper=False)
+    C = K - V.T @ V
+    if post.basis:
+        phi = basis_features(Zg, post.basis[0])
+        mean = mean + phi @ post.basis_weights
+        R = torch.linalg.solve_triangular(post.LM, phi.T - post.B.T @ V, upper=False)
+        C = C + R.T @ R
+    return mean, 0.5 * (C + C.T)
+
+
+def _second_derivative_sd(post, Zg: Tensor) -> Tensor | None:
+    """Posterior SD of ``∂²e/∂z_i²`` at ``Zg (G, n)`` → ``(G, n)`` (RBF only; None otherwise)."""
+    from ..learners.kernels import kernel_matrix
+
+    if post.kind != "rbf":
+        return None
+    ls, os_ = post.lengthscale, post.outputscale
+    k = kernel_matrix(post.kind, Zg, post.Z, ls, os_)  # (G, N)
+    out = []
+    n = Zg.shape[1]
+    for i in range(n):
+        u = (Zg[:, i : i + 1] - post.Z[:, i]) / ls[i]
+        kii = k * (u * u - 1.0) / ls[i] ** 2  # ∂²k/∂z_i² (G, N)
+        V = torch.linalg.solve_triangular(post.L, kii.T, upper=False)
+        var = 3.0 * os_ / ls[i] ** 4 - (V * V).sum(0)
+        if post.basis:
+            d2 = torch.zeros(Zg.shape[0], post.Phi.shape[1], dtype=torch.float64)
+            if post.basis[0] >= 2:
+                col = 1 + n + sum(n - j for j in range(i))  # the c_i² column of basis_features
+                d2[:, col] = 2.0
+            R = torch.linalg.solve_triangular(post.LM, d2.T - post.B.T @ V, upper=False)
+            var = var + (R * R).sum(0)
+        out.append(var.clamp_min(0.0).sqrt())
+    return torch.stack(out, -1)
+
+
+def _third_derivative_prior_sd(post) -> Tensor | None:
+    """Prior SD of ``‖∇ ∂²f/∂z_i²‖`` per i ``(n,)`` for the RBF part: √(15 s²/ℓ_i⁶ + Σ_{j≠i} 3 s²/(ℓ_i⁴ ℓ_j²))
+    (a quadratic basis has no third derivative)."""
+    if post.kind != "rbf":
+        return None
+    ls, os_ = post.lengthscale, post.outputscale
+    inv2 = 1.0 / ls**2
+    return torch.sqrt(os_ * inv2**2 * (15.0 * inv2 + 3.0 * (inv2.sum() - inv2)))
+
+
+def _cholesky_with_jitter(C: Tensor, sd: Tensor) -> tuple[Tensor, float]:
+    """``(L, j)`` with ``L Lᵀ = C + jI``, j escalated ×10 from ``1e-8·min σ²`` (a floor of 1e-14·max σ²)."""
+    base = max(float(sd.min()) ** 2, 1e-14 * float(sd.max()) ** 2, 1e-300)
+    j = 1e-8 * base
+    eye = torch.eye(C.shape[0], dtype=C.dtype)
+    for _ in range(12):
+        L, info = torch.linalg.cholesky_ex(C + j * eye)
+        if int(info) == 0 and bool(torch.isfinite(L).all()):
+            return L, j
+        j *= 10.0
+    raise ModelError(
+        "band margin: the posterior covariance on the grid is not positive definite even with jitter "
+        f"{j / 10:.3g}; refit the GP (learn_additional_noise=True) or use margin='lederer'"
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# the Laplace hyperposterior
+# ------------------------------------------------------------------------------------------------
+
+
+def laplace_hypers(model, samples: int, gen: torch.Generator) -> tuple[list, dict]:
+    """``samples`` hyper-parameter values ``(lengthscale (n,), outputscale, constant, add_noise)`` from the
+    Laplace approximation of p(θ | y) at the ML-II fit of the exact GP ``model`` (normalised space), and info.
+
+    The Hessian of the negative log marginal likelihood is taken by central differences of its analytic
+    gradient (:class:`ddscbf_gp.learners._exact_mll.ExactMLL`); parameters at a box bound stay fixed; the
+    covariance is the inverse Hessian with eigenvalues floored and SDs capped at :data:`HYPER_SD_CAP`.
+    """
+    from ..learners.gp_fit import _exact_objective
+
+    post = model._post
+    add = float(model.additional_noise_normalised)
+    learn_noise = add > 0.0
+    base_noise = post.noise - add
+    fun = _exact_objective(
+        post.Z,
+        post.y,
+        base_noise,
+        kernel=post.kind,
+        mean=model.mean_kind,
+        learn_additional_noise=learn_noise,
+        basis=post.basis,
+    )
+    lay = fun.layout
+    th0 = lay.pack(post.lengthscale, post.outputscale, post.constant, add)
+    bounds = lay.bounds()
+    free = [
+        k
+        for k, (lo, hi) in enumerate(bounds)
+        if not ((lo is not None and th0[k] <= lo + 1e-6) or (hi is not None and th0[k] >= hi - 1e-6))
+    ]
+    N = post.Z.shape[0]
+    info: dict = {"free": len(free), "parameters": lay.size}
+    if not free:
+        return [], {**info, "note": "every hyper-parameter at a bound: none sampled"}
+    eps = 1e-4
+    H = np.zeros((len(free), len(free)))
+    for a, k in enumerate(free):
+        tp, tm = th0.copy(), th0.copy()
+        tp[k] += eps
+        tm[k] -= eps
+        gp_, gm_ = fun(tp)[1], fun(tm)[1]
+        if gp_ is None or gm_ is None:
+            return [], {**info, "note": "the marginal likelihood is not finite next to the fit: none sampled"}
+        H[a] = N * (gp_[free] - gm_[free]) / (2 * eps)
+    H = 0.5 * (H + H.T)
+    ev, U = np.linalg.eigh(H)
+    floor = 1.0 / HYPER_SD_CAP**2
+    cov = (U / np.maximum(ev, floor)) @ U.T
+    sd = np.sqrt(np.diag(cov))
+    scale = np.minimum(1.0, HYPER_SD_CAP / sd)
+    cov = cov * np.outer(scale, scale)
+    Lc = np.linalg.cholesky(cov + 1e-14 * np.eye(len(free)))
+    z = torch.randn(samples, len(free), generator=gen, dtype=torch.float64).numpy()
+    out = []
+    for s in range(samples):
+        th = th0.copy()
+        th[free] += Lc @ z[s]
+        out.append(lay.unpack(lay.clip(th)))
+    info.update({"sd_log": np.sqrt(np.diag(cov)).tolist(), "hessian_min_eig": float(ev.min())})
+    return out, info
+
+
+# ------------------------------------------------------------------------------------------------
+# draws of one GP's posterior error on the grid
+# ------------------------------------------------------------------------------------------------
+
+
+def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: int, seed: int) -> dict:
+    """Posterior error draws of the exact GP ``model`` at ``x_nodes (G, n)`` in original units.
+
+    Returns ``plugin (S, G)`` (θ at ML-II), ``hyper (S, G)`` or None (the Laplace mixture), ``sd (G,)`` (ML-II
+    posterior SD), ``jitter`` (max √j over the factorisations, original units), ``d2 (G, n)`` and ``d3 (n,)``
+    (second-derivative posterior SD and third-derivative prior SD, z units, max over the θ used; or None) and
+    ``x_width (n,)``, ``y_scale``.
+    """
+    from ..learners.posterior import ExactPosterior
+
+    post = model._post
+    Zg = model._to_z(x_nodes)
+    ys = float(model.y_scale)
+    mean_hat, C = posterior_covariance(post, Zg)
+    sd_n = C.diagonal().clamp_min(0.0).sqrt()
+    L, j = _cholesky_with_jitter(C, sd_n)
+    gen = _generator(seed, "band-draws")
+    z = torch.randn(Zg.shape[0], draws, generator=gen, dtype=torch.float64)
+    plugin = (L.float() @ z.float()).T * ys  # float32: the draws enter only a max statistic
+    jit = math.sqrt(j) * ys
+    d2 = _second_derivative_sd(post, Zg)
+    d3 = _third_derivative_prior_sd(post)
+    out = {"plugin": plugin, "hyper": None, "sd": sd_n * ys, "x_width": model.x_width, "y_scale": ys}
+    hinfo: dict = {"mode": hyper}
+    if hyper == "laplace":
+        thetas, hinfo2 = laplace_hypers(model, hyper_samples, _generator(seed, "band-hyper"))
+        hinfo.update(hinfo2)
+        if thetas:
+            per = [draws // len(thetas) + (1 if m < draws % len(thetas) else 0) for m in range(len(thetas))]
+            chunks = []
+            for (ls, os_, const, add), S_m in zip(thetas, per, strict=True):
+                pm = ExactPosterior(
+                    post.kind,
+                    post.Z,
+                    post.y,
+                    post.noise - float(model.additional_noise_normalised) + add,
+                    ls,
+                    os_,
+                    const,
+                    jitter=None,
+                    basis=post.basis,
+                )
+                mean_m, C_m = posterior_covariance(pm, Zg)
+                L_m, j_m = _cholesky_with_jitter(C_m, C_m.diagonal().clamp_min(0.0).sqrt())
+                jit = max(jit, math.sqrt(j_m) * ys)
+                z_m = torch.randn(Zg.shape[0], S_m, generator=gen, dtype=torch.float64)
+                chunks.append(((L_m.float() @ z_m.float()).T + (mean_m - mean_hat).float()) * ys)
+                if d2 is not None:
+                    d2 = torch.maximum(d2, _second_derivative_sd(pm, Zg))
+                    d3 = torch.maximum(d3, _third_derivative_prior_sd(pm))
+            out["hyper"] = torch.cat(chunks, 0)
+            hinfo["samples"] = len(thetas)
+    out.update({"jitter": jit, "d2": d2, "d3": d3, "hyper_info": hinfo})
+    return out
+
+
+def entry_draws(sigma, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: int, seed: int) -> dict:
+    """Per learned Σ entry the draws of :func:`_gp_draws` at ``x_nodes``, cached on the Σ model (keyed by the
+    nodes, S, hyper mode and seed) so that every barrier of the same Σ model shares them."""
+    key = (
+        zlib.crc32(x_nodes.contiguous().numpy().tobytes()),
+        tuple(x_nodes.shape),
+        draws,
+        hyper,
+        hyper_samples,
+        seed,
+    )
+    cache = getattr(sigma, "_band_cache", None)
+    if cache is None:
+        cache = {}
+        sigma._band_cache = cache
+    if key not in cache:
+        cache.clear()  # one grid at a time: the draws are E × S × G numbers
+        cache[key] = {
+            i: _gp_draws(
+                sigma.models[i],
+                x_nodes,
+                draws=draws,
+                hyper=hyper,
+                hyper_samples=hyper_samples,
+                seed=int(np.random.SeedSequence(seed, spawn_key=(i,)).generate_state(1)[0]),
+            )
+            for i in sigma.learned
+        }
+        cache["reused"] = 0
+    else:
+        cache["reused"] += 1
+    return cache[key]
+
+
+# ------------------------------------------------------------------------------------------------
+# the margin
+# ------------------------------------------------------------------------------------------------
+
+
+def band_constant(T: Tensor, delta1: float) -> tuple[float, int]:
+    """``(c, k)``: the k-th smallest of the S statistics ``T (S,)``, ``k = ⌈(1 − δ₁)(S + 1)⌉``."""
+    S = int(T.shape[0])
+    k = int(math.ceil((1.0 - delta1) * (S + 1) - 1e-9))
+    if k > S:
+        raise ConfigError(
+            f"draws: got S = {S}, need S >= {int(math.ceil(1.0 / delta1)) - 1} for the band at delta_1 = "
+            f"{delta1:.3g} (the rank argument needs k = ceil((1 - delta_1)(S + 1)) <= S)"
+        )
+    return float(torch.sort(T).values[k - 1]), k
+
+
+def _statistic(e: Tensor, sd: Tensor) -> Tensor:
+    """``T_s = max_g (−e_s(g))/σ(g)`` for ``e (S, G)``, ``sd (G,)`` (nodes with σ ≈ 0 left out)."""
+    keep = sd > 1e-9 * float(sd.max())
+    return (-e[:, keep].double() / sd[keep]).amax(dim=1)
+
+
+def band_margin(
+    model,
+    *,
+    grid: Tensor,
+    domain,
+    delta: float,
+    epsilon: float = 0.0,
+    bias_max: float = 0.0,
+    seed: int = 0,
+    draws: int = BAND_DRAWS,
+    max_nodes: int = BAND_MAX_NODES,
+    hyper: str = "laplace",
+    hyper_samples: int = BAND_HYPER_SAMPLES,
+) -> Margin:
+    """The ``band`` margin of an exact GP (Δ-mode) or a Σ model's Δ̂_h (Σ-mode); see the module docstring.
+
+    ``grid (P, n)``: a dense sample of C (its spacing sets how far the tabulated cells reach); ``domain``:
+    the state box X (clips the cells); ``delta``: the failure probability, split per
+    :data:`BAND_DELTA_SPLIT`; ``seed``: the draws' named ``SeedSequence`` children; ``hyper``: ``laplace``
+    or ``none`` (the ML-II plug-in). Returns a :class:`Margin` with a :class:`CellTable`.
+    """
+    from ..learners.gp import GPModel
+
+    if hyper not in ("laplace", "none"):
+        raise ConfigError(f"band_hyper: got {hyper!r}, choose 'laplace' or 'none'")
+    if not (isinstance(draws, int) and draws >= 1):
+        raise ConfigError(f"draws: got {draws!r}, need an integer >= 1")
+    sigma_mode = bool(getattr(model, "is_sigma_delta", False))
+    gps = [model.sigma.models[i] for i in model.sigma.learned] if sigma_mode else [model]
+    for g in gps:
+        if not isinstance(g, GPModel):
+            raise ModelError(
+                f"band margin: needs exact GP models, got {type(g).__name__}; use margin='paper' (MLP) or refit "
+                "with an exact GP (sparse=False)"
+            )
+    if not gps:
+        raise ModelError("band margin: the Σ model has no learned entry (every entry is a structural zero)")
+    d1 = BAND_DELTA_SPLIT["grid"] * delta
+    d2 = BAND_DELTA_SPLIT["continuum"] * delta
+    d3 = BAND_DELTA_SPLIT["jitter"] * delta
+    ls = torch.stack([torch.as_tensor(g.hyperparameters["lengthscale"], dtype=torch.float64) for g in gps]).min(0).values
+    N = min(g.N for g in gps)
+    widths = torch.stack([g.x_width for g in gps]).max(0).values
+    data_spacing = float(torch.prod(widths) / N) ** (1.0 / widths.shape[0])
+    bg = band_grid(grid, domain, ls, data_spacing, max_nodes=max_nodes)
+    G, n = bg.nodes.shape
+    if sigma_mode:
+        parts = entry_draws(model.sigma, bg.nodes, draws=draws, hyper=hyper, hyper_samples=hyper_samples, seed=seed)
+        reused = parts["reused"]
+        learned = model.sigma.learned
+        w = model.weights(bg.nodes)[:, learned]  # (G, E_learned)
+        pe = [parts[i] for i in learned]
+        sd = torch.sqrt(sum((w[:, a] * p["sd"]) ** 2 for a, p in enumerate(pe)))
+        e_plug = sum(w[:, a] * p["plugin"] for a, p in enumerate(pe))
+        use_hyper = all(p["hyper"] is not None for p in pe)
+        e_hyp = sum(w[:, a] * p["hyper"] for a, p in enumerate(pe)) if use_hyper else None
+        jit = sum(float(w[:, a].abs().max()) * p["jitter"] for a, p in enumerate(pe))
+        wc = w[bg.corners]  # (Q, 2ⁿ, E)
+        w_const = bool(((wc - wc[:, :1]).abs().max() <= 1e-9 * max(1.0, float(w.abs().max()))).item())
+        w_abs = wc.abs().amax(dim=1)  # (Q, E)
+        hyper_info = {str(tuple(model.sigma.entries[i])): parts[i]["hyper_info"] for i in learned}
+    else:
+        reused = None
+        p = _gp_draws(model, bg.nodes, draws=draws, hyper=hyper, hyper_samples=hyper_samples, seed=seed)
+        pe, sd, e_plug, e_hyp, jit = [p], p["sd"], p["plugin"], p["hyper"], p["jitter"]
+        use_hyper = e_hyp is not None
+        w_const, w_abs = True, torch.ones(bg.corners.shape[0], 1, dtype=torch.float64)
+        hyper_info = p["hyper_info"]
+    c_plug, k = band_constant(_statistic(e_plug, sd), d1)
+    c_hyp = band_constant(_statistic(e_hyp, sd), d1)[0] if use_hyper else None
+    c = c_hyp if use_hyper else c_plug
+    z_jit = _NORMAL.inv_cdf(1.0 - d3 / (2.0 * G))
+    jit_term = jit * z_jit
+    # continuum term per cell, per learned GP, in original units (Σ-mode: Σ_e max_Q|w_e| η_e,Q)
+    Q = bg.corners.shape[0]
+    eta = torch.zeros(Q, dtype=torch.float64)
+    have_cont = all(p["d2"] is not None for p in pe)
+    if have_cont:
+        E = len(pe)
+        z2 = _NORMAL.inv_cdf(1.0 - (d2 / 2.0) / (2.0 * n * G * E))
+        z3 = _NORMAL.inv_cdf(1.0 - (d2 / 2.0) / (2.0 * n * Q * E))
+        for a, p in enumerate(pe):
+            hz = bg.step / p["x_width"]  # cell widths in the entry's normalised units (n,)
+            d2max = p["d2"][bg.corners].amax(dim=1)  # (Q, n)
+            sup_ii = z2 * d2max + 0.5 * float(hz.norm()) * z3 * p["d3"]
+            eta += w_abs[:, a] * p["y_scale"] * (hz**2 / 8.0 * sup_ii).sum(-1)
+    sd_corner = sd[bg.corners].amax(dim=1)
+    cell_m = c * sd_corner + eta + jit_term + bias_max + epsilon
+    full = math.prod(bg.shape)
+    outside = float(cell_m.max())
+    values = torch.full((full,), outside, dtype=torch.float64)
+    values[bg.cells] = cell_m
+    table = CellTable(low=bg.low, step=bg.step, shape=bg.shape, values=values, outside=outside)
+    claim = "continuum" if (have_cont and w_const) else "grid"
+    why_grid = None
+    if not have_cont:
+        why_grid = "no continuum term for this kernel (RBF only): the claim holds on the grid nodes"
+    elif not w_const:
+        why_grid = "the barrier's Hessian varies over a cell: the continuum term treats it as constant; claim on grid"
+    ratio = eta / (c * sd_corner).clamp_min(1e-300)
+    breakdown = {
+        "c": c,
+        "c_plugin": c_plug,
+        "c_hyper": c_hyp,
+        "hyper": hyper if use_hyper else "none",
+        "hyper_info": hyper_info,
+        "draws": int(e_plug.shape[0]),
+        "rank_k": k,
+        "delta": delta,
+        "delta_split": {"grid": d1, "continuum": d2, "jitter": d3},
+        "grid_nodes": G,
+        "cells": Q,
+        "cells_per_dim": list(bg.shape),
+        "step": bg.step.tolist(),
+        "rule_step": bg.rule_step.tolist(),
+        "sample_spacing": bg.sample_spacing,
+        "jitter_term": jit_term,
+        "eta_max": float(eta.max()),
+        "eta_over_band_max": float(ratio.max()),
+        "cells_eta_over_band_gt_0.3": int((ratio > 0.3).sum()),
+        "sd_max": float(sd.max()),
+        "m_over_sd_max": float((cell_m / sd_corner.clamp_min(1e-300)).min()),
+        "estimator_bias": bias_max,
+        "epsilon": epsilon,
+        "total": outside,
+        "claim": claim,
+        "claim_text": (
+            "uniform on C under the stated assumptions"
+            if claim == "continuum"
+            else "on the grid nodes only under the stated assumptions (" + (why_grid or "") + ")"
+        ),
+        "mode": "sigma" if sigma_mode else "delta",
+        "draws_reused": reused,
+        "assumptions": [
+            "Delta (each Sigma entry) is a draw of the fitted GP prior; Gaussian noise with the stated variances; "
+            "each input depends only on earlier data",
+            "hyper-parameters: " + ("Laplace mixture over fitted log-hyper-parameters" if use_hyper else "ML-II plug-in"),
+            "the margin grid samples C densely (every point of C within its spacing of a grid point)",
+            "crude higher-order term: prior SD of the third derivative at a union quantile (a plug-in, not a sup)",
+        ],
+    }
+    if sigma_mode:
+        breakdown["hessian_constant_per_cell"] = w_const
+    return Margin(
+        kind=MarginKind.BAND,
+        global_value=outside,
+        breakdown=breakdown,
+        heuristic=False,
+        offset=float("nan"),
+        sd_coefficient=float("nan"),
+        model=model,
+        table=table,
+    )
