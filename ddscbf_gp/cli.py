@@ -427,7 +427,7 @@ def fit(
     data: Path = typer.Argument(..., help="dataset .npz from `collect`"),
     learner: str = typer.Option("gp", help="gp | gp-sparse | mlp"),
     kernel: str = typer.Option("rbf", help="rbf | matern52"),
-    margin: str = typer.Option("lederer", help="paper | lederer | beta | none"),
+    margin: str = typer.Option("lederer", help="paper | lederer | band | beta | none"),
     beta: float | None = typer.Option(
         None, help="β of the heuristic `beta` margin (unset: z_(1−δ), the one-sided pointwise bound)"
     ),
@@ -521,6 +521,7 @@ def fit(
             domain=system.dynamics.domain,
             delta=delta,
             beta=beta,
+            seed=seed,
         )
         model.fit_info["system"] = system.spec()
         model.fit_info["data"] = {
@@ -541,6 +542,7 @@ def fit(
         f"{learner} ({kernel if learner != 'mlp' else '100-30'}) on {ds.N} points of {ds.estimator} data in "
         f"{fit_seconds:.2f}s → {out}; {margin} margin: global {m.global_value:.3g}"
         + (" [heuristic]" if m.heuristic else "")
+        + (f"; c = {m.breakdown['c']:.3g}, claim: {m.breakdown['claim_text']}" if "claim" in m.breakdown else "")
     )
     from .experiments import fit_report
 

@@ -153,7 +153,9 @@ def fit_log_command(
         fit_seconds = time.perf_counter() - t0
         model.save(out)
     grid = system.margin_grid(seed=seed)
-    m = compute_margin(margin, model, grid=grid, domain=system.dynamics.domain, delta=delta, beta=beta)
+    m = compute_margin(
+        margin, model, grid=grid, domain=system.dynamics.domain, delta=delta, beta=beta, seed=seed
+    )
     reach = data_reach(
         model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells_per_dim
     )
@@ -166,6 +168,7 @@ def fit_log_command(
         f"{target}-mode GP on {cells.transitions} transitions ({cells.x.shape[0]} cells) in {fit_seconds:.2f}s → {out}; "
         f"{margin} margin for {system.barrier.name}: global {m.global_value:.3g}; C in occupied cells "
         f"{100 * reach.get('fraction_in_occupied_cells', float('nan')):.1f}%"
+        + (f"; c = {m.breakdown['c']:.3g}, claim: {m.breakdown['claim_text']}" if "claim" in m.breakdown else "")
     )
     if ev:
         console.print(

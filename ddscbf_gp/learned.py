@@ -192,7 +192,9 @@ class LearnedDelta:
         t, single = as_state_or_batch(x, self.n, "x")
         pred = self.model.predict(t)
         mean = pred.mean.to(torch.float64)
-        if self.margin.sd_coefficient == 0.0:
+        if getattr(self.margin, "pointwise_override", False):  # a table margin (band): looked up per cell
+            m = self.margin.pointwise(t.to(torch.float64)).to(torch.float64)
+        elif self.margin.sd_coefficient == 0.0:
             m = torch.full_like(mean, float(self.margin.offset))
         else:
             m = self.margin.offset + self.margin.sd_coefficient * pred.sd.to(torch.float64)
@@ -348,7 +350,7 @@ def learn(
         system: the system of a dataset (default: loaded from the dataset's recorded spec); not used with a System.
         estimator: ``quadratic_variation`` (default), ``drift_shifted`` or ``paper``.
         learner: ``gp`` (exact, or sparse above 2 000 points), ``gp-sparse`` or ``mlp``.
-        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``paper``, ``beta`` or ``none``.
+        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``band``, ``paper``, ``beta`` or ``none``.
         delta: failure probability of the margin; beta: the ``beta`` margin's factor; epsilon: Proposition 1's ε.
         seed: seeds the collection, the fit and the margin grid (``System.margin_grid``).
 
@@ -416,6 +418,7 @@ def learn(
         delta=delta,
         beta=beta,
         epsilon=epsilon,
+        seed=seed,
     )
     config = {
         "learner": learner,

@@ -215,13 +215,15 @@ class Shield:
         self._relaxed = cfg.mode == "relaxed"
         self._alpha, self._eps = float(cfg.alpha), float(cfg.epsilon)
         self._gp, self._delta_fn = None, None
-        self._offset, self._coef = 0.0, 0.0
+        self._offset, self._coef, self._table = 0.0, 0.0, None
         if self.learned is not None:
             from .learners.gp import GPModel
 
             m = self.learned.margin
             if cfg.margin_scope == "global":
                 self._offset = float(m.global_value)
+            elif getattr(m, "table", None) is not None:  # a per-cell table (band): looked up in _one
+                self._table = m.table
             else:
                 self._offset, self._coef = float(m.offset), float(m.sd_coefficient)
             if isinstance(self.learned.model, GPModel):
@@ -253,6 +255,8 @@ class Shield:
         if self._gp is not None:
             delta, sd = self._gp(xs, self._coef != 0.0)
             margin = self._offset + self._coef * sd if self._coef != 0.0 else self._offset
+            if self._table is not None:
+                margin = self._table.lookup_one(xs)
         elif self._delta_fn is not None:
             dv, mv = self._delta_fn(x1)
             delta, margin = float(dv[0]), float(mv[0])

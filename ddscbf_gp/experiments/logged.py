@@ -121,6 +121,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         delta=g.delta,
         beta=g.beta,
         epsilon=g.epsilon,
+        seed=exp.seed,
     )
     info["reach"] = data_reach(
         learner, grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd

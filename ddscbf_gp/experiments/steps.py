@@ -83,6 +83,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
         delta=exp.gp.delta,
         beta=exp.gp.beta,
         epsilon=exp.gp.epsilon,
+        seed=exp.seed,
     )
     return gp, margin
 

@@ -1,6 +1,6 @@
 r"""Robustness margins σ + ε of Proposition 1: how much the learned Δ̂ = μ may be wrong on C.
 
-Four kinds (DESIGN.md §3):
+Five kinds (DESIGN.md §3):
 
 ``paper``
     The decomposition of the paper's §III-B, ``σ = η + δ + 2θ`` (+ the user's ε):
@@ -24,8 +24,15 @@ Four kinds (DESIGN.md §3):
     Euclidean norm, so ``M(τ) = ∏_i ⌈w_i √n / (2τ)⌉`` (w_i the box widths) — the per-dimension
     product, which is ≤ (1 + r/τ)ⁿ of DESIGN.md for n ≤ 4 and valid for every n.
     Only for exact GP models.
+``band``
+    A posterior-sampled simultaneous one-sided band (:mod:`.band`): ``c`` from S posterior error draws on
+    a tensor grid of C by the exact Monte-Carlo rank argument, a continuum term between grid points, the
+    jitter's effect, hyper-parameter uncertainty through a Laplace mixture; stored as a per-cell table
+    ``m(x) = c·max_corners σ + η_Q (+ ε)`` looked up at run time. One-sided: it bounds ``μ − Δ`` (what the
+    filter needs), with probability ≥ 1 − δ at every point of C under the assumptions in :mod:`.band`.
+    Exact GPs (Δ-mode) and Σ models (one band on Δ_h, draws shared by every barrier).
 ``beta``
-    ``β·s(x)`` (+ ε): a heuristic with no guarantee; ``heuristic=True``.
+    ``β·s(x)`` (+ ε): a pointwise one-sided posterior band, no uniform or closed-loop guarantee; ``heuristic=True``.
 ``none``
     ``0`` (+ ε).
 
@@ -34,12 +41,13 @@ constant); ``Margin.pointwise(x)`` gives m(x) for the relaxed safety condition.
 
 Where the parts live: the :class:`Margin` type and shared grid helpers in :mod:`.core`; the dispatch
 :func:`compute_margin` and :func:`evaluate` in :mod:`.compute`; the kinds in :mod:`.paper`, :mod:`.lederer`
-(with the kernel constants and the GP's Thm 3.1 terms) and :mod:`.heuristic` (``beta``, ``none``); the Σ
+(with the kernel constants and the GP's Thm 3.1 terms) and :mod:`.heuristic` (``beta``, ``none``), :mod:`.band`; the Σ
 model's union bound in :mod:`.sigma`; saving and loading a margin in :mod:`.serialise`.
 """
 
 from __future__ import annotations
 
+from .band import CellTable, band_margin
 from .compute import compute_margin, evaluate
 from .core import Margin, MarginKind, check_margin_options, fill_distance, max_grad_norm
 from .lederer import derivative_kernel_constants, gp_sample_lipschitz, kernel_lipschitz, log_covering_number
@@ -59,4 +67,6 @@ __all__ = [
     "max_grad_norm",
     "margin_state",
     "margin_from_state",
+    "CellTable",
+    "band_margin",
 ]

@@ -506,9 +506,9 @@ def entry_draws(sigma, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples
             )
             for i in sigma.learned
         }
-        cache["reused"] = 0
+        cache[key]["reused"] = 0
     else:
-        cache["reused"] += 1
+        cache[key]["reused"] += 1
     return cache[key]
 
 

@@ -159,7 +159,8 @@ def evaluate(model, margin: Margin, grid: Tensor, true_delta: Tensor) -> dict:
     """Errors of ``model`` against the true Δ on ``grid (G, n)`` (``true_delta (G,)``).
 
     Returns ``sup_error``, ``rmse``, ``sup_abs_delta``, ``max_excess`` (max of |μ − Δ| − m(x);
-    ≤ 0 when the margin covers everywhere), ``margin_global`` and ``coverage``: fractions of grid
+    ≤ 0 when the margin covers everywhere), ``max_excess_one_sided`` (max of μ − Δ − m(x): the side the
+    filter needs, and the only side the one-sided ``band`` claims), ``margin_global`` and ``coverage``: fractions of grid
     points with |μ − Δ| ≤ m(x) (``margin``) and ≤ k·s(x) (``1sd``, ``2sd``, ``3sd``; None when the
     model has no uncertainty).
     """
@@ -168,6 +169,7 @@ def evaluate(model, margin: Margin, grid: Tensor, true_delta: Tensor) -> dict:
     pred = model.predict(grid)
     err = (pred.mean.to(torch.float64) - true_delta).abs()
     m = margin.pointwise(grid).to(torch.float64)
+    lower = pred.mean.to(torch.float64) - true_delta  # what the filter needs bounded: μ − Δ ≤ m
     cov = {"margin": float((err <= m).double().mean())}
     for k in (1, 2, 3):
         cov[f"{k}sd"] = (
@@ -178,6 +180,7 @@ def evaluate(model, margin: Margin, grid: Tensor, true_delta: Tensor) -> dict:
         "rmse": float(err.pow(2).mean().sqrt()),
         "sup_abs_delta": float(true_delta.abs().max()),
         "max_excess": float((err - m).max()),
+        "max_excess_one_sided": float((lower - m).max()),
         "margin_global": margin.global_value,
         "margin_kind": margin.kind.value,
         "grid_points": int(grid.shape[0]),

@@ -9,8 +9,9 @@ __all__ = ["margin_state", "margin_from_state"]
 
 
 def margin_state(m) -> dict:
-    """The margin's numbers as primitives (the breakdown JSON-ready: plain numbers, lists and strings)."""
-    return {
+    """The margin's numbers as primitives (the breakdown JSON-ready: plain numbers, lists and strings; a
+    ``band`` margin's per-cell table as tensors under ``table``)."""
+    out = {
         "kind": m.kind.value,
         "global_value": float(m.global_value),
         "heuristic": bool(m.heuristic),
@@ -18,10 +19,16 @@ def margin_state(m) -> dict:
         "sd_coefficient": float(m.sd_coefficient),
         "breakdown": m.to_dict()["breakdown"],
     }
+    table = getattr(m, "table", None)
+    if table is not None:
+        out["table"] = table.state()
+    return out
 
 
 def margin_from_state(d: dict, model) -> Margin:
     """The :class:`Margin` of a :func:`margin_state` dict, for ``model`` (the learner it was computed for)."""
+    from .band import CellTable
+
     return Margin(
         kind=MarginKind(d["kind"]),
         global_value=d["global_value"],
@@ -30,4 +37,5 @@ def margin_from_state(d: dict, model) -> Margin:
         offset=d["offset"],
         sd_coefficient=d["sd_coefficient"],
         model=model,
+        table=CellTable.from_state(d["table"]) if d.get("table") is not None else None,
     )
