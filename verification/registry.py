@@ -11,6 +11,7 @@ from ddscbf_gp.errors import ConfigError
 
 from .base import CheckFn, CheckResult, Context
 from .checks import (
+    band_coverage,
     estimator_bias,
     estimator_l1,
     gp_coverage,
@@ -30,6 +31,7 @@ REGISTRY: dict[str, CheckFn] = {
     "estimator_l1": estimator_l1.estimator_l1,
     "gp_coverage": gp_coverage.gp_coverage,
     "sigma_coverage": sigma_coverage.sigma_coverage,
+    "band_coverage": band_coverage.band_coverage,
     "sup_error_vs_sigma": sup_error_vs_sigma.sup_error_vs_sigma,
     "prob_bound_strict": prob_bound_strict.prob_bound_strict,
     "prob_bound_finite": prob_bound_finite.prob_bound_finite,

@@ -99,13 +99,16 @@ def _generator(seed: int, name: str) -> torch.Generator:
 @dataclass(frozen=True, kw_only=True)
 class CellTable:
     """m(x) per cell of a tensor grid: ``low (n,)``, ``step (n,)``, ``shape`` (cells per dimension),
-    ``values (prod(shape),)`` (row-major) and ``outside`` (the value off the tabulated cells)."""
+    ``values (prod(shape),)`` (row-major), ``outside`` (the value off the tabulated cells) and ``sd``
+    ``(prod(shape),)``: the band's max-corner posterior SD per cell (NaN off the tabulated cells), kept so that
+    checks can rebuild the table with another c."""
 
     low: Tensor
     step: Tensor
     shape: tuple
     values: Tensor
     outside: float
+    sd: Tensor | None = None
 
     def __post_init__(self) -> None:
         strides, s = [], 1
@@ -128,7 +131,7 @@ class CellTable:
             raise ShapeError(f"x: got {shape}, expected (B, {self.n})")
         idx = torch.floor((x.to(torch.float64) - self.low) / self.step).long()
         inside = ((idx >= 0) & (idx < self._shape_t)).all(dim=1)
-        flat = (idx.clamp(min=0) .minimum(self._shape_t - 1) * self._strides).sum(dim=1)
+        flat = (idx.clamp(min=0).minimum(self._shape_t - 1) * self._strides).sum(dim=1)
         return torch.where(inside, self.values[flat], torch.full_like(self.values[flat], self.outside))
 
     def lookup_one(self, xs) -> float:
@@ -151,6 +154,7 @@ class CellTable:
             "shape": [int(m) for m in self.shape],
             "values": self.values.clone(),
             "outside": float(self.outside),
+            "sd": None if self.sd is None else self.sd.clone(),
         }
 
     @classmethod
@@ -161,6 +165,7 @@ class CellTable:
             shape=tuple(int(m) for m in d["shape"]),
             values=torch.as_tensor(d["values"], dtype=torch.float64),
             outside=float(d["outside"]),
+            sd=None if d.get("sd") is None else torch.as_tensor(d["sd"], dtype=torch.float64),
         )
 
 
@@ -212,7 +217,9 @@ def _sample_spacing(points: Tensor, chunk: int = 2048) -> float:
     return best
 
 
-def band_grid(points: Tensor, domain, lengthscale: Tensor, data_spacing: float, *, max_nodes: int) -> BandGrid:
+def band_grid(
+    points: Tensor, domain, lengthscale: Tensor, data_spacing: float, *, max_nodes: int
+) -> BandGrid:
     """The tensor grid of the band over the cells within the spacing of ``points (P, n)`` (a dense sample of C).
 
     ``lengthscale (n,)`` in original units, ``data_spacing`` (the typical distance between training inputs):
@@ -226,7 +233,10 @@ def band_grid(points: Tensor, domain, lengthscale: Tensor, data_spacing: float, 
         dlo, dhi = domain.tensors(dtype=torch.float64)
         lo, hi = torch.maximum(lo, dlo), torch.minimum(hi, dhi)
     width = (hi - lo).clamp_min(1e-12)
-    rule = torch.minimum(torch.as_tensor(lengthscale, dtype=torch.float64), torch.tensor(float(data_spacing))) / 12
+    rule = (
+        torch.minimum(torch.as_tensor(lengthscale, dtype=torch.float64), torch.tensor(float(data_spacing)))
+        / 12
+    )
     step = rule.clone()
     for _ in range(200):
         shape = [max(1, int(math.ceil(float(w / s) - 1e-9))) for w, s in zip(width, step, strict=True)]
@@ -251,8 +261,9 @@ def band_grid(points: Tensor, domain, lengthscale: Tensor, data_spacing: float, 
         raise ConfigError(f"max_nodes: got {max_nodes}, too few nodes for a grid of C")
     node_id = torch.full(nodes_mask.shape, -1, dtype=torch.long)
     node_id[nodes_mask] = torch.arange(G)
-    grids = torch.meshgrid(*[lo[d] + st[d] * torch.arange(shape[d] + 1, dtype=torch.float64) for d in range(n)],
-                           indexing="ij")
+    grids = torch.meshgrid(
+        *[lo[d] + st[d] * torch.arange(shape[d] + 1, dtype=torch.float64) for d in range(n)], indexing="ij"
+    )
     nodes = torch.stack([g[nodes_mask] for g in grids], -1)
     cell_idx = mask.nonzero()  # (Q, n)
     corners = []
@@ -575,14 +586,20 @@ def band_margin(
     d1 = BAND_DELTA_SPLIT["grid"] * delta
     d2 = BAND_DELTA_SPLIT["continuum"] * delta
     d3 = BAND_DELTA_SPLIT["jitter"] * delta
-    ls = torch.stack([torch.as_tensor(g.hyperparameters["lengthscale"], dtype=torch.float64) for g in gps]).min(0).values
+    ls = (
+        torch.stack([torch.as_tensor(g.hyperparameters["lengthscale"], dtype=torch.float64) for g in gps])
+        .min(0)
+        .values
+    )
     N = min(g.N for g in gps)
     widths = torch.stack([g.x_width for g in gps]).max(0).values
     data_spacing = float(torch.prod(widths) / N) ** (1.0 / widths.shape[0])
     bg = band_grid(grid, domain, ls, data_spacing, max_nodes=max_nodes)
     G, n = bg.nodes.shape
     if sigma_mode:
-        parts = entry_draws(model.sigma, bg.nodes, draws=draws, hyper=hyper, hyper_samples=hyper_samples, seed=seed)
+        parts = entry_draws(
+            model.sigma, bg.nodes, draws=draws, hyper=hyper, hyper_samples=hyper_samples, seed=seed
+        )
         reused = parts["reused"]
         learned = model.sigma.learned
         w = model.weights(bg.nodes)[:, learned]  # (G, E_learned)
@@ -627,7 +644,9 @@ def band_margin(
     outside = float(cell_m.max())
     values = torch.full((full,), outside, dtype=torch.float64)
     values[bg.cells] = cell_m
-    table = CellTable(low=bg.low, step=bg.step, shape=bg.shape, values=values, outside=outside)
+    sd_cells = torch.full((full,), float("nan"), dtype=torch.float64)
+    sd_cells[bg.cells] = sd_corner
+    table = CellTable(low=bg.low, step=bg.step, shape=bg.shape, values=values, outside=outside, sd=sd_cells)
     claim = "continuum" if (have_cont and w_const) else "grid"
     why_grid = None
     if not have_cont:
@@ -671,7 +690,8 @@ def band_margin(
         "assumptions": [
             "Delta (each Sigma entry) is a draw of the fitted GP prior; Gaussian noise with the stated variances; "
             "each input depends only on earlier data",
-            "hyper-parameters: " + ("Laplace mixture over fitted log-hyper-parameters" if use_hyper else "ML-II plug-in"),
+            "hyper-parameters: "
+            + ("Laplace mixture over fitted log-hyper-parameters" if use_hyper else "ML-II plug-in"),
             "the margin grid samples C densely (every point of C within its spacing of a grid point)",
             "crude higher-order term: prior SD of the third derivative at a union quantile (a plug-in, not a sup)",
         ],
