@@ -238,8 +238,13 @@ def band_grid(
         / 12
     )
     step = rule.clone()
-    for _ in range(200):
+    prev: list | None = None
+    for _ in range(400):
         shape = [max(1, int(math.ceil(float(w / s) - 1e-9))) for w, s in zip(width, step, strict=True)]
+        if shape == prev:  # the widening did not change the cell counts: widen further
+            step = step * 1.03
+            continue
+        prev = shape
         if math.prod(shape) > 50 * max_nodes:
             step = step * (math.prod(shape) / (50 * max_nodes)) ** (1 / n)
             continue

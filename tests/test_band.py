@@ -1,0 +1,181 @@
+"""The ``band`` margin (ddscbf_gp.margins.band): the lookup table, the rank constant, the margin on a GP and a Σ
+model, every front door (learn, bundles, Shield), and its simultaneous coverage on synthetic truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ddscbf_gp import Shield, learn, load_system
+from ddscbf_gp.barrier import Barrier
+from ddscbf_gp.box import Box
+from ddscbf_gp.errors import ConfigError, ModelError
+from ddscbf_gp.learned import LearnedDelta
+from ddscbf_gp.learners import fit_gp, fit_mlp
+from ddscbf_gp.margins import CellTable, MarginKind, compute_margin
+from ddscbf_gp.margins.band import band_constant, band_margin
+
+DOMAIN = Box(low=(-2.0, -2.0), high=(2.0, 2.0))
+
+
+@pytest.fixture(scope="module")
+def gp():
+    g = torch.Generator().manual_seed(77)
+    X = DOMAIN.uniform(80, g)
+    se = 0.01 + 0.02 * torch.rand(80, generator=g, dtype=torch.float64)
+    y = torch.sin(X[:, 0]) * torch.cos(0.5 * X[:, 1]) + se * torch.randn(80, generator=g, dtype=torch.float64)
+    return fit_gp(X, y, se, seed=0, restarts=2)
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return DOMAIN.grid(41)
+
+
+def test_cell_table_lookup_matches_single_state_and_outside():
+    g = torch.Generator().manual_seed(0)
+    t = CellTable(
+        low=torch.tensor([-1.0, 0.0], dtype=torch.float64),
+        step=torch.tensor([0.5, 0.25], dtype=torch.float64),
+        shape=(4, 8),
+        values=torch.rand(32, generator=g, dtype=torch.float64),
+        outside=9.0,
+    )
+    x = torch.rand(200, 2, generator=g, dtype=torch.float64) * torch.tensor([3.0, 3.0]) - torch.tensor(
+        [1.5, 0.5]
+    )
+    got = t.lookup(x)
+    for i in range(x.shape[0]):
+        a, b = math.floor((x[i, 0] + 1.0) / 0.5), math.floor(x[i, 1] / 0.25)
+        want = float(t.values[a * 8 + b]) if 0 <= a < 4 and 0 <= b < 8 else 9.0
+        assert float(got[i]) == want == t.lookup_one(x[i].tolist())
+    back = CellTable.from_state(t.state())
+    assert torch.equal(back.lookup(x), got)
+
+
+def test_band_constant_is_the_rank_statistic_and_refuses_too_few_draws():
+    T = torch.randperm(1999, generator=torch.Generator().manual_seed(1)).double() + 1.0
+    c, k = band_constant(T, 0.05)
+    assert k == math.ceil(0.95 * 2000) == 1900 and c == 1900.0
+    with pytest.raises(ConfigError, match="draws"):
+        band_constant(T[:10], 0.05)
+
+
+def test_band_margin_on_a_gp(gp, grid):
+    m = band_margin(gp, grid=grid, domain=DOMAIN, delta=0.05, max_nodes=400, hyper="none", draws=999)
+    b = m.breakdown
+    assert m.kind is MarginKind.BAND and not m.heuristic and m.pointwise_override
+    assert b["claim"] == "continuum" and b["grid_nodes"] <= 400 and b["draws"] == 999
+    assert 1.645 < b["c"] < 6.0
+    assert b["delta_split"]["grid"] + b["delta_split"]["continuum"] + b["delta_split"][
+        "jitter"
+    ] == pytest.approx(0.05)
+    # on the grid nodes the table is at least c·σ (each node is a corner of the cell it indexes)
+    inner = grid[(grid < 1.9).all(1)]
+    sd = gp.predict(inner).sd
+    assert bool((m.pointwise(inner) >= b["c"] * sd * (1 - 1e-9)).all())
+    again = band_margin(gp, grid=grid, domain=DOMAIN, delta=0.05, max_nodes=400, hyper="none", draws=999)
+    assert again.breakdown["c"] == b["c"]  # seeded by name
+    other = band_margin(
+        gp, grid=grid, domain=DOMAIN, delta=0.05, max_nodes=400, hyper="none", draws=999, seed=5
+    )
+    assert other.breakdown["c"] != b["c"]
+    assert m.to_dict()["offset"] is None and m.to_dict()["breakdown"]["claim_text"].startswith("uniform on C")
+
+
+def test_band_with_laplace_hyperparameters_reports_both_constants(gp, grid):
+    m = band_margin(gp, grid=grid, domain=DOMAIN, delta=0.05, max_nodes=300, hyper="laplace", draws=999)
+    b = m.breakdown
+    assert b["hyper"] == "laplace" and b["c"] == b["c_hyper"] and b["c_plugin"] is not None
+    assert b["hyper_info"]["samples"] >= 1
+
+
+def test_band_refuses_what_it_cannot_bound(gp, grid):
+    X = DOMAIN.uniform(40, torch.Generator().manual_seed(3))
+    mlp = fit_mlp(X, X[:, 0], epochs=5, seed=0)
+    with pytest.raises(ModelError, match="band margin"):
+        compute_margin("band", mlp, grid=grid, domain=DOMAIN)
+    with pytest.raises(ConfigError, match="band_hyper"):
+        compute_margin("band", gp, grid=grid, domain=DOMAIN, band_hyper="full")
+
+
+def test_sigma_mode_band_shares_draws_between_barriers():
+    from ddscbf_gp.experiments import load_experiment
+    from ddscbf_gp.experiments.logged import fit_logged
+
+    exp = load_experiment("pendulum-x10-logs").with_overrides(
+        **{"data.transitions": 3000, "data.episodes": 150}
+    )
+    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    learner, _, _, _ = fit_logged(exp, system)
+    grid = system.margin_grid(seed=0)
+    m1 = band_margin(
+        learner, grid=grid, domain=system.dynamics.domain, delta=0.05, max_nodes=500, hyper="none"
+    )
+    assert m1.breakdown["mode"] == "sigma" and m1.breakdown["draws_reused"] == 0
+    assert m1.breakdown["claim"] == "continuum"  # the pendulum's barrier is quadratic: ∇²h constant per cell
+    h = system.barrier
+    double = Barrier(lambda x: 2.0 * h.h(x), domain=h.domain, name="2h")
+    m2 = band_margin(
+        learner.sigma.for_barrier(double),
+        grid=grid,
+        domain=system.dynamics.domain,
+        delta=0.05,
+        max_nodes=500,
+        hyper="none",
+    )
+    assert m2.breakdown["draws_reused"] == 1
+    # Δ_2h = 2Δ_h, so the same draws give the same c and twice the table
+    assert m2.breakdown["c"] == pytest.approx(m1.breakdown["c"], rel=1e-9)
+    x = grid[::7]
+    assert torch.allclose(m2.pointwise(x), 2.0 * m1.pointwise(x), rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def learned_band():
+    return learn(load_system("pendulum"), points=50, draws=2_000, seed=0, margin="band", restarts=1)
+
+
+def test_learn_band_bundle_and_shield(learned_band, tmp_path):
+    ld = learned_band
+    system = load_system("pendulum")
+    assert ld.margin.kind is MarginKind.BAND and ld.margin.breakdown["hyper"] == "laplace"
+    x = system.barrier.sample(64, torch.Generator().manual_seed(4))
+    _, m = ld.predict(x)
+    assert torch.equal(m, ld.margin.pointwise(x))
+    path = ld.save(tmp_path / "b.pt")
+    back = LearnedDelta.load(path, system=system)
+    assert torch.equal(back.margin.pointwise(x), ld.margin.pointwise(x))
+    assert back.margin.breakdown["c"] == ld.margin.breakdown["c"]
+    shield = Shield(system, back)
+    u_nom = torch.zeros(64, 1, dtype=torch.float64)
+    out = shield.filter(x, u_nom)
+    assert torch.allclose(torch.as_tensor(out.margin), ld.margin.pointwise(x))
+    one = shield.filter(x[3].numpy(), np.zeros(1))
+    assert one.margin == pytest.approx(float(ld.margin.pointwise(x[3:4])[0]), rel=1e-12)
+
+
+@pytest.mark.statistical
+def test_band_simultaneous_coverage_on_synthetic_truth(stat_seed):
+    """Known-prior pipeline, R = 400 batched replicates on a lattice 4× finer than the band's grid.
+
+    False-failure probability: the band fails the rule δ + 2 SE (≤ 28 of 400) with probability ≤ 2.9 % at a true
+    violation rate of exactly δ = 0.05 (exact binomial, :func:`false_failure`); its construction (δ split, max-corner
+    σ, continuum term) puts the rate below δ, where this is far smaller. Each control is expected well above the
+    bound (measured ≈ 0.11 for c ÷ 1.15, ≈ 0.15 for ℓ × 0.9, ≈ 1 for the others); the chance that c ÷ 1.15 at a
+    rate of 0.11 still passes is ≈ 0.5 % (normal approximation).
+    """
+    from verification.checks.band_coverage import coverage_experiment, false_failure, pass_bound
+
+    R = 400
+    out = coverage_experiment(R=R, R_fit=0, ss=np.random.SeedSequence(stat_seed), draws=999)
+    bound = pass_bound(0.05, R)
+    assert false_failure(0.05, R) < 0.03
+    assert out["lattice_finer_by"] == pytest.approx(4.0)
+    rates = out["rates"]
+    assert rates["band"] <= bound, out
+    for name in ("c / 1.15", "pointwise 1.645 sd", "truth l x 0.9", "SEs / 3"):
+        assert rates[name] > bound, (name, out)
