@@ -58,6 +58,7 @@ TOP_LEVEL_KEYS = (
     "scaling",
     "latency",
     "sigma",
+    "band",
     "sweep",
     "multi_constraint",
     "machine",
@@ -1167,6 +1168,10 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         from reports.bench_sigma import bench_sigma
 
         result["sigma"] = bench_sigma(sz, system, timed)
+        log("band")
+        result["band"] = __import__("reports.bench_band", fromlist=["bench_band"]).bench_band(
+            sz, system, gp, timed
+        )
         log("sweep")
         result["sweep"] = bench_sweep(sz)
         log("multi constraint")
