@@ -342,3 +342,18 @@ def test_lederer_bias_term_is_sup_over_C(gp, data, grid):
         compute_margin(
             "lederer", gp, grid=grid, domain=DOMAIN, bias_bound=torch.full((gp.N,), 0.01, dtype=torch.float64)
         )
+
+
+def test_lederer_patched_is_tighter_and_selectable(gp):
+    """The patched Lederer bound (kernel-metric modulus, normal quantile, τ union paid) against the original."""
+    grid = DOMAIN.grid(31)
+    old = compute_margin("lederer", gp, grid=grid, domain=DOMAIN)
+    new = compute_margin("lederer-patched", gp, grid=grid, domain=DOMAIN)
+    assert new.kind is MarginKind.LEDERER_PATCHED and not new.heuristic
+    assert new.breakdown["variant"] == "patched" and old.breakdown["variant"] == "original"
+    assert new.global_value < old.global_value
+    # the union over the τ candidates is paid: the quantile exceeds the one of the cover alone
+    from scipy.stats import norm
+
+    M = math.exp(new.breakdown["log_covering"])
+    assert new.breakdown["sqrt_beta"] > float(norm.isf(new.breakdown["delta_thm31"] / (2 * M)))

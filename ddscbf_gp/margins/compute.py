@@ -152,7 +152,15 @@ def compute_margin(
                     "bias_fn: the lederer margin needs the estimator's bias as a function of x (its sup over C, "
                     "e.g. Dataset.bias_function(system)), not bias_bound at the training points"
                 )
-    return lederer_margin(model, grid=grid, domain=domain, delta=delta, epsilon=epsilon, bias_max=bias_max)
+    return lederer_margin(
+        model,
+        grid=grid,
+        domain=domain,
+        delta=delta,
+        epsilon=epsilon,
+        bias_max=bias_max,
+        patched=kind is MarginKind.LEDERER_PATCHED,
+    )
 
 
 def evaluate(model, margin: Margin, grid: Tensor, true_delta: Tensor) -> dict:

@@ -29,6 +29,7 @@ __all__ = [
 class MarginKind(enum.Enum):
     PAPER = "paper"
     LEDERER = "lederer"
+    LEDERER_PATCHED = "lederer-patched"
     BETA = "beta"
     NONE = "none"
     BAND = "band"

@@ -190,7 +190,51 @@ def gp_lipschitz_delta(model, domain: Box, delta_L: float) -> tuple[float, dict]
     return L, {"diameter": diam, "delta_L": delta_L, "basis": bc}
 
 
-def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0) -> Margin:
+#: λ₂ = −ρ''(0) of the normalised kernel profile ρ (second spectral moment): 1 for RBF, 5/3 for Matérn-5/2.
+#: For every stationary kernel with finite λ₂, ``1 − ρ(q) ≤ ½ λ₂ q²`` (``1 − cos ωq ≤ ω²q²/2`` under the spectral
+#: integral), so the kernel metric ``d_k = √(2s²(1 − ρ(q)))`` is at most ``√λ₂ · s · ‖x − x'‖/ℓ_min``.
+_LAMBDA2 = {"rbf": 1.0, "matern52": 5.0 / 3.0}
+
+
+def patched_modulus(model, domain: Box) -> tuple[float, dict]:
+    """``κ`` with ``|s(x) − s(x')| ≤ κ ‖x − x'‖`` for the posterior SD s of an exact GP (the patched bound's ω(τ) = κτ).
+
+    ``|sd(e(x)) − sd(e(x'))| ≤ sd(e(x) − e(x'))`` for the posterior error e. Stationary part: its posterior variance
+    of a difference is at most the prior one, ``d_k² ≤ λ₂ s² ‖x − x'‖²/ℓ_min²``. With an explicit basis
+    ``σ_y φᵀβ``: ``Var(a + b) ≤ 2 Var a + 2 Var b`` and the basis difference has posterior variance
+    ``σ_y² Δφᵀ M⁻¹ Δφ ≤ σ_y² λ_max(M⁻¹) J² ‖x − x'‖²/w_min²`` (M⁻¹ the coefficients' posterior covariance,
+    J = sup ‖∂φ/∂z‖_F over the image of X, w the data widths).
+    """
+    hp = model.hyperparameters
+    lmin = float(min(hp["lengthscale"]))
+    s = math.sqrt(float(hp["outputscale"]))
+    k_stat = math.sqrt(_LAMBDA2[model.kernel_name]) * s / lmin
+    post = model.exact_posterior
+    info = {"stationary": k_stat, "lambda2": _LAMBDA2[model.kernel_name]}
+    if getattr(post, "basis", None) is None:
+        return k_stat, info
+    from ..learners.kernels import basis_jacobian_bound
+
+    lo, hi = domain.tensors(dtype=torch.float64)
+    zc = [(v - model.x_low) / model.x_width - 0.5 for v in (lo, hi)]
+    _, jac = basis_jacobian_bound(torch.maximum(zc[0].abs(), zc[1].abs()), post.basis[0])
+    Minv = torch.cholesky_inverse(post.LM)
+    lam = float(torch.linalg.eigvalsh(0.5 * (Minv + Minv.T))[-1])
+    k_basis = model.y_scale * math.sqrt(lam) * jac / float(model.x_width.min())
+    info.update({"basis": k_basis, "basis_lambda_max_Minv": lam, "basis_jacobian": jac})
+    return math.sqrt(2.0) * math.hypot(k_stat, k_basis), info
+
+
+def lederer_margin(
+    model, *, grid, domain, delta, epsilon, bias_max: float = 0.0, patched: bool = False
+) -> Margin:
+    """The ``lederer`` margin (module docstring), or with ``patched=True`` the ``lederer-patched`` variant: the
+    same cover, Lipschitz constants and δ split, with three changes — the kernel-metric modulus of s
+    (:func:`patched_modulus`, ω(τ) = κτ instead of √(2τL_k(1 + N‖K̃⁻¹‖max k))), the two-sided normal quantile
+    ``z(τ) = Φ⁻¹(1 − δ₁/(2·T·M(τ)))`` instead of √(2 log(M/δ₁)), and the union over the T candidate τ paid
+    (δ₁/T), so that choosing τ after seeing the bound is covered."""
+    from scipy.stats import norm
+
     from ..learners.gp import GPModel, SparseGPModel
 
     if isinstance(model, SparseGPModel):
@@ -221,12 +265,19 @@ def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0
     sd_max = float(sd.max())
     r = max(domain.widths)
     c_omega = 2.0 * L_k * (1.0 + N * t["norm_Kinv"] * t["max_k"])
+    kappa, kappa_info = patched_modulus(model, domain) if patched else (None, None)
     best = None
     for e in torch.linspace(-24.0, -2.0, _TAU_GRID, dtype=torch.float64).tolist():
         tau = r * 10.0**e
         logM = log_covering_number(domain.widths, tau)
-        b = 2.0 * (logM - math.log(delta1))
-        omega = math.sqrt(tau * c_omega)
+        if patched:  # log p with p = δ₁/(2 T M): the normal quantile from its log (M reaches 1e50)
+            logp = math.log(delta1) - math.log(2.0 * _TAU_GRID) - logM
+            z = float(norm.isf(math.exp(logp))) if logp > -700 else math.sqrt(-2.0 * logp)
+            b = z * z
+            omega = kappa * tau
+        else:
+            b = 2.0 * (logM - math.log(delta1))
+            omega = math.sqrt(tau * c_omega)
         gamma = tau * (L_mu + L_delta) + math.sqrt(b) * omega
         bound = math.sqrt(b) * sd_max + gamma
         if best is None or bound < best[0]:
@@ -262,6 +313,13 @@ def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0
         "kernel": kern,
         "basis": bc,
         "N": N,
+        "variant": "patched" if patched else "original",
+        "patched_modulus": kappa_info,
+        "quantile": (
+            f"two-sided normal, union over the cover and the {_TAU_GRID} tau candidates"
+            if patched
+            else "Chernoff sqrt(2 log(M/delta_1))"
+        ),
         "notes": [
             "Delta is assumed to be a sample of the fitted GP prior (hyper-parameters as fitted"
             + (
@@ -285,7 +343,7 @@ def lederer_margin(model, *, grid, domain, delta, epsilon, bias_max: float = 0.0
         ),
     }
     return Margin(
-        kind=MarginKind.LEDERER,
+        kind=MarginKind.LEDERER_PATCHED if patched else MarginKind.LEDERER,
         global_value=bound + bias_max + epsilon,
         breakdown=breakdown,
         heuristic=False,

@@ -130,7 +130,9 @@ def sigma_margin(
     d_e = delta / max(1, len(learned))
     offsets, coefs, per = [0.0] * E, [0.0] * E, {}
     for i in learned:
-        mi = compute_margin("lederer", sig.models[i], grid=grid, domain=domain, delta=d_e)
+        mi = compute_margin(
+            kind, sig.models[i], grid=grid, domain=domain, delta=d_e
+        )  # lederer or lederer-patched
         offsets[i], coefs[i] = float(mi.offset), float(mi.sd_coefficient)
         per[str(tuple(sig.entries[i]))] = {
             "offset": offsets[i],
