@@ -15,6 +15,7 @@ EXPECTED = [
     "estimator_l1",
     "gp_coverage",
     "sigma_coverage",
+    "band_coverage",
     "sup_error_vs_sigma",
     "prob_bound_strict",
     "prob_bound_finite",
