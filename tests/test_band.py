@@ -136,7 +136,24 @@ def test_sigma_mode_band_shares_draws_between_barriers():
 
 @pytest.fixture(scope="module")
 def learned_band():
-    return learn(load_system("pendulum"), points=50, draws=2_000, seed=0, margin="band", restarts=1)
+    with pytest.MonkeyPatch.context() as mp:  # a small grid: the front door, not the size, is under test
+        mp.setattr("ddscbf_gp.margins.band.BAND_MAX_NODES", 600)
+        return learn(load_system("pendulum"), points=50, draws=2_000, seed=0, margin="band", restarts=1)
+
+
+def test_fit_cli_band_prints_the_claim(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from ddscbf_gp.cli import app
+
+    monkeypatch.setattr("ddscbf_gp.margins.band.BAND_MAX_NODES", 400)
+    runner = CliRunner()
+    data = tmp_path / "d.npz"
+    res = runner.invoke(app, ["collect", "pendulum", "--points", "40", "--draws", "2000", "--out", str(data)])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["fit", str(data), "--margin", "band", "--out", str(tmp_path / "m.pt")])
+    assert res.exit_code == 0, res.output
+    assert "band margin" in res.output and "claim: uniform on C" in " ".join(res.output.split())
 
 
 def test_learn_band_bundle_and_shield(learned_band, tmp_path):

@@ -560,10 +560,10 @@ def band_margin(
     epsilon: float = 0.0,
     bias_max: float = 0.0,
     seed: int = 0,
-    draws: int = BAND_DRAWS,
-    max_nodes: int = BAND_MAX_NODES,
+    draws: int | None = None,
+    max_nodes: int | None = None,
     hyper: str = "laplace",
-    hyper_samples: int = BAND_HYPER_SAMPLES,
+    hyper_samples: int | None = None,
 ) -> Margin:
     """The ``band`` margin of an exact GP (Δ-mode) or a Σ model's Δ̂_h (Σ-mode); see the module docstring.
 
@@ -574,6 +574,9 @@ def band_margin(
     """
     from ..learners.gp import GPModel
 
+    draws = BAND_DRAWS if draws is None else draws  # module defaults read at call time
+    max_nodes = BAND_MAX_NODES if max_nodes is None else max_nodes
+    hyper_samples = BAND_HYPER_SAMPLES if hyper_samples is None else hyper_samples
     if hyper not in ("laplace", "none"):
         raise ConfigError(f"band_hyper: got {hyper!r}, choose 'laplace' or 'none'")
     if not (isinstance(draws, int) and draws >= 1):
