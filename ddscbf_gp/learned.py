@@ -234,7 +234,9 @@ class Learned:
         t, single = as_state_or_batch(x, self.n, "x")
         pred = self.model.predict(t)
         mean = pred.mean.to(torch.float64)
-        if self.margin.sd_coefficient == 0.0:
+        if self.margin.table is not None:  # a table margin (band): looked up per cell
+            m = self.margin.pointwise(t.to(torch.float64)).to(torch.float64)
+        elif self.margin.sd_coefficient == 0.0:
             m = torch.full_like(mean, float(self.margin.offset))
         else:
             m = self.margin.offset + self.margin.sd_coefficient * pred.sd.to(torch.float64)
@@ -468,7 +470,8 @@ def learn(
             (required); not used with a System.
         estimator: ``quadratic_variation`` (default), ``drift_shifted`` or ``paper`` (Δ on Algorithm-1 data).
         learner: ``gp`` (exact, or sparse above 2 000 points), ``gp-sparse`` or ``mlp`` (Δ on Algorithm-1 data).
-        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``paper`` (Δ only), ``beta`` or ``none``.
+        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``lederer-patched``, ``band``, ``paper`` (Δ only),
+            ``beta`` or ``none``.
         delta: failure probability of the margin; beta: the ``beta`` margin's factor (unset: z_(1−δ), the
             one-sided pointwise quantile — a heuristic band); epsilon: Proposition 1's ε.
         noise_structure, noise_model, basis, basis_residual: the Σ / cell fit's settings
@@ -578,6 +581,7 @@ def learn(
         delta=delta,
         beta=beta,
         epsilon=epsilon,
+        seed=seed,
     )
     config = {
         "target": "delta",
@@ -669,17 +673,18 @@ def _learn_cells(
     grid = system.margin_grid(seed=fit_cfg["seed"])
     domain = system.dynamics.domain
     opts: dict[str, Any] = {"delta": delta, "beta": beta, "epsilon": epsilon}
+    seeded = {**opts, "seed": fit_cfg["seed"]}  # the band margin's posterior draws
     margins: dict = {}
     model: Any
     fitted: dict[str, Any]
     if target == "delta":
         model = fit_delta_cells(cells, basis=basis, **fit_cfg)
-        m = compute_margin(margin, model, grid=grid, domain=domain, **opts)
+        m = compute_margin(margin, model, grid=grid, domain=domain, **seeded)
         fitted = {"model": model, "margin": m}
     else:
         model = fit_sigma(cells, system_spec=system.spec(), basis=basis, **fit_cfg)
         if system.barriers:
-            _, parts = sigma_terms(model, system, sigma_margin_fn(margin, grid=grid, domain=domain, **opts))
+            _, parts = sigma_terms(model, system, sigma_margin_fn(margin, grid=grid, domain=domain, **seeded))
             for name, part in parts.items():
                 psi = part["margin_psi"]
                 margins[name] = {
@@ -687,7 +692,7 @@ def _learn_cells(
                     "psi": None if psi is None else margin_state(psi),
                 }
         else:
-            m = compute_margin(margin, model.for_barrier(system.barrier), grid=grid, domain=domain, **opts)
+            m = compute_margin(margin, model.for_barrier(system.barrier), grid=grid, domain=domain, **seeded)
             margins[system.barrier.name] = {"h": margin_state(m), "psi": None}
         fitted = {"model": model, "margins": margins}
     config = {"target": target, "learner": "gp", "margin": margin, "basis": basis, **opts, **fit_cfg}

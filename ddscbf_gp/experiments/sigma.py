@@ -50,6 +50,7 @@ def fit_sigma_barrier_terms(
         delta=g.delta,
         beta=g.beta,
         epsilon=g.epsilon,
+        seed=exp.seed,
     )
     terms, parts = sigma_terms(sm, system, margin_for, scope=exp.filter.margin_scope)
     summary = {}

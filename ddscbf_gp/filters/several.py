@@ -351,7 +351,9 @@ def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms
 MarginFn = Callable[[str, str, object], object]  # (barrier name, "h" | "psi", model) -> margin
 
 
-def sigma_margin_fn(kind: str, *, grid: torch.Tensor, domain, delta: float, beta, epsilon: float) -> MarginFn:
+def sigma_margin_fn(
+    kind: str, *, grid: torch.Tensor, domain, delta: float, beta, epsilon: float, seed: int = 0
+) -> MarginFn:
     """The margins of every barrier's Δ̂_h and Δ̂_ψ̂ from one Σ model, over ``grid (G, n)``.
 
     A ``lederer`` margin's per-entry bounds do not depend on the barrier: they are computed once (for the
@@ -365,7 +367,9 @@ def sigma_margin_fn(kind: str, *, grid: torch.Tensor, domain, delta: float, beta
     def margin(name, part, model):
         if first and kind == "lederer":
             return _rebind(first[0], model, grid)
-        out = compute_margin(kind, model, grid=grid, domain=domain, delta=delta, beta=beta, epsilon=epsilon)
+        out = compute_margin(
+            kind, model, grid=grid, domain=domain, delta=delta, beta=beta, epsilon=epsilon, seed=seed
+        )
         first.append(out)
         return out
 

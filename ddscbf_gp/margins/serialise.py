@@ -12,7 +12,8 @@ __all__ = ["margin_state", "margin_from_state"]
 def margin_state(m) -> dict:
     """The margin's numbers as primitives (the breakdown JSON-ready: plain numbers, lists and strings).
 
-    A :class:`~ddscbf_gp.margins.sigma.SigmaMargin` also stores its per-entry offsets and coefficients, β and ε.
+    A ``band`` margin's per-cell table is stored as tensors under ``table``; a
+    :class:`~ddscbf_gp.margins.sigma.SigmaMargin` also stores its per-entry offsets and coefficients, β and ε.
     """
     out = {
         "kind": m.kind.value,
@@ -22,6 +23,9 @@ def margin_state(m) -> dict:
         "sd_coefficient": float(m.sd_coefficient),
         "breakdown": m.to_dict()["breakdown"],
     }
+    table = getattr(m, "table", None)
+    if table is not None:
+        out["table"] = table.state()
     if isinstance(m, SigmaMargin):
         out["sigma"] = {
             "offsets": [float(v) for v in m.offsets],
@@ -34,7 +38,10 @@ def margin_state(m) -> dict:
 
 def margin_from_state(d: dict, model):
     """The margin of a :func:`margin_state` dict, for ``model`` (the learner it was computed for): a
-    :class:`Margin`, or a :class:`~ddscbf_gp.margins.sigma.SigmaMargin` for a Σ model's Δ̂_h."""
+    :class:`Margin` (with its per-cell table for ``band``), or a
+    :class:`~ddscbf_gp.margins.sigma.SigmaMargin` for a Σ model's Δ̂_h."""
+    from .band import CellTable
+
     if "sigma" in d:
         sg = d["sigma"]
         return SigmaMargin(
@@ -56,4 +63,5 @@ def margin_from_state(d: dict, model):
         offset=d["offset"],
         sd_coefficient=d["sd_coefficient"],
         model=model,
+        table=CellTable.from_state(d["table"]) if d.get("table") is not None else None,
     )
