@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.stamp-setup
 PYTEST_ARGS ?=
 
-.PHONY: setup test test-fast lint report record bench study clean
+.PHONY: setup test test-fast lint report record bench study docs clean
 
 setup: $(STAMP)
 
@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e ".[dev,gym,sweep]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,gym,sweep,docs]"
 	-$(BIN)/rerun analytics disable >/dev/null 2>&1
 	touch $(STAMP)
 
@@ -43,6 +43,10 @@ study: setup
 
 bench: setup
 	$(BIN)/python -m reports.bench
+
+# The docs site (MkDocs Material + mkdocstrings) into _site/ (git-ignored); --strict: a broken link fails.
+docs: setup
+	$(BIN)/mkdocs build --strict --clean
 
 clean:
 	rm -rf reports/out

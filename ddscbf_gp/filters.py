@@ -96,12 +96,12 @@ class Mode(enum.StrEnum):
 class FilterConfig:
     """``mode`` relaxed (``≥ −αh``) or strict (``≥ ε``); ``qp`` backend; ``R (p, p)`` weight (identity if None)."""
 
-    mode: str = Mode.RELAXED.value
-    alpha: float = 0.1
-    epsilon: float = 0.0
-    qp: str = "exact"
-    margin_scope: str = "pointwise"  # or "global"
-    R: tuple | None = None
+    mode: str = Mode.RELAXED.value  # relaxed (Âh ≥ −α h) | strict (Âh ≥ ε, Proposition 1)
+    alpha: float = 0.1  # the class-K gain α of the relaxed condition
+    epsilon: float = 0.0  # the strict condition's ε
+    qp: str = "exact"  # exact | piqp | cvxpy | enum
+    margin_scope: str = "pointwise"  # or "global" (the sup over C, Proposition 1's constant)
+    R: tuple | None = None  # the QP's input weight (p × p; unset: identity)
     slack: str = (
         "none"  # or "elastic": the always-feasible slack QP of the multi-barrier filter (multifilter.py)
     )

@@ -69,15 +69,15 @@ DEFAULT_KEEP = ("methods", "margin", "gp")
 class Sweep:
     """A validated sweep definition (see the module docstring for the TOML form)."""
 
-    name: str
-    experiments: tuple[str, ...]
-    overrides: dict = field(default_factory=dict)
-    axes: dict = field(default_factory=dict)
-    cases: tuple[dict, ...] = ({},)
-    replicates: int = 1
-    seed: int = 0
-    keep: tuple[str, ...] = DEFAULT_KEEP
-    threads: int = 1
+    name: str  # the sweep's name
+    experiments: tuple[str, ...]  # pinned names or TOML paths (relative to the sweep file)
+    overrides: dict = field(default_factory=dict)  # dotted keys applied to every point
+    axes: dict = field(default_factory=dict)  # dotted key -> list of values: the cartesian product
+    cases: tuple[dict, ...] = ({},)  # zipped groups of dotted keys, crossed with the axes
+    replicates: int = 1  # seeds per point: SeedSequence children of `seed`
+    seed: int = 0  # the sweep's root seed
+    keep: tuple[str, ...] = DEFAULT_KEEP  # dotted paths of each run's summary to keep
+    threads: int = 1  # torch threads per task
 
     def __post_init__(self):
         if not self.experiments:

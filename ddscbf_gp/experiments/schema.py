@@ -28,9 +28,9 @@ class X0Config:
     states from which the noise-free nominal controller alone leaves C within ``horizon`` seconds, or
     ``start``: a multi-barrier system's own start distribution (see ``experiments.multi``)."""
 
-    kind: str = "uniform"
-    h_min: float = 0.0
-    horizon: float | None = None
+    kind: str = "uniform"  # uniform | nominal_unsafe | start
+    h_min: float = 0.0  # uniform starts in {h ≥ h_min} ∩ X
+    horizon: float | None = None  # nominal_unsafe: leaves C within this time (s); unset: `horizon`
 
     def __post_init__(self):
         if self.kind not in ("uniform", "nominal_unsafe", "start"):
@@ -39,21 +39,21 @@ class X0Config:
 
 @dataclass(frozen=True, kw_only=True)
 class DataConfig:
-    points: int = 200
-    draws: int = 50_000
-    estimator: str = Estimator.QUADRATIC_VARIATION.value
-    design: str = "uniform"
-    h_min: float = 0.0
-    memory_mb: float = 32.0
-    # trajectory logs (issue 14; see ddscbf_gp/logs.py and experiments/logged.py)
+    points: int = 200  # Algorithm 1: sample points N in C
+    draws: int = 50_000  # Algorithm 1: one-step draws per point
+    estimator: str = Estimator.QUADRATIC_VARIATION.value  # paper | drift_shifted | quadratic_variation
+    design: str = "uniform"  # sample points: uniform | sobol
+    h_min: float = 0.0  # sample points in {h ≥ h_min}
+    memory_mb: float = 32.0  # memory bound of one collection block
+    # trajectory logs (see ddscbf_gp/logs.py and experiments/logged.py)
     source: str = "algorithm1"  # or "rollouts" | "log"
-    policy: str = "nominal"
-    exploration: float = 0.0
-    episodes: int = 100
-    episode_horizon: float = 1.0
-    log: str | None = None
-    transitions: int | None = None
-    cells_per_dim: int = 24
+    policy: str = "nominal"  # rollouts: the logging policy
+    exploration: float = 0.0  # rollouts: SD of the exploration noise added to the policy's input
+    episodes: int = 100  # rollouts: number of episodes K
+    episode_horizon: float = 1.0  # rollouts: seconds per episode
+    log: str | None = None  # source = "log": the log file (CSV or .npz), relative to the TOML
+    transitions: int | None = None  # cap on the transitions used (unset: all)
+    cells_per_dim: int = 24  # logs: aggregation cells per axis of X
 
     def __post_init__(self):
         Estimator.parse(self.estimator)
@@ -65,13 +65,13 @@ class DataConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class GPConfig:
-    kernel: str = "rbf"
-    mean: str = "constant"
-    margin: str = "lederer"
-    delta: float = 0.05
+    kernel: str = "rbf"  # rbf | matern52
+    mean: str = "constant"  # constant | zero
+    margin: str = "lederer"  # lederer | paper | beta | none (see the margins' guarantees in the docs)
+    delta: float = 0.05  # the margins' confidence is 1 − δ
     beta: float | None = None  # the `beta` margin's β; unset: z_(1−δ) (margins/core.py resolve_beta)
-    epsilon: float = 0.0
-    restarts: int = 3
+    epsilon: float = 0.0  # the user ε added to the margin
+    restarts: int = 3  # random restarts of the hyper-parameter optimiser
     optimizer: str = (
         "lbfgs"  # lbfgs (L-BFGS-B on the analytic exact MLL) | adam (the original fixed-step Adam)
     )
@@ -107,9 +107,9 @@ class GPConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class MLPConfig:
-    epochs: int = 500
-    lr: float = 1e-3
-    estimator: str = Estimator.PAPER.value
+    epochs: int = 500  # the paper's MLP baseline (100-30, MSE, Adam)
+    lr: float = 1e-3  # Adam's learning rate
+    estimator: str = Estimator.PAPER.value  # the estimator of the MLP's training data
 
     def __post_init__(self):
         Estimator.parse(self.estimator)
@@ -119,9 +119,9 @@ class MLPConfig:
 class NominalConfig:
     """``system`` (the system's own nominal law), ``zero``, ``linear`` (u = −Kx) or ``clf`` (min-norm CLF-QP, V = |x|²)."""
 
-    kind: str = "system"
-    K: tuple | None = None
-    gamma: float = 1.0
+    kind: str = "system"  # system | zero | linear | clf
+    K: tuple | None = None  # linear: the gain, p rows of n numbers
+    gamma: float = 1.0  # clf: the decay rate γ of V
 
     def __post_init__(self):
         if self.kind not in NOMINAL_KINDS:
@@ -134,22 +134,22 @@ class NominalConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class Experiment:
-    name: str
-    system: str
-    noise_scale: float = 1.0
-    dt: float = 0.01
-    horizon: float = 10.0
-    trajectories: int = 1000
-    seed: int = 0
-    methods: tuple = METHODS
+    name: str  # the experiment's name (outputs, report)
+    system: str  # a built-in name or file.py:factory (relative to the TOML)
+    noise_scale: float = 1.0  # multiplies the system's noise
+    dt: float = 0.01  # Euler–Maruyama step (s), data and closed loop
+    horizon: float = 10.0  # seconds; safe = h > 0 and x ∈ X at every step
+    trajectories: int = 1000  # closed-loop Monte-Carlo trajectories per method
+    seed: int = 0  # the root seed; every random stream is a named child of it
+    methods: tuple = METHODS  # cbf | scbf | ddscbf-nn | ddscbf-gp (any subset)
     x0: X0Config = field(default_factory=X0Config)
     data: DataConfig = field(default_factory=DataConfig)
     gp: GPConfig = field(default_factory=GPConfig)
     mlp: MLPConfig = field(default_factory=MLPConfig)
     nominal: NominalConfig = field(default_factory=NominalConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
-    paper: dict = field(default_factory=dict)
-    description: str = ""
+    paper: dict = field(default_factory=dict)  # the paper's numbers (percent), printed beside ours
+    description: str = ""  # one line for the report
 
     def __post_init__(self):
         if self.trajectories < 1:
