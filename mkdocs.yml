@@ -53,6 +53,9 @@ plugins:
           paths: ["."]
           options:
             docstring_style: google
+            docstring_options:
+              warn_missing_types: false
+              warn_unknown_params: false
             show_source: false
             show_root_heading: true
             show_root_full_path: false

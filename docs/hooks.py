@@ -10,6 +10,8 @@ A page contains a marker comment and this hook replaces it before Markdown rende
 - ``<!-- gen:api -->``: one mkdocstrings ``:::`` block per name of ``ddscbf_gp.__all__``, grouped by the
   module that defines it, so a new export appears in the reference without editing a page.
 
+After rendering, Sphinx roles left in docstrings (``:func:`x```) are shown as plain code (:func:`strip_roles`).
+
 The generators are plain functions (``cli_reference``, ``schema_reference``, ``api_reference``) so the tests
 can call them without a build.
 """
@@ -200,3 +202,15 @@ def on_page_markdown(markdown: str, page, config, files) -> str:  # noqa: ARG001
         if marker in markdown:
             markdown = markdown.replace(marker, _GENERATORS[key]())
     return markdown
+
+
+_ROLE = re.compile(r":(?:func|meth|class|mod|data|attr|obj|exc):(<code>)~?")
+
+
+def strip_roles(html: str) -> str:
+    """Sphinx roles in docstrings (``:func:`learn```, ``:class:`~pkg.Name```) rendered as plain code."""
+    return _ROLE.sub(r"\1", html)
+
+
+def on_page_content(html: str, page, config, files) -> str:  # noqa: ARG001 - the MkDocs hook signature
+    return strip_roles(html)
