@@ -1,6 +1,6 @@
 """ddscbf-gp: data-driven stochastic control barrier functions with Gaussian-process learning.
 
-See README.md for the five-minute tour. The data flow is
+See README.md and the documentation site (``make docs``; sources in ``docs/``). The data flow is
 System → sampler → estimator → Dataset → learner → margin → safety filter → Monte Carlo.
 The loop API: ``learned = learn(system)``, ``shield = Shield(system, learned=learned)``, ``u = shield(x, u_nom)``.
 """

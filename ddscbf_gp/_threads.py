@@ -15,10 +15,10 @@ def torch_threads(threads: int | None) -> Iterator[int]:
     """Run a block with ``threads`` intra-op threads (default 1), restoring the previous setting.
 
     torch's multi-threaded kernels on small and mid-size tensors (GP fits with N ≤ a few
-    thousand, closed-loop steps over K ≤ 10⁴ states) are erratic on a 2-core machine: measured
-    3–15× slower in wall time (single ops of 200 elements took 5 ms under load) than one thread
-    when other work runs beside them. One thread is therefore the default for fits and Monte-Carlo
-    loops; pass ``threads=k`` to override.
+    thousand, closed-loop steps over K ≤ 10⁴ states) are erratic on a 2-core machine, several times
+    slower in wall time than one thread when other work runs beside them (``docs/decisions.md``,
+    "Threads"). One thread is therefore the default for fits and Monte-Carlo loops; pass ``threads=k``
+    to override.
     """
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise ConfigError(f"threads: got {threads!r}, need an integer >= 1 (or None for 1)")

@@ -229,7 +229,7 @@ class Dataset:
                 if "metadata" not in files:
                     raise DataError(
                         f"dataset: {str(path)!r} is an .npz but not a ddscbf-gp dataset (no 'metadata'; it holds "
-                        f"{sorted(files)[:8]}); recorded transitions go through data.from_transitions (README)"
+                        f"{sorted(files)[:8]}); recorded transitions go through data.from_transitions (docs/tutorials/recorded-transitions.md)"
                     )
                 meta = json.loads(str(z["metadata"]))
                 if not isinstance(meta, dict):

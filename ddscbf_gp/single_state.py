@@ -1,8 +1,8 @@
 """Optional single-state float versions of a system's known functions, for the control-loop hot path.
 
 A system's f, g, h and ∇h are batched torch callables. At one state (B = 1) each torch call costs a few
-microseconds of dispatch per operation — the pendulum's four functions together take ≈ 30 µs, more than the
-rest of the filter. A system may therefore also give them as plain Python functions of one state:
+microseconds of dispatch per operation — for the pendulum the four functions together cost more than the
+rest of the filter (``make bench``, ``latency``). A system may therefore also give them as plain Python functions of one state:
 
     SingleState(f=lambda x: (x[1], 14.3 * math.sin(x[0])),   # x: a list of n floats -> n floats
                 g=lambda x: ((0.0,), (2.04,)),               # -> n rows of p floats

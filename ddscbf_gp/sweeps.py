@@ -109,7 +109,9 @@ def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep TOML; experiment paths are resolved against the file's folder."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"sweep: {str(path)!r} is not a file; give a sweep TOML (see README 'Sweeps')")
+        raise ConfigError(
+            f"sweep: {str(path)!r} is not a file; give a sweep TOML (see docs/tutorials/dask-sweeps.md)"
+        )
     try:
         raw = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

@@ -3,7 +3,7 @@
 Reading = an attribute access ``.oracle`` (the :class:`DiffusionOracle` on a ``System``), the sampler's
 name-mangled ``__oracle`` / ``_EulerMaruyamaSampler__oracle`` (also as a ``getattr`` string), or the name
 ``DiffusionOracle``. Existence checks ``x.oracle is None`` / ``is not None`` read nothing and are allowed
-everywhere. The allowed readers are README's list ("The oracle rule"): the system definition itself, the
+everywhere. The allowed readers are the list of docs/concepts/oracle-rule.md: the system definition itself, the
 SCBF oracle baseline, ``verification/``, and the named evaluation points that compare a result with the truth.
 """
 
@@ -117,7 +117,8 @@ def _sources():
 def test_only_allowed_modules_read_the_true_diffusion():
     bad = [hit for rel, src in _sources() for hit in oracle_reads(rel, src)]
     assert not bad, (
-        "reads of the true diffusion outside the allowed list (README 'The oracle rule'):\n" + "\n".join(bad)
+        "reads of the true diffusion outside the allowed list (docs/concepts/oracle-rule.md):\n"
+        + "\n".join(bad)
     )
 
 
@@ -149,6 +150,6 @@ def test_planted_access_is_caught(rel, planted):
 def test_existence_checks_and_allowed_places_pass():
     assert oracle_reads("ddscbf_gp/learners/gp.py", "def ok(s):\n    return s.oracle is None\n") == []
     assert oracle_reads("verification/base.py", "def ok(s, x):\n    return s.oracle.b(x)\n") == []
-    readme = (ROOT / "README.md").read_text()
-    for (rel, func), _why in ALLOWED_FUNCTIONS.items():  # the README names every allowed reader
-        assert f"{Path(rel).stem}.{func}" in readme or f"`{func}`" in readme, (rel, func)
+    page = (ROOT / "docs" / "concepts" / "oracle-rule.md").read_text()
+    for (rel, func), _why in ALLOWED_FUNCTIONS.items():  # the docs page names every allowed reader
+        assert f"{Path(rel).stem}.{func}" in page or f"`{func}`" in page, (rel, func)

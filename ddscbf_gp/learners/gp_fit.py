@@ -79,10 +79,10 @@ def residual_test(
     data, so under "the polynomial suffices" twice the statistic is at most ≈ χ² with n + 1 degrees of freedom
     (conservative: the null keeps the fit's additional noise instead of re-optimising it, which can only make
     the null look worse and the residual more often kept). Why a test at all: ML-II always finds *some*
-    residual, and on a Σ the basis represents exactly (the pendulum's s²θ²) it picked outputscales of 10⁻³–4
-    with log Bayes factors of only 0.0–1.2 (8 rollout seeds, 10⁴ transitions), whose posterior variance
-    doubled the SD of Δ̂ at the rim of C on some seeds — and with it the price of a calibrated margin.
-    Where the basis cannot represent Σ (the wavy diffusion of ``tests/test_basis.py``) the factor is 45–470.
+    residual, also on a Σ the basis represents exactly (the pendulum's s²θ²), where the needless residual's
+    posterior variance inflates the SD of Δ̂ at the rim of C — and with it the price of a calibrated margin;
+    where the basis cannot represent Σ (the wavy diffusion of ``tests/test_basis.py``) the factor is large.
+    The measured factors are in ``docs/decisions.md`` ("The residual-GP test").
     Returns ``{log_bayes_factor, threshold, level, dof, kept}``.
     """
     from scipy.special import chdtri  # χ²_k(1 − α) = chdtri(k, α); scipy.stats costs 1.5 s to import

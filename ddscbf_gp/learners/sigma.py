@@ -18,16 +18,15 @@ equals Σ(x̄_c) exactly when Σ is affine in x and differs by ≤ ½ sup‖∇�
 ``s_c² = mean ‖x − x̄_c‖²`` the cell's spread (reported as ``max_cell_spread`` in ``fit_info``; it
 shrinks like the squared cell width). Small in absolute terms, that bias is many standard errors
 where Σ → 0 (the noise ∝ Σ vanishes there, e.g. the pendulum at θ = 0), which made the posterior SD
-overconfident on logs (2-sd coverage ≈ 0.5, against ≈ 0.96 on replicates); so each plug-in
+overconfident on logs (``docs/decisions.md``, "Cell-centroid correction"); so each plug-in
 iteration also corrects the targets by the pilot GP's cell average minus its centroid value
 (:meth:`CellData.correction`, ``cell_correction=True``), leaving a second-order residual. The fit
 then costs O(C³) for C occupied cells, independent of the number of transitions; binning and the
 correction are O(M·C). Where Σ changes by a large factor inside a cell (next to a zero of Σ — the
 pendulum's s²θ² at θ = 0, where a stabilising policy keeps most logged transitions) the equal-weight cell
 mean also wastes information (5/9 of it in the cell [0, w] of θ², whatever w): after the polynomial pilot
-such cells are halved along the axis that separates their noise SDs (:meth:`CellData.refine`; at 10⁴
-pendulum ×10 transitions 266 → 372 cells and the posterior SD of Δ̂ at the rim of C 1.45–1.74 → 1.28–1.44 ×
-the Cramér–Rao floor over 8 rollout seeds, RMS relative error 2.6 → 1.6 %).
+such cells are halved along the axis that separates their noise SDs (:meth:`CellData.refine`; its measured
+effect on the posterior SD and the error of Δ̂ is in ``docs/decisions.md``, "Cell refinement").
 
 **Noise model (which and why).** ``noise="plugin"`` (default): the exact per-transition variance
 ``v_kl = Σ_kk Σ_ll + Σ_kl²`` evaluated at a pilot estimate Σ̂ — iteration 0 fits with a pooled
@@ -576,26 +575,17 @@ class SigmaDelta:
 #: coefficients plus the stationary GP for the residual (:func:`ddscbf_gp.learners.gp.fit_gp`, R&W §2.7).
 #: Why: Σ = b bᵀ is exactly quadratic in x when b is affine — additive plus state-multiplicative noise, the
 #: common noise models — and a stationary GP reverts to its constant mean where the logs thin out, so it
-#: flattens a growing Σ exactly at the edges of C. Measured (noise ×10, 10⁴ rollout transitions, rollout
-#: seeds 0/1/2, RMS relative error of Δ̂ where |Δ| > 10 % of its max on the 100×100 grid of C, without → with):
-#: pendulum 9.7 → 0.7 %, 10.7 → 4.3 %, 19.5 → 3.3 % (2-sd coverage 0.79/0.81/0.59 → 1.00/0.84/1.00);
-#: polynomial-s010 7.9 → 0.8 %, 28.7 → 3.1 %, 16.2 → 3.4 % (0.92/0.56/0.63 → 1.00/1.00/1.00). Where Σ is not
-#: a polynomial the residual GP carries the rest: pendulum with b₀ = sθ(1 + ½ sin 8θ), seeds 0/1: 23.6 → 10.3 %,
-#: 13.9 → 9.8 %, and the uniform margin holds — ``tests/test_basis.py``. (Those figures keep the residual GP;
-#: with the residual test of :func:`ddscbf_gp.learners.gp_fit.residual_test`, the default, which switches it
-#: off on every pendulum and polynomial fit and keeps it on the wavy one: pendulum 0.7/4.1/1.1 %, polynomial
-#: 0.8/2.7/3.4 %, wavy unchanged; the uniform margin held on all eight fits.)
+#: flattens a growing Σ exactly at the edges of C. Where Σ is not a polynomial the residual GP carries the rest
+#: (``tests/test_basis.py``), kept only where :func:`ddscbf_gp.learners.gp_fit.residual_test` says the data
+#: need it. The errors with and without the basis are in ``docs/decisions.md`` ("The explicit quadratic basis").
 DEFAULT_BASIS = "quadratic"
 
 #: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target. The pilot is
 #: least accurate where the logs are thin, and there an underestimated Σ̂ gives an underestimated noise
 #: variance 2Σ̂²/n — the GP then trusts a few low targets (χ²₁-distributed, skewed to small values) and is
 #: overconfident. Evaluating the variance at the upper value is pessimistic exactly there and changes
-#: little where the data are dense (sd ≪ μ). Measured without the basis (pendulum ×10, rollout logs, seeds 0–3, 2-sd
-#: coverage of |Δ − Δ̂| on a 100×100 grid of C): 10⁴ transitions 0.64–0.77 with 0, 0.73–0.85 with 2;
-#: 10⁵ transitions 0.69–1.00 with 0, 0.76–1.00 with 2; mean margin +9 % (10⁴) and +3 % (10⁵). With the
-#: quadratic basis and its IRLS pilot the choice matters less (seeds 0–3, both pinned systems, 10⁴ and 10⁵:
-#: 2-sd coverage within ±0.2 of each other for 0 and 2; the uniform margin held on all 16 fits with 2).
+#: little where the data are dense (sd ≪ μ). With the quadratic basis and its IRLS pilot the choice matters
+#: less. The coverage measured with 0 and 2 is in ``docs/decisions.md`` ("The plug-in variance").
 PLUGIN_UPPER = 2.0
 
 

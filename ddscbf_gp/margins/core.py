@@ -88,7 +88,7 @@ def resolve_beta(beta: float | None, delta: float) -> float:
     under a Gaussian posterior ``Δ̂ − z_{1−δ}·s(x)`` is the one-sided (1 − δ) pointwise bound with the margin's
     own δ — the same δ as the ``lederer``/``paper`` bounds and as the Cramér–Rao floor of the margin-price
     study (:func:`ddscbf_gp.stats.relative_sd_floor`). A two-sided β = 2 (95.4 %) over-covers a one-sided
-    requirement and costs ≈ 0.3 pp safety at noise ×10 (README, "What a calibrated margin costs").
+    requirement and costs safety (measured in ``docs/decisions.md``, "β = z_{1−δ}").
     """
     if beta is None:
         from statistics import NormalDist

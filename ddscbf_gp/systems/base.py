@@ -4,8 +4,8 @@ The type structure enforces the oracle rule of DESIGN.md: the known part of a sy
 (:class:`ControlAffineDynamics`: f, g, X, U) and the barrier are public; the diffusion b lives
 only in a :class:`DiffusionOracle`. Learning code receives an :class:`EulerMaruyamaSampler`
 (``System.sampler()``), which can draw transitions but exposes no b. ``System.oracle`` is read only
-by the SCBF baseline, ``verification/`` and the named evaluation points listed in README ("The oracle
-rule"); ``tests/test_oracle_rule.py`` enforces the list.
+by the SCBF baseline, ``verification/`` and the named evaluation points listed in
+``docs/concepts/oracle-rule.md``; ``tests/test_oracle_rule.py`` enforces the list.
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ class ControlAffineDynamics:
 
 class DiffusionOracle:
     """The true diffusion ``b (B, n, d)``. Only the oracle baseline, verification/ and the named evaluation
-    points (README, "The oracle rule") may use it."""
+    points (``docs/concepts/oracle-rule.md``) may use it."""
 
     def __init__(self, b: TensorFn, *, n: int, d: int) -> None:
         self._b = b

@@ -10,7 +10,7 @@ Barriers (safe where all are ≥ 0):
 - speed limits per axis and face, ``|v_i| ≤ v_box``, as the concave exponential faces
   ``h = 1 − exp(k(±v_i − v_box))`` (``box_limits(sharpness=k)``), relative degree 1. Their Itô term
   ``−½k²e^{…}Σ_vv,ii < 0`` is what separates the CBF from the SCBF. Affine faces carry none: with them
-  CBF and SCBF coincided in a trial layout (56.5% both, noise ×1). Per-axis quadratic boxes
+  CBF and SCBF coincided in a trial layout (``docs/decisions.md``, "Several barriers"). Per-axis quadratic boxes
   ``(v_i + v_box)(v_box − v_i)`` have ``L_g h = 0`` at ``v_i = 0`` where their Itô term can exceed ``α h``,
   so the SCBF's QP is infeasible at rest in the noisy region; the exponential faces avoid both.
 The nominal controller is a saturated PD law to the goal, ``u = −k_p(p − goal) − k_d v``.

@@ -1,4 +1,4 @@
-"""Walk README's "Recorded transitions (no simulator)" section literally on a user system without b (issue 17)."""
+"""Walk the docs page "Recorded transitions (no simulator)" literally on a user system without b."""
 
 import re
 import shlex
@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from ddscbf_gp.cli import app
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+PAGE = Path(__file__).resolve().parent.parent / "docs" / "tutorials" / "recorded-transitions.md"
 
 USER_SYSTEM = textwrap.dedent(
     """
@@ -32,10 +32,7 @@ USER_SYSTEM = textwrap.dedent(
 
 
 def _section() -> str:
-    text = README.read_text()
-    start = text.index("## Recorded transitions (no simulator)")
-    end = text.index("\n## ", start + 10)
-    return text[start:end]
+    return PAGE.read_text()
 
 
 def _write_transitions(path: Path, seed: int = 0) -> None:
@@ -52,7 +49,7 @@ def _write_transitions(path: Path, seed: int = 0) -> None:
     np.savez(path, x=x, x_next=x_next, u=u, dt=np.array(dt), group=np.repeat(np.arange(G), m))
 
 
-def test_readme_recorded_section_runs_as_written(tmp_path, monkeypatch):
+def test_recorded_transitions_page_runs_as_written(tmp_path, monkeypatch):
     sec = _section()
     code = re.findall(r"```python\n(.*?)```", sec, re.S)
     cmds = [
@@ -68,7 +65,7 @@ def test_readme_recorded_section_runs_as_written(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "my_system.py").write_text(USER_SYSTEM)
     _write_transitions(tmp_path / "transitions.npz")
-    exec(compile(code[0], "README.md", "exec"), {})  # noqa: S102 - the README's snippet, verbatim
+    exec(compile(code[0], str(PAGE.name), "exec"), {})  # noqa: S102 - the page's snippet, verbatim
     assert (tmp_path / "data.npz").is_file()
     runner = CliRunner()
     for cmd in cmds:
