@@ -38,12 +38,12 @@ def _cell(text: object) -> str:
 
 
 def _help_text(args: list[str]) -> str:
-    """``ddscbf-gp ARGS --help`` as typer prints it (100 columns, no colour), trailing spaces stripped."""
+    """``ddscbf-gp ARGS --help`` as typer prints it (88 columns, no colour), trailing spaces stripped."""
     from typer.testing import CliRunner
 
     from ddscbf_gp.cli import app
 
-    env = {"COLUMNS": "100", "NO_COLOR": "1", "TERM": "dumb"}
+    env = {"COLUMNS": "88", "NO_COLOR": "1", "TERM": "dumb"}
     res = CliRunner().invoke(app, [*args, "--help"], prog_name="ddscbf-gp", env=env)
     if res.exit_code != 0:
         raise RuntimeError(f"`ddscbf-gp {' '.join(args)} --help` exited {res.exit_code}: {res.output}")
