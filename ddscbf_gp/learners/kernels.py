@@ -33,10 +33,9 @@ KERNELS = ("rbf", "matern52")
 #: monomials of degree ≤ 1 (``linear``) or ≤ 2 (``quadratic``) of the centred normalised input ``z − ½``.
 BASES = ("none", "linear", "quadratic")
 #: Prior variance b of each basis coefficient, in the normalised space (inputs in the unit cube, standardised
-#: targets): vague — the fitted coefficients of the pinned Σ fits are ≤ 10.4 (pendulum θ²: 9.98), ≤ 0.33 prior
-#: SDs — so the fit is close to the limit b → ∞ of R&W eq. 2.41 (generalised least squares of the coefficients,
-#: their uncertainty in the posterior variance). Measured: b = 10² and 10³ give the same median relative
-#: posterior SD to 3 digits on the pendulum, polynomial-s010 and a sinusoidal-b pendulum. b enters only through
+#: targets): vague — the fitted coefficients of the pinned Σ fits are a small fraction of a prior SD — so the fit
+#: is close to the limit b → ∞ of R&W eq. 2.41 (generalised least squares of the coefficients, their uncertainty
+#: in the posterior variance); the measurements are in ``docs/decisions.md`` ("The basis prior"). b enters only through
 #: the p × p matrix I/b + ΦᵀK_y⁻¹Φ (:class:`~ddscbf_gp.learners.posterior.ExactPosterior`), so a larger b costs
 #: no conditioning.
 BASIS_VARIANCE = 1e3

@@ -638,8 +638,8 @@ def _poly_pilots(
     by iteratively reweighted least squares with the plug-in variances ``(Σ_kkΣ_ll + Σ_kl²)/count`` (from a
     pooled variance, :data:`PILOT_IRLS_ITERS` reweightings). Why not a GP with a pooled variance (the pilot
     without a basis): where Σ → 0 the pooled variance is far too large and elsewhere too small, and the
-    pooled-variance GP then fitted a lengthscale ~0.02 to the χ² scatter on some logs (pendulum ×10, 10⁴
-    transitions, rollout seed 2: cell corrections of 0.17 against Σ ≤ 0.17, 2-sd coverage 0.29)."""
+    pooled-variance GP then fitted a tiny lengthscale to the χ² scatter on some logs (``docs/decisions.md``,
+    "The polynomial pilot")."""
     X, cnt = cells.x, cells.count.to(torch.float64)
     low = X.min(0).values
     width = (X.max(0).values - low).clamp_min(1e-12)
