@@ -46,7 +46,7 @@ bench: setup
 
 # The docs site (MkDocs Material + mkdocstrings) into _site/ (git-ignored); --strict: a broken link fails.
 docs: setup
-	$(BIN)/mkdocs build --strict --clean
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --clean
 
 clean:
 	rm -rf reports/out
