@@ -9,7 +9,7 @@ PYTEST_ARGS ?=
 TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
-.PHONY: setup test test-fast lint report record bench study clean
+.PHONY: setup test test-fast lint report record bench study docs clean
 
 setup: $(STAMP)
 
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e ".[dev,gym,sweep]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,gym,sweep,docs]"
 	-$(BIN)/rerun analytics disable >/dev/null 2>&1
 	touch $(STAMP)
 
@@ -49,6 +49,10 @@ study: setup
 
 bench: setup
 	$(BIN)/python -m reports.bench
+
+# The docs site (MkDocs Material + mkdocstrings) into _site/ (git-ignored); --strict: a broken link fails.
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --clean
 
 clean:
 	rm -rf reports/out

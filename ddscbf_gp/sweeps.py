@@ -69,15 +69,15 @@ DEFAULT_KEEP = ("methods", "margin", "gp")
 class Sweep:
     """A validated sweep definition (see the module docstring for the TOML form)."""
 
-    name: str
-    experiments: tuple[str, ...]
-    overrides: dict = field(default_factory=dict)
-    axes: dict = field(default_factory=dict)
-    cases: tuple[dict, ...] = ({},)
-    replicates: int = 1
-    seed: int = 0
-    keep: tuple[str, ...] = DEFAULT_KEEP
-    threads: int = 1
+    name: str  # the sweep's name
+    experiments: tuple[str, ...]  # pinned names or TOML paths (relative to the sweep file)
+    overrides: dict = field(default_factory=dict)  # dotted keys applied to every point
+    axes: dict = field(default_factory=dict)  # dotted key -> list of values: the cartesian product
+    cases: tuple[dict, ...] = ({},)  # zipped groups of dotted keys, crossed with the axes
+    replicates: int = 1  # seeds per point: SeedSequence children of `seed`
+    seed: int = 0  # the sweep's root seed
+    keep: tuple[str, ...] = DEFAULT_KEEP  # dotted paths of each run's summary to keep
+    threads: int = 1  # torch threads per task
 
     def __post_init__(self):
         if not self.experiments:
@@ -109,7 +109,9 @@ def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep TOML; experiment paths are resolved against the file's folder."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"sweep: {str(path)!r} is not a file; give a sweep TOML (see README 'Sweeps')")
+        raise ConfigError(
+            f"sweep: {str(path)!r} is not a file; give a sweep TOML (see docs/tutorials/dask-sweeps.md)"
+        )
     try:
         raw = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
