@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -300,7 +301,8 @@ class Shield:
         self._relaxed = cfg.mode == "relaxed"
         self._alpha, self._eps = float(cfg.alpha), float(cfg.epsilon)
         self._gp, self._delta_fn = None, None
-        self._offset, self._coef, self._table = 0.0, 0.0, None
+        self._offset, self._coef = 0.0, 0.0
+        self._table: Any = None  # a band margin's CellTable (lookup_one per state)
         if self.learned is not None:
             from .learners.gp import GPModel
 
