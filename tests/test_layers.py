@@ -113,7 +113,7 @@ SUBLAYERS = {
         "sigma",
     ],
     "margins": ["core", "serialise", "heuristic", "lederer", "paper", "sigma", "compute"],
-    "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles"],
+    "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles", "wall"],
     "experiments": ["schema", "results", "steps", "logged", "multi_sigma", "multi", "run"],
     "recording": ["validate", "blueprint", "recorder", "read", "run", "multi"],
 }
