@@ -347,9 +347,9 @@ def degree2_bound(ctx: Context) -> CheckResult:
             "exits through X or another barrier with ψ̂ ≥ 0 are successes of the theorem (counted)",
             "lambda_is": "max of ψ̂ over a grid of C and the visited states (a lower bound of sup_D ψ̂, so the "
             "bound used is at least the theorem's: stricter for the filter)",
-            "false_failure_probability": f"≤ {len(rows) * (1 - CONFIDENCE) / 2:.1e} per filter if the bound holds "
-            "(one-sided Wilson at the upper end of a two-sided 99.9% interval, union over rows); the "
-            "implication is deterministic given the hypothesis (exact on the Euler grid for convex h)",
+            "false_failure_probability": f"≤ {2 * len(rows) * (1 - CONFIDENCE) / 2:.1e} per filter if the bound holds "
+            "(one-sided Wilson at the upper end of a two-sided 99.9% interval, union over rows and over the ψ̂ and "
+            "h rates); the implication is deterministic given the hypothesis (exact on the Euler grid for convex h)",
             "not_claimed": "nothing almost-sure or pathwise (So, Clark & Fan, arXiv 2312.02430)",
         },
         curves=tuple(_curve(r) for r in rows),
