@@ -11,7 +11,8 @@ fall back to the most-safe input, the all-of-C certificate is inconclusive with 
 does not apply, so a shortfall is no contradiction). Then the certificate is tested where the
 hypothesis holds, on the band {0 < h < top} below the lowest failing grid point (:func:`_band`: it
 covers leaving C before h first reaches ``top``), when that band is at least ``MIN_BAND`` of sup_C h;
-otherwise the gate stays.
+otherwise the gate stays. (At a smooth maximiser x* of h inside X, ∇h = 0 gives L_f h = L_g h = 0 and
+∇²h ⪯ 0 gives Δ(x*) = ½tr(Σ∇²h) ≤ 0 < σ + ε: the hypothesis on all of C needs sup_C h on the boundary of X.)
 """
 
 from __future__ import annotations
