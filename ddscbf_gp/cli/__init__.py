@@ -855,7 +855,3 @@ def sweep(
 
 def main() -> None:  # pragma: no cover
     app()
-
-
-if __name__ == "__main__":  # pragma: no cover
-    app()
