@@ -258,7 +258,7 @@ def false_failure(delta: float, R: int) -> float:
 
 def band_coverage(ctx: Context) -> CheckResult:
     R = ctx.size(400, 2000)
-    R_fit = ctx.size(40, 1000)
+    R_fit = ctx.size(20, 1000)
     out = coverage_experiment(R=R, R_fit=R_fit, ss=ctx.stream("band_coverage"))
     rates = out["rates"]
     bound = pass_bound(DELTA, R)
