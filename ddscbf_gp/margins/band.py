@@ -681,6 +681,7 @@ def band_margin(
         "jitter_term": jit_term,
         "eta_max": float(eta.max()),
         "eta_over_band_max": float(ratio.max()),
+        "eta_over_band_median": float(ratio.median()),
         "cells_eta_over_band_gt_0.3": int((ratio > 0.3).sum()),
         "sd_max": float(sd.max()),
         "m_over_sd_max": float((cell_m / sd_corner.clamp_min(1e-300)).min()),
