@@ -65,6 +65,12 @@ class Margin:
 
     def __repr__(self) -> str:
         tag = ", heuristic" if self.heuristic else ""
+        if self.table is not None:
+            b = self.breakdown
+            return (
+                f"Margin(kind={self.kind.value!r}, global={self.global_value:.4g}, c={b.get('c', float('nan')):.4g}, "
+                f"cells={b.get('cells')}, claim={b.get('claim')!r}{tag})"
+            )
         return (
             f"Margin(kind={self.kind.value!r}, global={self.global_value:.4g}, offset={self.offset:.4g}, "
             f"sd_coefficient={self.sd_coefficient:.4g}{tag})"
