@@ -132,6 +132,11 @@ def test_sigma_mode_band_shares_draws_between_barriers():
     assert m2.breakdown["c"] == pytest.approx(m1.breakdown["c"], rel=1e-9)
     x = grid[::7]
     assert torch.allclose(m2.pointwise(x), 2.0 * m1.pointwise(x), rtol=1e-9)
+    # the patched Lederer bound is selectable in Σ-mode too, and tighter than the original
+    dom = system.dynamics.domain
+    old = compute_margin("lederer", learner, grid=grid, domain=dom)
+    new = compute_margin("lederer-patched", learner, grid=grid, domain=dom)
+    assert new.kind is MarginKind.LEDERER_PATCHED and new.global_value < old.global_value
 
 
 @pytest.fixture(scope="module")
