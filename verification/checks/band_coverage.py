@@ -44,6 +44,9 @@ CAL_NODES = 3600
 #: nodes of the band's grid in the ML-II replicates (each costs 1 + BAND_HYPER_SAMPLES Choleskys; the truth
 #: lattice is then ≈ 8× finer than that grid)
 FIT_NODES = 900
+#: ML-II replicates from which their rate enters the verdict (the rule's false-failure probability at rate δ is
+#: then ≤ 3 %; below, they are reported only)
+ML2_VERDICT_MIN = 200
 #: the sample of C given to the margin (spacing 0.01)
 C_SAMPLE = 101
 
@@ -275,7 +278,6 @@ def band_coverage(ctx: Context) -> CheckResult:
     )
     details = {
         **out,
-        "pass_rule": "violation rate of the known-prior band <= delta + 2 SE over R batched replicates",
         "false_failure_probability": false_failure(DELTA, R),
         "delta": DELTA,
         "setting": f"[0,1]^2, RBF l = {LENGTHSCALE}, s^2 = 1, N = {POINTS} lattice nodes, SE in [0.05, 0.2]",
@@ -285,6 +287,14 @@ def band_coverage(ctx: Context) -> CheckResult:
         details["ml2"]["bound"] = pass_bound(DELTA, Rf)
         details["ml2"]["passed_laplace"] = out["ml2"]["rate_laplace"] <= pass_bound(DELTA, Rf)
         details["ml2"]["false_failure_probability"] = false_failure(DELTA, Rf)
+        # the library's fitted pipeline enters the verdict once R_fit makes the rule's false-failure small
+        details["ml2"]["in_verdict"] = Rf >= ML2_VERDICT_MIN
+        if Rf >= ML2_VERDICT_MIN:
+            passed = passed and details["ml2"]["passed_laplace"]
+    details["pass_rule"] = (
+        "violation rate of the known-prior band <= delta + 2 SE over R batched replicates"
+        + f"; and, with >= {ML2_VERDICT_MIN} ML-II replicates, the ML-II + Laplace band's rate by the same rule"
+    )
     return CheckResult(
         name="band_coverage",
         statistic=rates["band"],
