@@ -194,7 +194,7 @@ def coverage_experiment(
         from ddscbf_gp.learners import fit_gp
 
         gf = _gen(ss, "fit")
-        hits_h, hits_p, cs_h, cs_p = [], [], [], []
+        hits_h, hits_p, hits_d, cs_h, cs_p = [], [], [], [], []
         for i in range(R_fit):
             f = _truths(1, F, gf)
             y = f[0, idx] + se * torch.randn(POINTS, generator=gf, dtype=torch.float64)
@@ -215,12 +215,14 @@ def coverage_experiment(
             ch = mm.breakdown["c"]
             sdc = mm.table.sd[_cell_index(mm.table, lat)]
             hits_p.append(bool((err - (mm.pointwise(lat) - (ch - cp) * sdc)).max() > 0))
+            hits_d.append(bool((err - (mm.pointwise(lat) - ch * (1.0 - 1.0 / 1.15) * sdc)).max() > 0))
             cs_h.append(ch)
             cs_p.append(cp)
         fit_rates = {
             "replicates": R_fit,
             "rate_laplace": float(np.mean(hits_h)),
             "rate_plugin": float(np.mean(hits_p)),
+            "rate_laplace_c_div_1.15": float(np.mean(hits_d)),
             "c_laplace_median": float(np.median(cs_h)),
             "c_plugin_median": float(np.median(cs_p)),
         }
@@ -291,6 +293,11 @@ def band_coverage(ctx: Context) -> CheckResult:
         details["ml2"]["in_verdict"] = Rf >= ML2_VERDICT_MIN
         if Rf >= ML2_VERDICT_MIN:
             passed = passed and details["ml2"]["passed_laplace"]
+            b2 = pass_bound(DELTA, Rf)
+            r2 = out["ml2"]["rate_laplace_c_div_1.15"]
+            ctrls = ctrls + (
+                Control("ML-II: c / 1.15", r2 <= b2, r2, b2, "the fitted pipeline's band, c divided"),
+            )
     details["pass_rule"] = (
         "violation rate of the known-prior band <= delta + 2 SE over R batched replicates"
         + f"; and, with >= {ML2_VERDICT_MIN} ML-II replicates, the ML-II + Laplace band's rate by the same rule"
