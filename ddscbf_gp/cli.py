@@ -542,7 +542,11 @@ def fit(
         f"{learner} ({kernel if learner != 'mlp' else '100-30'}) on {ds.N} points of {ds.estimator} data in "
         f"{fit_seconds:.2f}s → {out}; {margin} margin: global {m.global_value:.3g}"
         + (" [heuristic]" if m.heuristic else "")
-        + (f"; c = {m.breakdown['c']:.3g}, claim: {m.breakdown['claim_text']}" if "claim" in m.breakdown else "")
+        + (
+            f"; c = {m.breakdown['c']:.3g}, claim: {m.breakdown['claim_text']}"
+            if "claim" in m.breakdown
+            else ""
+        )
     )
     from .experiments import fit_report
 

@@ -168,7 +168,11 @@ def fit_log_command(
         f"{target}-mode GP on {cells.transitions} transitions ({cells.x.shape[0]} cells) in {fit_seconds:.2f}s → {out}; "
         f"{margin} margin for {system.barrier.name}: global {m.global_value:.3g}; C in occupied cells "
         f"{100 * reach.get('fraction_in_occupied_cells', float('nan')):.1f}%"
-        + (f"; c = {m.breakdown['c']:.3g}, claim: {m.breakdown['claim_text']}" if "claim" in m.breakdown else "")
+        + (
+            f"; c = {m.breakdown['c']:.3g}, claim: {m.breakdown['claim_text']}"
+            if "claim" in m.breakdown
+            else ""
+        )
     )
     if ev:
         console.print(
