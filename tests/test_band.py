@@ -132,6 +132,16 @@ def test_sigma_mode_band_shares_draws_between_barriers():
     assert m2.breakdown["c"] == pytest.approx(m1.breakdown["c"], rel=1e-9)
     x = grid[::7]
     assert torch.allclose(m2.pointwise(x), 2.0 * m1.pointwise(x), rtol=1e-9)
+    # a family of barriers: one c from the max over the family (≥ each member's own c, same draws)
+    from ddscbf_gp.margins.band import band_margins
+
+    other = Barrier(lambda x: 0.3 - x[:, 0] ** 2 - 0.2 * x[:, 1] ** 2, domain=h.domain, name="ellipse")
+    lo = learner.sigma.for_barrier(other)
+    kw = dict(grid=grid, domain=system.dynamics.domain, delta=0.05, max_nodes=500, hyper="none")
+    own = band_margin(lo, **kw)
+    fam = band_margins([learner, lo], **kw)
+    assert fam[0].breakdown["c"] == fam[1].breakdown["c"] and fam[0].breakdown["family_size"] == 2
+    assert fam[0].breakdown["c"] >= max(m1.breakdown["c"], own.breakdown["c"]) - 1e-12
     # the patched Lederer bound is selectable in Σ-mode too, and tighter than the original
     dom = system.dynamics.domain
     old = compute_margin("lederer", learner, grid=grid, domain=dom)

@@ -65,6 +65,7 @@ __all__ = [
     "BandGrid",
     "band_grid",
     "band_margin",
+    "band_margins",
     "band_constant",
     "posterior_covariance",
     "laplace_hypers",
@@ -551,6 +552,29 @@ def _statistic(e: Tensor, sd: Tensor) -> Tensor:
     return (-e[:, keep].double() / sd[keep]).amax(dim=1)
 
 
+def _sigma_combination(model, pe: list, learned: list, bg: BandGrid):
+    """``(sd (G,), e_plug (S, G), e_hyp (S, G) | None, jitter, w_const, w_abs (Q, E))`` of Δ_h for the barrier of
+    the Σ-mode learner ``model`` from the per-entry draws ``pe``: ``e_h = Σ_e w_e e_e``, ``σ_h = √(Σ_e w_e² σ_e²)``
+    (entries independent)."""
+    w = model.weights(bg.nodes)[:, learned]  # (G, E_learned)
+    sd = torch.sqrt(sum((w[:, a] * p["sd"]) ** 2 for a, p in enumerate(pe)))
+    e_plug = sum(w[:, a].float() * p["plugin"] for a, p in enumerate(pe))
+    use_hyper = all(p["hyper"] is not None for p in pe)
+    e_hyp = sum(w[:, a].float() * p["hyper"] for a, p in enumerate(pe)) if use_hyper else None
+    jit = sum(float(w[:, a].abs().max()) * p["jitter"] for a, p in enumerate(pe))
+    wc = w[bg.corners]  # (Q, 2ⁿ, E)
+    w_const = bool(((wc - wc[:, :1]).abs().max() <= 1e-9 * max(1.0, float(w.abs().max()))).item())
+    return sd, e_plug, e_hyp, jit, w_const, wc.abs().amax(dim=1)
+
+
+def band_margins(models, **kw) -> list[Margin]:
+    """One ``band`` margin per barrier of one Σ model, with a common c: T_s is the max over the family, so a
+    single event of probability ≥ 1 − δ covers every barrier (and a degree-2 barrier's ψ̂) at once. ``kw`` as
+    :func:`band_margin`; the draws are computed once (cached on the Σ model)."""
+    models = list(models)
+    return [band_margin(m, family=models, **kw) for m in models]
+
+
 def band_margin(
     model,
     *,
@@ -564,13 +588,16 @@ def band_margin(
     max_nodes: int | None = None,
     hyper: str = "laplace",
     hyper_samples: int | None = None,
+    family=None,
 ) -> Margin:
     """The ``band`` margin of an exact GP (Δ-mode) or a Σ model's Δ̂_h (Σ-mode); see the module docstring.
 
     ``grid (P, n)``: a dense sample of C (its spacing sets how far the tabulated cells reach); ``domain``:
     the state box X (clips the cells); ``delta``: the failure probability, split per
     :data:`BAND_DELTA_SPLIT`; ``seed``: the draws' named ``SeedSequence`` children; ``hyper``: ``laplace``
-    or ``none`` (the ML-II plug-in). Returns a :class:`Margin` with a :class:`CellTable`.
+    or ``none`` (the ML-II plug-in); ``family``: Σ-mode only, barriers of the same Σ model (``model`` among them
+    or not) whose statistics enter T_s with ``model``'s, so that one event covers them all (see
+    :func:`band_margins`). Returns a :class:`Margin` with a :class:`CellTable`.
     """
     from ..learners.gp import GPModel
 
@@ -610,26 +637,33 @@ def band_margin(
         )
         reused = parts["reused"]
         learned = model.sigma.learned
-        w = model.weights(bg.nodes)[:, learned]  # (G, E_learned)
         pe = [parts[i] for i in learned]
-        sd = torch.sqrt(sum((w[:, a] * p["sd"]) ** 2 for a, p in enumerate(pe)))
-        e_plug = sum(w[:, a] * p["plugin"] for a, p in enumerate(pe))
-        use_hyper = all(p["hyper"] is not None for p in pe)
-        e_hyp = sum(w[:, a] * p["hyper"] for a, p in enumerate(pe)) if use_hyper else None
-        jit = sum(float(w[:, a].abs().max()) * p["jitter"] for a, p in enumerate(pe))
-        wc = w[bg.corners]  # (Q, 2ⁿ, E)
-        w_const = bool(((wc - wc[:, :1]).abs().max() <= 1e-9 * max(1.0, float(w.abs().max()))).item())
-        w_abs = wc.abs().amax(dim=1)  # (Q, E)
+        sd, e_plug, e_hyp, jit, w_const, w_abs = _sigma_combination(model, pe, learned, bg)
+        use_hyper = e_hyp is not None
         hyper_info = {str(tuple(model.sigma.entries[i])): parts[i]["hyper_info"] for i in learned}
+        others = [f for f in (family or ()) if f is not model]
+        for f in others:
+            if getattr(f, "sigma", None) is not model.sigma:
+                raise ConfigError("family: every member must be a barrier of the same Σ model as `model`")
     else:
+        if family and any(f is not model for f in family):
+            raise ConfigError("family: a joint band over several barriers needs a Σ model (Σ-mode)")
+        others = []
         reused = None
         p = _gp_draws(model, bg.nodes, draws=draws, hyper=hyper, hyper_samples=hyper_samples, seed=seed)
         pe, sd, e_plug, e_hyp, jit = [p], p["sd"], p["plugin"], p["hyper"], p["jitter"]
         use_hyper = e_hyp is not None
         w_const, w_abs = True, torch.ones(bg.corners.shape[0], 1, dtype=torch.float64)
         hyper_info = p["hyper_info"]
-    c_plug, k = band_constant(_statistic(e_plug, sd), d1)
-    c_hyp = band_constant(_statistic(e_hyp, sd), d1)[0] if use_hyper else None
+    T_plug = _statistic(e_plug, sd)
+    T_hyp = _statistic(e_hyp, sd) if use_hyper else None
+    for f in others:  # a family of barriers: the max over the family in T_s (one event for all of them)
+        sd_f, ep_f, eh_f, _, _, _ = _sigma_combination(f, pe, learned, bg)
+        T_plug = torch.maximum(T_plug, _statistic(ep_f, sd_f))
+        if use_hyper:
+            T_hyp = torch.maximum(T_hyp, _statistic(eh_f, sd_f))
+    c_plug, k = band_constant(T_plug, d1)
+    c_hyp = band_constant(T_hyp, d1)[0] if use_hyper else None
     c = c_hyp if use_hyper else c_plug
     z_jit = _NORMAL.inv_cdf(1.0 - d3 / (2.0 * G))
     jit_term = jit * z_jit
@@ -684,7 +718,9 @@ def band_margin(
         "eta_over_band_median": float(ratio.median()),
         "cells_eta_over_band_gt_0.3": int((ratio > 0.3).sum()),
         "sd_max": float(sd.max()),
-        "m_over_sd_max": float((cell_m / sd_corner.clamp_min(1e-300)).min()),
+        "m_over_sd_min": float((cell_m / sd_corner.clamp_min(1e-300)).min()),
+        "m_over_sd_median": float((cell_m / sd_corner.clamp_min(1e-300)).median()),
+        "family_size": 1 + len(others),
         "estimator_bias": bias_max,
         "epsilon": epsilon,
         "total": outside,
