@@ -30,7 +30,8 @@ What it bounds. The filter needs ``Δ(x) ≥ μ(x) − m(x)`` at **every** x of 
    the hierarchical posterior). The plug-in c (θ fixed at ML-II) is computed beside it and reported.
 6. **Σ-mode** (a :class:`~ddscbf_gp.learners.sigma.SigmaDelta`): one band on ``e_h = Σ_e w_e e_e``
    (``w_kk = ½∂_kk h``, ``w_kl = ∂_kl h``), entry errors independent, standardised by ``√(Σ_e w_e² σ_e²)``; the
-   per-entry draws are cached on the Σ model (:func:`entry_draws`) so a second barrier reuses them. The
+   per-entry draws are cached on the Σ model (:func:`entry_draws`) so a second barrier reuses them, and
+   :func:`band_margins` puts the max over a family of barriers into T_s (one c, one event for all). The
    continuum term treats w as constant on a cell: exact for a quadratic barrier; when ∇²h varies over a cell
    the claim is stated on the grid.
 
