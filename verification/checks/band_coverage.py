@@ -44,6 +44,9 @@ CAL_NODES = 3600
 #: nodes of the band's grid in the ML-II replicates (each costs 1 + BAND_HYPER_SAMPLES Choleskys; the truth
 #: lattice is then ≈ 8× finer than that grid)
 FIT_NODES = 900
+#: ML-II replicates from which their rate enters the verdict (the rule's false-failure probability at rate δ is
+#: then ≤ 3 %; below, they are reported only)
+ML2_VERDICT_MIN = 200
 #: the sample of C given to the margin (spacing 0.01)
 C_SAMPLE = 101
 
@@ -191,7 +194,7 @@ def coverage_experiment(
         from ddscbf_gp.learners import fit_gp
 
         gf = _gen(ss, "fit")
-        hits_h, hits_p, cs_h, cs_p = [], [], [], []
+        hits_h, hits_p, hits_d, cs_h, cs_p = [], [], [], [], []
         for i in range(R_fit):
             f = _truths(1, F, gf)
             y = f[0, idx] + se * torch.randn(POINTS, generator=gf, dtype=torch.float64)
@@ -212,12 +215,14 @@ def coverage_experiment(
             ch = mm.breakdown["c"]
             sdc = mm.table.sd[_cell_index(mm.table, lat)]
             hits_p.append(bool((err - (mm.pointwise(lat) - (ch - cp) * sdc)).max() > 0))
+            hits_d.append(bool((err - (mm.pointwise(lat) - ch * (1.0 - 1.0 / 1.15) * sdc)).max() > 0))
             cs_h.append(ch)
             cs_p.append(cp)
         fit_rates = {
             "replicates": R_fit,
             "rate_laplace": float(np.mean(hits_h)),
             "rate_plugin": float(np.mean(hits_p)),
+            "rate_laplace_c_div_1.15": float(np.mean(hits_d)),
             "c_laplace_median": float(np.median(cs_h)),
             "c_plugin_median": float(np.median(cs_p)),
         }
@@ -258,7 +263,7 @@ def false_failure(delta: float, R: int) -> float:
 
 def band_coverage(ctx: Context) -> CheckResult:
     R = ctx.size(400, 2000)
-    R_fit = ctx.size(40, 1000)
+    R_fit = ctx.size(20, 1000)
     out = coverage_experiment(R=R, R_fit=R_fit, ss=ctx.stream("band_coverage"))
     rates = out["rates"]
     bound = pass_bound(DELTA, R)
@@ -275,7 +280,6 @@ def band_coverage(ctx: Context) -> CheckResult:
     )
     details = {
         **out,
-        "pass_rule": "violation rate of the known-prior band <= delta + 2 SE over R batched replicates",
         "false_failure_probability": false_failure(DELTA, R),
         "delta": DELTA,
         "setting": f"[0,1]^2, RBF l = {LENGTHSCALE}, s^2 = 1, N = {POINTS} lattice nodes, SE in [0.05, 0.2]",
@@ -285,6 +289,19 @@ def band_coverage(ctx: Context) -> CheckResult:
         details["ml2"]["bound"] = pass_bound(DELTA, Rf)
         details["ml2"]["passed_laplace"] = out["ml2"]["rate_laplace"] <= pass_bound(DELTA, Rf)
         details["ml2"]["false_failure_probability"] = false_failure(DELTA, Rf)
+        # the library's fitted pipeline enters the verdict once R_fit makes the rule's false-failure small
+        details["ml2"]["in_verdict"] = Rf >= ML2_VERDICT_MIN
+        if Rf >= ML2_VERDICT_MIN:
+            passed = passed and details["ml2"]["passed_laplace"]
+            b2 = pass_bound(DELTA, Rf)
+            r2 = out["ml2"]["rate_laplace_c_div_1.15"]
+            ctrls = ctrls + (
+                Control("ML-II: c / 1.15", r2 <= b2, r2, b2, "the fitted pipeline's band, c divided"),
+            )
+    details["pass_rule"] = (
+        "violation rate of the known-prior band <= delta + 2 SE over R batched replicates"
+        + f"; and, with >= {ML2_VERDICT_MIN} ML-II replicates, the ML-II + Laplace band's rate by the same rule"
+    )
     return CheckResult(
         name="band_coverage",
         statistic=rates["band"],
