@@ -633,7 +633,7 @@ def _learn_cells(
     learner: str,
 ) -> Learned:
     """:func:`learn` on cells: a Σ model (from a log or Algorithm-1 replicates) or a Δ-GP on a log's cells."""
-    from .filters import sigma_margin_fn, sigma_terms
+    from .filters import margin_family, sigma_margin_fn, sigma_terms
     from .learners.sigma import (
         DEFAULT_BASIS,
         delta_cells,
@@ -684,7 +684,8 @@ def _learn_cells(
     else:
         model = fit_sigma(cells, system_spec=system.spec(), basis=basis, **fit_cfg)
         if system.barriers:
-            _, parts = sigma_terms(model, system, sigma_margin_fn(margin, grid=grid, domain=domain, **seeded))
+            fn = sigma_margin_fn(margin, grid=grid, domain=domain, family=margin_family(system), **seeded)
+            _, parts = sigma_terms(model, system, fn)
             for name, part in parts.items():
                 psi = part["margin_psi"]
                 margins[name] = {

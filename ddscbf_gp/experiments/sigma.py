@@ -21,7 +21,7 @@ simultaneously — no further split over the m barriers, and no second, noisier 
 
 from __future__ import annotations
 
-from ..filters import BarrierTerms, sigma_margin_fn, sigma_terms
+from ..filters import BarrierTerms, margin_family, sigma_margin_fn, sigma_terms
 from ..learners.sigma import sigma_cells_replicates
 from ..systems import System
 from .logs import fit_sigma_model
@@ -51,6 +51,7 @@ def fit_sigma_barrier_terms(
         beta=g.beta,
         epsilon=g.epsilon,
         seed=exp.seed,
+        family=margin_family(system),
     )
     terms, parts = sigma_terms(sm, system, margin_for, scope=exp.filter.margin_scope)
     summary = {}
@@ -68,5 +69,11 @@ def fit_sigma_barrier_terms(
         for k in ("learned_entries", "structural_zero_entries", "fit_seconds", "transitions")
     }
     summary["confidence_delta_each"] = g.delta / max(1, learned)
-    summary["union_bound"] = f"{learned} Σ entries at δ/{learned} each; holds for every barrier and ψ̂ at once"
+    if g.margin == "band":
+        k = margin_family(system)
+        summary["union_bound"] = f"{k} bands (each barrier and ψ̂) at δ/{k} each; they hold together"
+    else:
+        summary["union_bound"] = (
+            f"{learned} Σ entries at δ/{learned} each; holds for every barrier and ψ̂ at once"
+        )
     return terms, summary

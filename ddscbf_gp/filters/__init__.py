@@ -15,6 +15,7 @@ from .several import (
     degree_warning,
     learned_terms,
     make_multi_filter,
+    margin_family,
     oracle_terms,
     sigma_margin_fn,
     sigma_terms,
@@ -58,5 +59,6 @@ __all__ = [
     "degree_problems",
     "make_multi_filter",
     "sigma_margin_fn",
+    "margin_family",
     "sigma_terms",
 ]

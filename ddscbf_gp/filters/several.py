@@ -74,6 +74,7 @@ __all__ = [
     "degree_problems",
     "make_multi_filter",
     "sigma_margin_fn",
+    "margin_family",
     "sigma_terms",
 ]
 
@@ -352,28 +353,45 @@ MarginFn = Callable[[str, str, object], object]  # (barrier name, "h" | "psi", m
 
 
 def sigma_margin_fn(
-    kind: str, *, grid: torch.Tensor, domain, delta: float, beta, epsilon: float, seed: int = 0
+    kind: str,
+    *,
+    grid: torch.Tensor,
+    domain,
+    delta: float,
+    beta,
+    epsilon: float,
+    seed: int = 0,
+    family: int = 1,
 ) -> MarginFn:
     """The margins of every barrier's Δ̂_h and Δ̂_ψ̂ from one Σ model, over ``grid (G, n)``.
 
-    A ``lederer`` margin's per-entry bounds do not depend on the barrier: they are computed once (for the
-    first barrier) and re-combined for the others (:func:`_rebind`), so one event of probability ≥ 1 − δ
-    covers every barrier and every ψ̂ at once. Other kinds are computed per model.
+    A ``lederer`` (or ``lederer-patched``) margin is a union bound over the Σ entries whose per-entry bounds do
+    not depend on the barrier: one event of probability ≥ 1 − δ covers every barrier and every ψ̂ at once
+    (``lederer``'s are computed once, for the first barrier, and re-combined for the others, :func:`_rebind`).
+    A ``band`` is one event per Δ̂ it bands: the ``family`` margins (one per barrier plus one per ψ̂) each
+    take δ/family, so that they hold together with probability ≥ 1 − δ (a union bound). Other kinds
+    (``beta``, ``none``) carry no probability.
     """
     from ..margins import compute_margin
 
     first: list = []
+    d_each = delta / family if kind == "band" else delta
 
     def margin(name, part, model):
         if first and kind == "lederer":
             return _rebind(first[0], model, grid)
         out = compute_margin(
-            kind, model, grid=grid, domain=domain, delta=delta, beta=beta, epsilon=epsilon, seed=seed
+            kind, model, grid=grid, domain=domain, delta=d_each, beta=beta, epsilon=epsilon, seed=seed
         )
         first.append(out)
         return out
 
     return margin
+
+
+def margin_family(system: System) -> int:
+    """How many margins a Σ model carries for ``system``: one per barrier plus one per ψ̂ of a degree-2 barrier."""
+    return sum(1 + (spec.degree == 2) for spec in system.barriers)
 
 
 def sigma_terms(
