@@ -498,6 +498,15 @@ def learn(
                 "system: a TransitionLog records states and inputs only; pass system=... (the System it was logged on)"
             )
         check_compatible_log(source, system)
+    if (
+        target == "delta"
+        and system is not None
+        and (len(system.barriers) > 1 or any(spec.degree == 2 for spec in system.barriers))
+    ):
+        raise ConfigError(
+            f"target: system {system.name} has {len(system.barriers)} barriers (or one of degree 2); a Δ model "
+            "learns one barrier's Itô term — use target='sigma' (one Σ model, a margin for every barrier)"
+        )
     cells_cfg = {
         "kernel": kernel,
         "restarts": restarts,

@@ -62,6 +62,8 @@ def test_several_barriers_refuse_a_delta_model_strict_mode_and_exact_qp(obstacle
     delta_model = learn(pend, points=30, draws=500, seed=0)
     with pytest.raises(ModelError, match="does not match"):
         Shield(system, delta_model)
+    with pytest.raises(ConfigError, match="target: system obstacles has 6 barriers"):
+        learn(system, target="delta", points=10, draws=10)
     with pytest.raises(ConfigError, match="relaxed"):
         Shield(system, mode="strict")
     with pytest.raises(ConfigError, match="'enum' or 'piqp'"):
