@@ -168,7 +168,8 @@ def test_fit_cli_band_prints_the_claim(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["fit", str(data), "--margin", "band", "--out", str(tmp_path / "m.pt")])
     assert res.exit_code == 0, res.output
-    assert "band margin" in res.output and "claim: uniform on C" in " ".join(res.output.split())
+    out = " ".join(res.output.split())  # rich wraps at the console width (a long tmp path moves the breaks)
+    assert "band margin" in out and "claim: uniform on C" in out
 
 
 def test_learn_band_bundle_and_shield(learned_band, tmp_path):
