@@ -164,6 +164,8 @@ def test_quick_bench_writes_complete_json(tmp_path):
         if t["repeats"] < 5 and where.startswith(".sigma.fit_seconds."):
             assert d["sigma"]["single_repeat"] is True  # one timed Σ-mode fit per log size, said in the JSON
             continue
+        if t["repeats"] < 5 and where.startswith(".band.construct_seconds."):
+            continue  # one timed construction per band variant (seconds each), like the Σ-mode fits
         if t["repeats"] < 5:
             assert where.startswith(".gp.fit.") and where.endswith(".timing"), where
             N = where.split(".")[3]
