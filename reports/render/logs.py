@@ -283,9 +283,13 @@ def section(report) -> None:
             f"read from its results: {', '.join(read)}. " if read else ""
         )
         if missing:
+            what = [
+                "the margin price at the report's K" if "margin-price" in k else f"no {k} row"
+                for k in sorted(missing)
+            ]
             text += (
-                f"Not computed yet, so this build shows its own reduced units instead: {', '.join(missing)} "
-                "(a margin-price unit at the report's K; no 10⁶-transition row)."
+                f"Not computed yet: {', '.join(missing)}; this build shows its reduced version instead "
+                f"({'; '.join(what)})."
             )
         blocks.append({"kind": "p", "text": text})
     report.section("Trajectory logs and Σ models", blocks)
