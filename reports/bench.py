@@ -191,7 +191,7 @@ class Sizes:
             budget_checks=("estimator_bias", "estimator_l1"),
             budget_hessian_states=100,
             budget_hessian_points=40,
-            budget_hessian_repeats=3,
+            budget_hessian_repeats=5,
         )
 
 

@@ -156,6 +156,10 @@ def test_quick_bench_writes_complete_json(tmp_path):
         _positive_finite(t["value"], f"targets.{k}.value")
         assert isinstance(t["met"], bool) and t["target"].startswith(("<=", ">="))
 
+    b = d["budget"]  # the report's budget: before/after of one run, and their results equal
+    assert b["verify_context"]["identical"] is True and len(b["verify_context"]["checks"]) == 2
+    assert b["psi_hessian"]["max_rel_difference"] < 1e-10
+    assert "wall_seconds" not in b["report"]  # no report build at the quick bench size
     found = list(_timings(d))
     assert len(found) >= 15
     for where, t in found:
