@@ -111,7 +111,7 @@ SUBLAYERS = {
     "margins": ["core", "heuristic", "lederer", "paper", "sigma", "band", "serialise", "compute"],
     "barriers": ["core", "specs"],
     "filters": ["single", "several"],
-    "cli": ["log_commands", "__main__"],
+    "cli": ["log_commands"],
     "qp": ["problem", "exact", "enum", "per_state", "piqp_backend", "cvxpy_backend"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles", "wall"],
     "experiments": ["schema", "results", "steps", "logs", "sigma", "barriers", "run"],

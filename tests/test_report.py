@@ -79,7 +79,7 @@ def build(out: Path) -> float:
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=2400,  # ~10 min of CPU on 2 cores beside the other test worker; a hang still ends the test
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     return time.perf_counter() - t

@@ -1,5 +1,5 @@
 """``python -m ddscbf_gp.cli``: the ``ddscbf-gp`` command."""
 
-from . import app
+from ddscbf_gp.cli import app
 
 app()
