@@ -1,6 +1,6 @@
 """``make bench``: timings of the hot paths, each against its target, written to ``reports/out/bench.json``.
 
-Stages (issue 8):
+Stages:
 
 1. ``collect`` — Algorithm 1 on the pendulum, N = 200 points × n = 50 000 draws, float64, against a bare
    baseline in the same run: the same number of ``torch.randn`` normals, in the same blocks, and one
@@ -8,7 +8,7 @@ Stages (issue 8):
 2. ``gp`` — ``fit_gp`` wall time for N ∈ {200, 1 000, 5 000, 20 000} (exact up to the sparse threshold 2 000,
    sparse above) and ``predict`` (mean + SD) of 1 000 points at N = 200; for N ∈ {200, 1 000} the exact fit with
    the old optimiser (Adam, 200 fixed steps) beside the default L-BFGS on the same data, with both fits' exact
-   marginal likelihood (issue 12: ``gp.optimizers.{adam,lbfgs}.{fit_seconds,fit_mll}``).
+   marginal likelihood (``gp.optimizers.{adam,lbfgs}.{fit_seconds,fit_mll}``).
 3. ``qp`` — µs per state of the batched ``exact`` solver, the PIQP update+solve loop and the cvxpy reference,
    all on the same filter QPs (the pendulum DDSCBF-GP constraint at states of C).
 4. ``closed_loop`` — K = 1 000 trajectories × 1 000 steps (dt 0.01, 10 s) of the pendulum under the DDSCBF-GP

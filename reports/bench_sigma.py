@@ -1,4 +1,4 @@
-"""Bench stage of issue 14: Σ-mode fit time from trajectory logs at 10⁵ and 10⁶ transitions, predict time for 1 000 states.
+"""Bench stage: Σ-mode fit time from trajectory logs at 10⁵ and 10⁶ transitions, predict time for 1 000 states.
 
 The log is produced by batched rollouts of the pendulum (not timed); the timed fit is everything a user
 pays for after logging: innovations, binning into cells, and the per-entry GPs with plug-in noise.

@@ -37,14 +37,14 @@ PORTRAIT = ("polynomial-s010",)
 ESTIMATOR_RUNS = ("pendulum", "polynomial-s010")
 VERIFY = ("pendulum", "polynomial-s010")
 RRD_TRAJECTORIES = 20
-OBSTACLES = "obstacles"  # the multi-barrier experiment (issue 15): reports/obstacles_*.py
+OBSTACLES = "obstacles"  # the multi-barrier experiment: reports/obstacles_*.py
 SIZES = {
     "full": {
         "trajectories": None,
         "overrides": {},
         "sweep_trajectories": None,
         "verify_quick": False,
-        # issue 14: (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
+        # (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
         # (Δ- and Σ-mode coincide when Σ has one non-zero entry and ∇²h is constant, as on both systems: both only where the
         # issue asks; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
         "logs": (

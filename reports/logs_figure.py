@@ -1,4 +1,4 @@
-"""Issue 14 figure outside the report: logged states over C beside the uniform margin m(x) and |Δ − Δ̂|.
+"""A figure outside the report: logged states over C beside the uniform margin m(x) and |Δ − Δ̂|.
 
 ``python -m reports.logs_figure [--transitions M] [--target sigma|delta] [--out FILE.png]``: the same figure as
 the report's logs section (:func:`reports.render.logs.figure` of :func:`reports.logs_stage.figure_arrays`).

@@ -1,4 +1,4 @@
-"""The report's ``logs`` stage (issue 14): DDSCBF-GP from trajectory logs and from Algorithm-1 data at equal
+"""The report's ``logs`` stage: DDSCBF-GP from trajectory logs and from Algorithm-1 data at equal
 transition counts, Δ-mode and Σ-mode, against the oracle SCBF on common random numbers.
 
 Every unit runs one of :data:`EXPERIMENTS` (``pendulum-x10-logs``, ``polynomial-s010-logs``; at its own noise

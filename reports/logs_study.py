@@ -1,4 +1,4 @@
-"""Issue 14 study outside the report: the ``logs`` stage's units at any sizes, into one JSON file.
+"""A study outside the report: the ``logs`` stage's units at any sizes, into one JSON file.
 
 ``python -m reports.logs_study [--system pendulum|polynomial] [--sizes 1000 10000 ...] [--targets sigma delta]
 [--sources rollouts algorithm1] [--noise-scale S] [--trajectories K] [--no-price] [--beta B] [--seed S]

@@ -1,4 +1,4 @@
-"""The report section of the ``obstacles`` unit (issue 15): several barriers, relative degree two.
+"""The report section of the ``obstacles`` unit: several barriers, relative degree two.
 
 ``add(report)`` appends the section to a :class:`reports.render.Report`: the four methods with Wilson
 intervals and the paired difference to SCBF, which barrier each unsafe trajectory hit first, the
@@ -19,7 +19,7 @@ def _pp(d) -> str:
 
 
 def sentences(s: dict) -> list[str]:
-    """The target checks of issue 15 (within 3 pp of SCBF, ≥ 10 pp above the CBF), from the numbers."""
+    """The target checks (within 3 pp of SCBF, ≥ 10 pp above the CBF), from the numbers."""
     ms = s["methods"]
     out = []
     if "ddscbf-gp" in ms and "scbf" in ms:

@@ -1,4 +1,4 @@
-"""The report's ``obstacles`` unit: the multi-barrier experiment (issue 15) at the report size.
+"""The report's ``obstacles`` unit: the multi-barrier experiment at the report size.
 
 Payload: the run's summary (all four methods, Wilson intervals, paired differences to SCBF, first-hit
 barrier per unsafe trajectory, per-constraint fallbacks and slacks) and the noise-free check (every

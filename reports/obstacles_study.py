@@ -1,4 +1,4 @@
-"""Issue 15 study: which model of the Itô terms makes DDSCBF-GP on ``obstacles`` match the oracle SCBF.
+"""A study: which model of the Itô terms makes DDSCBF-GP on ``obstacles`` match the oracle SCBF.
 
 ``python -m reports.obstacles_study [--trajectories K] [--out FILE] [--quick]``
 

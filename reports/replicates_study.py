@@ -1,4 +1,4 @@
-"""Issue 14: Σ-mode on Algorithm-1 (replicate) data against today's Δ-mode on the same experiment.
+"""Σ-mode on Algorithm-1 (replicate) data against today's Δ-mode on the same experiment.
 
 ``python -m reports.replicates_study [--experiments pendulum polynomial-s010] [--noise-scale S] [--trajectories K]``
 

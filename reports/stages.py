@@ -301,7 +301,7 @@ def _logs(spec: dict, unit: Unit):
 
 
 def _obstacles(spec: dict, unit: Unit):
-    from .obstacles_stage import compute  # several barriers (issue 15)
+    from .obstacles_stage import compute  # several barriers
 
     return compute(spec, unit)
 

@@ -1,4 +1,4 @@
-"""CLI bodies for trajectory logs and Σ models (issue 14), kept out of cli.py: `collect --source rollouts`,
+"""CLI bodies for trajectory logs and Σ models, kept out of cli.py: `collect --source rollouts`,
 `collect --from-log`, `fit --target sigma` and `fit` on a log."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Experiments on trajectory logs and with Σ models (issue 14): data → (Σ- or Δ-mode GP) → margin → Monte Carlo.
+"""Experiments on trajectory logs and with Σ models: data → (Σ- or Δ-mode GP) → margin → Monte Carlo.
 
 ``[data] source``: ``algorithm1`` (resets; Σ-mode uses exact replicate sums), ``rollouts`` (K
 episodes of the simulator under ``policy`` + exploration noise) or ``log`` (a CSV/.npz file).

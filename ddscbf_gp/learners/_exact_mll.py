@@ -1,4 +1,4 @@
-"""The exact GP marginal likelihood with analytic gradients, and its L-BFGS-B fit (issue 12).
+"""The exact GP marginal likelihood with analytic gradients, and its L-BFGS-B fit.
 
 Everything is in the normalised space of :mod:`ddscbf_gp.learners.gp` (inputs in the unit cube,
 standardised targets). Hyper-parameters are optimised as ``θ = (log ℓ (n), log s², c, log σ²_add)``

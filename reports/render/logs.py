@@ -1,4 +1,4 @@
-"""The report section "Trajectory logs and Σ models" (issue 14), from the ``logs`` stage's payloads.
+"""The report section "Trajectory logs and Σ models", from the ``logs`` stage's payloads.
 
 Paired differences to the oracle SCBF are Newcombe intervals on the per-trajectory safe flags
 (common random numbers: every unit runs on the same initial states and Brownian paths as its
