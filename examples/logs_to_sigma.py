@@ -16,8 +16,7 @@ from __future__ import annotations
 
 import torch
 
-from ddscbf_gp import Barrier, load_system
-from ddscbf_gp.learners.sigma import fit_sigma, sigma_cells
+from ddscbf_gp import Barrier, Learned, Shield, learn, load_system
 from ddscbf_gp.logs import RolloutConfig, collect_rollouts, load_log
 from ddscbf_gp.margins import compute_margin
 
@@ -52,8 +51,9 @@ def main(
     log = load_log(out, system)  # validated: widths, finite values, increasing t per episode
     print(f"{log.episodes} episodes, {log.num_transitions} transitions")
 
-    cells = sigma_cells(log, system, cells_per_dim=cells_per_dim)  # targets e eᵀ/dt aggregated per cell
-    sigma = fit_sigma(cells, system_spec=system.spec(), seed=0)  # one GP per learned entry of Σ
+    # targets e eᵀ/dt aggregated per cell, one GP per learned entry of Σ, the margin of the system's barrier
+    learned = learn(log, system=system, target="sigma", cells_per_dim=cells_per_dim, seed=0)
+    sigma = learned.model  # the barrier-agnostic Σ model
     grid = system.margin_grid(seed=0)  # (G, n): the grid of C every margin's sup is taken over
     results = {}
     for barrier in (system.barrier, tilted_ellipse(system)):
@@ -67,9 +67,10 @@ def main(
         print(
             f"{barrier.name}: sup |Δ̂| {results[barrier.name]['sup_abs_delta_hat']:.3g}, uniform margin sup {m.global_value:.3g}"
         )
-    sigma.save(
-        "sigma.pt"
-    )  # `ddscbf-gp run my.toml --model sigma.pt` uses it for any barrier of this (n, d, X)
+    learned.save("sigma.pt")  # one bundle: `ddscbf-gp run my.toml --model sigma.pt`, or a Shield in your loop
+    shield = Shield(system, Learned.load("sigma.pt", system=system))
+    x = system.barrier.sample(1, torch.Generator().manual_seed(0))[0]  # a state of C, (n,)
+    print(f"shield at {x.tolist()}: {shield.filter(x, torch.zeros(system.p, dtype=torch.float64))}")
     return results
 
 
