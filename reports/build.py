@@ -36,6 +36,10 @@ LEARNING_AXIS = {"pendulum": 0, "polynomial-s010": 1}  # Δ depends on θ (pendu
 PORTRAIT = ("polynomial-s010",)
 ESTIMATOR_RUNS = ("pendulum", "polynomial-s010")
 VERIFY = ("pendulum", "polynomial-s010")
+#: Checks the report does not run: ``band_coverage`` calibrates the band on synthetic GP truths (it does not
+#: depend on the experiment), with ML-II + Laplace refits per replicate — hours at full size; run it with
+#: ``ddscbf-gp verify pendulum --check band_coverage``.
+STUDY_CHECKS = ("band_coverage",)
 RRD_TRAJECTORIES = 20
 OBSTACLES = "obstacles"  # the multi-barrier experiment: reports/obstacles_*.py
 SIZES = {
@@ -175,7 +179,8 @@ def plan(size: str, *, study: bool = False) -> list[dict]:
     add("obstacles", OBSTACLES, OBSTACLES, over, rrd=RRD_TRAJECTORIES)
     for name in VERIFY:
         for check in REGISTRY:
-            add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
+            if check not in STUDY_CHECKS:
+                add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
     specs += efficiency_units(size)
     if study:
         specs.clear()
