@@ -30,6 +30,9 @@ from .systems.base import System
 
 FORMAT_VERSION = 1
 _ARRAYS = ("points", "inputs", "counts", "bias_paper", "sums", "sumsq")
+#: per-point innovation statistics (Σ_j e_j, Σ_j e_j², Σ_j ½e_jᵀ∇²h e_j centring term), kept for the drift
+#: learner; optional in a file (a dataset written before them reads without, and cannot learn a drift)
+_INNOV = ("innov_sums", "innov_sumsq")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -74,6 +77,9 @@ class Dataset:
     sumsq: torch.Tensor  # (N, E)
     bias_paper: torch.Tensor  # (N,) ½ Fᵀ∇²h F dt, the paper estimator's leading bias
     dt: float
+    innov_sums: torch.Tensor | None = None  # (N, n) Σ_j e_j, e = x' − x − (f + g u) dt
+    innov_sumsq: torch.Tensor | None = None  # (N, n) Σ_j e_j² (per coordinate)
+    hess: torch.Tensor | None = None  # (N, n, n) ∇²h at the points (the centred QV estimate; not saved)
     estimator: str = Estimator.QUADRATIC_VARIATION.value
     system: dict = field(default_factory=dict)
     source: str = "simulator"
@@ -106,6 +112,46 @@ class Dataset:
                 )
 
     # -- derived --------------------------------------------------------------------------------
+    @property
+    def has_innovations(self) -> bool:
+        """Whether the per-point innovation statistics (the drift learner's data) are present."""
+        return self.innov_sums is not None and self.innov_sumsq is not None
+
+    def drift_estimate(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(d̃ (N, n), se (N, n))``: the per-point means of ``e/dt`` — estimates of the drift error
+        ``d = f_true − f`` (``E[e] = d dt`` under Euler–Maruyama) — and their standard errors."""
+        if not self.has_innovations:
+            raise DataError(
+                "dataset: no innovation statistics (written by an older ddscbf-gp or built without them); "
+                "collect it again to learn a drift"
+            )
+        c = self.counts.to(torch.float64).unsqueeze(-1)
+        mean = self.innov_sums / c
+        var = torch.clamp((self.innov_sumsq - self.innov_sums * mean) / torch.clamp(c - 1, min=1), min=0.0)
+        return mean / self.dt, torch.sqrt(var / c) / self.dt
+
+    def centred_estimate(self, barrier=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Δ̃ (N,), se (N,))`` of the quadratic-variation estimator centred on each point's mean innovation.
+
+        ``½ tr(∇²h S)/dt`` with ``S`` the per-point sample covariance (ddof 1) of e: unbiased for Δ whatever the
+        drift error, where the plain QV term ``½eᵀ∇²h e/dt`` has the bias ``½ dᵀ∇²h d · dt``. ``∇²h`` at the
+        points comes from the dataset (set by :func:`collect`) or from ``barrier``. The SE is the plain QV's.
+        """
+        if self.hess is None and barrier is None:
+            raise ConfigError(
+                "barrier: the centred estimate needs ∇²h at the points; pass the system's barrier"
+            )
+        H = self.hess if self.hess is not None else barrier.hessian(self.points)
+        d_mean, _ = self.drift_estimate()
+        ebar = d_mean * self.dt
+        c = self.counts.to(torch.float64)
+        j = self._col(Estimator.QUADRATIC_VARIATION.value)
+        sq = self.sums[:, j]
+        centre = 0.5 * torch.einsum("bn,bnm,bm->b", ebar, H, ebar) / self.dt
+        mean = (sq - c * centre) / torch.clamp(c - 1, min=1)
+        _, se = estimate(self.sums[:, j], self.sumsq[:, j], self.counts)
+        return mean, se
+
     @property
     def N(self) -> int:
         return int(self.points.shape[0])
@@ -205,9 +251,11 @@ class Dataset:
         path = Path(path)
         meta = self.metadata()
         buf = io.BytesIO()
+        extra = {k: getattr(self, k).detach().cpu().numpy() for k in _INNOV if getattr(self, k) is not None}
         np.savez(
             buf,
             **{k: getattr(self, k).detach().cpu().numpy() for k in _ARRAYS},
+            **extra,
             metadata=np.array(json.dumps(meta)),
         )
         atomic_write_bytes(path, buf.getvalue())
@@ -238,6 +286,7 @@ class Dataset:
                     )
                 _check_format(path, meta, files)
                 arrays = {k: z[k] for k in _ARRAYS}
+                innov = {k: z[k] for k in _INNOV if k in files}
         except DDSCBFError:
             raise
         except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError) as exc:
@@ -269,8 +318,12 @@ class Dataset:
             "seed",
             "config",
         }
+        for k, v in innov.items():
+            if v.shape != (N, n) or not np.isfinite(v).all():
+                raise DataError(f"dataset: {k} has shape {v.shape} or non-finite values, expected ({N}, {n})")
         return cls(
             **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()},
+            **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in innov.items()},
             dt=float(meta["dt"]),
             estimator=meta["estimator"],
             system=meta.get("system", {}),
@@ -341,6 +394,8 @@ def collect(
         )
     pt_all = point_terms(system, x, u, config.dt)
     raw = torch.zeros(N, 4, dtype=x.dtype)  # Σa, Σa², Σq, Σq² (estimators.raw_terms)
+    e_sum = torch.zeros(N, n, dtype=x.dtype)  # Σe, Σe² per coordinate: the drift learner's statistics
+    e_sumsq = torch.zeros(N, n, dtype=x.dtype)
     blocks = [(i, j) for i in range(0, N, point_block) for j in range(0, m, draw_block)]
     bar = _progress(progress, len(blocks), f"collect {N}×{m}")
     for i, j in blocks:
@@ -351,6 +406,8 @@ def collect(
         pt = {k: v[sl] for k, v in pt_all.items()}
         a, q = raw_terms(system, pt, x[sl], x_next, config.dt, e)
         raw[sl] += torch.stack([a.sum(1), (a * a).sum(1), q.sum(1), (q * q).sum(1)], -1)
+        e_sum[sl] += e.sum(1)
+        e_sumsq[sl] += (e * e).sum(1)
         if bar is not None:
             bar[0].advance(bar[1])
     if bar is not None:
@@ -366,6 +423,9 @@ def collect(
         sumsq=sumsq,
         bias_paper=pt_all["bias_paper"],
         dt=config.dt,
+        innov_sums=e_sum,
+        innov_sumsq=e_sumsq,
+        hess=pt_all["hess"],
         estimator=Estimator.parse(estimator).value,
         system=system.spec(),
         source="simulator",
@@ -460,6 +520,9 @@ def from_transitions(
     sumsq = torch.zeros_like(sums).index_add_(0, group, stacked * stacked)
     bias = torch.zeros(G, dtype=torch.float64).index_add_(0, group, pt["bias_paper"]) / counts
     u_pts = torch.zeros(G, p, dtype=torch.float64).index_add_(0, group, u) / counts.unsqueeze(-1)
+    e = x_next - x - pt["F"] * dt
+    e_sum = torch.zeros(G, n, dtype=torch.float64).index_add_(0, group, e)
+    e_sumsq = torch.zeros(G, n, dtype=torch.float64).index_add_(0, group, e * e)
     return Dataset(
         points=pts,
         inputs=u_pts,
@@ -468,6 +531,9 @@ def from_transitions(
         sumsq=sumsq,
         bias_paper=bias,
         dt=dt,
+        innov_sums=e_sum,
+        innov_sumsq=e_sumsq,
+        hess=system.barrier.hessian(pts),
         estimator=Estimator.parse(estimator).value,
         system=system.spec(),
         source=source,

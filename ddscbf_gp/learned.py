@@ -170,6 +170,7 @@ class Learned:
         versions: dict,
         target: str = "delta",
         margins: dict | None = None,
+        drift=None,
     ):
         if target not in TARGETS:
             raise ConfigError(f"target: got {target!r}, expected one of {', '.join(TARGETS)}")
@@ -193,6 +194,8 @@ class Learned:
         #: Σ mode: {barrier name: {"h": margin state, "psi": state | None}}; empty for a Δ model
         self.margins: dict[str, dict] = dict(margins or {})
         self.fingerprint = fingerprint
+        #: the learned drift error d = f_true − f (``learn(..., drift="learn")``), or None: the model's f is trusted
+        self.drift: Any = drift
         self.cells: Any = (
             None  # the CellData a cell fit was made on (in memory only, for diagnostics; not saved)
         )
@@ -277,6 +280,11 @@ class Learned:
         from .filters import sigma_terms
         from .margins import margin_from_state
 
+        if self.drift is not None and self.drift.detected:
+            raise ModelError(
+                "learned: a learned drift error enters single-barrier filters only so far; for a system with "
+                "several barriers learn with drift='known'"
+            )
         names = [s.name for s in system.barriers]
         if sorted(names) != sorted(self.margins):
             raise ModelError(
@@ -310,6 +318,7 @@ class Learned:
             "model": self.model.summary() if self.target == "delta" else plain(self.model.fit_info),
             "margin": self.margin.to_dict() if self.target == "delta" else None,
             "margins": self.margins,
+            "drift": None if self.drift is None else plain(self.drift.summary()),
             "data": self.data,
             "config": self.config,
             "system": {
@@ -353,6 +362,7 @@ class Learned:
                 "model": model_state,
                 "margin": None if self.margin is None else margin_state(self.margin),
                 "margins": self.margins,
+                "drift": None if self.drift is None else _drift_state(self.drift),
                 "fingerprint": self.fingerprint,  # primitives and the probe tensors
                 "config": self.config,
                 "data": self.data,
@@ -402,11 +412,17 @@ class Learned:
             else:
                 model = load_model(f, data_hash=None)
         margin = margin_from_state(d["margin"], model) if target == "delta" else None
+        drift = None
+        if d.get("drift") is not None:
+            from .margins.drift import drift_from_state
+
+            drift = drift_from_state(d["drift"])
         out = cls(
             model=model,
             margin=margin,
             target=target,
             margins=d.get("margins"),
+            drift=drift,
             fingerprint=d["fingerprint"],
             learner=d["learner"],
             config=d["config"],
@@ -455,6 +471,9 @@ def learn(
     noise_model: str = "plugin",
     basis: str | None = None,
     basis_residual: str = "test",
+    drift: str = "known",
+    drift_structure=None,
+    drift_tolerance: float = 1e-6,
     progress: bool = False,
 ) -> Learned:
     """Collect (or take) data, fit a learner and its margins: one :class:`Learned`.
@@ -477,6 +496,11 @@ def learn(
         noise_structure, noise_model, basis, basis_residual: the Σ / cell fit's settings
             (:func:`~ddscbf_gp.learners.sigma.fit_sigma`; ``basis`` unset: quadratic on cells, none on Δ estimates).
         seed: seeds the collection, the fit and the margin grid (``System.margin_grid``).
+        drift: ``known`` (the system's f is trusted) or ``learn``: the drift error d = f_true − f is learned from
+            the same transitions (:mod:`~ddscbf_gp.learners.drift`; rows ``drift_structure`` of f may be wrong,
+            default all; a row whose effect the data bound below ``drift_tolerance`` is dropped), Δ/Σ are
+            estimated with it removed, δ is split between Δ and the drift coordinates, and the filters built
+            from the result add ∇h·d̂ and the drift margin. Δ on Algorithm-1 data or on a log (Δ or Σ target).
 
     With ``seed = s`` and the defaults this gives the model and margin that ``ddscbf-gp run`` fits for an
     experiment with seed ``s`` (same collect settings, same grid).
@@ -507,6 +531,11 @@ def learn(
             f"target: system {system.name} has {len(system.barriers)} barriers (or one of degree 2); a Δ model "
             "learns one barrier's Itô term — use target='sigma' (one Σ model, a margin for every barrier)"
         )
+    if drift not in ("known", "learn"):
+        raise ConfigError(f"drift: got {drift!r}, expected 'known' or 'learn'")
+    drift_opts = _DriftOpts(
+        drift, drift_structure, drift_tolerance, delta, kernel, restarts, seed, margin, beta
+    )
     cells_cfg = {
         "kernel": kernel,
         "restarts": restarts,
@@ -530,6 +559,7 @@ def learn(
             beta=beta,
             epsilon=epsilon,
             learner=learner,
+            drift=drift_opts,
         )
     from .estimators import Estimator
     from .learners import fit_gp, fit_mlp
@@ -560,7 +590,18 @@ def learn(
         if system.n != ds.points.shape[1]:  # system: given, or loaded from the dataset's spec
             raise ConfigError(f"system: has n={system.n}, the dataset's points have n={ds.points.shape[1]}")
     assert system is not None
-    y, se = ds.estimate()
+    drift_model = None
+    if drift == "learn":
+        if est != "quadratic_variation" or learner == "mlp":
+            raise ConfigError(
+                "drift: 'learn' needs estimator='quadratic_variation' and a GP learner (the paper estimator absorbs "
+                "∇h·d into Δ̂)"
+            )
+        drift_model = drift_opts.fit(ds, system)
+        y, se = ds.centred_estimate(system.barrier)
+    else:
+        y, se = ds.estimate()
+    delta_share = drift_opts.share(system)
     model: Any
     if learner == "mlp":
         model = fit_mlp(ds.points, y, seed=seed)
@@ -587,13 +628,14 @@ def learn(
         bias_fn=bias_fn,
         grid=system.margin_grid(seed=seed),
         domain=system.dynamics.domain,
-        delta=delta,
+        delta=delta_share,
         beta=beta,
         epsilon=epsilon,
         seed=seed,
     )
     config = {
         "target": "delta",
+        "drift": drift,
         "learner": learner,
         "kernel": kernel if learner != "mlp" else None,
         "margin": margin,
@@ -622,7 +664,58 @@ def learn(
         config=config,
         data=data,
         versions=pkg_versions(),
+        drift=drift_model,
     )
+
+
+def _drift_state(model) -> dict:
+    from .margins.drift import drift_state
+
+    return drift_state(model)
+
+
+class _DriftOpts:
+    """:func:`learn`'s drift options, passed to the cell fit."""
+
+    def __init__(self, mode, structure, tolerance, delta, kernel, restarts, seed, margin, beta):
+        from .learners.drift import DriftConfig
+
+        self.mode = mode
+        self.structure = None if structure is None else tuple(structure)
+        self.tolerance = DriftConfig(structure=self.structure, tolerance=tolerance).tolerance
+        self.delta, self.kernel, self.restarts, self.seed, self.margin, self.beta = (
+            delta,
+            kernel,
+            restarts,
+            seed,
+            margin,
+            beta,
+        )
+
+    def share(self, system) -> float:
+        """δ of each bound (δ itself with the drift known)."""
+        if self.mode != "learn":
+            return self.delta
+        from .margins.drift import drift_share
+
+        return drift_share(self.delta, self.structure, system.n)
+
+    def fit(self, source, system):
+        """The drift model with its margins from ``source`` (a Dataset or drift cells)."""
+        from .margins.drift import fit_drift_with_margins
+
+        return fit_drift_with_margins(
+            source,
+            system,
+            structure=self.structure,
+            tolerance=self.tolerance,
+            delta=self.delta,
+            margin=self.margin,
+            beta=self.beta,
+            kernel=self.kernel,
+            restarts=self.restarts,
+            seed=self.seed,
+        )
 
 
 def _learn_cells(
@@ -640,6 +733,7 @@ def _learn_cells(
     beta: float | None,
     epsilon: float,
     learner: str,
+    drift=None,
 ) -> Learned:
     """:func:`learn` on cells: a Σ model (from a log or Algorithm-1 replicates) or a Δ-GP on a log's cells."""
     from .filters import margin_family, sigma_margin_fn, sigma_terms
@@ -664,6 +758,16 @@ def _learn_cells(
             f"source: got {type(source).__name__}; target='sigma' needs a System (Algorithm 1) or a TransitionLog"
         )
     basis = basis or DEFAULT_BASIS
+    drift_model = None
+    if drift is not None and drift.mode == "learn":
+        if not isinstance(source, TransitionLog):
+            raise ConfigError(
+                "drift: 'learn' with target='sigma' needs a TransitionLog; on Algorithm-1 data use target='delta'"
+            )
+        from .learners.sigma import drift_cells
+
+        drift_model = drift.fit(drift_cells(source, system, cells_per_dim=cells_per_dim), system)
+        delta = drift.share(system)
     if isinstance(source, TransitionLog):
         data = {
             "source": "log",
@@ -672,9 +776,11 @@ def _learn_cells(
             "cells_per_dim": cells_per_dim,
         }
         if target == "sigma":
-            cells = sigma_cells(source, system, cells_per_dim=cells_per_dim, structure=structure)
+            cells = sigma_cells(
+                source, system, cells_per_dim=cells_per_dim, structure=structure, drift=drift_model
+            )
         else:
-            cells = delta_cells(source, system, cells_per_dim=cells_per_dim)
+            cells = delta_cells(source, system, cells_per_dim=cells_per_dim, drift=drift_model)
     else:
         data = {"source": "algorithm1", "collect": collect_cfg.to_dict()}
         cells = sigma_cells_replicates(system, collect_cfg, structure=structure)
@@ -715,6 +821,7 @@ def _learn_cells(
         config=config,
         data=data,
         versions=pkg_versions(),
+        drift=drift_model,
     )
     out.cells = cells
     return out

@@ -26,6 +26,16 @@ def em_step(
     return x + drift * dt + math.sqrt(dt) * torch.einsum("bnd,bd->bn", diffusion, xi)
 
 
+def named_seed(seed: int, name: str) -> int:
+    """The seed of the random stream ``name`` of the root ``seed``: a ``SeedSequence`` child keyed by the name."""
+    import zlib
+
+    import numpy as np
+
+    ss = np.random.SeedSequence(int(seed), spawn_key=(zlib.crc32(name.encode()),))
+    return int(ss.generate_state(1)[0])
+
+
 def make_generator(seed: int) -> torch.Generator:
     """A CPU ``torch.Generator`` seeded with ``seed``."""
     if not isinstance(seed, int) or seed < 0:

@@ -227,11 +227,16 @@ class Shield:
         config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
         fn: DeltaFn
         self._model = self._margin = None
+        self._drift = None
         if learned is None:
             fn, name = zero_delta, "cbf"
         else:
             self._model, self._margin = learned.delta_model(given)
-            fn = learned_delta(self._model, self._margin, scope=margin_scope)
+            drift = getattr(learned, "drift", None)
+            self._drift = drift if drift is not None and drift.detected else None
+            fn = learned_delta(
+                self._model, self._margin, scope=margin_scope, drift=self._drift, barrier=system.barrier
+            )
             name = "ddscbf-" + ("nn" if learned.learner == "mlp" else "gp")
         self.config, self.method = config, name
         self._filter = SafetyFilter(system, _no_nominal, fn, config, name=name)  # u_nom comes with each call
@@ -307,7 +312,7 @@ class Shield:
             from .learners.gp import GPModel
 
             m = self._margin
-            if isinstance(self._model, GPModel) and isinstance(m, Margin):
+            if self._drift is None and isinstance(self._model, GPModel) and isinstance(m, Margin):
                 if cfg.margin_scope == "global":
                     self._offset = float(m.global_value)
                 elif m.table is not None:  # a per-cell table (band): looked up in _one

@@ -1,4 +1,4 @@
-"""Issue 12 (7): the oracle rule, checked on the source (AST): only the allowed places read the true diffusion.
+"""The oracle rule, checked on the source (AST): only the allowed places read the true diffusion.
 
 Reading = an attribute access ``.oracle`` (the :class:`DiffusionOracle` on a ``System``), the sampler's
 name-mangled ``__oracle`` / ``_EulerMaruyamaSampler__oracle`` (also as a ``getattr`` string), or the name
@@ -23,6 +23,11 @@ ALLOWED_FILES = (
 ALLOWED_DIRS = ("verification/",)
 ALLOWED_FUNCTIONS = {  # (file, top-level function): why
     ("ddscbf_gp/filters/single.py", "oracle_delta"): "the SCBF oracle baseline",
+    ("ddscbf_gp/filters/single.py", "full_oracle_delta"): "the full oracle baseline (true b and true drift)",
+    (
+        "ddscbf_gp/filters/several.py",
+        "_full_oracle_terms",
+    ): "the full oracle baseline of several barriers (true drift error added)",
     (
         "ddscbf_gp/filters/several.py",
         "oracle_terms",

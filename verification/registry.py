@@ -13,6 +13,7 @@ from .base import CheckFn, CheckResult, Context
 from .checks import (
     band_coverage,
     degree2_bound,
+    drift_coverage,
     estimator_bias,
     estimator_l1,
     gp_coverage,
@@ -37,6 +38,7 @@ REGISTRY: dict[str, CheckFn] = {
     "prob_bound_strict": prob_bound_strict.prob_bound_strict,
     "prob_bound_finite": prob_bound_finite.prob_bound_finite,
     "degree2_bound": degree2_bound.degree2_bound,
+    "drift_coverage": drift_coverage.drift_coverage,
 }
 
 

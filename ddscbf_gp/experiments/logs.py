@@ -19,6 +19,7 @@ from ..learners.sigma import (
     SigmaModel,
     data_reach,
     delta_cells,
+    drift_cells,
     fit_delta_cells,
     fit_sigma,
     sigma_cells,
@@ -94,10 +95,25 @@ def collect_log(exp, system: System) -> TransitionLog:
 
 
 def fit_logged(exp, system: System, *, model: str | Path | None = None):
-    """``(learner, margin, data, info)``: Δ̂ for the experiment's barrier and its margin."""
+    """``(learner, margin, data, info)``: Δ̂ for the experiment's barrier and its margin.
+
+    ``gp.drift = "learn"`` (logs only): the drift error is learned first from the cells' mean ``e/dt``
+    (``info["drift"]`` holds the model) and subtracted from the innovations before Σ or Δ is aggregated."""
+    from .steps import drift_delta_share, fit_drift_model
+
     d, g = exp.data, exp.gp
     info: dict = {"target": g.target, "source": d.source}
     data = None
+    drift = None
+    if g.drift == "learn":
+        if model is not None or d.source == "algorithm1":
+            raise ConfigError(
+                "gp.drift: 'learn' with logs or Σ models needs data.source = 'rollouts' or 'log' (and no --model); "
+                "on Algorithm-1 data use gp.target = 'delta'"
+            )
+        data = collect_log(exp, system)
+        drift = fit_drift_model(exp, system, drift_cells(data, system, cells_per_dim=d.cells_per_dim))
+        info["drift"] = drift
     if model is not None:
         sm = load_sigma_model(model)
         sm.check_compatible(system)
@@ -109,15 +125,17 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
             cfg = exp.collect_config()
             cells = sigma_cells_replicates(system, cfg, structure=g.noise_structure)
         else:
-            data = collect_log(exp, system)
-            cells = sigma_cells(data, system, cells_per_dim=d.cells_per_dim, structure=g.noise_structure)
+            data = data if data is not None else collect_log(exp, system)
+            cells = sigma_cells(
+                data, system, cells_per_dim=d.cells_per_dim, structure=g.noise_structure, drift=drift
+            )
         sm = fit_sigma_model(exp, system, cells)
         learner = sm.for_barrier(system.barrier)
         info["fit"] = sm.fit_info
         cells_x, cpd = cells.x, cells.cells_per_dim
     else:
-        data = collect_log(exp, system)
-        cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim)
+        data = data if data is not None else collect_log(exp, system)
+        cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim, drift=drift)
         learner = fit_delta_cells(
             cells,
             kernel=g.kernel,
@@ -135,7 +153,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         learner,
         grid=grid,
         domain=system.dynamics.domain,
-        delta=g.delta,
+        delta=drift_delta_share(exp, system),
         beta=g.beta,
         epsilon=g.epsilon,
         seed=exp.seed,
@@ -159,6 +177,7 @@ def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
     methods = [m for m in exp.methods if m != "ddscbf-nn"]
     need = "ddscbf-gp" in methods
     learner, margin, data, info = fit_logged(exp, system, model=model) if need else (None, None, None, {})
+    drift = info.pop("drift", None)
     timings["collect+fit"] = time.perf_counter() - t
     t = time.perf_counter()
     nominal = nominal_controller(exp, system)
@@ -175,9 +194,10 @@ def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
         gp=learner,
         mlp=learner,
         margin=margin,
+        drift=drift,
         record=record,
         timings=timings,
     )
-    run = ExperimentRun(exp, system, data, learner, margin, None, x0, results, timings)
+    run = ExperimentRun(exp, system, data, learner, margin, None, x0, results, timings, drift=drift)
     run.logged_info = {**info, "skipped_methods": [m for m in exp.methods if m not in methods]}
     return run

@@ -29,6 +29,7 @@ class ExperimentRun:
     x0: torch.Tensor
     results: dict[str, RolloutResult]
     timings: dict[str, float]
+    drift: object = None  # the learned drift error (gp.drift = "learn"), learners/drift.py
 
     def __repr__(self) -> str:
         rates = ", ".join(f"{m}={100 * float(r.safe.mean()):.1f}%" for m, r in self.results.items())
@@ -40,6 +41,7 @@ class ExperimentRun:
     def summary(self) -> dict:
         exp = self.experiment
         ref = self.results.get("scbf")
+        full = self.results.get("oracle")
         methods = {}
         for name, res in self.results.items():
             s = res.summary()
@@ -49,6 +51,10 @@ class ExperimentRun:
                 s["diff_vs_scbf"] = [0.0, 0.0, 0.0]
             else:
                 s["diff_vs_scbf"] = list(paired_difference(res.safe, ref.safe))
+            if full is not None:  # the full oracle (knows the plant's drift): the reference of a mismatch run
+                s["diff_vs_oracle"] = (
+                    [0.0, 0.0, 0.0] if name == "oracle" else list(paired_difference(res.safe, full.safe))
+                )
             s.pop("diff_vs_reference", None)
             methods[name] = s
         return {
@@ -61,6 +67,7 @@ class ExperimentRun:
                 "fit_seconds": getattr(self.gp, "fit_seconds", None),
                 "fit": fit_report(self.gp),
             },
+            **({"drift": plain(self.drift.summary())} if self.drift is not None else {}),
             "seconds": float(sum(self.timings.values())),
             "timings": dict(self.timings),
             "config": exp.to_dict(),

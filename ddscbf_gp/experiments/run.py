@@ -10,7 +10,14 @@ from ..data import collect
 from ..systems import load_system
 from .results import ExperimentRun
 from .schema import Experiment
-from .steps import fit_gp_model, fit_mlp_model, initial_states, nominal_controller, simulate_methods
+from .steps import (
+    fit_drift_model,
+    fit_gp_model,
+    fit_mlp_model,
+    initial_states,
+    nominal_controller,
+    simulate_methods,
+)
 
 
 def run_experiment(
@@ -51,6 +58,7 @@ def run_experiment(
     timings["collect"] = time.perf_counter() - t
     t = time.perf_counter()
     gp, margin = fit_gp_model(exp, system, ds) if "ddscbf-gp" in exp.methods else (None, None)
+    drift = fit_drift_model(exp, system, ds) if "ddscbf-gp" in exp.methods else None
     mlp = fit_mlp_model(exp, ds) if "ddscbf-nn" in exp.methods else None
     timings["fit"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -58,6 +66,16 @@ def run_experiment(
     x0 = initial_states(exp, system, nominal)
     timings["x0"] = time.perf_counter() - t
     results = simulate_methods(
-        exp, system, nominal, x0, exp.methods, gp=gp, mlp=mlp, margin=margin, record=record, timings=timings
+        exp,
+        system,
+        nominal,
+        x0,
+        exp.methods,
+        gp=gp,
+        mlp=mlp,
+        margin=margin,
+        drift=drift,
+        record=record,
+        timings=timings,
     )
-    return ExperimentRun(exp, system, ds, gp, margin, mlp, x0, results, timings)
+    return ExperimentRun(exp, system, ds, gp, margin, mlp, x0, results, timings, drift=drift)

@@ -16,7 +16,7 @@ from ..controllers import NOMINAL_KINDS
 from ..data import CollectConfig
 from ..errors import ConfigError
 from ..estimators import Estimator
-from ..filters import METHODS, FilterConfig
+from ..filters import DEFAULT_METHODS, METHODS, FilterConfig
 
 HERE = Path(__file__).resolve().parent
 PINNED = ("pendulum", "polynomial-s010", "polynomial-s015")
@@ -83,8 +83,18 @@ class GPConfig:
     basis: str | None = None
     # with a basis: "test" keeps the residual GP only where the evidence needs it, "keep" always (gp_fit.py)
     basis_residual: str = "test"
+    # the model's drift f: "known" (trusted as the plant's) or "learn" (the drift error d = f_true − f is
+    # learned from the same transitions, learners/drift.py)
+    drift: str = "known"
+    drift_structure: tuple | None = None  # rows of f the model may get wrong (unset: all)
+    drift_tolerance: float = 1e-6  # a coordinate whose effect on ḣ the data bound below this is dropped
 
     def __post_init__(self):
+        if self.drift not in ("known", "learn"):
+            raise ConfigError(f"gp.drift: got {self.drift!r}, expected 'known' or 'learn'")
+        from ..learners.drift import DriftConfig
+
+        DriftConfig(structure=self.drift_structure, tolerance=self.drift_tolerance)
         if self.optimizer not in ("lbfgs", "adam"):
             raise ConfigError(f"gp.optimizer: got {self.optimizer!r}, expected 'lbfgs' or 'adam'")
         if not isinstance(self.restarts, int) or self.restarts < 1:
@@ -141,7 +151,7 @@ class Experiment:
     horizon: float = 10.0  # seconds; safe = h > 0 and x ∈ X at every step
     trajectories: int = 1000  # closed-loop Monte-Carlo trajectories per method
     seed: int = 0  # the root seed; every random stream is a named child of it
-    methods: tuple = METHODS  # cbf | scbf | ddscbf-nn | ddscbf-gp (any subset)
+    methods: tuple = DEFAULT_METHODS  # cbf | scbf | oracle | ddscbf-nn | ddscbf-gp (any subset)
     x0: X0Config = field(default_factory=X0Config)
     data: DataConfig = field(default_factory=DataConfig)
     gp: GPConfig = field(default_factory=GPConfig)

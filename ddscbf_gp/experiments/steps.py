@@ -50,12 +50,58 @@ def initial_states(exp: Experiment, system: System, nominal: Controller) -> torc
     )
 
 
+def drift_delta_share(exp: Experiment, system: System) -> float:
+    """The confidence each bound gets: δ, or with ``gp.drift = "learn"`` δ/(1 + k) for Δ and each of the k
+    drift coordinates that are tested (a union bound, :mod:`ddscbf_gp.learners.drift`)."""
+    if exp.gp.drift != "learn":
+        return exp.gp.delta
+    from ..margins.drift import drift_share
+
+    return drift_share(exp.gp.delta, exp.gp.drift_structure, system.n)
+
+
+def fit_drift_model(exp: Experiment, system: System, source):
+    """The drift error model of ``gp.drift = "learn"`` (``None`` if ``known``) from a :class:`Dataset`'s
+    per-point innovations or the drift cells of a trajectory log (:func:`~ddscbf_gp.learners.sigma.drift_cells`)."""
+    if exp.gp.drift != "learn":
+        return None
+    from ..margins.drift import fit_drift_with_margins
+
+    g = exp.gp
+    return fit_drift_with_margins(
+        source,
+        system,
+        structure=g.drift_structure,
+        tolerance=g.drift_tolerance,
+        delta=g.delta,
+        margin=g.margin,
+        beta=g.beta,
+        kernel=g.kernel,
+        mean=g.mean,
+        restarts=g.restarts,
+        optimizer=g.optimizer,
+        seed=exp.seed,
+    )
+
+
 def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
-    """The GP on the dataset's estimator and its margin (``exp.gp``); returns ``(gp, margin)``."""
+    """The GP on the dataset's estimator and its margin (``exp.gp``); returns ``(gp, margin)``.
+
+    With ``gp.drift = "learn"`` the targets are the quadratic-variation estimates centred on each point's
+    mean innovation (:meth:`Dataset.centred_estimate`: the drift error does not bias them) and the margin
+    takes its share of δ (:func:`drift_delta_share`)."""
     from ..learners import fit_gp
     from ..margins import compute_margin
 
-    y, se = ds.estimate()
+    if exp.gp.drift == "learn":
+        if ds.estimator != "quadratic_variation":
+            raise ConfigError(
+                f"data.estimator: {ds.estimator!r} absorbs the drift error ∇h·d into Δ̂; gp.drift = 'learn' needs "
+                "estimator = 'quadratic_variation'"
+            )
+        y, se = ds.centred_estimate(system.barrier)
+    else:
+        y, se = ds.estimate()
     gp = fit_gp(
         ds.points,
         y,
@@ -80,7 +126,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
         bias_fn=bias_fn,
         grid=grid,
         domain=system.dynamics.domain,
-        delta=exp.gp.delta,
+        delta=drift_delta_share(exp, system),
         beta=exp.gp.beta,
         epsilon=exp.gp.epsilon,
         seed=exp.seed,
@@ -108,11 +154,11 @@ def brownian_seed(exp) -> int:
 
 
 def simulate_methods(
-    exp, system, nominal, x0, methods, *, gp=None, mlp=None, margin=None, record=0, timings=None
+    exp, system, nominal, x0, methods, *, gp=None, mlp=None, margin=None, drift=None, record=0, timings=None
 ) -> dict:
     """Closed-loop Monte Carlo of ``methods`` from ``x0 (K, n)`` on common random numbers (the same Brownian
-    paths for every method); ``gp``/``margin`` serve ``ddscbf-gp``, ``mlp`` serves ``ddscbf-nn``. Per-method
-    seconds go to ``timings["mc:METHOD"]``."""
+    paths for every method); ``gp``/``margin`` (and a learned ``drift``) serve ``ddscbf-gp``, ``mlp`` serves
+    ``ddscbf-nn``. Per-method seconds go to ``timings["mc:METHOD"]``."""
     results = {}
     noise_seed = brownian_seed(exp)
     for method in methods:
@@ -124,6 +170,7 @@ def simulate_methods(
             exp.filter,
             model=mlp if method == "ddscbf-nn" else gp,
             margin=margin if method == "ddscbf-gp" else None,
+            drift=drift if method == "ddscbf-gp" else None,
         )
         results[method] = rollout(
             system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record

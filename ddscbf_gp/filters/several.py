@@ -177,6 +177,27 @@ def oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
     return BarrierTerms(first=lambda x: (delta_h(x), _zeros(x)), psi_delta=delta_h, second=second)
 
 
+def _full_oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
+    """The full oracle: :func:`oracle_terms` plus the true drift error's effect ∇h·(f_true − f) (degree 1)."""
+    terms = oracle_terms(system, spec)
+    if not system.oracle.has_drift_error:
+        return terms
+    if spec.degree != 1:
+        raise ConfigError(
+            f"oracle: barrier {spec.name} has relative degree 2; the full oracle with a drift error is built for "
+            "degree-1 barriers only (ψ would need ∇(∇h·d)); use scbf"
+        )
+    oracle = system.oracle
+
+    def first(x):
+        d, m = terms.first(x)
+        with torch.enable_grad():
+            grad = _grad_h(spec, x.detach().clone().requires_grad_(True), False).detach()
+        return d + (grad * oracle.drift_error(x)).sum(-1), m
+
+    return BarrierTerms(first=first, psi_delta=terms.psi_delta, second=terms.second)
+
+
 def _pair(model, margin, scope: str) -> PairFn:
     from .single import learned_delta
 
@@ -623,6 +644,8 @@ def make_multi_filter(
         terms = [cbf_terms(s) for s in specs]
     elif method == "scbf":
         terms = [oracle_terms(system, s) for s in specs]
+    elif method == "oracle":
+        terms = [_full_oracle_terms(system, s) for s in specs]
     elif method in ("ddscbf-nn", "ddscbf-gp"):
         if learned is None:
             raise ConfigError(
@@ -630,5 +653,5 @@ def make_multi_filter(
             )
         terms = list(learned)
     else:
-        raise ConfigError(f"method: got {method!r}, expected one of cbf, scbf, ddscbf-nn, ddscbf-gp")
+        raise ConfigError(f"method: got {method!r}, expected one of cbf, scbf, oracle, ddscbf-nn, ddscbf-gp")
     return MultiBarrierFilter(system, nominal, specs, terms, config, name=method, **kw)

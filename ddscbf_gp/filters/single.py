@@ -10,9 +10,12 @@ i.e. one affine constraint ``a(x) + c(x)ᵀu ≥ 0`` with ``a = L_f h + Δ̂ −
 ``c = L_g h``. Methods differ only in Δ̂ and m:
 
 - ``cbf``: Δ̂ = 0, m = 0 (the deterministic CBF);
-- ``scbf``: Δ̂ = the true Δ from the system's oracle — the ONLY place outside verification/ that reads b;
+- ``scbf``: Δ̂ = the true Δ from the system's oracle (the model's f) — with ``oracle`` the only places outside
+  verification/ that read b;
+- ``oracle``: the full oracle: Δ̂ = the true Δ + ∇h·(f_true − f) (it also knows the plant's drift);
 - ``ddscbf-nn``: Δ̂ = the paper's MLP, m = 0 unless given;
-- ``ddscbf-gp``: Δ̂ = GP mean, m = the GP margin (pointwise m(x) or its global sup σ).
+- ``ddscbf-gp``: Δ̂ = GP mean, m = the GP margin (pointwise m(x) or its global sup σ); with a learned drift
+  error (:mod:`ddscbf_gp.learners.drift`) Δ̂ also holds ∇h·d̂ and m the drift margin.
 
 A QP that is not SOLVED never applies u_nom: the QP layer returns the most-safe input in U and
 the fallback is counted (``Action.fallback``).
@@ -37,6 +40,7 @@ __all__ = [
     "ConstraintTerms",
     "DeltaFn",
     "FilterConfig",
+    "DEFAULT_METHODS",
     "METHODS",
     "Method",
     "Mode",
@@ -81,9 +85,12 @@ class Method(enum.StrEnum):
     SCBF = "scbf"
     DDSCBF_NN = "ddscbf-nn"
     DDSCBF_GP = "ddscbf-gp"
+    ORACLE = "oracle"
 
 
 METHODS = tuple(m.value for m in Method)
+#: the methods an experiment runs unless it names them (``oracle`` equals ``scbf`` when the model's f is right)
+DEFAULT_METHODS = ("cbf", "scbf", "ddscbf-nn", "ddscbf-gp")
 
 
 class Mode(enum.StrEnum):
@@ -200,8 +207,31 @@ def oracle_delta(system: System) -> DeltaFn:
     return fn
 
 
-def learned_delta(model, margin=None, *, scope: str = "pointwise") -> DeltaFn:
-    """Δ̂ = the learner's mean; m = ``margin.pointwise(x)`` or its global value (0 without a margin)."""
+def full_oracle_delta(system: System) -> DeltaFn:
+    """The true Δ plus the true drift error's effect ∇h·(f_true − f) (the full oracle baseline)."""
+    if system.oracle is None:
+        raise ConfigError(
+            f"oracle: system {system.name} has no oracle (recorded data only); the full oracle needs the plant"
+        )
+    oracle, barrier = system.oracle, system.barrier
+
+    def fn(x):
+        return oracle.delta(x, barrier) + oracle.drift_effect(x, barrier), torch.zeros(
+            x.shape[0], dtype=x.dtype
+        )
+
+    return fn
+
+
+def learned_delta(model, margin=None, *, scope: str = "pointwise", drift=None, barrier=None) -> DeltaFn:
+    """Δ̂ = the learner's mean; m = ``margin.pointwise(x)`` or its global value (0 without a margin).
+
+    ``drift``: a learned drift error (:class:`~ddscbf_gp.learners.drift.DriftModel`) for ``barrier``: Δ̂ gains
+    ∇h·d̂ and m the drift margin (union bound, see there)."""
+    if drift is not None and barrier is None:
+        raise ConfigError("barrier: a learned drift needs the barrier whose gradient it enters through")
+    if drift is not None and scope == "global":
+        drift.global_value(barrier.gradient, barrier.name)
 
     def fn(x):
         pred = model.predict(x)
@@ -212,6 +242,9 @@ def learned_delta(model, margin=None, *, scope: str = "pointwise") -> DeltaFn:
             m = torch.full_like(mean, float(margin.global_value))
         else:  # the margin at x from the same prediction (one learner call per step)
             m = margin.at(x, pred).to(x.dtype)
+        if drift is not None:
+            eff, md = drift.terms(x, barrier.gradient(x), scope=scope, key=barrier.name)
+            mean, m = mean + eff, m + md
         return mean, m
 
     return fn
@@ -230,8 +263,10 @@ def make_filter(
     *,
     model=None,
     margin=None,
+    drift=None,
 ) -> SafetyFilter:
-    """The safety filter of ``method`` (``cbf``, ``scbf``, ``ddscbf-nn``, ``ddscbf-gp``)."""
+    """The safety filter of ``method`` (``cbf``, ``scbf``, ``oracle``, ``ddscbf-nn``, ``ddscbf-gp``);
+    ``drift``: a learned drift error for ``ddscbf-gp`` (:mod:`ddscbf_gp.learners.drift`)."""
     try:
         m = Method(method)
     except ValueError:
@@ -245,8 +280,16 @@ def make_filter(
         fn = zero_delta
     elif m is Method.SCBF:
         fn = oracle_delta(system)
+    elif m is Method.ORACLE:
+        fn = full_oracle_delta(system)
     else:
         if model is None:
             raise ConfigError(f"{m.value}: needs a fitted model (model=...)")
-        fn = learned_delta(model, margin, scope=config.margin_scope)
+        fn = learned_delta(
+            model,
+            margin,
+            scope=config.margin_scope,
+            drift=drift if m is Method.DDSCBF_GP else None,
+            barrier=system.barrier,
+        )
     return SafetyFilter(system, nominal, fn, config, name=m.value)

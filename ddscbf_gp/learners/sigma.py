@@ -332,10 +332,33 @@ def _sigma_targets(e: Tensor, dt: Tensor, entries: list) -> Tensor:
     return e[:, k] * e[:, l_] / dt.reshape(-1, 1)
 
 
-def sigma_cells(log, system, *, cells_per_dim: int | None = 24, structure=None) -> CellData:
-    """Σ targets ``e eᵀ/dt`` of the transitions of ``log`` that start in C ∩ X, aggregated into cells."""
+def _innovations(tr, system, drift) -> Tensor:
+    """``e = x' − x − F dt``, less ``d̂(x) dt`` for a learned drift error (so e eᵀ/dt does not absorb d dᵀ dt)."""
+    e = tr.innovations(system)
+    if drift is not None and drift.detected:
+        e = e - drift.mean(tr.x) * tr.dt.reshape(-1, 1)
+    return e
+
+
+def drift_cells(log, system, *, cells_per_dim: int | None = 24) -> CellData:
+    """Drift targets ``e/dt`` (means ``d(x) = f_true − f``) of the transitions of ``log`` starting in C ∩ X,
+    aggregated into cells: one entry per state coordinate."""
     tr = log.transitions(system)
     e = tr.innovations(system)
+    return aggregate(
+        tr.x,
+        e / tr.dt.reshape(-1, 1),
+        domain=system.dynamics.domain,
+        cells_per_dim=cells_per_dim,
+        entries=[(i, i) for i in range(system.n)],
+    )
+
+
+def sigma_cells(log, system, *, cells_per_dim: int | None = 24, structure=None, drift=None) -> CellData:
+    """Σ targets ``e eᵀ/dt`` of the transitions of ``log`` that start in C ∩ X, aggregated into cells
+    (``drift``: a learned drift error subtracted from e first)."""
+    tr = log.transitions(system)
+    e = _innovations(tr, system, drift)
     ent = entries_for(system.n, structure)
     cd = aggregate(
         tr.x,
@@ -347,10 +370,11 @@ def sigma_cells(log, system, *, cells_per_dim: int | None = 24, structure=None) 
     return cd
 
 
-def delta_cells(log, system, *, cells_per_dim: int | None = 24) -> CellData:
-    """Δ-mode targets ``q = ½ eᵀ∇²h(x) e/dt`` of the transitions of ``log`` starting in C ∩ X, aggregated."""
+def delta_cells(log, system, *, cells_per_dim: int | None = 24, drift=None) -> CellData:
+    """Δ-mode targets ``q = ½ eᵀ∇²h(x) e/dt`` of the transitions of ``log`` starting in C ∩ X, aggregated
+    (``drift``: a learned drift error subtracted from e first)."""
     tr = log.transitions(system)
-    e = tr.innovations(system)
+    e = _innovations(tr, system, drift)
     H = system.barrier.hessian(tr.x)
     q = 0.5 * torch.einsum("bn,bnm,bm->b", e, H, e) / tr.dt
     ev = torch.linalg.eigvalsh(0.5 * (H + H.transpose(1, 2)))

@@ -15,12 +15,13 @@ from ..errors import SystemLoadError
 from .base import ControlAffineDynamics, DiffusionOracle, EulerMaruyamaSampler, System, make_system
 from .benchmark import benchmark_nd
 from .obstacles import obstacles
-from .pendulum import pendulum
+from .pendulum import pendulum, pendulum_mismatch
 from .polynomial import clf_nominal, polynomial
 from .wall import wall
 
 BUILTIN: dict[str, Callable[..., System]] = {
     "pendulum": pendulum,
+    "pendulum-mismatch": pendulum_mismatch,
     "polynomial": polynomial,
     "benchmark2d": lambda noise_scale=1.0: benchmark_nd(2, noise_scale),
     "benchmark4d": lambda noise_scale=1.0: benchmark_nd(4, noise_scale),

@@ -1,8 +1,9 @@
 """Control-affine SDEs ``dX = (f(X) + g(X) u) dt + b(X) dW`` with the diffusion b hidden.
 
 The type structure enforces the oracle rule of DESIGN.md: the known part of a system
-(:class:`ControlAffineDynamics`: f, g, X, U) and the barrier are public; the diffusion b lives
-only in a :class:`DiffusionOracle`. Learning code receives an :class:`EulerMaruyamaSampler`
+(:class:`ControlAffineDynamics`: f, g, X, U) and the barrier are public; the diffusion b — and, for a
+plant whose drift the model gets wrong, the true drift ``f_true`` — live only in a :class:`DiffusionOracle`.
+The simulated plant is ``dX = (f_true + g u) dt + b dW``; the model the filters use has ``f``. Learning code receives an :class:`EulerMaruyamaSampler`
 (``System.sampler()``), which can draw transitions but exposes no b. ``System.oracle`` is read only
 by the SCBF baseline, ``verification/`` and the named evaluation points listed in
 ``docs/concepts/oracle-rule.md``; ``tests/test_oracle_rule.py`` enforces the list.
@@ -85,16 +86,34 @@ class ControlAffineDynamics:
 
 
 class DiffusionOracle:
-    """The true diffusion ``b (B, n, d)``. Only the oracle baseline, verification/ and the named evaluation
-    points (``docs/concepts/oracle-rule.md``) may use it."""
+    """The true diffusion ``b (B, n, d)`` and the true drift error ``f_true − f (B, n)``. Only the oracle
+    baselines, verification/ and the named evaluation points (``docs/concepts/oracle-rule.md``) may use it."""
 
-    def __init__(self, b: TensorFn, *, n: int, d: int) -> None:
+    def __init__(self, b: TensorFn, *, n: int, d: int, drift_error: TensorFn | None = None) -> None:
         self._b = b
+        self._drift_error = drift_error
         self.n, self.d = n, d
 
     def b(self, x: torch.Tensor) -> torch.Tensor:
         """``b(x)``: ``(B, n, d)``."""
         return self._b(x)
+
+    @property
+    def has_drift_error(self) -> bool:
+        """Whether the plant's drift differs from the model's f (``make_system(f_true=...)``)."""
+        return self._drift_error is not None
+
+    def drift_error(self, x: torch.Tensor) -> torch.Tensor:
+        """``f_true(x) − f(x)``: ``(B, n)`` (zeros when the model's f is the plant's)."""
+        if self._drift_error is None:
+            return torch.zeros_like(x)
+        return self._drift_error(x)
+
+    def drift_effect(self, x: torch.Tensor, barrier: Barrier) -> torch.Tensor:
+        """``∇h·(f_true − f)``: the model error of ``L_f h``, ``(B,)``."""
+        if self._drift_error is None:
+            return torch.zeros(x.shape[0], dtype=x.dtype)
+        return (barrier.gradient(x) * self._drift_error(x)).sum(-1)
 
     def delta(self, x: torch.Tensor, barrier: Barrier) -> torch.Tensor:
         """The true ``Δ(x) = ½ tr(b bᵀ ∇²h)``: ``(B,)``."""
@@ -113,9 +132,15 @@ class EulerMaruyamaSampler:
     def noise_dim(self) -> int:
         return self.dynamics.d
 
+    def _plant_drift(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        F = self.dynamics.drift(x, u)
+        if self.__oracle.has_drift_error:
+            F = F + self.__oracle.drift_error(x)
+        return F
+
     def step(self, x: torch.Tensor, u: torch.Tensor, dt: float, xi: torch.Tensor) -> torch.Tensor:
-        """``x' = x + (f + g u) dt + b √dt ξ`` for ``x (B, n)``, ``u (B, p)``, ``xi (B, d)``."""
-        return em_step(x, self.dynamics.drift(x, u), self.__oracle.b(x), dt, xi)
+        """``x' = x + (f_true + g u) dt + b √dt ξ`` for ``x (B, n)``, ``u (B, p)``, ``xi (B, d)``."""
+        return em_step(x, self._plant_drift(x, u), self.__oracle.b(x), dt, xi)
 
     def step_draws(self, x: torch.Tensor, u: torch.Tensor, dt: float, xi: torch.Tensor) -> torch.Tensor:
         """``n`` one-step draws from each of B states: ``x (B, n_x)``, ``xi (B, m, d)`` → ``(B, m, n_x)``.
@@ -129,11 +154,14 @@ class EulerMaruyamaSampler:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Like :meth:`step_draws`, also returning the innovations ``e = x' − x − F dt (B, m, n)``.
 
-        ``e`` is a function of the observed transition and the known drift, so returning it reveals
-        nothing beyond ``x'``; it saves the estimators a full pass over the draws.
+        ``F = f + g u`` is the *model's* drift, so ``e`` is a function of the observed transition and the
+        known model, and returning it reveals nothing beyond ``x'``; it saves the estimators a full pass over
+        the draws. With a drift error ``e`` has the mean ``(f_true − f) dt``.
         """
         F = self.dynamics.drift(x, u)
         e = torch.einsum("bnd,bmd->bmn", self.__oracle.b(x), xi).mul_(math.sqrt(dt))
+        if self.__oracle.has_drift_error:
+            e = e + (self.__oracle.drift_error(x) * dt).unsqueeze(1)
         return e + (x + F * dt).unsqueeze(1), e
 
 
@@ -232,6 +260,7 @@ def make_system(
     inputs: Box | tuple,
     b: TensorFn | None = None,
     noise_dim: int | None = None,
+    f_true: TensorFn | None = None,
     nominal: TensorFn | None = None,
     h_grad: TensorFn | None = None,
     h_hessian: TensorFn | None = None,
@@ -250,6 +279,10 @@ def make_system(
 
     ``barriers``: instead of ``h``, several :class:`~ddscbf_gp.barriers.BarrierSpec` (safe where every
     ``h_j >= 0``); each is probed like ``h`` and ``System.barrier`` becomes their composite ``min_j h_j``.
+
+    ``f_true``: the plant's drift when the model's ``f`` is wrong (``(B, n) -> (B, n)``): the simulator steps
+    ``f_true``, every filter uses ``f``, and ``f_true`` is hidden with b in the oracle (absent: ``f_true = f``).
+    It needs ``b`` (a simulator); a system known only from recorded data has no ``f_true``.
 
     ``single_state``: optional float versions of f, g, h, ∇h at one state (:class:`SingleState`), used by
     :class:`~ddscbf_gp.Shield` for single states; they are checked against the torch functions here.
@@ -301,7 +334,18 @@ def make_system(
                 "single_state: not supported with barriers=[...]; give it for a single-h system or leave it out"
             )
         check_single_state(single_state, dyn, barrier, name=name)
-    oracle = DiffusionOracle(b, n=domain.dim, d=d) if b is not None else None
+    drift_error = None
+    if f_true is not None:
+        if b is None:
+            raise ConfigError(
+                "f_true: the plant's drift needs a simulator; give b as well, or leave f_true out for recorded data"
+            )
+        _probe(f_true, probe, ("B", domain.dim), "f_true")
+
+        def drift_error(x, _ft=f_true, _f=f):
+            return _ft(x) - _f(x)
+
+    oracle = DiffusionOracle(b, n=domain.dim, d=d, drift_error=drift_error) if b is not None else None
     return System(
         name=name,
         dynamics=dyn,

@@ -15,17 +15,36 @@ P = ((math.sqrt(3.0), 1.0), (1.0, math.sqrt(3.0)))
 C_LEVEL = 0.2
 
 
-def pendulum(noise_scale: float = 1.0, *, sigma: float = 0.1, gain: float = 0.75) -> System:
+def pendulum(
+    noise_scale: float = 1.0,
+    *,
+    sigma: float = 0.1,
+    gain: float = 0.75,
+    payload: float = 0.0,
+    friction: float = 0.0,
+) -> System:
     """The pendulum ``θ̈ = (g/l) sin θ + u/(m l²)`` with ``b = [s θ, 0]ᵀ``, ``s = sigma·noise_scale``.
 
     ``h = 0.2 − xᵀPx``, ``P = [[√3, 1], [1, √3]]``; ``|u| ≤ 5``; nominal ``u = −gain·m g l θ``.
     The state box X = [−0.5, 0.5]² contains the ellipse C (max |θ| = max |θ̇| ≈ 0.416 on it).
+
+    ``payload``, ``friction``: a plant the model gets wrong. The plant's gravity torque is ``(1 + payload)``
+    times the model's (a payload moving the centre of mass out) and its hinge has viscous friction
+    ``friction`` (N·m·s): ``θ̈ = (1 + payload)(g/l) sin θ − friction·θ̇/(m l²) + u/(m l²)``. The input gain
+    ``1/(m l²)`` is the model's (identified); the filters see only the model's f (``make_system(f_true=...)``).
     """
     s = sigma * noise_scale
     Pm = torch.tensor(P, dtype=torch.float64)
+    inertia = MASS * LENGTH**2
 
     def f(x):
         return torch.stack([x[:, 1], (GRAVITY / LENGTH) * torch.sin(x[:, 0])], dim=-1)
+
+    def f_true(x):
+        acc = (1.0 + payload) * (GRAVITY / LENGTH) * torch.sin(x[:, 0]) - (friction / inertia) * x[:, 1]
+        return torch.stack([x[:, 1], acc], dim=-1)
+
+    mismatch = payload != 0.0 or friction != 0.0
 
     def g(x):
         out = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype, device=x.device)
@@ -60,10 +79,11 @@ def pendulum(noise_scale: float = 1.0, *, sigma: float = 0.1, gain: float = 0.75
     )
 
     return make_system(
-        name="pendulum",
+        name="pendulum-mismatch" if mismatch else "pendulum",
         f=f,
         g=g,
         b=b,
+        f_true=f_true if mismatch else None,
         h=h,
         h_grad=h_grad,
         h_hessian=h_hess,
@@ -71,10 +91,25 @@ def pendulum(noise_scale: float = 1.0, *, sigma: float = 0.1, gain: float = 0.75
         domain=Box(low=(-0.5, -0.5), high=(0.5, 0.5)),
         inputs=Box(low=(-5.0,), high=(5.0,)),
         nominal=nominal,
-        description="Example 1: inverted pendulum, g=10, l=0.7, m=1, b=[s·θ, 0], h=0.2−xᵀPx",
-        params={"noise_scale": noise_scale, "s": s, "gain": gain, "m": MASS, "g": GRAVITY, "l": LENGTH},
+        description="Example 1: inverted pendulum, g=10, l=0.7, m=1, b=[s·θ, 0], h=0.2−xᵀPx"
+        + (
+            f"; plant: gravity torque ×{1 + payload:g}, friction {friction:g} N·m·s (not in the model)"
+            if mismatch
+            else ""
+        ),
+        params={"noise_scale": noise_scale, "s": s, "gain": gain, "m": MASS, "g": GRAVITY, "l": LENGTH}
+        | ({"payload": payload, "friction": friction} if mismatch else {}),
         single_state=single,
     )
+
+
+#: the plant of the ``pendulum-mismatch`` experiment: 25 % more gravity torque, friction 0.1 N·m·s
+MISMATCH = {"payload": 0.25, "friction": 0.1}
+
+
+def pendulum_mismatch(noise_scale: float = 1.0) -> System:
+    """The pendulum whose model misses a payload and the hinge friction (:data:`MISMATCH`)."""
+    return pendulum(noise_scale, **MISMATCH)
 
 
 def true_delta(x: torch.Tensor, noise_scale: float = 1.0, sigma: float = 0.1) -> torch.Tensor:

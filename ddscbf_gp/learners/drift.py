@@ -1,0 +1,198 @@
+"""The drift error ``d = f_true − f`` learned from the same one-step transitions as Δ or Σ.
+
+Under Euler–Maruyama the innovation ``e = x' − x − (f + g u) dt`` of a transition has the mean ``d(x) dt``
+and the covariance ``Σ(x) dt``, so the per-point (or per-cell) means of ``e/dt`` estimate d with standard
+errors ``sd(e)/(dt √n)``. The drift enters the generator as ``∇h·d``, so the filter adds ``∇h·d̂`` to
+``L_f h`` and its margin covers ``|∇h·(d − d̂)| ≤ Σ_i |∂_i h| |d_i − d̂_i|`` beside the Δ error: a union bound,
+the confidence δ split evenly between Δ and the learned coordinates of d.
+
+Coordinates of d:
+
+- **declared zeros** (``structure``: the rows of f the model may get wrong; e.g. the kinematic rows
+  ``θ̇ = ω`` of a mechanical system are exact): d̂_i = 0, nothing paid;
+- **dropped**: the data bound the coordinate's effect below ``tolerance``. The test controls the dangerous
+  error — dropping a drift that is there: ``U_i = max_k |d̃_ik| + z·se_ik`` (z the Bonferroni normal quantile
+  over the N points at the coordinate's share of δ) is a simultaneous upper confidence bound on ``|d_i|`` at
+  the data points, and the coordinate is dropped only if ``U_i · sup_C |∂_i h| ≤ tolerance``; the margin then
+  still pays ``|∂_i h(x)| · U_i``;
+- **learned**: a heteroscedastic GP on ``(x_k, d̃_ik, se_ik)`` (the Δ-mode GP of :func:`fit_gp_config`) with the
+  experiment's margin kind at its share of δ.
+
+The bound on a dropped coordinate holds at the data points; between them it assumes d no larger than at its
+nearest points (the design covers C). A learned coordinate carries its margin kind's own assumptions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..errors import ConfigError
+
+__all__ = ["DriftConfig", "DriftModel", "DRIFT_MODES", "fit_drift", "normal_quantile"]
+
+DRIFT_MODES = ("known", "learn")
+
+
+def normal_quantile(p: float) -> float:
+    """Φ⁻¹(p) for p in (0, 1)."""
+    return float(torch.special.ndtri(torch.tensor(p, dtype=torch.float64)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriftConfig:
+    """How the drift error is learned: ``structure`` (rows of f that may be wrong; None: all) and the
+    drop test's ``tolerance`` on the effect ``|∂_i h · d_i|`` (units of ḣ)."""
+
+    structure: tuple | None = None
+    tolerance: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if not (
+            isinstance(self.tolerance, int | float) and math.isfinite(self.tolerance) and self.tolerance >= 0
+        ):
+            raise ConfigError(f"gp.drift_tolerance: got {self.tolerance!r}, need a finite number >= 0")
+        if self.structure is not None:
+            s = tuple(self.structure)
+            if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in s):
+                raise ConfigError(
+                    f"gp.drift_structure: got {self.structure!r}, expected a list of state indices (e.g. [1])"
+                )
+
+    def rows(self, n: int) -> tuple[int, ...]:
+        if self.structure is None:
+            return tuple(range(n))
+        bad = [i for i in self.structure if i >= n]
+        if bad:
+            raise ConfigError(
+                f"gp.drift_structure: indices {bad} are not state coordinates of an n = {n} system"
+            )
+        return tuple(sorted(set(self.structure)))
+
+
+class DriftModel:
+    """``d̂(x) (B, n)`` with a margin on ``|∇h·(d − d̂)|`` for any barrier.
+
+    ``models``/``margins``: coordinate → GP and its margin; ``dropped``: coordinate → the bound ``U_i`` paid;
+    ``tests``: per coordinate the decision and its numbers; ``grid``: the points of C the global values use.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        models: dict,
+        margins: dict,
+        dropped: dict,
+        tests: dict,
+        grid: Tensor,
+        data: dict | None = None,
+    ):
+        self.n = n
+        self.models, self.margins, self.dropped, self.tests = models, margins, dropped, tests
+        self.grid = grid
+        #: coordinate → (X, y, se) the GP was fitted on (for its margin; not saved)
+        self.data: dict = dict(data or {})
+        self._global: dict = {}
+
+    @property
+    def learned(self) -> list[int]:
+        return sorted(self.models)
+
+    @property
+    def detected(self) -> bool:
+        """Whether any coordinate of d was learned (the data showed a drift error)."""
+        return bool(self.models)
+
+    def __repr__(self) -> str:
+        return f"DriftModel(n={self.n}, learned={self.learned}, dropped={sorted(self.dropped)})"
+
+    def mean(self, x: Tensor) -> Tensor:
+        """``d̂(x)``: ``(B, n)``; zero on declared and dropped coordinates."""
+        out = torch.zeros(x.shape[0], self.n, dtype=x.dtype)
+        for i, gp in self.models.items():
+            out[:, i] = gp.predict(x).mean.to(x.dtype)
+        return out
+
+    def terms(self, x: Tensor, grad: Tensor, *, scope: str = "pointwise", key=None) -> tuple[Tensor, Tensor]:
+        """``(∇h·d̂ (B,), m_d (B,))`` at ``x (B, n)`` for a barrier with gradient ``grad (B, n)``.
+
+        ``m_d = Σ_learned |∂_i h| m_i(x) + Σ_dropped |∂_i h| U_i``; ``scope="global"``: its sup over the grid,
+        computed once per ``key`` (a barrier) from ``grad_fn`` — see :meth:`global_value`.
+        """
+        effect = torch.zeros(x.shape[0], dtype=x.dtype)
+        margin = torch.zeros(x.shape[0], dtype=x.dtype)
+        for i, gp in self.models.items():
+            pred = gp.predict(x)
+            effect = effect + grad[:, i] * pred.mean.to(x.dtype)
+            if scope == "pointwise":
+                margin = margin + grad[:, i].abs() * self.margins[i].at(x, pred).to(x.dtype)
+        if scope == "pointwise":
+            for i, u in self.dropped.items():
+                margin = margin + grad[:, i].abs() * u
+        else:
+            margin = torch.full_like(margin, self._global[key])
+        return effect, margin
+
+    def global_value(self, grad_fn, key) -> float:
+        """``sup_grid m_d``: the drift part of Proposition 1's constant margin for the barrier ``key``."""
+        if key not in self._global:
+            g = grad_fn(self.grid)
+            self._global[key] = float(self.terms(self.grid, g, scope="pointwise")[1].max()) if len(g) else 0.0
+        return self._global[key]
+
+    def summary(self) -> dict:
+        return {
+            "learned": self.learned,
+            "dropped": {str(k): v for k, v in sorted(self.dropped.items())},
+            "tests": {str(k): v for k, v in sorted(self.tests.items())},
+            "margins": {str(i): m.to_dict() for i, m in sorted(self.margins.items())},
+        }
+
+
+def fit_drift(
+    X: Tensor,
+    d_mean: Tensor,
+    d_se: Tensor,
+    *,
+    config: DriftConfig,
+    gp_config,
+    grid: Tensor,
+    grad_sup: Tensor,
+    delta: float,
+) -> DriftModel:
+    """Fit the drift error from per-point estimates ``d_mean, d_se (N, n)`` at ``X (N, n)``: the keep/drop
+    test per coordinate and a GP per kept one. The margins are added by
+    :func:`ddscbf_gp.margins.drift.drift_margins` (a layer above).
+
+    ``grad_sup (n,)``: ``sup_C |∂_i h|`` over every barrier (the drop test's scale); ``delta``: the share of the
+    confidence given to each coordinate that is tested or learned.
+    """
+    from .gp import fit_gp_config
+
+    N, n = X.shape
+    rows = config.rows(n)
+    z = normal_quantile(1.0 - delta / (2.0 * N))
+    models, dropped, tests, data = {}, {}, {}, {}
+    for i in range(n):
+        if i not in rows:
+            tests[i] = {"decision": "declared zero"}
+            continue
+        y, se = d_mean[:, i], d_se[:, i]
+        upper = float((y.abs() + z * se).max())
+        effect = upper * float(grad_sup[i])
+        tests[i] = {"upper_bound": upper, "effect_bound": effect, "z": z, "tolerance": config.tolerance}
+        if effect <= config.tolerance:
+            dropped[i] = upper
+            tests[i]["decision"] = "dropped"
+            continue
+        tests[i]["decision"] = "learned"
+        scale = float(y.std()) if N > 1 else 1.0
+        se_fit = torch.clamp(
+            se, min=1e-6 * max(scale, 1e-12)
+        )  # a noise-free coordinate: e_i/dt is d_i exactly
+        models[i] = fit_gp_config(X, y, se_fit, gp_config)
+        data[i] = (X, y, se_fit)
+    return DriftModel(n, models, {}, dropped, tests, grid, data)

@@ -1,0 +1,137 @@
+"""Margins of a learned drift error (:mod:`ddscbf_gp.learners.drift`) and its bundle state.
+
+Each learned coordinate d̂_i gets a margin of the experiment's kind at its share of δ (the union bound of the
+drift module); :func:`drift_state`/:func:`drift_from_state` turn the model with its margins into plain
+tensors and primitives and back (a :class:`~ddscbf_gp.learned.Learned` bundle stores them).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import torch
+
+from .compute import compute_margin
+from .serialise import margin_from_state, margin_state
+
+__all__ = [
+    "drift_estimates",
+    "drift_from_state",
+    "drift_margins",
+    "drift_share",
+    "drift_state",
+    "fit_drift_with_margins",
+]
+
+
+def drift_share(delta: float, structure, n: int) -> float:
+    """The confidence of each bound when the drift is learned: δ/(1 + k), k the coordinates of d that are
+    tested (not declared zero) — Δ (or Σ) and each of them get one share (a union bound)."""
+    from ..learners.drift import DriftConfig
+
+    return float(delta) / (1 + len(DriftConfig(structure=structure).rows(n)))
+
+
+def drift_estimates(source):
+    """``(X (N, n), d̃ (N, n), se (N, n))`` from a :class:`~ddscbf_gp.data.Dataset` (per-point means of e/dt) or
+    from the drift cells of a log (:func:`~ddscbf_gp.learners.sigma.drift_cells`: cell means, SE from the
+    per-transition sample variance)."""
+    from ..data import Dataset
+
+    if isinstance(source, Dataset):
+        d_mean, d_se = source.drift_estimate()
+        return source.points, d_mean, d_se
+    se = (source.empirical_var() / source.count.to(torch.float64).unsqueeze(-1)).sqrt()
+    return source.x, source.mean, se
+
+
+def fit_drift_with_margins(
+    source,
+    system,
+    *,
+    structure=None,
+    tolerance: float = 1e-6,
+    delta: float = 0.05,
+    margin: str = "lederer",
+    beta: float | None = None,
+    kernel: str = "rbf",
+    mean: str = "constant",
+    restarts: int = 3,
+    optimizer: str = "lbfgs",
+    seed: int = 0,
+):
+    """The drift error of ``system`` learned from ``source`` (see :func:`drift_estimates`) with its margins:
+    the keep/drop test and GPs of :func:`~ddscbf_gp.learners.drift.fit_drift` at δ's share
+    (:func:`drift_share`; ``delta`` is the total), the margin kind ``margin`` over ``system.margin_grid(seed)``.
+    ``seed`` is the root seed: the GPs' restarts and the band's draws use its named child ``drift-gp``."""
+    from ..learners.drift import DriftConfig, fit_drift
+    from ..learners.gp import GPFitConfig
+    from ..sde import named_seed
+
+    cfg = DriftConfig(structure=structure, tolerance=tolerance)
+    share = drift_share(delta, structure, system.n)
+    grid = system.margin_grid(seed=seed)
+    child = named_seed(seed, "drift-gp")
+    X, d_mean, d_se = drift_estimates(source)
+    model = fit_drift(
+        X,
+        d_mean,
+        d_se,
+        config=cfg,
+        gp_config=GPFitConfig(kernel=kernel, mean=mean, restarts=restarts, seed=child, optimizer=optimizer),
+        grid=grid,
+        grad_sup=system.barrier.gradient(grid).abs().amax(0),
+        delta=share,
+    )
+    return drift_margins(model, margin, domain=system.dynamics.domain, delta=share, beta=beta, seed=child)
+
+
+def drift_margins(model, kind: str, *, domain, delta: float, beta: float | None = None, seed: int = 0):
+    """Compute the margin of every learned coordinate of ``model`` in place (over ``model.grid``); returns it."""
+    for i, gp in model.models.items():
+        X, y, se = model.data[i]
+        model.margins[i] = compute_margin(
+            kind, gp, X=X, y=y, se=se, grid=model.grid, domain=domain, delta=delta, beta=beta, seed=seed
+        )
+    return model
+
+
+def drift_state(model) -> dict:
+    """Plain tensors and primitives of a :class:`~ddscbf_gp.learners.drift.DriftModel` with its margins."""
+    models = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, gp in model.models.items():
+            f = Path(tmp) / f"d{i}.pt"
+            gp.save(f)
+            models[str(i)] = torch.load(f, map_location="cpu", weights_only=True)
+    return {
+        "n": model.n,
+        "models": models,
+        "margins": {str(i): margin_state(m) for i, m in model.margins.items()},
+        "dropped": {str(i): float(u) for i, u in model.dropped.items()},
+        "tests": {str(i): dict(t) for i, t in model.tests.items()},
+        "grid": model.grid,
+    }
+
+
+def drift_from_state(d: dict):
+    """The inverse of :func:`drift_state`."""
+    from ..learners import load_model
+    from ..learners.drift import DriftModel
+
+    models = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, st in d["models"].items():
+            f = Path(tmp) / f"d{k}.pt"
+            torch.save(st, f)
+            models[int(k)] = load_model(f, data_hash=None)
+    margins = {int(k): margin_from_state(st, models[int(k)]) for k, st in d["margins"].items()}
+    return DriftModel(
+        int(d["n"]),
+        models,
+        margins,
+        {int(k): float(u) for k, u in d["dropped"].items()},
+        {int(k): dict(t) for k, t in d["tests"].items()},
+        d["grid"],
+    )

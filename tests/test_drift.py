@@ -1,0 +1,198 @@
+"""The drift error d = f_true − f: the plant behind the sampler, its per-point estimates, the centred Δ
+estimate, the drift learner's keep/drop rule and the filter and full oracle that use it.
+
+Each test names the defect it catches."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from ddscbf_gp import make_system
+from ddscbf_gp.data import CollectConfig, collect
+from ddscbf_gp.errors import ConfigError
+from ddscbf_gp.experiments import load_experiment
+from ddscbf_gp.experiments.steps import fit_drift_model, fit_gp_model
+from ddscbf_gp.filters import FilterConfig, make_filter
+from ddscbf_gp.systems import load_system
+from ddscbf_gp.systems.pendulum import MISMATCH
+
+
+def _toy(f_true=True, s=0.3):
+    """1-D ``dx = (f_true + u) dt + s dW`` with model f = 0 and the plant's d(x) = 2 + x."""
+    return make_system(
+        name="toy",
+        f=lambda x: torch.zeros_like(x),
+        g=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype),
+        b=lambda x: torch.full((x.shape[0], 1, 1), s, dtype=x.dtype),
+        f_true=(lambda x: 2.0 + x) if f_true else None,
+        h=lambda x: 1.0 - x[:, 0] ** 2,
+        domain=((-1.5,), (1.5,)),
+        inputs=((-3.0,), (3.0,)),
+    )
+
+
+def test_sampler_steps_the_plant_and_filters_see_the_model():
+    """Catches a sampler that steps the model's f (the drift error would be invisible to every learner)
+    and an oracle that leaks f_true into the known dynamics."""
+    sys_ = _toy()
+    x = torch.tensor([[0.5]], dtype=torch.float64)
+    assert float(sys_.dynamics.f(x)[0, 0]) == 0.0
+    xn = sys_.sampler().step(
+        x, torch.zeros(1, 1, dtype=torch.float64), 0.1, torch.zeros(1, 1, dtype=torch.float64)
+    )
+    assert float(xn[0, 0]) == pytest.approx(0.5 + 2.5 * 0.1)
+    assert float(sys_.oracle.drift_error(x)[0, 0]) == pytest.approx(2.5)
+    assert not _toy(f_true=False).oracle.has_drift_error
+
+
+def test_f_true_needs_a_simulator_and_is_probed():
+    with pytest.raises(ConfigError, match="f_true"):
+        make_system(
+            name="t",
+            f=lambda x: x,
+            g=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype),
+            noise_dim=1,
+            f_true=lambda x: x,
+            h=lambda x: 1 - x[:, 0] ** 2,
+            domain=((-1.0,), (1.0,)),
+            inputs=((-1.0,), (1.0,)),
+        )
+    with pytest.raises(Exception, match="f_true"):
+        make_system(
+            name="t",
+            f=lambda x: x,
+            g=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype),
+            b=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype),
+            f_true=lambda x: x[:, :0],
+            h=lambda x: 1 - x[:, 0] ** 2,
+            domain=((-1.0,), (1.0,)),
+            inputs=((-1.0,), (1.0,)),
+        )
+
+
+def test_drift_estimates_are_unbiased_within_their_standard_errors():
+    """Catches an estimate of d that divides by the wrong dt or a wrong SE (z-scores off N(0, 1)):
+    the mean z over 40 points is N(0, 1/40) and the mean z² is ≈ 1 (false failure < 1e-4 each)."""
+    sys_ = _toy()
+    ds = collect(sys_, CollectConfig(points=40, draws=4000, dt=0.01, seed=3))
+    d_mean, d_se = ds.drift_estimate()
+    z = (d_mean[:, 0] - (2.0 + ds.points[:, 0])) / d_se[:, 0]
+    assert abs(float(z.mean())) < 4 / math.sqrt(40)
+    assert 0.4 < float((z * z).mean()) < 1.9
+
+
+def test_centred_qv_estimate_removes_the_drift_bias():
+    """Catches a Σ/Δ estimate that absorbs the drift (e eᵀ/dt has the bias d dᵀ dt): with d = 2 + x ∈ [1, 3] and
+    dt = 0.05 the plain QV mean is off by ½dᵀ∇²h d·dt (≥ 0.025 here, > 10 SEs), the centred one is not."""
+    sys_ = _toy(s=0.3)
+    ds = collect(sys_, CollectConfig(points=30, draws=20000, dt=0.05, seed=4))
+    true = sys_.oracle.delta(ds.points, sys_.barrier)
+    plain, se = ds.estimate()
+    centred, _ = ds.centred_estimate()
+    zc = (centred - true) / se
+    zp = (plain - true) / se
+    assert float(zc.abs().max()) < 5.0
+    assert float(zp.abs().min()) > 10.0
+
+
+def test_dataset_round_trip_keeps_the_innovations(tmp_path):
+    ds = collect(_toy(), CollectConfig(points=5, draws=50, seed=1))
+    back = type(ds).load(ds.save(tmp_path / "d.npz"))
+    assert torch.equal(back.innov_sums, ds.innov_sums) and torch.equal(back.innov_sumsq, ds.innov_sumsq)
+    assert torch.allclose(back.centred_estimate(_toy().barrier)[0], ds.centred_estimate()[0])
+
+
+@pytest.fixture(scope="module")
+def mismatch_fit():
+    exp = load_experiment("pendulum-mismatch").with_overrides(
+        **{"data.points": 80, "data.draws": 5000, "gp.restarts": 1}
+    )
+    system = load_system(exp.system)
+    ds = collect(system, exp.collect_config())
+    return exp, system, ds, fit_gp_model(exp, system, ds), fit_drift_model(exp, system, ds)
+
+
+def test_mismatch_drift_is_learned_and_its_margin_covers_the_error(mismatch_fit):
+    """Catches a drift model that is dropped where d is there, and a margin that does not cover
+    |∇h·(d − d̂) + Δ − Δ̂| on a grid of C (the union bound of learners/drift.py)."""
+    exp, system, ds, (gp, margin), drift = mismatch_fit
+    assert drift.learned == [1] and drift.tests[0]["decision"] == "declared zero"
+    grid = system.margin_grid()
+    grad = system.barrier.gradient(grid)
+    pred = gp.predict(grid)
+    eff, md = drift.terms(grid, grad)
+    est = pred.mean + eff
+    true = system.oracle.delta(grid, system.barrier) + system.oracle.drift_effect(grid, system.barrier)
+    assert float(((true - est).abs() - margin.at(grid, pred) - md).max()) <= 0
+    # the planted defect: without the drift the same check fails by a wide margin
+    assert float(((true - pred.mean).abs() - margin.at(grid, pred)).max()) > 0.1
+
+
+def test_correct_f_detects_no_drift():
+    """Catches a keep rule that learns noise: on the pinned pendulum (f right) the noise-free row ω is
+    dropped (the data bound its effect below the tolerance) and nothing else changes."""
+    exp = load_experiment("pendulum").with_overrides(
+        **{"data.points": 40, "data.draws": 2000, "gp.drift": "learn", "gp.drift_structure": (1,)}
+    )
+    system = load_system(exp.system)
+    ds = collect(system, exp.collect_config())
+    drift = fit_drift_model(exp, system, ds)
+    assert not drift.detected and drift.tests[1]["decision"] == "dropped"
+
+
+def test_full_oracle_knows_the_drift_and_scbf_does_not():
+    system = load_system("pendulum-mismatch")
+    x = system.barrier.sample(64, torch.Generator().manual_seed(0))
+    nominal = lambda z: torch.zeros(z.shape[0], 1, dtype=z.dtype)  # noqa: E731
+    fo = make_filter("oracle", system, nominal, FilterConfig())
+    sc = make_filter("scbf", system, nominal, FilterConfig())
+    gap = fo.terms(x).delta - sc.terms(x).delta
+    assert torch.allclose(gap, system.oracle.drift_effect(x, system.barrier))
+    assert float(gap.abs().max()) > 0.5
+    assert system.params["payload"] == MISMATCH["payload"]
+
+
+def test_drift_learn_refuses_an_estimator_that_absorbs_the_drift(mismatch_fit):
+    exp, system, ds, _, _ = mismatch_fit
+    with pytest.raises(ConfigError, match="estimator"):
+        fit_gp_model(exp, system, ds.with_estimator("paper"))
+
+
+def test_bad_drift_options_are_one_line_errors():
+    with pytest.raises(ConfigError, match="gp.drift"):
+        load_experiment("pendulum").with_overrides(**{"gp.drift": "maybe"})
+    from ddscbf_gp.experiments.schema import GPConfig
+
+    with pytest.raises(ConfigError, match="gp.drift_structure"):
+        GPConfig(drift="learn", drift_structure=("a",))
+    with pytest.raises(ConfigError, match="gp.drift_tolerance"):
+        GPConfig(drift_tolerance=-1.0)
+
+
+def test_learn_with_drift_saves_loads_and_keeps_the_shield_safe(tmp_path):
+    """The user's path: ``learn(system, drift="learn")`` → bundle → ``Shield`` in a closed loop on the
+    mismatched pendulum. Catches a bundle that loses the drift model (the loaded Shield would filter like
+    the drift-less one) and a Shield that ignores it: with the drift the loop stays safe where the same
+    Shield on a drift-less model fails (K = 200, noise on; the gap is ≈ 90 pp at K = 1000)."""
+    from ddscbf_gp import Learned, Shield, learn
+    from ddscbf_gp.montecarlo import rollout
+
+    system = load_system("pendulum-mismatch")
+    common = dict(points=60, draws=4000, restarts=1, seed=2)
+    with_d = learn(system, drift="learn", drift_structure=[1], **common)
+    without = learn(system, **common)
+    assert with_d.drift is not None and with_d.drift.learned == [1] and without.drift is None
+    back = Learned.load(with_d.save(tmp_path / "b.pt"), system=system)
+    x0 = system.barrier.sample(200, torch.Generator().manual_seed(5), h_min=0.1)
+    sh = Shield(system, learned=back)
+    assert torch.allclose(Shield(system, learned=with_d)(x0, system.nominal(x0)), sh(x0, system.nominal(x0)))
+
+    def safe(shield):
+        res = rollout(system, lambda x: shield(x, system.nominal(x)), x0, dt=0.01, horizon=6.5, seed=3)
+        return float(res.safe.mean())
+
+    assert safe(sh) >= 0.8
+    assert safe(Shield(system, learned=without)) <= 0.1
