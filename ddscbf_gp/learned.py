@@ -473,7 +473,6 @@ def learn(
     basis_residual: str = "test",
     drift: str = "known",
     drift_structure=None,
-    drift_tolerance: float = 1e-6,
     progress: bool = False,
 ) -> Learned:
     """Collect (or take) data, fit a learner and its margins: one :class:`Learned`.
@@ -498,7 +497,7 @@ def learn(
         seed: seeds the collection, the fit and the margin grid (``System.margin_grid``).
         drift: ``known`` (the system's f is trusted) or ``learn``: the drift error d = f_true − f is learned from
             the same transitions (:mod:`~ddscbf_gp.learners.drift`; rows ``drift_structure`` of f may be wrong,
-            default all; a row whose effect the data bound below ``drift_tolerance`` is dropped), Δ/Σ are
+            default all; a row the data are consistent with zero on is dropped, its bound still paid), Δ/Σ are
             estimated with it removed, δ is split between Δ and the drift coordinates, and the filters built
             from the result add ∇h·d̂ and the drift margin. Δ on Algorithm-1 data or on a log (Δ or Σ target).
 
@@ -533,9 +532,7 @@ def learn(
         )
     if drift not in ("known", "learn"):
         raise ConfigError(f"drift: got {drift!r}, expected 'known' or 'learn'")
-    drift_opts = _DriftOpts(
-        drift, drift_structure, drift_tolerance, delta, kernel, restarts, seed, margin, beta
-    )
+    drift_opts = _DriftOpts(drift, drift_structure, delta, kernel, restarts, seed, margin, beta)
     cells_cfg = {
         "kernel": kernel,
         "restarts": restarts,
@@ -677,12 +674,12 @@ def _drift_state(model) -> dict:
 class _DriftOpts:
     """:func:`learn`'s drift options, passed to the cell fit."""
 
-    def __init__(self, mode, structure, tolerance, delta, kernel, restarts, seed, margin, beta):
+    def __init__(self, mode, structure, delta, kernel, restarts, seed, margin, beta):
         from .learners.drift import DriftConfig
 
         self.mode = mode
         self.structure = None if structure is None else tuple(structure)
-        self.tolerance = DriftConfig(structure=self.structure, tolerance=tolerance).tolerance
+        DriftConfig(structure=self.structure)  # validates
         self.delta, self.kernel, self.restarts, self.seed, self.margin, self.beta = (
             delta,
             kernel,
@@ -708,7 +705,6 @@ class _DriftOpts:
             source,
             system,
             structure=self.structure,
-            tolerance=self.tolerance,
             delta=self.delta,
             margin=self.margin,
             beta=self.beta,

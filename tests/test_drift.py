@@ -133,7 +133,7 @@ def test_mismatch_drift_is_learned_and_its_margin_covers_the_error(mismatch_fit)
 
 def test_correct_f_detects_no_drift():
     """Catches a keep rule that learns noise: on the pinned pendulum (f right) the noise-free row ω is
-    dropped (the data bound its effect below the tolerance) and nothing else changes."""
+    dropped (χ² consistent with d = 0) at a bound of round-off size, so nothing else changes."""
     exp = load_experiment("pendulum").with_overrides(
         **{"data.points": 40, "data.draws": 2000, "gp.drift": "learn", "gp.drift_structure": (1,)}
     )
@@ -141,6 +141,7 @@ def test_correct_f_detects_no_drift():
     ds = collect(system, exp.collect_config())
     drift = fit_drift_model(exp, system, ds)
     assert not drift.detected and drift.tests[1]["decision"] == "dropped"
+    assert drift.dropped[1] < 1e-6
 
 
 def test_full_oracle_knows_the_drift_and_scbf_does_not():
@@ -168,8 +169,6 @@ def test_bad_drift_options_are_one_line_errors():
 
     with pytest.raises(ConfigError, match="gp.drift_structure"):
         GPConfig(drift="learn", drift_structure=("a",))
-    with pytest.raises(ConfigError, match="gp.drift_tolerance"):
-        GPConfig(drift_tolerance=-1.0)
 
 
 def test_learn_with_drift_saves_loads_and_keeps_the_shield_safe(tmp_path):
@@ -196,3 +195,49 @@ def test_learn_with_drift_saves_loads_and_keeps_the_shield_safe(tmp_path):
 
     assert safe(sh) >= 0.8
     assert safe(Shield(system, learned=without)) <= 0.1
+
+
+@pytest.mark.statistical
+def test_keep_drop_rule_error_rates():
+    """The two errors of the keep/drop rule, 30 seeded datasets each of a 1-D plant with noise s = 0.3.
+
+    False detection (a correct f taken for a drift): the χ² test at level α = 0.025 keeps a drift model on
+    ≤ 5 of 30 (expected 0.75; false failure P[Bin(30, .025) ≥ 6] < 1e-4). The dangerous error (a drift that is
+    there but too small to detect, d = 0.004, ≈ 0.3 SE): whenever it is dropped the bound U paid in the margin
+    covers |d| at every data point, on ≥ 27 of 30 (Bonferroni at α: P[miss] ≤ .025 each; false failure
+    P[Bin(30, .025) ≥ 4] < 0.01). A drop rule without the paid bound, or a test at level 0.5, fails these."""
+    from ddscbf_gp.learners.drift import DriftConfig, fit_drift
+    from ddscbf_gp.learners.gp import GPFitConfig
+
+    def run(f_true, seed):
+        sys_ = make_system(
+            name="toy",
+            f=lambda x: torch.zeros_like(x),
+            g=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype),
+            b=lambda x: torch.full((x.shape[0], 1, 1), 0.3, dtype=x.dtype),
+            f_true=f_true,
+            h=lambda x: 1.0 - x[:, 0] ** 2,
+            domain=((-1.5,), (1.5,)),
+            inputs=((-3.0,), (3.0,)),
+        )
+        ds = collect(sys_, CollectConfig(points=40, draws=2000, dt=0.01, seed=seed))
+        d_mean, d_se = ds.drift_estimate()
+        grid = sys_.margin_grid()
+        return ds, fit_drift(
+            ds.points,
+            d_mean,
+            d_se,
+            config=DriftConfig(),
+            gp_config=GPFitConfig(restarts=1),
+            grid=grid,
+            grad_sup=torch.ones(1, dtype=torch.float64),
+            delta=0.025,
+        )
+
+    false_keeps = sum(run(None, s)[1].detected for s in range(30))
+    assert false_keeps <= 5
+    covered = 0
+    for s in range(30):
+        ds, model = run(lambda x: torch.full_like(x, 0.004), 100 + s)
+        covered += model.detected or model.dropped[0] >= 0.004
+    assert covered >= 27

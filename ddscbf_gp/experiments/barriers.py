@@ -22,7 +22,7 @@ import torch
 from ..barriers import Barrier, first_violated, psi_function
 from ..data import collect
 from ..errors import ConfigError
-from ..filters import BarrierTerms, MultiBarrierFilter, learned_terms, make_multi_filter
+from ..filters import BarrierTerms, MultiBarrierFilter, drift_terms, learned_terms, make_multi_filter
 from ..montecarlo import RolloutResult, rollout
 from ..provenance import provenance
 from ..sde import make_generator
@@ -114,6 +114,18 @@ def _fit(kind: str, exp, X, y, se, grid, domain, delta):
     return gp, margin
 
 
+def _plus(f, d):
+    return lambda x: f(x) + d(x)
+
+
+def _grad_of(spec, x):
+    if spec.grad is not None:
+        return spec.grad(x)
+    with torch.enable_grad():
+        xr = x.detach().clone().requires_grad_(True)
+        return torch.autograd.grad(spec.h(xr).sum(), xr)[0]
+
+
 def fit_barrier_models(exp, system: System, methods) -> dict:
     """Per barrier and learned method, the fitted Δ_h model (and Δ_ψ model for degree 2) as :class:`BarrierTerms`.
 
@@ -130,19 +142,51 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
     if not kinds:
         return out
     n_gp = len(specs) + sum(s.degree == 2 for s in specs)
-    delta = exp.gp.delta / n_gp  # union bound over the M = n_gp uniform GP bounds
+    learn_drift = exp.gp.drift == "learn"
+    rows = 0
+    if learn_drift:
+        from ..learners.drift import DriftConfig
+
+        rows = len(DriftConfig(structure=exp.gp.drift_structure).rows(system.n))
+    delta = exp.gp.delta / (n_gp + rows)  # union bound over the n_gp uniform GP bounds (and the drift rows)
     cfg = exp.collect_config()
     X = system.barrier.sample(d.points, make_generator(exp.seed), h_min=d.h_min, method=d.design)
     grid = system.margin_grid(seed=exp.seed)
     datasets = [
         collect(_sub_system(system, s.barrier(domain)), cfg, estimator=d.estimator, points=X) for s in specs
     ]
+    drift = None
+    if learn_drift:  # one drift model from the innovations (the same draws serve every barrier)
+        from ..margins.drift import fit_drift_with_margins
+
+        g = exp.gp
+        drift = fit_drift_with_margins(
+            datasets[0],
+            system,
+            structure=g.drift_structure,
+            margin=g.margin,
+            beta=g.beta,
+            kernel=g.kernel,
+            mean=g.mean,
+            restarts=g.restarts,
+            optimizer=g.optimizer,
+            seed=exp.seed,
+            share=delta,
+        )
+        out["drift"] = drift
+        out["summary"]["drift"] = drift.summary()
+
+    def estimate(ds, est):
+        if learn_drift and est == "quadratic_variation":
+            return ds.centred_estimate()
+        return ds.estimate(est)
+
     for kind in kinds:
         method = "ddscbf-gp" if kind == "gp" else "ddscbf-nn"
         est = d.estimator if kind == "gp" else exp.mlp.estimator
         terms: list[BarrierTerms] = []
         for spec, ds in zip(specs, datasets, strict=True):
-            y, se = ds.estimate(est)
+            y, se = estimate(ds, est)
             model_h, margin_h = _fit(kind, exp, X, y, se, grid, domain, delta)
             info = {"margin_h": None if margin_h is None else margin_h.global_value}
             model_psi = margin_psi = None
@@ -150,13 +194,16 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
                 mbar = 0.0 if margin_h is None else float(margin_h.global_value)
                 f = system.dynamics.f
 
+                if drift is not None:  # ψ̂ with the learned drift: f + d̂ and the drift's margin (filters.drift_terms)
+                    f = _plus(f, drift.mean)
+                    mbar += drift.global_value(lambda z, s=spec: _grad_of(s, z), spec.name)
                 psi = psi_function(spec, f, model_h.mean, mbar)
 
                 psi_barrier = Barrier(psi, domain=domain, name=f"{spec.name}.psi")
                 keep = psi(X) >= 0
                 Xp = X[keep]
                 ds_psi = collect(_sub_system(system, psi_barrier), cfg, estimator=d.estimator, points=Xp)
-                yp, sep = ds_psi.estimate(est)
+                yp, sep = estimate(ds_psi, est)
                 gridp = grid[psi(grid) >= 0]
                 model_psi, margin_psi = _fit(kind, exp, Xp, yp, sep, gridp, domain, delta)
                 info.update(
@@ -165,9 +212,10 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
                         "margin_psi": None if margin_psi is None else margin_psi.global_value,
                     }
                 )
-            terms.append(
-                learned_terms(model_h, margin_h, model_psi, margin_psi, scope=exp.filter.margin_scope)
-            )
+            t = learned_terms(model_h, margin_h, model_psi, margin_psi, scope=exp.filter.margin_scope)
+            if drift is not None and kind == "gp":
+                t = drift_terms(t, spec, drift.mean, drift, scope=exp.filter.margin_scope)
+            terms.append(t)
             out["summary"][f"{method}:{spec.name}"] = info
         out[method] = terms
         if kind == "gp":

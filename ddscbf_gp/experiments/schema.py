@@ -87,14 +87,13 @@ class GPConfig:
     # learned from the same transitions, learners/drift.py)
     drift: str = "known"
     drift_structure: tuple | None = None  # rows of f the model may get wrong (unset: all)
-    drift_tolerance: float = 1e-6  # a coordinate whose effect on ḣ the data bound below this is dropped
 
     def __post_init__(self):
         if self.drift not in ("known", "learn"):
             raise ConfigError(f"gp.drift: got {self.drift!r}, expected 'known' or 'learn'")
         from ..learners.drift import DriftConfig
 
-        DriftConfig(structure=self.drift_structure, tolerance=self.drift_tolerance)
+        DriftConfig(structure=self.drift_structure)
         if self.optimizer not in ("lbfgs", "adam"):
             raise ConfigError(f"gp.optimizer: got {self.optimizer!r}, expected 'lbfgs' or 'adam'")
         if not isinstance(self.restarts, int) or self.restarts < 1:

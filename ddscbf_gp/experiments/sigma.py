@@ -21,6 +21,10 @@ simultaneously — no further split over the m barriers, and no second, noisier 
 
 from __future__ import annotations
 
+import torch
+
+from ..errors import ConfigError
+
 from ..filters import BarrierTerms, margin_family, sigma_margin_fn, sigma_terms
 from ..learners.sigma import sigma_cells_replicates
 from ..systems import System
@@ -41,19 +45,46 @@ def fit_sigma_barrier_terms(
     ``scope`` is ``exp.filter.margin_scope``.
     """
     g = exp.gp
-    cells = sigma_cells_replicates(system, exp.collect_config(), structure=g.noise_structure)
+    learn_drift = g.drift == "learn"
+    cells = sigma_cells_replicates(system, exp.collect_config(), structure=g.noise_structure, centre=learn_drift)
     sm = fit_sigma_model(exp, system, cells)
+    drift, delta = None, g.delta
+    if learn_drift:  # the drift error from the same replicates; δ split between Σ's bound and the drift rows
+        from ..margins.drift import drift_share, fit_drift_with_margins
+
+        delta = drift_share(g.delta, g.drift_structure, system.n)
+        drift = fit_drift_with_margins(
+            cells.drift,
+            system,
+            structure=g.drift_structure,
+            margin=g.margin,
+            beta=g.beta,
+            kernel=g.kernel,
+            mean=g.mean,
+            restarts=g.restarts,
+            optimizer=g.optimizer,
+            seed=exp.seed,
+            share=delta,
+        )
     margin_for = sigma_margin_fn(
         g.margin,
         grid=system.margin_grid(seed=exp.seed),
         domain=system.dynamics.domain,
-        delta=g.delta,
+        delta=delta,
         beta=g.beta,
         epsilon=g.epsilon,
         seed=exp.seed,
         family=margin_family(system),
     )
     terms, parts = sigma_terms(sm, system, margin_for, scope=exp.filter.margin_scope)
+    if drift is not None:
+        _check_psi_drift(system, drift)
+        from ..filters import drift_terms
+
+        terms = [
+            drift_terms(t, spec, drift.mean, drift, scope=exp.filter.margin_scope)
+            for t, spec in zip(terms, system.barriers, strict=True)
+        ]
     summary = {}
     for name, part in parts.items():
         info = {"margin_h": part["margin_h"].global_value}
@@ -76,4 +107,25 @@ def fit_sigma_barrier_terms(
         summary["union_bound"] = (
             f"{learned} Σ entries at δ/{learned} each; holds for every barrier and ψ̂ at once"
         )
+    if drift is not None:
+        summary["drift"] = drift.summary()
     return terms, summary
+
+
+def _check_psi_drift(system: System, drift) -> None:
+    """Σ-mode's Δ̂_ψ̂ = ½tr(Σ̂∇²ψ̂) is built from ψ̂ without ∇h·d̂; refuse a degree-2 barrier where a learned drift
+    row enters ∇h (then ψ̂'s Itô term would miss ½tr(Σ̂∇²(∇h·d̂)))."""
+    if not drift.detected:
+        return
+    grid = system.margin_grid()
+    for spec in system.barriers:
+        if spec.degree != 2:
+            continue
+        with torch.enable_grad():
+            xr = grid.detach().clone().requires_grad_(True)
+            g = spec.grad(xr) if spec.grad is not None else torch.autograd.grad(spec.h(xr).sum(), xr)[0]
+        if any(float(g[:, i].abs().max()) > 0 for i in drift.learned):
+            raise ConfigError(
+                f"gp.drift: the learned drift rows {drift.learned} enter ∇h of the degree-2 barrier {spec.name!r}; "
+                "Σ-mode with a learned drift covers degree-2 barriers only where ∇h·d̂ ≡ 0 — use gp.target = 'delta'"
+            )

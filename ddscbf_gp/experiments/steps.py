@@ -72,7 +72,6 @@ def fit_drift_model(exp: Experiment, system: System, source):
         source,
         system,
         structure=g.drift_structure,
-        tolerance=g.drift_tolerance,
         delta=g.delta,
         margin=g.margin,
         beta=g.beta,

@@ -72,6 +72,7 @@ __all__ = [
     "learned_terms",
     "degree_warning",
     "degree_problems",
+    "drift_terms",
     "make_multi_filter",
     "sigma_margin_fn",
     "margin_family",
@@ -178,24 +179,57 @@ def oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
 
 
 def _full_oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
-    """The full oracle: :func:`oracle_terms` plus the true drift error's effect ∇h·(f_true − f) (degree 1)."""
+    """The full oracle: :func:`oracle_terms` with the true drift error f_true − f (:func:`drift_terms`)."""
     terms = oracle_terms(system, spec)
     if not system.oracle.has_drift_error:
         return terms
-    if spec.degree != 1:
-        raise ConfigError(
-            f"oracle: barrier {spec.name} has relative degree 2; the full oracle with a drift error is built for "
-            "degree-1 barriers only (ψ would need ∇(∇h·d)); use scbf"
-        )
-    oracle = system.oracle
+    return drift_terms(terms, spec, system.oracle.drift_error)
+
+
+def drift_terms(terms: BarrierTerms, spec: BarrierSpec, mean, drift=None, *, scope: str = "pointwise") -> BarrierTerms:
+    """``terms`` with a drift error ``mean(x) (B, n)`` (differentiable) added to the model's f.
+
+    Degree 1: Δ̂_h gains ∇h·d̂. Degree 2: ψ gains ∇h·d̂ (so ∇ψ, computed by the filter, holds ∇(∇h·d̂)) and Aψ's
+    term gains ∇ψ·d̂. ``drift``: the learned :class:`~ddscbf_gp.learners.drift.DriftModel` whose margins cover
+    ``|v·(d − d̂)|`` for ``v = ∇h`` (degree 1; inside ψ as its sup over the grid, a constant, like m̄_h) and
+    ``v = ∇ψ`` (Aψ); ``None`` for the full oracle (no margin).
+    """
+
+    def grad_h(x, create_graph=False):
+        with torch.enable_grad():
+            xr = x if x.requires_grad else x.detach().clone().requires_grad_(True)
+            return _grad_h(spec, xr, create_graph=create_graph)
 
     def first(x):
         d, m = terms.first(x)
-        with torch.enable_grad():
-            grad = _grad_h(spec, x.detach().clone().requires_grad_(True), False).detach()
-        return d + (grad * oracle.drift_error(x)).sum(-1), m
+        g = grad_h(x).detach()
+        d = d + (g * mean(x).detach()).sum(-1)
+        if drift is not None:
+            m = m + (
+                drift.margin_for(x, g)
+                if scope == "pointwise"
+                else torch.full_like(d, drift.global_value(lambda z: grad_h(z).detach(), spec.name))
+            )
+        return d, m
 
-    return BarrierTerms(first=first, psi_delta=terms.psi_delta, second=terms.second)
+    if spec.degree == 1:
+        return BarrierTerms(first=first, psi_delta=terms.psi_delta, second=terms.second)
+    mbar = 0.0 if drift is None else drift.global_value(lambda z: grad_h(z).detach(), spec.name)
+
+    def psi_delta(x):  # x requires grad inside the filter's ψ
+        return terms.psi_delta(x) + (_grad_h(spec, x, create_graph=True) * mean(x)).sum(-1) - mbar
+
+    def second(x, psi):
+        d, m = terms.second(x, psi)
+        with torch.enable_grad():
+            xr = x.detach().clone().requires_grad_(True)
+            (gpsi,) = torch.autograd.grad(psi(xr).sum(), xr)
+        d = d + (gpsi * mean(x).detach()).sum(-1)
+        if drift is not None:
+            m = m + drift.margin_for(x, gpsi)
+        return d, m
+
+    return BarrierTerms(first=first, psi_delta=psi_delta, second=second)
 
 
 def _pair(model, margin, scope: str) -> PairFn:

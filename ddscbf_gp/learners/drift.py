@@ -10,21 +10,21 @@ Coordinates of d:
 
 - **declared zeros** (``structure``: the rows of f the model may get wrong; e.g. the kinematic rows
   ``θ̇ = ω`` of a mechanical system are exact): d̂_i = 0, nothing paid;
-- **dropped**: the data bound the coordinate's effect below ``tolerance``. The test controls the dangerous
-  error — dropping a drift that is there: ``U_i = max_k |d̃_ik| + z·se_ik`` (z the Bonferroni normal quantile
-  over the N points at the coordinate's share of δ) is a simultaneous upper confidence bound on ``|d_i|`` at
-  the data points, and the coordinate is dropped only if ``U_i · sup_C |∂_i h| ≤ tolerance``; the margin then
-  still pays ``|∂_i h(x)| · U_i``;
-- **learned**: a heteroscedastic GP on ``(x_k, d̃_ik, se_ik)`` (the Δ-mode GP of :func:`fit_gp_config`) with the
-  experiment's margin kind at its share of δ.
+- **dropped**: the data are consistent with ``d_i = 0`` at the N points (``T_i = Σ_k (d̃_ik/se_ik)²`` below the
+  ``1 − α`` quantile of χ²_N, α the coordinate's share of δ: a correct f is taken for a drift with probability
+  ≤ α). Dropping is never trusted blindly — the dangerous error is a drift that is there but too small for the
+  test: the margin still pays ``|∂_i h(x)| · U_i`` with ``U_i = max_k |d̃_ik| + z·se_ik`` (z the Bonferroni normal
+  quantile over the N points at the same share), a simultaneous upper confidence bound on ``|d_i|`` at the
+  data points, so a missed drift stays covered there;
+- **learned**: a heteroscedastic GP on ``(x_k, d̃_ik, se_ik)`` (the Δ-mode GP of :func:`fit_gp_config`), its margin
+  of the experiment's kind at its share of δ (:func:`ddscbf_gp.margins.drift.drift_margins`).
 
-The bound on a dropped coordinate holds at the data points; between them it assumes d no larger than at its
-nearest points (the design covers C). A learned coordinate carries its margin kind's own assumptions.
+The bound on a dropped coordinate holds at the data points; between them it assumes |d_i| no larger than at
+the points (the design covers C). A learned coordinate carries its margin kind's own assumptions.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -42,19 +42,18 @@ def normal_quantile(p: float) -> float:
     return float(torch.special.ndtri(torch.tensor(p, dtype=torch.float64)))
 
 
+#: the smallest standard error of a drift estimate (state units per second): a noise-free row of the state has
+#: e_i/dt = d_i exactly, and its SE is round-off
+SE_FLOOR = 1e-9
+
+
 @dataclass(frozen=True, kw_only=True)
 class DriftConfig:
-    """How the drift error is learned: ``structure`` (rows of f that may be wrong; None: all) and the
-    drop test's ``tolerance`` on the effect ``|∂_i h · d_i|`` (units of ḣ)."""
+    """How the drift error is learned: ``structure``, the rows of f that may be wrong (None: all)."""
 
     structure: tuple | None = None
-    tolerance: float = 1e-6
 
     def __post_init__(self) -> None:
-        if not (
-            isinstance(self.tolerance, int | float) and math.isfinite(self.tolerance) and self.tolerance >= 0
-        ):
-            raise ConfigError(f"gp.drift_tolerance: got {self.tolerance!r}, need a finite number >= 0")
         if self.structure is not None:
             s = tuple(self.structure)
             if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in s):
@@ -110,11 +109,17 @@ class DriftModel:
         return f"DriftModel(n={self.n}, learned={self.learned}, dropped={sorted(self.dropped)})"
 
     def mean(self, x: Tensor) -> Tensor:
-        """``d̂(x)``: ``(B, n)``; zero on declared and dropped coordinates."""
-        out = torch.zeros(x.shape[0], self.n, dtype=x.dtype)
-        for i, gp in self.models.items():
-            out[:, i] = gp.predict(x).mean.to(x.dtype)
-        return out
+        """``d̂(x)``: ``(B, n)``; zero on declared and dropped coordinates; differentiable in ``x``."""
+        cols = [
+            self.models[i].mean(x).to(x.dtype) if i in self.models else torch.zeros(x.shape[0], dtype=x.dtype)
+            for i in range(self.n)
+        ]
+        return torch.stack(cols, -1)
+
+    def margin_for(self, x: Tensor, grad: Tensor) -> Tensor:
+        """The pointwise bound ``Σ_i |v_i| m_i(x)`` on ``|v·(d − d̂)|`` for any vector field ``v = grad (B, n)``
+        (∇h of a barrier, or ∇ψ of a degree-2 barrier's auxiliary)."""
+        return self.terms(x, grad, scope="pointwise")[1]
 
     def terms(self, x: Tensor, grad: Tensor, *, scope: str = "pointwise", key=None) -> tuple[Tensor, Tensor]:
         """``(∇h·d̂ (B,), m_d (B,))`` at ``x (B, n)`` for a barrier with gradient ``grad (B, n)``.
@@ -167,9 +172,12 @@ def fit_drift(
     test per coordinate and a GP per kept one. The margins are added by
     :func:`ddscbf_gp.margins.drift.drift_margins` (a layer above).
 
-    ``grad_sup (n,)``: ``sup_C |∂_i h|`` over every barrier (the drop test's scale); ``delta``: the share of the
-    confidence given to each coordinate that is tested or learned.
+    ``grad_sup (n,)``: ``sup_C |∂_i h|`` over every barrier (reported: the effect bound of a dropped row);
+    ``delta``: the share of the confidence given to each coordinate that is tested (the χ² test's level and the
+    Bonferroni bound's).
     """
+    from scipy import stats as sps
+
     from .gp import fit_gp_config
 
     N, n = X.shape
@@ -180,11 +188,20 @@ def fit_drift(
         if i not in rows:
             tests[i] = {"decision": "declared zero"}
             continue
-        y, se = d_mean[:, i], d_se[:, i]
+        y, se = d_mean[:, i], d_se[:, i].clamp_min(SE_FLOOR)
+        stat = float(((y / se) ** 2).sum())
+        p_value = float(sps.chi2.sf(stat, df=N))
         upper = float((y.abs() + z * se).max())
-        effect = upper * float(grad_sup[i])
-        tests[i] = {"upper_bound": upper, "effect_bound": effect, "z": z, "tolerance": config.tolerance}
-        if effect <= config.tolerance:
+        tests[i] = {
+            "chi2": stat,
+            "df": N,
+            "p_value": p_value,
+            "level": delta,
+            "upper_bound": upper,
+            "effect_bound": upper * float(grad_sup[i]),
+            "z": z,
+        }
+        if p_value > delta:  # consistent with d_i = 0: dropped, its bound U_i still paid in the margin
             dropped[i] = upper
             tests[i]["decision"] = "dropped"
             continue

@@ -127,6 +127,8 @@ class CellData:
     levels: Tensor | None = field(
         default=None, repr=False
     )  # (M, n) halvings of each transition's cell per axis
+    #: exact replicates: the drift targets e/dt per point as cells (:func:`sigma_cells_replicates`)
+    drift: CellData | None = field(default=None, repr=False)
 
     def refine(self, sd: Tensor) -> CellData:
         """Split the cells where aggregation loses information, given per-transition target SDs ``sd (M, E)``.
@@ -390,11 +392,13 @@ def delta_cells(log, system, *, cells_per_dim: int | None = 24, drift=None) -> C
     return CellData(**{**cd.__dict__, "hess_semidefinite": semidef})
 
 
-def sigma_cells_replicates(system, config, *, structure=None) -> CellData:
+def sigma_cells_replicates(system, config, *, structure=None, centre: bool = False) -> CellData:
     """Algorithm 1 for Σ: N start points in C × n one-step draws each (u = 0), per-point sums of ``e eᵀ/dt``.
 
     Memory-bounded like :func:`ddscbf_gp.data.collect` (blocks of draws); exact replicates, so the
-    aggregation is the exact sufficient statistic. Uses only the system's sampler.
+    aggregation is the exact sufficient statistic. Uses only the system's sampler. ``drift`` of the result
+    holds the per-point drift targets e/dt; ``centre``: the Σ targets are the per-point sample covariances
+    of e (ddof 1) over dt, which a drift error ``d`` does not bias (``e eᵀ/dt`` has the bias ``d dᵀ dt``).
     """
     from ..sde import make_generator
 
@@ -410,6 +414,8 @@ def sigma_cells_replicates(system, config, *, structure=None) -> CellData:
     s2 = torch.zeros(N, len(ent), dtype=x.dtype)
     k = torch.tensor([a for a, _ in ent])
     l_ = torch.tensor([b for _, b in ent])
+    es = torch.zeros(N, n, dtype=x.dtype)
+    ess = torch.zeros(N, n, dtype=x.dtype)
     for j in range(0, m, block):
         mm = min(block, m - j)
         xi = torch.randn((N, mm, d), generator=gen, dtype=x.dtype)
@@ -417,11 +423,29 @@ def sigma_cells_replicates(system, config, *, structure=None) -> CellData:
         t = e[..., k] * e[..., l_] / config.dt
         s1 += t.sum(1)
         s2 += (t * t).sum(1)
+        es += e.sum(1)
+        ess += (e * e).sum(1)
     count = torch.full((N,), m, dtype=torch.long)
+    dt = config.dt
+    drift = CellData(
+        x=x,
+        count=count,
+        mean=es / (m * dt),
+        sumsq=ess / dt**2,
+        spread=torch.zeros(N, dtype=x.dtype),
+        entries=[(i, i) for i in range(n)],
+        cells_per_dim=None,
+        transitions=N * m,
+    )
+    mean = s1 / m
+    if centre:
+        ebar = es / m
+        mean = (s1 - m * ebar[:, k] * ebar[:, l_] / dt) / max(m - 1, 1)
     return CellData(
         x=x,
         count=count,
-        mean=s1 / m,
+        drift=drift,
+        mean=mean,
         sumsq=s2,
         spread=torch.zeros(N, dtype=x.dtype),
         entries=ent,

@@ -51,7 +51,6 @@ def fit_drift_with_margins(
     system,
     *,
     structure=None,
-    tolerance: float = 1e-6,
     delta: float = 0.05,
     margin: str = "lederer",
     beta: float | None = None,
@@ -60,17 +59,20 @@ def fit_drift_with_margins(
     restarts: int = 3,
     optimizer: str = "lbfgs",
     seed: int = 0,
+    share: float | None = None,
 ):
     """The drift error of ``system`` learned from ``source`` (see :func:`drift_estimates`) with its margins:
     the keep/drop test and GPs of :func:`~ddscbf_gp.learners.drift.fit_drift` at δ's share
     (:func:`drift_share`; ``delta`` is the total), the margin kind ``margin`` over ``system.margin_grid(seed)``.
-    ``seed`` is the root seed: the GPs' restarts and the band's draws use its named child ``drift-gp``."""
+    ``seed`` is the root seed: the GPs' restarts and the band's draws use its named child ``drift-gp``.
+    ``share``: each tested coordinate's δ when the caller splits δ itself (several barriers: one union bound
+    over every barrier's models and the drift rows)."""
     from ..learners.drift import DriftConfig, fit_drift
     from ..learners.gp import GPFitConfig
     from ..sde import named_seed
 
-    cfg = DriftConfig(structure=structure, tolerance=tolerance)
-    share = drift_share(delta, structure, system.n)
+    cfg = DriftConfig(structure=structure)
+    share = drift_share(delta, structure, system.n) if share is None else float(share)
     grid = system.margin_grid(seed=seed)
     child = named_seed(seed, "drift-gp")
     X, d_mean, d_se = drift_estimates(source)
