@@ -466,6 +466,7 @@ def learn(
     epsilon: float = 0.0,
     seed: int = 0,
     restarts: int = 3,
+    optimizer: str = "lbfgs",
     cells_per_dim: int | None = 24,
     noise_structure=None,
     noise_model: str = "plugin",
@@ -611,6 +612,7 @@ def learn(
             restarts=restarts,
             seed=seed,
             sparse=True if learner == "gp-sparse" else None,
+            optimizer=optimizer,
             basis=basis or "none",
             basis_residual=basis_residual,
         )
@@ -641,6 +643,7 @@ def learn(
         "epsilon": epsilon,
         "seed": seed,
         "restarts": restarts,
+        "optimizer": optimizer,
         "estimator": est,
     }
     data = {

@@ -5,7 +5,7 @@ import json
 from typer.testing import CliRunner
 
 from ddscbf_gp.cli import app
-from ddscbf_gp.learners import load_model
+from ddscbf_gp import Learned
 
 
 def test_fit_gp_and_mlp(tmp_path):
@@ -44,7 +44,7 @@ def test_fit_gp_and_mlp(tmp_path):
             "jitter_escalations",
         }
         assert out["global_margin"] >= 0 and out["sup_error"] >= 0 and 0 <= out["coverage"]["margin"] <= 1
-        assert load_model(model, data_hash=None) is not None
+        assert Learned.load(model).model is not None  # one bundle, like fit on logs
     gp = json.loads((tmp_path / "gp.json").read_text())
     assert gp["sup_error"] < 0.2 * gp["sup_abs_delta"] and gp["coverage"]["margin"] >= 0.95
     assert json.loads((tmp_path / "mlp.json").read_text())["coverage"]["1sd"] is None

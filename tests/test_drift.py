@@ -241,3 +241,101 @@ def test_keep_drop_rule_error_rates():
         ds, model = run(lambda x: torch.full_like(x, 0.004), 100 + s)
         covered += model.detected or model.dropped[0] >= 0.004
     assert covered >= 27
+
+
+def test_cli_fit_and_run_take_the_drift_option(tmp_path):
+    """``collect`` → ``fit --drift learn`` → bundle with the drift model; ``run --drift`` overrides [gp] drift;
+    a bad ``--drift-structure`` is a one-line error."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from ddscbf_gp import Learned
+    from ddscbf_gp.cli import app
+
+    runner = CliRunner()
+    data = tmp_path / "d.npz"
+    res = runner.invoke(
+        app, ["collect", "pendulum-mismatch", "--points", "60", "--draws", "3000", "--out", str(data)]
+    )
+    assert res.exit_code == 0, res.output
+    out, js = tmp_path / "m.pt", tmp_path / "m.json"
+    args = [
+        "fit",
+        str(data),
+        "--drift",
+        "learn",
+        "--drift-structure",
+        "1",
+        "--out",
+        str(out),
+        "--json",
+        str(js),
+    ]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert Learned.load(out).drift.learned == [1]
+    assert json.loads(js.read_text())["drift"]["learned"] == [1]
+    res = runner.invoke(app, [*args[:5], "a,b", *args[6:]])
+    assert res.exit_code != 0 and "drift-structure" in res.output
+    res = runner.invoke(
+        app,
+        [
+            "run",
+            "pendulum-mismatch",
+            "--trajectories",
+            "20",
+            "--drift",
+            "maybe",
+            "--json",
+            str(tmp_path / "r.json"),
+        ],
+    )
+    assert res.exit_code != 0 and "gp.drift" in res.output
+
+
+WALL_FACTORY = """
+import torch
+from ddscbf_gp.systems import wall
+from ddscbf_gp import make_system
+
+def make(noise_scale=1.0):
+    w = wall(noise_scale)
+    push = lambda x: torch.stack([x[:, 1], torch.full_like(x[:, 1], -0.8)], -1)
+    return make_system(name="wall-slope", f=w.dynamics.f, g=w.dynamics.g, f_true=push,
+                       b=lambda x: w.oracle.b(x), barriers=list(w.barriers), domain=w.dynamics.domain,
+                       inputs=w.dynamics.inputs, nominal=w.nominal)
+"""
+
+
+def test_degree_two_barrier_with_a_drift_error(tmp_path):
+    """A wall (relative degree 2) on a slope the model lacks (v̇ = u − 0.8). Catches a ψ that leaves out
+    ∇h·d and an Aψ that leaves out ∇ψ·d: the full oracle (drift_terms with the true d) keeps the noise-free
+    loop off the wall (≈ 90 %: ψ still diffuses) where the SCBF with the model's f hits it (0 %), and DDSCBF-GP with the drift learned from
+    Algorithm-1 replicates (several-barrier Σ-mode) does as well as the oracle."""
+    from ddscbf_gp.experiments import Experiment
+    from ddscbf_gp.experiments.barriers import fit_barrier_models
+    from ddscbf_gp.experiments.schema import DataConfig, GPConfig
+    from ddscbf_gp.filters import make_multi_filter
+    from ddscbf_gp.montecarlo import rollout
+
+    f = tmp_path / "slope.py"
+    f.write_text(WALL_FACTORY)
+    exp = Experiment(
+        name="wall-slope",
+        system=f"{f}:make",
+        noise_scale=0.1,
+        data=DataConfig(points=80, draws=4000),
+        gp=GPConfig(restarts=1, target="sigma", drift="learn", drift_structure=(1,)),
+    )
+    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    models = fit_barrier_models(exp, system, ("ddscbf-gp",))
+    assert models["drift"].learned == [1]
+    p0 = torch.linspace(0.5, 2.0, 100, dtype=torch.float64)
+    x0 = torch.stack([p0, torch.zeros_like(p0)], -1)
+    rates = {}
+    for method in ("scbf", "oracle", "ddscbf-gp"):
+        filt = make_multi_filter(method, system, system.nominal, exp.filter, learned=models.get(method))
+        rates[method] = float(rollout(system, filt, x0, dt=0.01, horizon=4.0, seed=0).safe.mean())
+    assert rates["oracle"] >= 0.8 and rates["scbf"] <= rates["oracle"] - 0.5, rates
+    assert rates["ddscbf-gp"] >= rates["oracle"] - 0.05, rates

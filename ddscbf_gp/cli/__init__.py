@@ -421,6 +421,20 @@ def inspect(
         )
 
 
+def _rows(spec: str | None):
+    """``"1,3"`` → ``(1, 3)`` (a one-line error on anything else); ``None`` stays ``None``."""
+    if spec is None:
+        return None
+    try:
+        return tuple(int(v) for v in spec.split(",") if v.strip())
+    except ValueError:
+        _fail(
+            DDSCBFError(
+                f"drift-structure: got {spec!r}, expected comma-separated state indices, e.g. 1 or 0,2"
+            )
+        )
+
+
 @app.command()
 @_interruptible
 def fit(
@@ -446,8 +460,15 @@ def fit(
     basis: str | None = typer.Option(
         None, help="explicit GP basis: none | linear | quadratic (default: quadratic on logs, none otherwise)"
     ),
+    drift: str = typer.Option(
+        "known", help="known | learn: learn the drift error f_true − f from the same transitions too"
+    ),
+    drift_structure: str | None = typer.Option(
+        None, help="with --drift learn: the rows of f that may be wrong, comma-separated (e.g. 1); unset: all"
+    ),
 ) -> None:
-    """Fit a learner of Δ (or of Σ with --target sigma) and its margin; with the oracle, evaluate on a grid of C."""
+    """Fit a learner of Δ (or of Σ with --target sigma) and its margin — one bundle (Learned.load, Shield,
+    run --model); with the oracle, evaluate on a grid of C."""
     from ..logs import LOG_FORMAT
 
     if target not in ("delta", "sigma"):
@@ -470,13 +491,15 @@ def fit(
                 cells_per_dim=cells_per_dim,
                 noise_model=noise_model,
                 basis=basis,
+                drift=drift,
+                drift_structure=_rows(drift_structure),
             )
         except DDSCBFError as exc:
             _fail(exc)
         return
     from ..data import Dataset
-    from ..learners import fit_gp, fit_mlp
-    from ..margins import compute_margin, evaluate
+    from ..learned import learn
+    from ..margins import evaluate
     from ..provenance import atomic_write_json, provenance
 
     if learner not in ("gp", "gp-sparse", "mlp"):
@@ -492,45 +515,27 @@ def fit(
         system = resolve_system(
             ds.system, system_spec, source=str(data), n=int(ds.points.shape[1]), p=int(ds.inputs.shape[1])
         )
-        y, se = ds.estimate()
         t0 = time.perf_counter()
-        if learner == "mlp":
-            model = fit_mlp(ds.points, y, seed=seed)
-        else:
-            with _warnings_to_console():
-                model = fit_gp(
-                    ds.points,
-                    y,
-                    se,
-                    kernel=kernel,
-                    seed=seed,
-                    sparse=True if learner == "gp-sparse" else None,
-                    optimizer=optimizer,
-                    basis=basis or "none",
-                )
+        with _warnings_to_console():
+            learned = learn(
+                ds,
+                system=system,
+                learner=learner,
+                kernel=kernel,
+                margin=margin,
+                beta=beta,
+                delta=delta,
+                seed=seed,
+                optimizer=optimizer,
+                basis=basis,
+                estimator=ds.estimator,
+                drift=drift,
+                drift_structure=_rows(drift_structure),
+            )
         fit_seconds = time.perf_counter() - t0
+        model, m = learned.model, learned.margin
         grid = system.margin_grid(seed=seed)
-        m = compute_margin(
-            margin,
-            model,
-            X=ds.points,
-            y=y,
-            se=se,
-            bias_fn=ds.bias_function(system),
-            grid=grid,
-            domain=system.dynamics.domain,
-            delta=delta,
-            beta=beta,
-            seed=seed,
-        )
-        model.fit_info["system"] = system.spec()
-        model.fit_info["data"] = {
-            "path": str(data),
-            "hash": ds.hash(),
-            "source": ds.source,
-            "estimator": ds.estimator,
-        }
-        model.save(out)
+        learned.save(out)  # one bundle: Learned.load(out), Shield(system, learned), run --model
         ev = (
             evaluate(model, m, grid, system.oracle.delta(grid, system.barrier))
             if system.oracle is not None
@@ -594,6 +599,7 @@ def fit(
                 "beta": beta,
                 "seed": seed,
                 "margin_breakdown": m.to_dict(),
+                "drift": None if learned.drift is None else learned.drift.summary(),
                 "data": str(data),
                 "provenance": provenance(),
             },
@@ -664,8 +670,12 @@ def run(
     model: Path | None = typer.Option(
         None, "--model", help="a saved Σ model (fit --target sigma): skips collection and fitting"
     ),
+    drift: str | None = typer.Option(
+        None, help="known | learn: override [gp] drift (learn the drift error f_true − f from the data)"
+    ),
 ) -> None:
-    """collect → fit (GP and MLP) → closed-loop Monte Carlo of cbf, scbf, ddscbf-nn, ddscbf-gp; prints the table."""
+    """collect → fit (GP and MLP) → closed-loop Monte Carlo of cbf, scbf, ddscbf-nn, ddscbf-gp (and the full
+    oracle where the experiment names it); prints the table."""
     from ..experiments import load_experiment, run_experiment
     from ..provenance import atomic_write_json
 
@@ -677,7 +687,7 @@ def run(
             seed=seed,
             noise_scale=noise_scale,
             system=system,
-            **{"data.estimator": estimator, "filter.qp": qp},
+            **{"data.estimator": estimator, "filter.qp": qp, "gp.drift": drift},
         )
         with _warnings_to_console():
             result = run_experiment(

@@ -114,6 +114,8 @@ def fit_log_command(
     cells_per_dim,
     noise_model,
     basis=None,
+    drift="known",
+    drift_structure=None,
 ) -> None:
     from ..learned import learn
     from ..learners.sigma import DEFAULT_BASIS, data_reach
@@ -149,6 +151,8 @@ def fit_log_command(
         cells_per_dim=cells_per_dim,
         noise_model=noise_model,
         basis=basis,
+        drift=drift,
+        drift_structure=drift_structure,
     )
     fit_seconds = time.perf_counter() - t0
     learned.save(out)  # one bundle: `Shield(system, Learned.load(out))`, `run --model out`
@@ -193,6 +197,7 @@ def fit_log_command(
                 "cells": int(cells.x.shape[0]),
                 "noise_model": noise_model,
                 "basis": basis,
+                "drift": None if learned.drift is None else learned.drift.summary(),
                 "kernel": kernel,
                 "seed": seed,
                 "data": str(data),

@@ -137,7 +137,7 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
     if "gp" in kinds and exp.gp.target == "sigma":  # one Σ model for every barrier (experiments/sigma.py)
         from .sigma import fit_sigma_barrier_terms
 
-        out["ddscbf-gp"], out["summary"] = fit_sigma_barrier_terms(exp, system)
+        out["ddscbf-gp"], out["summary"] = fit_sigma_barrier_terms(exp, system, models=out)
         kinds.remove("gp")
     if not kinds:
         return out
@@ -194,7 +194,9 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
                 mbar = 0.0 if margin_h is None else float(margin_h.global_value)
                 f = system.dynamics.f
 
-                if drift is not None:  # ψ̂ with the learned drift: f + d̂ and the drift's margin (filters.drift_terms)
+                if (
+                    drift is not None
+                ):  # ψ̂ with the learned drift: f + d̂ and the drift's margin (filters.drift_terms)
                     f = _plus(f, drift.mean)
                     mbar += drift.global_value(lambda z, s=spec: _grad_of(s, z), spec.name)
                 psi = psi_function(spec, f, model_h.mean, mbar)

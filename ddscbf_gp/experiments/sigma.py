@@ -34,11 +34,12 @@ __all__ = ["fit_sigma_barrier_terms"]
 
 
 def fit_sigma_barrier_terms(
-    exp, system: System, *, learners: list | None = None
+    exp, system: System, *, learners: list | None = None, models: dict | None = None
 ) -> tuple[list[BarrierTerms], dict]:
     """``([BarrierTerms per barrier], summary)`` for ``ddscbf-gp`` from one Σ model (see the module docstring).
 
-    ``learners``: if a list is given, ``(Δ̂_h learner, Δ̂_ψ̂ learner or None)`` per barrier is appended to it.
+    ``learners``: if a list is given, ``(Δ̂_h learner, Δ̂_ψ̂ learner or None)`` per barrier is appended to it;
+    ``models``: if a dict is given, a learned drift model (``gp.drift = "learn"``) is stored under ``"drift"``.
 
     Margins (``exp.gp.margin``) take their sup over :meth:`System.margin_grid` — for h_j and ψ̂_j alike, so
     each entry's Lederer bound (its τ is chosen on that grid) is one event shared by every barrier;
@@ -46,7 +47,9 @@ def fit_sigma_barrier_terms(
     """
     g = exp.gp
     learn_drift = g.drift == "learn"
-    cells = sigma_cells_replicates(system, exp.collect_config(), structure=g.noise_structure, centre=learn_drift)
+    cells = sigma_cells_replicates(
+        system, exp.collect_config(), structure=g.noise_structure, centre=learn_drift
+    )
     sm = fit_sigma_model(exp, system, cells)
     drift, delta = None, g.delta
     if learn_drift:  # the drift error from the same replicates; δ split between Σ's bound and the drift rows
@@ -109,6 +112,8 @@ def fit_sigma_barrier_terms(
         )
     if drift is not None:
         summary["drift"] = drift.summary()
+        if models is not None:
+            models["drift"] = drift
     return terms, summary
 
 
@@ -124,6 +129,7 @@ def _check_psi_drift(system: System, drift) -> None:
         with torch.enable_grad():
             xr = grid.detach().clone().requires_grad_(True)
             g = spec.grad(xr) if spec.grad is not None else torch.autograd.grad(spec.h(xr).sum(), xr)[0]
+        g = g.detach()
         if any(float(g[:, i].abs().max()) > 0 for i in drift.learned):
             raise ConfigError(
                 f"gp.drift: the learned drift rows {drift.learned} enter ∇h of the degree-2 barrier {spec.name!r}; "

@@ -186,7 +186,9 @@ def _full_oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
     return drift_terms(terms, spec, system.oracle.drift_error)
 
 
-def drift_terms(terms: BarrierTerms, spec: BarrierSpec, mean, drift=None, *, scope: str = "pointwise") -> BarrierTerms:
+def drift_terms(
+    terms: BarrierTerms, spec: BarrierSpec, mean, drift=None, *, scope: str = "pointwise"
+) -> BarrierTerms:
     """``terms`` with a drift error ``mean(x) (B, n)`` (differentiable) added to the model's f.
 
     Degree 1: Δ̂_h gains ∇h·d̂. Degree 2: ψ gains ∇h·d̂ (so ∇ψ, computed by the filter, holds ∇(∇h·d̂)) and Aψ's
