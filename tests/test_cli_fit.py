@@ -4,8 +4,8 @@ import json
 
 from typer.testing import CliRunner
 
-from ddscbf_gp.cli import app
 from ddscbf_gp import Learned
+from ddscbf_gp.cli import app
 
 
 def test_fit_gp_and_mlp(tmp_path):

@@ -24,7 +24,6 @@ from __future__ import annotations
 import torch
 
 from ..errors import ConfigError
-
 from ..filters import BarrierTerms, margin_family, sigma_margin_fn, sigma_terms
 from ..learners.sigma import sigma_cells_replicates
 from ..systems import System
