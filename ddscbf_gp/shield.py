@@ -233,7 +233,7 @@ class Shield:
         else:
             self._model, self._margin = learned.delta_model(given)
             drift = getattr(learned, "drift", None)
-            self._drift = drift if drift is not None and drift.detected else None
+            self._drift = drift  # a drift with dropped rows only still pays their bounds
             fn = learned_delta(
                 self._model, self._margin, scope=margin_scope, drift=self._drift, barrier=system.barrier
             )
@@ -312,7 +312,8 @@ class Shield:
             from .learners.gp import GPModel
 
             m = self._margin
-            if self._drift is None and isinstance(self._model, GPModel) and isinstance(m, Margin):
+            fast_drift = self._setup_fast_drift(cfg.margin_scope)
+            if fast_drift and isinstance(self._model, GPModel) and isinstance(m, Margin):
                 if cfg.margin_scope == "global":
                     self._offset = float(m.global_value)
                 elif m.table is not None:  # a per-cell table (band): looked up in _one
@@ -322,6 +323,36 @@ class Shield:
                 self._gp = _FastGP(self._model)
             else:  # other learners (MLP, sparse GP, a Σ model's Δ̂_h): their own Δ̂ and margin functions
                 self._delta_fn = self._filter.delta_fn
+
+    def _setup_fast_drift(self, scope: str) -> bool:
+        """The learned drift's rows for the float path: ``(row, _FastGP, offset, coef, table)`` per learned row and
+        ``(row, U)`` per dropped one (or the drift's global margin); False when a row's model has no float path."""
+        from .learners.gp import GPModel
+
+        self._drift_rows: list = []
+        self._drift_dropped: list = []
+        self._drift_global = 0.0
+        d = self._drift
+        if d is None:
+            return True
+        if not all(
+            isinstance(gp, GPModel) and isinstance(d.margins[i], Margin) for i, gp in d.models.items()
+        ):
+            return False
+        for i, gp in d.models.items():
+            m = d.margins[i]
+            if scope == "global":
+                self._drift_rows.append((i, _FastGP(gp), 0.0, 0.0, None))
+            elif m.table is not None:
+                self._drift_rows.append((i, _FastGP(gp), 0.0, 0.0, m.table))
+            else:
+                self._drift_rows.append((i, _FastGP(gp), float(m.offset), float(m.sd_coefficient), None))
+        if scope == "global":
+            bar = self.system.barrier
+            self._drift_global = d.global_value(bar.gradient, bar.name)
+        else:
+            self._drift_dropped = sorted(d.dropped.items())
+        return True
 
     def _one(self, x1: torch.Tensor, xs: list[float], u_nom: list[float]) -> tuple:
         """The single-state QP in float arithmetic: ``(u, status, constraint, margin, delta, h, fallback)``.
@@ -354,6 +385,17 @@ class Shield:
             delta, margin = float(dv[0]), float(mv[0])
         else:
             delta = margin = 0.0
+        if self._gp is not None and self._drift is not None:  # the learned drift: ∇h·d̂ and its margin
+            for i, fgp, off, coef, table in self._drift_rows:
+                mu, sd = fgp(xs, coef != 0.0)
+                delta += gr[i] * mu
+                if table is not None:
+                    margin += abs(gr[i]) * table.lookup_one(xs)
+                else:
+                    margin += abs(gr[i]) * (off + coef * sd)
+            for i, bound in self._drift_dropped:
+                margin += abs(gr[i]) * bound
+            margin += self._drift_global
         a = (lf + delta - margin + self._alpha * hx) if self._relaxed else (lf + delta - margin - self._eps)
         lo, hi = self._lo, self._hi
         box_max = a

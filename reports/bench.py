@@ -59,6 +59,7 @@ TOP_LEVEL_KEYS = (
     "latency",
     "sigma",
     "band",
+    "drift",
     "sweep",
     "multi_constraint",
     "budget",
@@ -125,6 +126,13 @@ class Sizes:
     sigma_M: tuple[int, ...] = (100_000, 1_000_000)
     sigma_cells_per_dim: int = 24
     sigma_restarts: int = 2
+    # the drift error on pendulum-mismatch (reports/bench_drift.py)
+    drift_points: int = 200
+    drift_draws: int = 50_000
+    drift_log_M: int = 100_000
+    drift_restarts: int = 2
+    drift_repeats: int = 3
+    drift_shield_states: int = 500
     # 8. sweeps on Dask
     sweep_points: int = 8
     sweep_trajectories: int = 500
@@ -184,6 +192,12 @@ class Sizes:
             sigma_M=(2_000, 5_000),
             sigma_cells_per_dim=8,
             sigma_restarts=1,
+            drift_points=40,
+            drift_draws=2_000,
+            drift_log_M=5_000,
+            drift_restarts=1,
+            drift_repeats=1,
+            drift_shield_states=50,
             sweep_points=4,
             sweep_trajectories=20,
             mc_trajectories=40,
@@ -1156,6 +1170,36 @@ def table_rows(result: dict) -> list[tuple[str, str, str, str, str]]:
                 "",
             )
         )
+    dr = result.get("drift")
+    if dr:
+        a, lg, f = dr["algorithm1"], dr["log"], dr["filter"]
+        rows += [
+            (
+                "drift",
+                f"drift fit, Algorithm 1 {dr['points']}×{dr['draws']} (s)",
+                _fmt(a["drift_fit"]["median"]),
+                "",
+                "",
+            ),
+            ("drift", "  ÷ Δ-mode fit on the same data", _fmt(a["drift_over_delta"]), "", ""),
+            (
+                "drift",
+                f"drift fit, {dr['log_transitions']:,} log transitions (s)",
+                _fmt(lg["drift_fit"]["median"]),
+                "",
+                "",
+            ),
+            ("drift", "  ÷ Σ-mode fit on the same log", _fmt(lg["drift_over_sigma"]), "", ""),
+            (
+                "drift",
+                "filter per state with/without the drift, batched",
+                _fmt(f["drift_cost_ratio_batched"]),
+                "",
+                "",
+            ),
+            ("drift", "Shield B=1 with the drift (µs)", _fmt(f["with_drift_shield_b1_us"]), "", ""),
+            ("drift", "  ÷ without", _fmt(f["drift_cost_ratio_shield_b1"]), "", ""),
+        ]
     sw = result["sweep"]
     for w, row in sw["workers"].items():
         rows.append(
@@ -1235,6 +1279,10 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         result["band"] = __import__("reports.bench_band", fromlist=["bench_band"]).bench_band(
             sz, system, gp, timed
         )
+        log("drift")
+        from reports.bench_drift import bench_drift
+
+        result["drift"] = bench_drift(sz, timed)
         log("sweep")
         result["sweep"] = bench_sweep(sz)
         log("multi constraint")

@@ -107,6 +107,12 @@ def test_quick_bench_writes_complete_json(tmp_path):
     sg = d["sigma"]
     assert list(sg["fit_seconds"]) == [str(M) for M in sg["transitions"]] and sg["predict_points"] == 1000
     assert all(0 < sg["cells"][M] <= REFINE_GROWTH * 8**2 for M in sg["cells"])  # 8² cells, refined ≤ 2×
+    dr = d["drift"]
+    for k in ("drift_over_delta",):
+        _positive_finite(dr["algorithm1"][k], f"drift.algorithm1.{k}")
+    _positive_finite(dr["log"]["drift_over_sigma"], "drift.log.drift_over_sigma")
+    for k in ("drift_cost_ratio_batched", "drift_cost_ratio_shield_b1"):
+        _positive_finite(dr["filter"][k], f"drift.filter.{k}")
     sw = d["sweep"]
     assert set(sw["workers"]) == {"1", "2"} and all(
         w["computed"] == sw["points"] for w in sw["workers"].values()
@@ -170,6 +176,11 @@ def test_quick_bench_writes_complete_json(tmp_path):
             continue
         if t["repeats"] < 5 and where.startswith(".band.construct_seconds."):
             continue  # one timed construction per band variant (seconds each), like the Σ-mode fits
+        if t["repeats"] < 5 and (where.startswith(".drift.algorithm1.") or where.startswith(".drift.log.")):
+            assert d["drift"]["fit_repeats_note"], (
+                where
+            )  # the drift/Δ/Σ fits: few timed fits, said in the JSON
+            continue
         if t["repeats"] < 5:
             assert where.startswith(".gp.fit.") and where.endswith(".timing"), where
             N = where.split(".")[3]

@@ -193,6 +193,26 @@ def test_learn_with_drift_saves_loads_and_keeps_the_shield_safe(tmp_path):
         res = rollout(system, lambda x: shield(x, system.nominal(x)), x0, dt=0.01, horizon=6.5, seed=3)
         return float(res.safe.mean())
 
+    # the float single-state path (∇h·d̂ and the drift margin in float arithmetic) agrees with the batched one
+    one = torch.stack(
+        [
+            torch.as_tensor(sh.filter(x0[i].numpy(), system.nominal(x0[i : i + 1])[0].numpy()).u)
+            for i in range(20)
+        ]
+    )
+    batch = sh.filter(x0[:20], system.nominal(x0[:20]))
+    assert torch.allclose(one.reshape(-1), batch.u.reshape(-1), atol=1e-5)  # the float SD: √(k − vᵀv) near 0
+    assert torch.allclose(
+        torch.tensor(
+            [
+                float(sh.filter(x0[i].numpy(), system.nominal(x0[i : i + 1])[0].numpy()).margin)
+                for i in range(20)
+            ],
+            dtype=torch.float64,
+        ),
+        batch.margin.reshape(-1),
+        atol=1e-5,
+    )
     assert safe(sh) >= 0.8
     assert safe(Shield(system, learned=without)) <= 0.1
 
