@@ -75,6 +75,7 @@ nav:
       - From trajectory logs to a Σ model: tutorials/logs-to-sigma.md
       - Recorded transitions (no simulator): tutorials/recorded-transitions.md
       - Several barriers and relative degree two: tutorials/several-barriers.md
+      - When your model's f is wrong: tutorials/model-mismatch.md
       - Sweeps on a Dask cluster: tutorials/dask-sweeps.md
       - Verifying a fitted model: tutorials/verifying.md
   - Concepts:

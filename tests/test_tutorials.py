@@ -58,6 +58,14 @@ def test_logs_to_sigma_runs(tmp_path, monkeypatch):
         assert res["sup_margin"] > 0
 
 
+def test_model_mismatch_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    out = _main("model_mismatch")(points=60, draws=3000, plants=60, steps=300)
+    assert (tmp_path / "mismatch.pt").is_file()
+    assert out["tests"][1]["decision"] == "learned" and out["tests"][0]["decision"] == "declared zero"
+    assert out["safe"]["Δ and drift learned"] > out["safe"]["Δ model, f trusted"] + 0.3
+
+
 def test_several_barriers_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     rates = _main("several_barriers")(trajectories=10, points=20, draws=200, horizon=0.5)
