@@ -4,7 +4,8 @@ Stages (each a set of cached units, see :mod:`reports.stages`): ``pinned`` (the 
 experiments, with the data of Figs 1–3 and the recordings), ``sweep`` (noise ×3, ×10), ``estimators``
 (the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check), ``obstacles`` (the
 multi-barrier experiment), ``logs`` (DDSCBF-GP from trajectory logs and Algorithm-1 data at equal transition
-counts, Δ- and Σ-mode, :mod:`reports.logs_stage`). ``--only record``
+counts, Δ- and Σ-mode, :mod:`reports.logs_stage`), ``mismatch`` (pendulum-mismatch: the model's f is wrong and
+the drift error is learned, from Algorithm-1 data and from logs, :mod:`reports.mismatch_stage`). ``--only record``
 computes what the recordings need (pinned, verify, obstacles) and writes only reports/out/recordings/;
 ``--only report`` (the default) builds everything and writes report.html, report.md, results/,
 figures/ and recordings/. A finished unit is reused unless ``--fresh``; the outputs are written
@@ -27,7 +28,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from .cache import Unit, code_version
 
 HERE = Path(__file__).resolve().parent
-STAGES = ("pinned", "sweep", "estimators", "verify", "obstacles", "logs", "efficiency")
+STAGES = ("pinned", "sweep", "estimators", "verify", "obstacles", "logs", "mismatch", "efficiency")
 ONLY = (*STAGES, "record", "report")
 NEEDS = {"record": ("pinned", "verify", "obstacles"), "report": STAGES}
 SEED = 0
@@ -40,8 +41,15 @@ VERIFY = ("pendulum", "polynomial-s010")
 #: depend on the experiment), with ML-II + Laplace refits per replicate — hours at full size; run it with
 #: ``ddscbf-gp verify pendulum --check band_coverage``.
 STUDY_CHECKS = ("band_coverage",)
+#: Checks that run only on the named experiments instead of on :data:`VERIFY`: ``drift_coverage`` judges the
+#: learned drift error, which is zero on the VERIFY systems (their f is the plant's), so there its "drift model
+#: dropped" control cannot fail and the check is inconclusive by design; on pendulum-mismatch it is the real
+#: test. The other checks stay off pendulum-mismatch (the report's budget).
+CHECK_EXPERIMENTS = {"drift_coverage": ("pendulum-mismatch",)}
 RRD_TRAJECTORIES = 20
 OBSTACLES = "obstacles"  # the multi-barrier experiment: reports/obstacles_*.py
+#: the experiments of the ``mismatch`` stage (reports/mismatch_*.py), one unit each; the first one's fit is the figure
+MISMATCH = ("pendulum-mismatch", "pendulum-mismatch-logs")
 SIZES = {
     "full": {
         "trajectories": None,
@@ -75,6 +83,8 @@ SIZES = {
         # the reduced data-efficiency sweep of the report (its tasks are units of the `efficiency` stage), and
         # overrides of it (none at full size)
         "efficiency": ("data-efficiency-report.toml", {}),
+        # overrides of the mismatch stage's experiments (beside `trajectories`; none at full size)
+        "mismatch": {},
         "study_logs": (("pendulum", 10.0, "rollouts", (1_000_000,), ("sigma",)),),
         "study_logs_price": (("pendulum", 10.0, 5000, ("beta",)),),
     },
@@ -90,6 +100,10 @@ SIZES = {
         "logs_price": (("pendulum", 10.0, 100, ("beta",)),),
         "logs_trajectories": 100,
         "efficiency": ("data-efficiency-report.toml", {"trajectories": 50, "cases": 2, "replicates": 2}),
+        "mismatch": {
+            "pendulum-mismatch": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
+            "pendulum-mismatch-logs": {"data.transitions": 10_000, "data.episodes": 600, "gp.restarts": 1},
+        },
         "study_logs": (),
         "study_logs_price": (("pendulum", 10.0, 200, ("beta",)),),
     },
@@ -109,12 +123,16 @@ COST = {
     "verify/degree2_bound": 15,
     "verify/gp_coverage": 25,
     "verify/sigma_coverage": 20,
+    "verify/drift_coverage": 5,
+    "mismatch/pendulum-mismatch": 18,
+    "mismatch/pendulum-mismatch-logs": 75,
     "pinned": 25,
     "sweep": 15,
     "estimators": 15,
     "verify": 10,
     "obstacles": 150,
     "logs": 15,
+    "mismatch": 75,
     "efficiency": 6,
 }
 
@@ -177,10 +195,17 @@ def plan(size: str, *, study: bool = False) -> list[dict]:
     base = load_experiment(OBSTACLES)
     over = {"trajectories": sz["trajectories"] or base.trajectories, **sz["overrides"]}
     add("obstacles", OBSTACLES, OBSTACLES, over, rrd=RRD_TRAJECTORIES)
+    for name in MISMATCH:
+        base = load_experiment(name)
+        over = {"trajectories": sz["trajectories"] or base.trajectories, **sz["mismatch"].get(name, {})}
+        add("mismatch", name, name, over, figure=name == MISMATCH[0])
     for name in VERIFY:
         for check in REGISTRY:
-            if check not in STUDY_CHECKS:
+            if check not in STUDY_CHECKS and check not in CHECK_EXPERIMENTS:
                 add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
+    for check, names in CHECK_EXPERIMENTS.items():
+        for name in names:
+            add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
     specs += efficiency_units(size)
     if study:
         specs.clear()
@@ -329,7 +354,8 @@ def cost(spec: dict) -> float:
     if spec["stage"] == "logs":  # the closed loops grow with the horizon, collection and the fit with M
         k = spec["trajectories"] / 1000
         return COST["logs"] * k * spec["config"]["horizon"] / 6.5 + 5e-5 * spec.get("transitions", 0)
-    return COST.get(f"{spec['stage']}/{spec.get('check')}", COST[spec["stage"]])
+    key = f"{spec['stage']}/{spec.get('check') or spec['id']}"  # a check's or a unit's own entry
+    return COST.get(key, COST[spec["stage"]])
 
 
 # -- running --------------------------------------------------------------------------------------
@@ -593,7 +619,7 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     arrays = {
         f"{s['stage']}/{s['id']}": Unit(cache_dir, s).arrays()
         for s in specs
-        if (s["stage"] in ("pinned", "obstacles") or (s["stage"] == "logs" and s.get("figure")))
+        if (s["stage"] in ("pinned", "obstacles") or (s["stage"] in ("logs", "mismatch") and s.get("figure")))
         and f"{s['stage']}/{s['id']}" in payloads
     }
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)
@@ -654,7 +680,9 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
             "sweep_text": (
                 f"the sweep runs use K = {sz['sweep_trajectories'] or K} trajectories per method and the same data sizes as the pinned runs"
             ),
-            "verify_text": f"{'--quick' if sz['verify_quick'] else 'full'} size, on {', '.join(VERIFY)}, seed {SEED}",
+            "verify_text": f"{'--quick' if sz['verify_quick'] else 'full'} size, on {', '.join(VERIFY)}"
+            + "".join(f"; {c} only on {', '.join(n)}" for c, n in CHECK_EXPERIMENTS.items())
+            + f", seed {SEED}",
         },
     }
 

@@ -27,6 +27,7 @@ CODE = (
     "reports/stages.py",
     "reports/logs_stage.py",
     "reports/obstacles_stage.py",
+    "reports/mismatch_stage.py",
 )
 
 

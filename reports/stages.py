@@ -11,6 +11,8 @@ on this project's small tensors, see DESIGN.md §5) or inline with ``--jobs 1``.
   ``quadratic_variation`` — with the pinned run, the 2×2 of learner {MLP, GP} × estimator {paper, QV}.
 - ``verify``: one verification check.
 - ``logs``: DDSCBF-GP from trajectory logs / Algorithm-1 data at one transition count (``reports/logs_stage.py``).
+- ``mismatch``: one pendulum-mismatch experiment (the model's f is wrong, the drift error learned;
+  ``reports/mismatch_stage.py``).
 """
 
 from __future__ import annotations
@@ -306,6 +308,12 @@ def _obstacles(spec: dict, unit: Unit):
     return compute(spec, unit)
 
 
+def _mismatch(spec: dict, unit: Unit):
+    from .mismatch_stage import compute  # the plant whose drift the model gets wrong
+
+    return compute(spec, unit)
+
+
 def _efficiency(spec: dict, unit: Unit):
     """One task of the report's reduced data-efficiency sweep: the sweep's own worker function and payload."""
     from ddscbf_gp.sweeps import run_task
@@ -323,6 +331,7 @@ COMPUTE = {
     "verify": _verify,
     "obstacles": _obstacles,
     "logs": _logs,
+    "mismatch": _mismatch,
     "efficiency": _efficiency,
 }
 

@@ -52,6 +52,10 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
         "reports/logs_stage.py",
         "margin_price",
     ): "the oracle baseline itself with a margin r·|Δ| (the margin-price study)",
+    (
+        "reports/mismatch_stage.py",
+        "true_drift_error",
+    ): "evaluation: the true drift error f_true − f against d̂ (the mismatch section's statistics and figure)",
     ("reports/replicates_study.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",
 }
 HIDDEN = ("__oracle", "_EulerMaruyamaSampler__oracle")

@@ -25,6 +25,7 @@ SECTIONS = (
     "Data efficiency",
     "Trajectory logs and Σ models",
     "Several barriers: obstacles",
+    "Unknown drift: pendulum-mismatch",
     "Estimators",
     "Verification",
     "Timings",
@@ -45,6 +46,8 @@ TABLES = (
     "table-verification",
     "table-obstacles",
     "table-obstacles-constraints",
+    "table-mismatch",
+    "table-mismatch-margins",
     "table-stage-times",
     "table-unit-times",
     "table-environment",
@@ -57,6 +60,7 @@ FIGURES = (
     "data_efficiency",
     "logs_margin_density",
     "obstacles_portrait",
+    "mismatch_drift",
 )
 CHECKS = (
     "lln_l1",
@@ -69,6 +73,9 @@ CHECKS = (
     "prob_bound_finite",
     "degree2_bound",
 )
+#: checks that run only on one experiment (reports/build.py CHECK_EXPERIMENTS), beside CHECKS on both VERIFY systems
+ONLY_ON = {"drift_coverage": "pendulum-mismatch"}
+MISMATCH_UNITS = ("pendulum-mismatch", "pendulum-mismatch-logs")  # the units of the mismatch stage
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -185,18 +192,19 @@ def test_every_table_present_and_filled(report):
     for tid in TABLES:
         assert tid in tables, f"missing table {tid}"
         assert len(tables[tid]) >= 2, f"table {tid} has no rows"
-    assert len(tables["table-verification"]) == 1 + 2 * len(CHECKS)
+    assert len(tables["table-verification"]) == 1 + 2 * len(CHECKS) + len(ONLY_ON)
 
 
 def test_images_are_embedded_pngs(report):
     page, out = report["page"], report["out"]
-    assert len(page.imgs) == len(FIGURES) + 2 * len(CHECKS)
+    assert len(page.imgs) == len(FIGURES) + 2 * len(CHECKS) + len(ONLY_ON)
     for img in page.imgs:
         src = img.get("src", "")
         assert src.startswith("data:image/png;base64,"), src[:60]
         assert base64.b64decode(src.split(",", 1)[1], validate=True).startswith(PNG)
     names = {f.removeprefix("fig-") for f in page.figures}
     want = set(FIGURES) | {f"verify_{e}_{c}" for e in ("pendulum", "polynomial-s010") for c in CHECKS}
+    want |= {f"verify_{e}_{c}" for c, e in ONLY_ON.items()}
     assert names == want
     for name in want:
         assert (out / "figures" / f"{name}.png").read_bytes().startswith(PNG)
@@ -257,9 +265,53 @@ def test_size_results_and_recordings_recorded(report):
         "polynomial-s015",
         "verification-pendulum",
         "verification-polynomial-s010",
+        "verification-pendulum-mismatch",
         "obstacles",
     ):
         assert (out / "recordings" / f"{name}.rrd").stat().st_size > 1000
+
+
+def test_mismatch_table_matches_results_json(report):
+    """Every number of the mismatch table is the one in results/mismatch-*.json (both units, every method), and
+    each row's safe rate and paired difference to the full oracle are recomputed from the unit's per-trajectory
+    safe flags (a row paired with the wrong run, or a rate not from its flags, fails)."""
+    import numpy as np
+
+    from ddscbf_gp.stats import paired_difference
+
+    out, tables = report["out"], report["page"].tables
+    header, *rows = tables["table-mismatch"]
+    units = {u: json.loads((out / "results" / f"mismatch-{u}.json").read_text()) for u in MISMATCH_UNITS}
+
+    def flags(m):
+        K = m["trajectories"]
+        return np.unpackbits(np.frombuffer(bytes.fromhex(m["safe_flags"]), dtype=np.uint8))[:K].astype(bool)
+
+    seen = set()
+    for row in rows:
+        for attrs, text in row[2:]:
+            assert "data-src" in attrs, f"a number without a source: {text!r}"
+            file, path = attrs["data-src"].split("#")
+            data = json.loads((out / "results" / file).read_text())
+            assert text == fmt(lookup(data, path), attrs["data-fmt"]), (file, path, text)
+            seen.add((file, path))
+    for uid, u in units.items():
+        ms = u["summary"]["methods"]
+        ref = flags(ms["oracle"])
+        for m, v in ms.items():
+            safe = flags(v)
+            assert abs(safe.mean() - v["safe_rate"]) < 1e-12
+            if m != "oracle":  # the reference itself is written as [0, 0, 0]
+                assert np.allclose(paired_difference(safe, ref), v["diff_vs_oracle"])
+            for field in ("safe_rate", "ci95", "diff_vs_oracle", "diff_vs_scbf", "fallbacks"):
+                assert (f"mismatch-{uid}.json", f"summary.methods.{m}.{field}") in seen
+        assert u["summary"]["drift"]["learned"] == u["drift"]["learned"]
+        assert {r["decision"] for r in u["drift"]["rows"]} <= {"declared zero", "dropped", "learned"}
+        assert u["trajectories"] == 100  # the quick size
+    assert len(rows) == sum(len(u["summary"]["methods"]) for u in units.values())
+    assert (
+        "guarantee" not in report["md"].split("Unknown drift: pendulum-mismatch", 1)[1].split("\n## ", 1)[0]
+    )
 
 
 def test_second_build_reuses_the_cache(report):

@@ -64,6 +64,38 @@ def test_report_builds_a_reduced_data_efficiency_sweep():
     assert sum(s["stage"] == "efficiency" for s in plan("quick")) == 4
 
 
+def test_report_plan_has_the_mismatch_stage_and_drift_coverage_only_there(full):
+    """The `mismatch` stage: one unit per pendulum-mismatch experiment (Algorithm-1 data with the figure, logs), at
+    K = 1000 and the experiments' own data at full size, the size's K and reduced data at quick; drift_coverage is
+    planned on pendulum-mismatch only (inconclusive by design where f is the plant's), and no other check runs there."""
+    from reports.build import COST, MISMATCH, VERIFY, cost
+
+    specs, _ = full
+    keys = _by_key(specs)
+    assert MISMATCH == ("pendulum-mismatch", "pendulum-mismatch-logs")
+    mis = {k: s for k, s in keys.items() if s["stage"] == "mismatch"}
+    assert set(mis) == {f"mismatch/{name}" for name in MISMATCH}
+    alg1, logs = mis["mismatch/pendulum-mismatch"], mis["mismatch/pendulum-mismatch-logs"]
+    assert alg1["figure"] and not logs["figure"]
+    assert alg1["config"]["data"]["source"] == "algorithm1" and logs["config"]["data"]["source"] == "rollouts"
+    assert alg1["config"]["data"]["points"] * alg1["config"]["data"]["draws"] == 10_000_000
+    assert logs["config"]["data"]["transitions"] == 100_000
+    for s in mis.values():
+        assert s["config"]["trajectories"] == 1000 and s["config"]["gp"]["drift"] == "learn"
+        assert "oracle" in s["config"]["methods"] and "scbf" in s["config"]["methods"]
+        assert f"mismatch/{s['id']}" in COST and cost(s) == COST[f"mismatch/{s['id']}"]
+    quick = {s["id"]: s for s in plan("quick") if s["stage"] == "mismatch"}
+    assert set(quick) == set(MISMATCH)
+    assert {s["config"]["trajectories"] for s in quick.values()} == {100}
+    assert quick["pendulum-mismatch"]["config"]["data"]["points"] == 60
+    assert quick["pendulum-mismatch-logs"]["config"]["data"]["transitions"] == 10_000
+    verify = [s for s in specs if s["stage"] == "verify"]
+    drift = [s for s in verify if s["check"] == "drift_coverage"]
+    assert [s["experiment"] for s in drift] == ["pendulum-mismatch"]
+    assert {s["experiment"] for s in verify if s["check"] != "drift_coverage"} == set(VERIFY)
+    assert "verify/drift_coverage" in COST
+
+
 def test_critical_path_is_the_chain_of_the_worker_that_finished_last():
     units = {
         "a/1": {

@@ -47,7 +47,7 @@ class Report:
 
 def sections() -> tuple[Callable[[Report], None], ...]:
     """The report's sections, in order: each a function that adds its section(s) to the report."""
-    from .. import obstacles_section
+    from .. import mismatch_section, obstacles_section
     from . import data_efficiency, estimators, learning, logs, setup, sweep, tables, timings, verification
 
     return (
@@ -59,6 +59,7 @@ def sections() -> tuple[Callable[[Report], None], ...]:
         data_efficiency.data_efficiency,
         logs.section,
         obstacles_section.add,
+        mismatch_section.add,
         estimators.estimators,
         verification.verification,
         timings.timings,
