@@ -43,9 +43,11 @@ VERIFY = ("pendulum", "polynomial-s010")
 STUDY_CHECKS = ("band_coverage",)
 #: Checks that run only on the named experiments instead of on :data:`VERIFY`: ``drift_coverage`` judges the
 #: learned drift error, which is zero on the VERIFY systems (their f is the plant's), so there its "drift model
-#: dropped" control cannot fail and the check is inconclusive by design; on pendulum-mismatch it is the real
-#: test. The other checks stay off pendulum-mismatch (the report's budget).
-CHECK_EXPERIMENTS = {"drift_coverage": ("pendulum-mismatch",)}
+#: dropped" control cannot fail and the check is inconclusive by design. On pendulum-mismatch the drift row is
+#: noise-free, d̂ is nearly exact and the "÷ 30" control can hold (inconclusive: the margin is that loose);
+#: pendulum-mismatch-noisy observes the drift row with noise, where the check discriminates. The other checks
+#: stay off both (the report's budget).
+CHECK_EXPERIMENTS = {"drift_coverage": ("pendulum-mismatch", "pendulum-mismatch-noisy")}
 RRD_TRAJECTORIES = 20
 OBSTACLES = "obstacles"  # the multi-barrier experiment: reports/obstacles_*.py
 #: the experiments of the ``mismatch`` stage (reports/mismatch_*.py), one unit each; the first one's fit is the figure

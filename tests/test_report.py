@@ -74,7 +74,7 @@ CHECKS = (
     "degree2_bound",
 )
 #: checks that run only on one experiment (reports/build.py CHECK_EXPERIMENTS), beside CHECKS on both VERIFY systems
-ONLY_ON = {"drift_coverage": "pendulum-mismatch"}
+ONLY_ON = {("drift_coverage", "pendulum-mismatch"), ("drift_coverage", "pendulum-mismatch-noisy")}
 MISMATCH_UNITS = ("pendulum-mismatch", "pendulum-mismatch-logs")  # the units of the mismatch stage
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -204,7 +204,7 @@ def test_images_are_embedded_pngs(report):
         assert base64.b64decode(src.split(",", 1)[1], validate=True).startswith(PNG)
     names = {f.removeprefix("fig-") for f in page.figures}
     want = set(FIGURES) | {f"verify_{e}_{c}" for e in ("pendulum", "polynomial-s010") for c in CHECKS}
-    want |= {f"verify_{e}_{c}" for c, e in ONLY_ON.items()}
+    want |= {f"verify_{e}_{c}" for c, e in ONLY_ON}
     assert names == want
     for name in want:
         assert (out / "figures" / f"{name}.png").read_bytes().startswith(PNG)
@@ -266,6 +266,7 @@ def test_size_results_and_recordings_recorded(report):
         "verification-pendulum",
         "verification-polynomial-s010",
         "verification-pendulum-mismatch",
+        "verification-pendulum-mismatch-noisy",
         "obstacles",
     ):
         assert (out / "recordings" / f"{name}.rrd").stat().st_size > 1000

@@ -91,7 +91,7 @@ def test_report_plan_has_the_mismatch_stage_and_drift_coverage_only_there(full):
     assert quick["pendulum-mismatch-logs"]["config"]["data"]["transitions"] == 10_000
     verify = [s for s in specs if s["stage"] == "verify"]
     drift = [s for s in verify if s["check"] == "drift_coverage"]
-    assert [s["experiment"] for s in drift] == ["pendulum-mismatch"]
+    assert [s["experiment"] for s in drift] == ["pendulum-mismatch", "pendulum-mismatch-noisy"]
     assert {s["experiment"] for s in verify if s["check"] != "drift_coverage"} == set(VERIFY)
     assert "verify/drift_coverage" in COST
 

@@ -22,6 +22,7 @@ def pendulum(
     gain: float = 0.75,
     payload: float = 0.0,
     friction: float = 0.0,
+    omega_noise: float = 0.0,
 ) -> System:
     """The pendulum ``θ̈ = (g/l) sin θ + u/(m l²)`` with ``b = [s θ, 0]ᵀ``, ``s = sigma·noise_scale``.
 
@@ -32,6 +33,7 @@ def pendulum(
     times the model's (a payload moving the centre of mass out) and its hinge has viscous friction
     ``friction`` (N·m·s): ``θ̈ = (1 + payload)(g/l) sin θ − friction·θ̇/(m l²) + u/(m l²)``. The input gain
     ``1/(m l²)`` is the model's (identified); the filters see only the model's f (``make_system(f_true=...)``).
+    ``omega_noise``: a second entry of b on θ̇ (``b = [s θ, omega_noise·noise_scale]ᵀ``, the same channel).
     """
     s = sigma * noise_scale
     Pm = torch.tensor(P, dtype=torch.float64)
@@ -51,9 +53,13 @@ def pendulum(
         out[:, 1, 0] = 1.0 / (MASS * LENGTH**2)
         return out
 
+    s_omega = omega_noise * noise_scale
+
     def b(x):
         out = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype, device=x.device)
         out[:, 0, 0] = s * x[:, 0]
+        if s_omega:
+            out[:, 1, 0] = s_omega
         return out
 
     def h(x):  # written out elementwise: 3× faster than x @ P on millions of rows
@@ -98,7 +104,8 @@ def pendulum(
             else ""
         ),
         params={"noise_scale": noise_scale, "s": s, "gain": gain, "m": MASS, "g": GRAVITY, "l": LENGTH}
-        | ({"payload": payload, "friction": friction} if mismatch else {}),
+        | ({"payload": payload, "friction": friction} if mismatch else {})
+        | ({"omega_noise": omega_noise} if omega_noise else {}),
         single_state=single,
     )
 
@@ -110,6 +117,13 @@ MISMATCH = {"payload": 0.25, "friction": 0.1}
 def pendulum_mismatch(noise_scale: float = 1.0) -> System:
     """The pendulum whose model misses a payload and the hinge friction (:data:`MISMATCH`)."""
     return pendulum(noise_scale, **MISMATCH)
+
+
+def pendulum_mismatch_noisy(noise_scale: float = 1.0) -> System:
+    """:func:`pendulum_mismatch` with noise on θ̇ too (``omega_noise = 0.05``): the drift row is observed with
+    noise, so d̂ has an error of the size of its posterior SD (the setting where ``drift_coverage``'s controls
+    can fail)."""
+    return pendulum(noise_scale, omega_noise=0.05, **MISMATCH)
 
 
 def true_delta(x: torch.Tensor, noise_scale: float = 1.0, sigma: float = 0.1) -> torch.Tensor:

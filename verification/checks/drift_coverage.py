@@ -5,8 +5,11 @@
 the generator estimate. The rule is the max over a grid of ≥ 10⁴ points of C (and a local search from its
 worst points) of that excess, ≤ 0. Negative controls, same data and rule, each must fail: the drift model
 dropped (d̂ = 0, m_d = 0: the filter of ``drift = "known"`` on the same Δ model), the drift margin ÷ 30, and
-the drift learned but the Δ estimate left uncentred (the plain QV term, biased by ½dᵀ∇²h d·dt). On a
-plant whose f is the model's the first control cannot fail, so the check is inconclusive there by design.
+the drift learned but Δ (or Σ) estimated without removing it (the plain QV term, biased by ½dᵀ∇²h d·dt; on
+logs e eᵀ/dt, biased by d dᵀ dt). On a plant whose f is the model's the first control cannot fail, so the
+check is inconclusive there by design; on Algorithm-1 data with a noise-free drift row d̂ is nearly exact
+and the ÷ 30 control can hold too — the trajectory-log experiment (cell means, a drift error of the size
+of its margin) is where the check discriminates.
 """
 
 from __future__ import annotations
@@ -61,21 +64,39 @@ def _judge(ctx: Context, gp, margin, drift, grid, tag: str) -> dict:
     }
 
 
+def _fit_logs(ctx: Context, exp):
+    """(Δ̂ learner, margin, drift, uncentred learner, its margin, data info) on the experiment's log."""
+    from ddscbf_gp.experiments.logs import fit_logged
+
+    s = ctx.system
+    n = ctx.size(min(exp.data.transitions or 10**5, 20_000), exp.data.transitions)
+    exp_q = exp.with_overrides(**{"data.transitions": n}, seed=ctx.seed_for("logs", 0))
+    learner, margin, data, info = fit_logged(exp_q, s)
+    plain = exp_q.with_overrides(**{"gp.drift": "known", "gp.delta": drift_delta_share(exp_q, s)})
+    learner_p, margin_p, _, _ = fit_logged(plain, s)
+    return learner, margin, info["drift"], learner_p, margin_p, {"transitions": data.num_transitions}
+
+
 def drift_coverage(ctx: Context) -> CheckResult:
     s, exp = ctx.system, ctx.experiment
     exp_l = exp if exp.gp.drift == "learn" else exp.with_overrides(**{"gp.drift": "learn"})
-    ds, _, _ = fitted(ctx)
     exp_q = exp_l.with_overrides(**{"gp.restarts": ctx.size(1, exp.gp.restarts)}, seed=ctx.seed_for("gp", 0))
-    gp, margin = fit_gp_model(exp_q, s, ds)
-    drift = fit_drift_model(exp_q, s, ds)
+    if exp.data.source == "algorithm1":
+        ds, _, _ = fitted(ctx)
+        gp, margin = fit_gp_model(exp_q, s, ds)
+        drift = fit_drift_model(exp_q, s, ds)
+        plain_exp = exp_q.with_overrides(**{"gp.drift": "known", "gp.delta": drift_delta_share(exp_q, s)})
+        gp_plain, margin_plain = fit_gp_model(plain_exp, s, ds)
+        data_info = {"source": "algorithm1", "N": ds.N, "draws": ds.draws}
+    else:  # a trajectory log: the drift from cell means, Σ or Δ from the drift-corrected innovations
+        gp, margin, drift, gp_plain, margin_plain, data_info = _fit_logs(ctx, exp_q)
+        data_info["source"] = exp.data.source
     grid = grid_of_C(ctx, GRID)
     main = _judge(ctx, gp, margin, drift, grid, "learned")
-    plain_exp = exp_q.with_overrides(**{"gp.drift": "known", "gp.delta": drift_delta_share(exp_q, s)})
-    gp_plain, margin_plain = fit_gp_model(plain_exp, s, ds)
     plants = {
         "drift model dropped": (gp, margin, None),
         "drift margin ÷ 30": (gp, margin, _Scaled(drift, 1 / 30)),
-        "Δ estimate not centred (QV biased by ½dᵀ∇²h d·dt)": (gp_plain, margin_plain, drift),
+        "Δ/Σ estimate absorbing the drift (e eᵀ/dt biased by d dᵀ dt)": (gp_plain, margin_plain, drift),
     }
     ctrls, per = [], {}
     for name, (g, m, d) in plants.items():
@@ -94,8 +115,7 @@ def drift_coverage(ctx: Context) -> CheckResult:
             "controls": per,
             "drift": drift.summary(),
             "sup_true_drift_effect": float(true_effect.max()),
-            "N": ds.N,
-            "draws": ds.draws,
+            "data": data_info,
             "statistic_is": "max_x (|∇h·(d − d̂) + Δ − Δ̂| − m_Δ(x) − m_d(x)) over the grid of C and a local search",
             "pass_rule": "max excess ≤ 0 (the union bound holds at every point)",
             "false_failure_probability": f"≤ δ = {exp.gp.delta} (union bound over Δ and the tested drift coordinates) "
