@@ -654,6 +654,7 @@ def learn(
         "hash": ds.hash(),
         "source": ds.source,
         "system": system.name,
+        "system_spec": system.spec(),
         "collect": dict(ds.config),
     }
     return Learned(
@@ -784,6 +785,7 @@ def _learn_cells(
         data = {"source": "algorithm1", "collect": collect_cfg.to_dict()}
         cells = sigma_cells_replicates(system, collect_cfg, structure=structure)
     data["system"] = system.name
+    data["system_spec"] = system.spec()
     grid = system.margin_grid(seed=fit_cfg["seed"])
     domain = system.dynamics.domain
     opts: dict[str, Any] = {"delta": delta, "beta": beta, "epsilon": epsilon}

@@ -105,10 +105,10 @@ def test_dataset_records_spec_and_system_override(tmp_path, monkeypatch):
         )
     res = runner.invoke(app, ["fit", "bare.npz", "--out", "b.pt", "--system", "my_system.py:make"])
     assert res.exit_code == 0, res.output
-    # the model file records the system's spec
-    from ddscbf_gp.learners import load_model
+    # the bundle records the system's spec
+    from ddscbf_gp import Learned
 
-    assert load_model("b.pt", data_hash=None).fit_info["system"]["spec"].endswith("my_system.py:make")
+    assert Learned.load("b.pt").data["system_spec"]["spec"].endswith("my_system.py:make")
     # a --system of the wrong dimension is refused, naming n
     res = runner.invoke(app, ["inspect", "bare.npz", "--system", "benchmark4d"])
     assert res.exit_code == 2 and "n=4" in res.output

@@ -20,6 +20,7 @@ EXPECTED = [
     "prob_bound_strict",
     "prob_bound_finite",
     "degree2_bound",
+    "drift_coverage",
 ]
 
 
