@@ -92,6 +92,12 @@ SIZES = {
     },
     "quick": {
         "trajectories": 100,
+        # the obstacles unit (a Σ model at each of 800 steps, 6 constraints) is the quick build's longest: its
+        # 40 portrait trajectories are all the figure and the tests need
+        "obstacles_trajectories": 40,
+        # the strict certificate is a minute per system at any size (K = 500 per level, see the check): the quick
+        # build (the tests' report) runs it on the pendulum only; test_verification covers polynomial-s010
+        "verify_skip": (("polynomial-s010", "prob_bound_strict"),),
         "overrides": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
         "sweep_trajectories": 100,
         "verify_quick": True,
@@ -195,7 +201,10 @@ def plan(size: str, *, study: bool = False) -> list[dict]:
                 },
             )
     base = load_experiment(OBSTACLES)
-    over = {"trajectories": sz["trajectories"] or base.trajectories, **sz["overrides"]}
+    over = {
+        "trajectories": sz.get("obstacles_trajectories") or sz["trajectories"] or base.trajectories,
+        **sz["overrides"],
+    }
     add("obstacles", OBSTACLES, OBSTACLES, over, rrd=RRD_TRAJECTORIES)
     for name in MISMATCH:
         base = load_experiment(name)
@@ -203,6 +212,8 @@ def plan(size: str, *, study: bool = False) -> list[dict]:
         add("mismatch", name, name, over, figure=name == MISMATCH[0])
     for name in VERIFY:
         for check in REGISTRY:
+            if (name, check) in sz.get("verify_skip", ()):
+                continue
             if check not in STUDY_CHECKS and check not in CHECK_EXPERIMENTS:
                 add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
     for check, names in CHECK_EXPERIMENTS.items():

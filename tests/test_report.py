@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from reports.build import SIZES
+
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -75,6 +77,7 @@ CHECKS = (
 )
 #: checks that run only on one experiment (reports/build.py CHECK_EXPERIMENTS), beside CHECKS on both VERIFY systems
 ONLY_ON = {("drift_coverage", "pendulum-mismatch"), ("drift_coverage", "pendulum-mismatch-noisy")}
+QUICK_SKIP = set(SIZES["quick"]["verify_skip"])  # (system, check) pairs the quick build leaves out
 MISMATCH_UNITS = ("pendulum-mismatch", "pendulum-mismatch-logs")  # the units of the mismatch stage
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -192,18 +195,20 @@ def test_every_table_present_and_filled(report):
     for tid in TABLES:
         assert tid in tables, f"missing table {tid}"
         assert len(tables[tid]) >= 2, f"table {tid} has no rows"
-    assert len(tables["table-verification"]) == 1 + 2 * len(CHECKS) + len(ONLY_ON)
+    assert len(tables["table-verification"]) == 1 + 2 * len(CHECKS) - len(QUICK_SKIP) + len(ONLY_ON)
 
 
 def test_images_are_embedded_pngs(report):
     page, out = report["page"], report["out"]
-    assert len(page.imgs) == len(FIGURES) + 2 * len(CHECKS) + len(ONLY_ON)
+    assert len(page.imgs) == len(FIGURES) + 2 * len(CHECKS) - len(QUICK_SKIP) + len(ONLY_ON)
     for img in page.imgs:
         src = img.get("src", "")
         assert src.startswith("data:image/png;base64,"), src[:60]
         assert base64.b64decode(src.split(",", 1)[1], validate=True).startswith(PNG)
     names = {f.removeprefix("fig-") for f in page.figures}
-    want = set(FIGURES) | {f"verify_{e}_{c}" for e in ("pendulum", "polynomial-s010") for c in CHECKS}
+    want = set(FIGURES) | {
+        f"verify_{e}_{c}" for e in ("pendulum", "polynomial-s010") for c in CHECKS if (e, c) not in QUICK_SKIP
+    }
     want |= {f"verify_{e}_{c}" for c, e in ONLY_ON}
     assert names == want
     for name in want:

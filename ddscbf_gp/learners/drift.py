@@ -213,3 +213,42 @@ def fit_drift(
         models[i] = fit_gp_config(X, y, se_fit, gp_config)
         data[i] = (X, y, se_fit)
     return DriftModel(n, models, {}, dropped, tests, grid, data)
+
+
+def refine_on_cells(model: DriftModel, cells, gp_config) -> DriftModel:
+    """A second pass for drift cells of a log (per-transition targets ``e/dt`` kept in ``cells``).
+
+    A cell's mean of ``e/dt`` estimates the cell average of d, and its sample variance holds the spread of d
+    across the cell beside the noise (on a noise-free row it is all spread). With the first-pass GP μ as a
+    pilot, each learned row is refitted on targets corrected to the centroid, ``ȳ_c − (mean_c μ(x_j) − μ(x̄_c))``,
+    with standard errors from the residuals ``e_j/dt − μ(x_j)`` (their sample variance over the cell, ddof 1,
+    over its count; the pooled variance where a cell has one transition) — the Σ model's cell correction
+    (:meth:`~ddscbf_gp.learners.sigma.CellData.correction`) applied to d.
+    """
+    from .gp import fit_gp_config
+
+    if cells.targets is None or cells.inv is None or not model.models:
+        return model
+    c = cells.count.to(torch.float64)
+    C = cells.x.shape[0]
+    for i, gp in list(model.models.items()):
+        mu = torch.cat(
+            [
+                gp.predict(cells.starts[s : s + 65536]).mean.to(torch.float64)
+                for s in range(0, cells.starts.shape[0], 65536)
+            ]
+        )
+        avg = torch.zeros(C, dtype=torch.float64).index_add_(0, cells.inv, mu) / c
+        y = cells.mean[:, i] - (avg - gp.predict(cells.x).mean.to(torch.float64))
+        r = cells.targets[:, i] - mu
+        rbar = torch.zeros(C, dtype=torch.float64).index_add_(0, cells.inv, r) / c
+        ss = torch.zeros(C, dtype=torch.float64).index_add_(0, cells.inv, (r - rbar[cells.inv]) ** 2)
+        pooled = float(ss.sum() / (c - 1).clamp_min(0).sum().clamp_min(1))
+        var = torch.where(c >= 2, ss / (c - 1).clamp_min(1), torch.full_like(ss, pooled))
+        se = (var / c).sqrt().clamp_min(SE_FLOOR)
+        scale = float(y.std()) if C > 1 else 1.0
+        se = torch.clamp(se, min=1e-6 * max(scale, 1e-12))
+        model.models[i] = fit_gp_config(cells.x, y, se, gp_config)
+        model.data[i] = (cells.x, y, se)
+        model.tests[i]["refined_on_cells"] = True
+    return model

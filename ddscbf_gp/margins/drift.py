@@ -67,7 +67,8 @@ def fit_drift_with_margins(
     ``seed`` is the root seed: the GPs' restarts and the band's draws use its named child ``drift-gp``.
     ``share``: each tested coordinate's δ when the caller splits δ itself (several barriers: one union bound
     over every barrier's models and the drift rows)."""
-    from ..learners.drift import DriftConfig, fit_drift
+    from ..data import Dataset
+    from ..learners.drift import DriftConfig, fit_drift, refine_on_cells
     from ..learners.gp import GPFitConfig
     from ..sde import named_seed
 
@@ -76,16 +77,21 @@ def fit_drift_with_margins(
     grid = system.margin_grid(seed=seed)
     child = named_seed(seed, "drift-gp")
     X, d_mean, d_se = drift_estimates(source)
+    gp_config = GPFitConfig(kernel=kernel, mean=mean, restarts=restarts, seed=child, optimizer=optimizer)
     model = fit_drift(
         X,
         d_mean,
         d_se,
         config=cfg,
-        gp_config=GPFitConfig(kernel=kernel, mean=mean, restarts=restarts, seed=child, optimizer=optimizer),
+        gp_config=gp_config,
         grid=grid,
         grad_sup=system.barrier.gradient(grid).abs().amax(0),
         delta=share,
     )
+    if not isinstance(
+        source, Dataset
+    ):  # log cells: the centroid correction and residual noise (a second pass)
+        model = refine_on_cells(model, source, gp_config)
     return drift_margins(model, margin, domain=system.dynamics.domain, delta=share, beta=beta, seed=child)
 
 
