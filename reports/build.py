@@ -95,9 +95,14 @@ SIZES = {
         # the obstacles unit (a Σ model at each of 800 steps, 6 constraints) is the quick build's longest: its
         # 40 portrait trajectories are all the figure and the tests need
         "obstacles_trajectories": 40,
-        # the strict certificate is a minute per system at any size (K = 500 per level, see the check): the quick
-        # build (the tests' report) runs it on the pendulum only; test_verification covers polynomial-s010
-        "verify_skip": (("polynomial-s010", "prob_bound_strict"),),
+        # the certificates are a minute per system at any size (K = 500 per level, see the checks) and the Σ
+        # coverage check the slowest of the rest: the quick build (the tests' report) runs them on the pendulum
+        # only — test_verification runs them on polynomial-s010
+        "verify_skip": (
+            ("polynomial-s010", "prob_bound_strict"),
+            ("polynomial-s010", "prob_bound_finite"),
+            ("polynomial-s010", "sigma_coverage"),
+        ),
         "overrides": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
         "sweep_trajectories": 100,
         "verify_quick": True,
