@@ -96,8 +96,9 @@ SIZES = {
         # 40 portrait trajectories are all the figure and the tests need
         "obstacles_trajectories": 40,
         # the certificates are a minute per system at any size (K = 500 per level, see the checks) and the Σ
-        # coverage check the slowest of the rest: the quick build (the tests' report) runs them on the pendulum
-        # only — test_verification runs them on polynomial-s010
+        # coverage check the slowest of the rest: the quick build (the tests' report, which needs one unit of each
+        # check) runs them on the pendulum only; test_verification judges the strict gate and sigma_coverage on
+        # polynomial-s010, and the full build runs everything on both
         "verify_skip": (
             ("polynomial-s010", "prob_bound_strict"),
             ("polynomial-s010", "prob_bound_finite"),
