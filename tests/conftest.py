@@ -26,21 +26,3 @@ def stat_seed(request):
 def gen(stat_seed):
     return torch.Generator().manual_seed(stat_seed)
 
-
-#: the modules whose tests take minutes (a report build, real Dask clusters, the quick bench, CLI subprocesses):
-#: collected first, so that `make test`'s workers (``--dist loadfile``) start them first and the many short
-#: modules fill the other core meanwhile, instead of one long module starting last
-HEAVY_FIRST = (
-    "test_report.py",
-    "test_sweeps.py",
-    "test_bench.py",
-    "test_cli_bad_inputs.py",
-    "test_verification.py",
-)
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-    items.sort(
-        key=lambda item: rank.get(item.path.name, len(HEAVY_FIRST))
-    )  # stable: order within a module kept
