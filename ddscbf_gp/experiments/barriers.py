@@ -157,22 +157,9 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
     ]
     drift = None
     if learn_drift:  # one drift model from the innovations (the same draws serve every barrier)
-        from ..margins.drift import fit_drift_with_margins
+        from .steps import fit_drift_model
 
-        g = exp.gp
-        drift = fit_drift_with_margins(
-            datasets[0],
-            system,
-            structure=g.drift_structure,
-            margin=g.margin,
-            beta=g.beta,
-            kernel=g.kernel,
-            mean=g.mean,
-            restarts=g.restarts,
-            optimizer=g.optimizer,
-            seed=exp.seed,
-            share=delta,
-        )
+        drift = fit_drift_model(exp, system, datasets[0], share=delta)
         out["drift"] = drift
         out["summary"]["drift"] = drift.summary()
 

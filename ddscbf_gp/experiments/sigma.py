@@ -52,22 +52,10 @@ def fit_sigma_barrier_terms(
     sm = fit_sigma_model(exp, system, cells)
     drift, delta = None, g.delta
     if learn_drift:  # the drift error from the same replicates; δ split between Σ's bound and the drift rows
-        from ..margins.drift import drift_share, fit_drift_with_margins
+        from .steps import drift_delta_share, fit_drift_model
 
-        delta = drift_share(g.delta, g.drift_structure, system.n)
-        drift = fit_drift_with_margins(
-            cells.drift,
-            system,
-            structure=g.drift_structure,
-            margin=g.margin,
-            beta=g.beta,
-            kernel=g.kernel,
-            mean=g.mean,
-            restarts=g.restarts,
-            optimizer=g.optimizer,
-            seed=exp.seed,
-            share=delta,
-        )
+        delta = drift_delta_share(exp, system)
+        drift = fit_drift_model(exp, system, cells.drift, share=delta)
     margin_for = sigma_margin_fn(
         g.margin,
         grid=system.margin_grid(seed=exp.seed),

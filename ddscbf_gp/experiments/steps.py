@@ -60,9 +60,10 @@ def drift_delta_share(exp: Experiment, system: System) -> float:
     return drift_share(exp.gp.delta, exp.gp.drift_structure, system.n)
 
 
-def fit_drift_model(exp: Experiment, system: System, source):
+def fit_drift_model(exp: Experiment, system: System, source, *, share: float | None = None):
     """The drift error model of ``gp.drift = "learn"`` (``None`` if ``known``) from a :class:`Dataset`'s
-    per-point innovations or the drift cells of a trajectory log (:func:`~ddscbf_gp.learners.sigma.drift_cells`)."""
+    per-point innovations or the drift cells of a trajectory log (:func:`~ddscbf_gp.learners.sigma.drift_cells`).
+    ``share``: each tested row's δ when the caller splits δ itself (several barriers: one union bound)."""
     if exp.gp.drift != "learn":
         return None
     from ..margins.drift import fit_drift_with_margins
@@ -80,6 +81,7 @@ def fit_drift_model(exp: Experiment, system: System, source):
         restarts=g.restarts,
         optimizer=g.optimizer,
         seed=exp.seed,
+        share=share,
     )
 
 
