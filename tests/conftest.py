@@ -25,4 +25,3 @@ def stat_seed(request):
 @pytest.fixture
 def gen(stat_seed):
     return torch.Generator().manual_seed(stat_seed)
-
