@@ -280,11 +280,6 @@ class Learned:
         from .filters import sigma_terms
         from .margins import margin_from_state
 
-        if self.drift is not None and self.drift.detected:
-            raise ModelError(
-                "learned: a learned drift error enters single-barrier filters only so far; for a system with "
-                "several barriers learn with drift='known'"
-            )
         names = [s.name for s in system.barriers]
         if sorted(names) != sorted(self.margins):
             raise ModelError(
@@ -296,6 +291,10 @@ class Learned:
             return margin_from_state(self.margins[name][part], model)
 
         terms, _ = sigma_terms(self.model, system, margin_for, scope=scope)
+        if self.drift is not None:  # the learned drift error in every barrier's constraint
+            from .filters import sigma_drift_terms
+
+            terms = sigma_drift_terms(terms, system, self.drift, scope=scope)
         return terms
 
     def check_system(self, system) -> None:
@@ -348,6 +347,7 @@ class Learned:
     def save(self, path) -> Path:
         """Write the deployable bundle (``torch.save`` of plain tensors and primitives; atomic)."""
         from .margins import margin_state
+        from .margins.drift import drift_state
         from .provenance import atomic_write_bytes
 
         with tempfile.TemporaryDirectory() as tmp:  # the learner's own file format, embedded as a dict
@@ -362,7 +362,7 @@ class Learned:
                 "model": model_state,
                 "margin": None if self.margin is None else margin_state(self.margin),
                 "margins": self.margins,
-                "drift": None if self.drift is None else _drift_state(self.drift),
+                "drift": None if self.drift is None else drift_state(self.drift),
                 "fingerprint": self.fingerprint,  # primitives and the probe tensors
                 "config": self.config,
                 "data": self.data,
@@ -667,12 +667,6 @@ def learn(
         versions=pkg_versions(),
         drift=drift_model,
     )
-
-
-def _drift_state(model) -> dict:
-    from .margins.drift import drift_state
-
-    return drift_state(model)
 
 
 class _DriftOpts:

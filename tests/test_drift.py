@@ -359,3 +359,24 @@ def test_degree_two_barrier_with_a_drift_error(tmp_path):
         rates[method] = float(rollout(system, filt, x0, dt=0.01, horizon=4.0, seed=0).safe.mean())
     assert rates["oracle"] >= 0.8 and rates["scbf"] <= rates["oracle"] - 0.5, rates
     assert rates["ddscbf-gp"] >= rates["oracle"] - 0.05, rates
+
+
+def test_sigma_bundle_with_a_drift_serves_several_barriers(tmp_path):
+    """A Σ model with a learned drift from a log of a several-barrier system: the bundle's barrier terms carry
+    ∇h·d̂ (the Shield's constraints move by it). Catches a bundle that drops the drift for several barriers."""
+    from ddscbf_gp import Learned, Shield, learn
+    from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+
+    f = tmp_path / "slope.py"
+    f.write_text(WALL_FACTORY)
+    system = load_system(f"{f}:make", noise_scale=1.0)
+    log = collect_rollouts(system, RolloutConfig(episodes=60, exploration=0.5, seed=0, policy="nominal"))
+    with_d = learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1, drift="learn", drift_structure=[1])
+    without = learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1)
+    assert with_d.drift.learned == [1]
+    back = Learned.load(with_d.save(tmp_path / "s.pt"), system=system)
+    x = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    u = system.nominal(x)
+    a_with = Shield(system, back, alpha=1.0).filter(x, u).constraint
+    a_without = Shield(system, without, alpha=1.0).filter(x, u).constraint
+    assert float((a_with - a_without).abs().max()) > 0.1  # the slope −0.8 enters Aψ through ∇ψ·d̂

@@ -21,9 +21,6 @@ simultaneously — no further split over the m barriers, and no second, noisier 
 
 from __future__ import annotations
 
-import torch
-
-from ..errors import ConfigError
 from ..filters import BarrierTerms, margin_family, sigma_margin_fn, sigma_terms
 from ..learners.sigma import sigma_cells_replicates
 from ..systems import System
@@ -68,13 +65,9 @@ def fit_sigma_barrier_terms(
     )
     terms, parts = sigma_terms(sm, system, margin_for, scope=exp.filter.margin_scope)
     if drift is not None:
-        _check_psi_drift(system, drift)
-        from ..filters import drift_terms
+        from ..filters import sigma_drift_terms
 
-        terms = [
-            drift_terms(t, spec, drift.mean, drift, scope=exp.filter.margin_scope)
-            for t, spec in zip(terms, system.barriers, strict=True)
-        ]
+        terms = sigma_drift_terms(terms, system, drift, scope=exp.filter.margin_scope)
     summary = {}
     for name, part in parts.items():
         info = {"margin_h": part["margin_h"].global_value}
@@ -89,7 +82,7 @@ def fit_sigma_barrier_terms(
         k: sm.fit_info[k]
         for k in ("learned_entries", "structural_zero_entries", "fit_seconds", "transitions")
     }
-    summary["confidence_delta_each"] = g.delta / max(1, learned)
+    summary["confidence_delta_each"] = delta / max(1, learned)
     if g.margin == "band":
         k = margin_family(system)
         summary["union_bound"] = f"{k} bands (each barrier and ψ̂) at δ/{k} each; they hold together"
@@ -102,23 +95,3 @@ def fit_sigma_barrier_terms(
         if models is not None:
             models["drift"] = drift
     return terms, summary
-
-
-def _check_psi_drift(system: System, drift) -> None:
-    """Σ-mode's Δ̂_ψ̂ = ½tr(Σ̂∇²ψ̂) is built from ψ̂ without ∇h·d̂; refuse a degree-2 barrier where a learned drift
-    row enters ∇h (then ψ̂'s Itô term would miss ½tr(Σ̂∇²(∇h·d̂)))."""
-    if not drift.detected:
-        return
-    grid = system.margin_grid()
-    for spec in system.barriers:
-        if spec.degree != 2:
-            continue
-        with torch.enable_grad():
-            xr = grid.detach().clone().requires_grad_(True)
-            g = spec.grad(xr) if spec.grad is not None else torch.autograd.grad(spec.h(xr).sum(), xr)[0]
-        g = g.detach()
-        if any(float(g[:, i].abs().max()) > 0 for i in drift.learned):
-            raise ConfigError(
-                f"gp.drift: the learned drift rows {drift.learned} enter ∇h of the degree-2 barrier {spec.name!r}; "
-                "Σ-mode with a learned drift covers degree-2 barriers only where ∇h·d̂ ≡ 0 — use gp.target = 'delta'"
-            )

@@ -18,6 +18,7 @@ from .several import (
     make_multi_filter,
     margin_family,
     oracle_terms,
+    sigma_drift_terms,
     sigma_margin_fn,
     sigma_terms,
 )
@@ -64,6 +65,7 @@ __all__ = [
     "drift_terms",
     "degree_problems",
     "make_multi_filter",
+    "sigma_drift_terms",
     "sigma_margin_fn",
     "margin_family",
     "sigma_terms",

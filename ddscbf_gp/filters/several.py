@@ -74,6 +74,7 @@ __all__ = [
     "degree_problems",
     "drift_terms",
     "make_multi_filter",
+    "sigma_drift_terms",
     "sigma_margin_fn",
     "margin_family",
     "sigma_terms",
@@ -232,6 +233,31 @@ def drift_terms(
         return d, m
 
     return BarrierTerms(first=first, psi_delta=psi_delta, second=second)
+
+
+def sigma_drift_terms(terms: list, system: System, drift, *, scope: str = "pointwise") -> list:
+    """A Σ model's barrier terms (:func:`sigma_terms`) with a learned drift error (:func:`drift_terms`).
+
+    Σ-mode's Δ̂_ψ̂ = ½tr(Σ̂∇²ψ̂) is built from ψ̂ without ∇h·d̂, so a degree-2 barrier whose ∇h a learned drift row
+    enters is refused (ψ̂'s Itô term would miss ½tr(Σ̂∇²(∇h·d̂))).
+    """
+    if drift.detected:
+        grid = system.margin_grid()
+        for spec in system.barriers:
+            if spec.degree != 2:
+                continue
+            with torch.enable_grad():
+                g = _grad_h(spec, grid.detach().clone().requires_grad_(True), create_graph=False).detach()
+            if any(float(g[:, i].abs().max()) > 0 for i in drift.learned):
+                raise ConfigError(
+                    f"gp.drift: the learned drift rows {drift.learned} enter ∇h of the degree-2 barrier "
+                    f"{spec.name!r}; Σ-mode with a learned drift covers degree-2 barriers only where ∇h·d̂ ≡ 0 — "
+                    "use gp.target = 'delta'"
+                )
+    return [
+        drift_terms(t, spec, drift.mean, drift, scope=scope)
+        for t, spec in zip(terms, system.barriers, strict=True)
+    ]
 
 
 def _pair(model, margin, scope: str) -> PairFn:

@@ -26,21 +26,14 @@ the points (the design covers C). A learned coordinate carries its margin kind's
 from __future__ import annotations
 
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import torch
 from torch import Tensor
 
 from ..errors import ConfigError
 
-__all__ = ["DriftConfig", "DriftModel", "DRIFT_MODES", "fit_drift", "normal_quantile"]
-
-DRIFT_MODES = ("known", "learn")
-
-
-def normal_quantile(p: float) -> float:
-    """Φ⁻¹(p) for p in (0, 1)."""
-    return float(torch.special.ndtri(torch.tensor(p, dtype=torch.float64)))
-
+__all__ = ["DriftConfig", "DriftModel", "fit_drift", "refine_on_cells"]
 
 #: the smallest standard error of a drift estimate (state units per second): a noise-free row of the state has
 #: e_i/dt = d_i exactly, and its SE is round-off
@@ -182,7 +175,7 @@ def fit_drift(
 
     N, n = X.shape
     rows = config.rows(n)
-    z = normal_quantile(1.0 - delta / (2.0 * N))
+    z = NormalDist().inv_cdf(1.0 - delta / (2.0 * N))
     models, dropped, tests, data = {}, {}, {}, {}
     for i in range(n):
         if i not in rows:
