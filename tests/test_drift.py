@@ -175,7 +175,8 @@ def test_learn_with_drift_saves_loads_and_keeps_the_shield_safe(tmp_path):
     """The user's path: ``learn(system, drift="learn")`` → bundle → ``Shield`` in a closed loop on the
     mismatched pendulum. Catches a bundle that loses the drift model (the loaded Shield would filter like
     the drift-less one) and a Shield that ignores it: with the drift the loop stays safe where the same
-    Shield on a drift-less model fails (K = 200, noise on; the gap is ≈ 90 pp at K = 1000)."""
+    Shield on a drift-less model fails (K = 200, noise on; the gap is ≈ 90 pp at K = 1000). Seeded, so
+    deterministic; the bounds 0.8 and 0.1 sit > 4 binomial SEs (at K = 200) from the rates of ≈ 0.9 and 0."""
     from ddscbf_gp import Learned, Shield, learn
     from ddscbf_gp.montecarlo import rollout
 
@@ -371,7 +372,9 @@ def test_sigma_bundle_with_a_drift_serves_several_barriers(tmp_path):
     f.write_text(WALL_FACTORY)
     system = load_system(f"{f}:make", noise_scale=1.0)
     log = collect_rollouts(system, RolloutConfig(episodes=60, exploration=0.5, seed=0, policy="nominal"))
-    with_d = learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1, drift="learn", drift_structure=[1])
+    with_d = learn(
+        log, system=system, target="sigma", cells_per_dim=6, restarts=1, drift="learn", drift_structure=[1]
+    )
     without = learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1)
     assert with_d.drift.learned == [1]
     back = Learned.load(with_d.save(tmp_path / "s.pt"), system=system)

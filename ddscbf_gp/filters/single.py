@@ -208,17 +208,14 @@ def oracle_delta(system: System) -> DeltaFn:
 
 
 def full_oracle_delta(system: System) -> DeltaFn:
-    """The true Δ plus the true drift error's effect ∇h·(f_true − f) (the full oracle baseline)."""
-    if system.oracle is None:
-        raise ConfigError(
-            f"oracle: system {system.name} has no oracle (recorded data only); the full oracle needs the plant"
-        )
+    """The true Δ plus the true drift error's effect ∇h·(f_true − f) (the full oracle baseline): :func:`oracle_delta`
+    with the plant's drift."""
+    base = oracle_delta(system)
     oracle, barrier = system.oracle, system.barrier
 
     def fn(x):
-        return oracle.delta(x, barrier) + oracle.drift_effect(x, barrier), torch.zeros(
-            x.shape[0], dtype=x.dtype
-        )
+        delta, margin = base(x)
+        return delta + oracle.drift_effect(x, barrier), margin
 
     return fn
 
