@@ -117,6 +117,7 @@ def rollout(
     record: int = 0,
     noise: bool = True,
     threads: int | None = None,
+    active_only: bool = True,
 ) -> RolloutResult:
     """Simulate ``x0 (K, n)`` under ``policy`` for ``horizon`` seconds; batched over K, no loop over trajectories.
 
@@ -125,12 +126,45 @@ def rollout(
     ``noise=False`` simulates the deterministic system (b = 0), used for Fig. 3 (a, b) and x₀ selection.
     ``threads``: torch intra-op threads during the loop (default 1: the per-step tensors are small,
     where multi-threading is erratic; see :func:`ddscbf_gp._threads.torch_threads`).
+    ``active_only``: call the policy only on the trajectories still in C and the ``record`` ones (a frozen
+    trajectory's input is never used); the Brownian draws stay ``(K, d)`` per step, so the noise paths and
+    every live trajectory are the same either way. Pass ``False`` for a policy that keeps per-row state
+    (it then always sees all K rows in their original order).
     """
     with torch_threads(threads):
-        return _rollout(system, policy, x0, dt=dt, horizon=horizon, seed=seed, record=record, noise=noise)
+        return _rollout(
+            system,
+            policy,
+            x0,
+            dt=dt,
+            horizon=horizon,
+            seed=seed,
+            record=record,
+            noise=noise,
+            active_only=active_only,
+        )
 
 
-def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise) -> RolloutResult:
+def _policy_on(policy, x: torch.Tensor, rows: torch.Tensor | None, K: int, p: int):
+    """``policy`` on the rows ``rows`` of ``x`` (all rows when None), scattered back to ``(K, p)`` with zero input
+    and no fallback on the others."""
+    if rows is None:
+        return _as_action(policy(x), K, p)
+    u = torch.zeros(K, p, dtype=x.dtype)
+    fb = torch.zeros(K, dtype=torch.bool)
+    if rows.numel() == 0:
+        return u, fb, None
+    ua, fba, nfba = _as_action(policy(x[rows]), int(rows.numel()), p)
+    u[rows] = ua.to(u.dtype)
+    fb[rows] = fba.to(fb.device)
+    nfb = None
+    if nfba is not None:
+        nfb = torch.zeros(K, dtype=torch.bool)
+        nfb[rows] = nfba.to(nfb.device)
+    return u, fb, nfb
+
+
+def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise, active_only) -> RolloutResult:
     dt = check_dt(dt)
     if not (math.isfinite(horizon) and horizon > 0):
         raise ConfigError(f"horizon: got {horizon!r}, expected a finite number of seconds > 0")
@@ -160,8 +194,11 @@ def _rollout(system, policy, x0, *, dt, horizon, seed, record, noise) -> Rollout
     if R:
         paths[:, 0], hp[:, 0] = x[:R], h[:R]
     zeros_xi = torch.zeros(K, d, dtype=x.dtype)
+    kept = torch.arange(K) < R  # the recorded trajectories: their inputs are kept after the exit too
     for t in range(steps):
-        u, fb, nfb = _as_action(policy(x), K, p)
+        active = alive | kept
+        rows = None if not active_only or bool(active.all()) else active.nonzero().squeeze(-1)
+        u, fb, nfb = _policy_on(policy, x, rows, K, p)
         xi = torch.randn((K, d), generator=gen, dtype=x.dtype) if noise else zeros_xi
         x_new = sampler.step(x, u, dt, xi)
         was_alive = alive

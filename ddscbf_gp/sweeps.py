@@ -385,16 +385,23 @@ def dask_client(
             ) from exc
         client = distributed.Client(owned)
     else:
-        owned = distributed.LocalCluster(
-            n_workers=workers or (os.cpu_count() or 1),
-            threads_per_worker=threads_per_worker,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address="127.0.0.1:0",
-            # CRITICAL, not ERROR: on Ctrl-C a worker logs "Failed to communicate with scheduler during
-            # heartbeat" with a traceback at ERROR (seen once in make test); task errors reach us via futures
-            silence_logs=logging.CRITICAL,
-        )
+        import dask
+
+        # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand memory back to the OS). Any
+        # explicit malloc setting also switches off glibc's dynamic mmap threshold, so every temporary tensor
+        # above 128 kB is mmap-ed and page-faulted afresh: the Monte-Carlo loops ran 2-4x slower in workers
+        # than in a plain process (docs/decisions.md). The workers keep glibc's defaults.
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+            owned = distributed.LocalCluster(
+                n_workers=workers or (os.cpu_count() or 1),
+                threads_per_worker=threads_per_worker,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address="127.0.0.1:0",
+                # CRITICAL, not ERROR: on Ctrl-C a worker logs "Failed to communicate with scheduler during
+                # heartbeat" with a traceback at ERROR (seen once in make test); task errors reach us via futures
+                silence_logs=logging.CRITICAL,
+            )
         client = distributed.Client(owned)
     try:
         yield client

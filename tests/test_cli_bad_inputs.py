@@ -1,8 +1,10 @@
-"""Issue 12: a bad-input sweep of every CLI command, each case a real ``ddscbf-gp`` subprocess.
+"""A bad-input sweep of every CLI command, each case a real ``ddscbf-gp`` process.
 
 Every case must exit non-zero with exactly one line of output, starting ``error:`` and naming the thing at
 fault, no traceback, and leave every file that already existed unchanged (and no temp files behind). The
-cases run two at a time (CI has 2 cores) in one module fixture; each case is then its own test.
+cases run in one module fixture, as processes forked two at a time (CI has 2 cores) from one process that has
+imported the CLI once (``tests/_cli_fork.py``: the console script's own ``app()``, exit status and output of
+each child); the Ctrl-C cases are plain subprocesses of the console script. Each case is then its own test.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ import subprocess
 import sys
 import textwrap
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -242,9 +243,19 @@ def _env() -> dict:
     return {**os.environ, "COLUMNS": "120", "DDSCBF_TEST_THREADS": "1", "OMP_NUM_THREADS": "1"}
 
 
-def _run(d: Path, argv: list[str]) -> dict:
-    p = subprocess.run(CMD + argv, cwd=d, capture_output=True, text=True, timeout=120, env=_env())
-    return {"rc": p.returncode, "out": p.stdout + p.stderr}
+def _run_forked(d: Path, cases: list[tuple[str, list[str]]], outdir: Path) -> dict:
+    spec = outdir / "cases.json"
+    spec.write_text(json.dumps([{"id": cid, "argv": argv, "cwd": str(d)} for cid, argv in cases]))
+    runner = Path(__file__).with_name("_cli_fork.py")
+    p = subprocess.run(
+        [sys.executable, str(runner), str(spec), str(outdir)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=_env(),
+    )
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -280,9 +291,7 @@ def sweep(tmp_path_factory):
     d = tmp_path_factory.mktemp("bad_inputs")
     _make_files(d)
     before = _snapshot(d)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        futs = {cid: pool.submit(_run, d, argv) for cid, argv, _ in CASES}
-        results = {cid: f.result() for cid, f in futs.items()}
+    results = _run_forked(d, [(cid, argv) for cid, argv, _ in CASES], tmp_path_factory.mktemp("outputs"))
     for cid, argv in SIGINT_CASES:  # one at a time, after the others (the interrupt must land mid-work)
         if Path("/proc/self/stat").exists():
             results[cid] = _run_sigint(d, argv)

@@ -4,6 +4,7 @@ the nominal controller's own fallbacks (CLF-QP infeasible in U, L_gV = 0) are co
 from __future__ import annotations
 
 import pytest
+import numpy as np
 import torch
 
 from ddscbf_gp import Box, make_system
@@ -91,7 +92,8 @@ def test_rollout_counts_nominal_fallbacks_of_alive_trajectories_only():
         return Action(u=torch.zeros(x.shape[0], 1, dtype=x.dtype), nominal_fallback=mask)
 
     x0 = system.barrier.sample(K, torch.Generator().manual_seed(0), h_min=0.05)
-    res = rollout(system, policy, x0, dt=0.01, horizon=0.1, seed=0)
+    # the policy's mask is per row of all K: it needs every row every step
+    res = rollout(system, policy, x0, dt=0.01, horizon=0.1, seed=0, active_only=False)
     steps_alive = [10 if s else int(round(t / 0.01)) for s, t in zip(res.safe, res.exit_time, strict=True)]
     want = [n if m else 0 for n, m in zip(steps_alive, mask.tolist(), strict=True)]
     assert res.nominal_fallbacks.tolist() == want
@@ -107,3 +109,27 @@ def test_run_json_counts_nominal_fallbacks_per_method():
     s = run_experiment(exp).summary()["methods"]["cbf"]
     assert s["nominal_fallbacks"] > 0 and 0 < s["trajectories_with_nominal_fallback"] <= 40
     assert s["numerical_failures"] == 0
+
+
+def test_policy_on_live_rows_only_changes_nothing_but_the_calls():
+    """The rollout calls the policy on the live and recorded rows only (``active_only``, the default); every
+    output is the same as with all K rows each step, and the policy never sees a frozen row. Fails if the
+    compaction drops a live row, misplaces the scattered inputs, or stops recording a dead recorded row."""
+    from ddscbf_gp.filters import make_filter
+
+    system = load_system("pendulum", noise_scale=10.0)
+    filt = make_filter("cbf", system, system.nominal)
+    x0 = system.barrier.sample(60, torch.Generator().manual_seed(3), h_min=0.01)
+    seen = []
+
+    def policy(x):
+        seen.append(int(x.shape[0]))
+        return filt(x)
+
+    kw = dict(dt=0.01, horizon=2.0, seed=5, record=10)
+    full = rollout(system, filt, x0, active_only=False, **kw)
+    live = rollout(system, policy, x0, **kw)
+    assert 0 < full.safe.sum() < 60  # some trajectories die: the compaction acts
+    for name in ("safe", "exit_time", "min_h", "mean_abs_u", "fallbacks", "final_state", "paths", "u_paths"):
+        np.testing.assert_array_equal(getattr(live, name), getattr(full, name), err_msg=name)
+    assert min(seen) < 60 and max(seen) <= 60

@@ -33,6 +33,38 @@ MAX_INPUTS = 3
 MAX_ROWS = 16
 
 
+def _rows_times(Gt: Tensor, u: Tensor) -> Tensor:
+    """``(B, n, M)``: ``G_i · u_c`` for every row i of ``G`` (given as ``Gt = Gᵀ (B, p, M)``, contiguous) and every
+    candidate c of ``u (B, n, p)``, summed over the p ≤ 3 inputs one product at a time (a broadcast product
+    summed over p, or a batched matmul with inner size p, costs several times more)."""
+    out = u[..., :1] * Gt[:, None, 0, :]
+    for k in range(1, u.shape[-1]):
+        out = out + u[..., k : k + 1] * Gt[:, None, k, :]
+    return out
+
+
+def _gram_solve(gram: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
+    """``λ = gram⁻¹ r`` for the batched symmetric ``(…, s, s)`` Gram matrices of candidate active sets, and
+    whether the rows are linearly independent (``|det| > 1e-12 · Π diag``). s = 1 and 2 in closed form (the
+    batched LAPACK calls cost more than the arithmetic at this size); s = 3 through ``solve_ex``."""
+    s = gram.shape[-1]
+    diag = gram.diagonal(dim1=-2, dim2=-1)
+    if s == 1:
+        g = gram[..., 0, 0]
+        ok = g.abs() > 1e-12 * g
+        return torch.where(ok, r[..., 0] / torch.where(ok, g, 1.0), 0.0).unsqueeze(-1), ok
+    if s == 2:
+        a, b, d = gram[..., 0, 0], gram[..., 0, 1], gram[..., 1, 1]
+        det = a * d - b * b
+        ok = det.abs() > 1e-12 * diag.prod(-1)
+        inv = torch.where(ok, 1.0 / torch.where(ok, det, 1.0), 0.0)
+        r0, r1 = r[..., 0], r[..., 1]
+        return torch.stack([(d * r0 - b * r1) * inv, (a * r1 - b * r0) * inv], -1), ok
+    lam, info = torch.linalg.solve_ex(gram, r.unsqueeze(-1))
+    ok = (torch.linalg.det(gram).abs() > 1e-12 * diag.prod(-1)) & (info == 0)
+    return lam.squeeze(-1), ok
+
+
 class EnumSolver(_Solver):
     """Batched active-set enumeration (see the module docstring); name ``"enum"``; any SPD ``R``, p ≤ 3."""
 
@@ -73,26 +105,38 @@ class EnumSolver(_Solver):
         W = G @ Rinv  # rows G_i R⁻¹
         r = (G @ u0.unsqueeze(-1)).squeeze(-1) - h  # (B, M): G u0 − h (> 0 where u0 violates row i)
         scale = 1 + h.abs() + (G.abs() * u0.abs().unsqueeze(1)).sum(-1)
+        # S = ∅: u0 itself, the solution wherever it is feasible (every other candidate costs ≥ 0); the
+        # candidates are enumerated only for the states where it is not
+        ok0 = (r <= self.feas_tol * scale).all(-1)
+        best_cost = torch.where(ok0, 0.0, torch.inf).to(R.dtype)
+        best_u = u0.clone()
+        best_lam = torch.zeros(B, M, dtype=R.dtype, device=R.device)
+        rows = (~ok0).nonzero().squeeze(-1)
+        if rows.numel():
+            c_cost, c_u, c_lam = self._enumerate(G[rows], W[rows], r[rows], h[rows], u0[rows], R, M)
+            best_cost[rows], best_u[rows], best_lam[rows] = c_cost, c_u, c_lam
+        solved = torch.isfinite(best_cost)
+        u = best_u.clamp(batch.lo, batch.hi)
+        code = torch.where(solved, 0, 1).to(torch.int8)  # no feasible candidate: INFEASIBLE
+        return u, best_lam[:, :k], code
+
+    def _enumerate(self, G, W, r, h, u0, R, M) -> tuple[Tensor, Tensor, Tensor]:
+        """Over the non-empty candidate sets: the least feasible cost (inf if none), its u and its λ ≥ 0."""
+        B = G.shape[0]
+        Gt, Gt_abs = G.transpose(-1, -2).contiguous(), G.abs().transpose(-1, -2).contiguous()  # (B, p, M)
         best_cost = torch.full((B,), torch.inf, dtype=R.dtype, device=R.device)
         best_u = u0.clone()
         best_lam = torch.zeros(B, M, dtype=R.dtype, device=R.device)
-        # S = ∅: u0 itself
-        ok0 = (r <= self.feas_tol * scale).all(-1)
-        best_cost = torch.where(ok0, torch.zeros_like(best_cost), best_cost)
         for idx in self.subsets(M):
-            n, s = idx.shape
             GS = G[:, idx]  # (B, n, s, p)
             WS = W[:, idx]
             gram = WS @ GS.transpose(-1, -2)  # (B, n, s, s) = G_S R⁻¹ G_Sᵀ
             rS = r[:, idx]  # (B, n, s)
-            lam, info = torch.linalg.solve_ex(gram, rS.unsqueeze(-1))
-            lam = lam.squeeze(-1)
-            diag = gram.diagonal(dim1=-2, dim2=-1)
-            det_ok = torch.linalg.det(gram).abs() > 1e-12 * diag.prod(-1)  # linearly independent rows
+            lam, independent = _gram_solve(gram, rS)  # independent: linearly independent rows
             u = u0.unsqueeze(1) - (WS.transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)  # (B, n, p)
-            viol = (G.unsqueeze(1) @ u.unsqueeze(-1)).squeeze(-1) - h.unsqueeze(1)  # (B, n, M)
-            sc = 1 + h.abs().unsqueeze(1) + (G.abs().unsqueeze(1) * u.abs().unsqueeze(2)).sum(-1)
-            feas = (viol <= self.feas_tol * sc).all(-1) & det_ok & (info == 0)
+            viol = _rows_times(Gt, u) - h.unsqueeze(1)  # (B, n, M)
+            sc = 1 + h.abs().unsqueeze(1) + _rows_times(Gt_abs, u.abs())
+            feas = (viol <= self.feas_tol * sc).all(-1) & independent
             d = u - u0.unsqueeze(1)
             cost = 0.5 * ((d @ R) * d).sum(-1)
             cost = torch.where(feas, cost, torch.inf)
@@ -105,7 +149,4 @@ class EnumSolver(_Solver):
                 lam_full = torch.zeros(B, M, dtype=R.dtype, device=R.device)
                 lam_full.scatter_(1, idx[j], lam[rows, j].clamp_min(0))
                 best_lam = torch.where(better.unsqueeze(-1), lam_full, best_lam)
-        solved = torch.isfinite(best_cost)
-        u = best_u.clamp(batch.lo, batch.hi)
-        code = torch.where(solved, 0, 1).to(torch.int8)  # no feasible candidate: INFEASIBLE
-        return u, best_lam[:, :k], code
+        return best_cost, best_u, best_lam
