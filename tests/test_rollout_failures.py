@@ -3,8 +3,8 @@ the nominal controller's own fallbacks (CLF-QP infeasible in U, L_gV = 0) are co
 
 from __future__ import annotations
 
-import pytest
 import numpy as np
+import pytest
 import torch
 
 from ddscbf_gp import Box, make_system
