@@ -134,6 +134,7 @@ def _default_sigint() -> None:
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
+@pytest.mark.slow  # three CLI sweeps, each starting its own Dask cluster (in `make test`, not `make test-fast`)
 def test_interrupt_and_killed_worker_then_resume_recomputes_only_missing(tmp_path):
     sweep = write_sweep(
         tmp_path, noise=(1.0, 2.0, 3.0), replicates=2, extra={"trajectories": 150, "horizon": 1.5}

@@ -202,6 +202,19 @@ def convergence(
     return (rel <= ftol and pgnorm <= gtol) or pgnorm <= gtol / 100.0
 
 
+def _loss_noise(fun: ExactMLL, th: np.ndarray, loss: float, g: np.ndarray) -> float:
+    """The rounding noise of ``fun`` at ``th``: the largest deviation from the linear model ``loss + g·ε`` over
+    two steps ε of relative size 1e-9 (far below any change the gradient predicts there)."""
+    noise = 0.0
+    for sign in (1.0, -1.0):
+        eps = sign * 1e-9 * (1.0 + np.abs(th))
+        val, _ = fun(th + eps, grad=False)
+        if not math.isfinite(val):
+            return math.inf
+        noise = max(noise, abs(val - loss - float(g @ eps)))
+    return noise
+
+
 def lbfgs(fun: ExactMLL, th0: np.ndarray, *, maxiter: int, ftol: float = FTOL, gtol: float = GTOL) -> dict:
     """Minimise ``fun`` from ``th0`` by scipy's L-BFGS-B (box bounds), stopping by :func:`convergence`.
 
@@ -261,8 +274,11 @@ def lbfgs(fun: ExactMLL, th0: np.ndarray, *, maxiter: int, ftol: float = FTOL, g
     # the loss before the last iteration: with a single iteration (a warm start next to the optimum) that is
     # the loss at th0, so such a run can still be judged converged
     prev = trace[-2] if len(trace) >= 2 else (cache.get("start", math.inf) if len(trace) == 1 else math.inf)
-    # the line search finding no decrease with a small gradient is a stationary point to rounding
-    stalled = pg <= gtol and "ABNORMAL" in str(res.message)
+    # the line search finding no decrease with a small gradient is a stationary point to rounding; so is one
+    # where the last step's decrease is within the objective's own rounding noise at th (ill-conditioned K̃)
+    stalled = "ABNORMAL" in str(res.message) and (
+        pg <= gtol or (math.isfinite(prev) and prev - loss <= 10.0 * _loss_noise(fun, th, loss, g))
+    )
     conv = convergence(prev, loss, pg, ftol=ftol, gtol=gtol) or stalled
     return {
         "theta": th,
