@@ -153,6 +153,9 @@ class Sizes:
     budget_hessian_states: int = 1_000
     budget_hessian_points: int = 200
     budget_hessian_repeats: int = 20
+    budget_rollout_trajectories: int = (
+        1_000  # obstacles CBF rollouts of the live-row, enum and malloc entries
+    )
 
     @classmethod
     def full(cls) -> Sizes:
@@ -207,6 +210,7 @@ class Sizes:
             budget_hessian_states=100,
             budget_hessian_points=40,
             budget_hessian_repeats=5,
+            budget_rollout_trajectories=20,
         )
 
 

@@ -14,6 +14,16 @@
    ``B = Sizes.budget_hessian_states`` states of a GP with ``N = Sizes.budget_hessian_points`` points in 4-D, and
    their largest difference relative to the largest entry.
 
+4. ``live_rows`` — the obstacles CBF rollout (``Sizes.budget_rollout_trajectories`` states, the experiment's
+   horizon) calling the policy on all K rows every step (before) and on the live and recorded rows only
+   (after, ``rollout(active_only=True)``), and whether every output is identical.
+5. ``enum_qp`` — the enum QP on the constraints of that rollout's states: the earlier enumeration (every
+   state, LAPACK 1×1/2×2 solves, a broadcast product summed over the inputs; kept here as the reference) and
+   the current one, with the largest difference of their inputs.
+6. ``dask_malloc`` — the same rollout in a fresh process with ``MALLOC_TRIM_THRESHOLD_=65536`` (what Dask's
+   nanny gives a worker unless :func:`ddscbf_gp.sweeps.dask_client` removes it) and without: wall seconds and
+   minor page faults of each.
+
 Machines are shared: every entry records wall and CPU seconds and the load average around it.
 """
 
@@ -143,6 +153,135 @@ def bench_psi_hessian(timed, states: int, points: int, repeats: int) -> dict:
     }
 
 
+def _obstacles_rollout_setup(K: int):
+    from ddscbf_gp.experiments import load_experiment, nominal_controller
+    from ddscbf_gp.experiments.barriers import multi_initial_states
+    from ddscbf_gp.filters import make_multi_filter
+    from ddscbf_gp.systems import load_system
+
+    exp = load_experiment("obstacles").with_overrides(trajectories=K, methods=["cbf"])
+    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    nominal = nominal_controller(exp, system)
+    filt = make_multi_filter("cbf", system, nominal, exp.filter)
+    return exp, system, filt, multi_initial_states(exp, system)
+
+
+def _rollout_once(K: int, active_only: bool = True):
+    from ddscbf_gp.montecarlo import rollout
+
+    exp, system, filt, x0 = _obstacles_rollout_setup(K)
+    return rollout(
+        system,
+        filt,
+        x0,
+        dt=exp.dt,
+        horizon=exp.horizon,
+        seed=exp.seed + 1000,
+        record=10,
+        active_only=active_only,
+    )
+
+
+def bench_live_rows(K: int) -> dict:
+    """The obstacles CBF rollout with the policy on every row (before) and on the live rows only (after)."""
+    import numpy as np
+
+    out: dict = {"trajectories": K}
+    res = {}
+    for mode, flag in (("before", False), ("after", True)):
+        load0, t, c = _load(), time.perf_counter(), time.process_time()
+        res[mode] = _rollout_once(K, active_only=flag)
+        out[mode] = {
+            "wall_seconds": time.perf_counter() - t,
+            "cpu_seconds": time.process_time() - c,
+            "loadavg": [load0, _load()],
+        }
+    a, b = res["before"], res["after"]
+    out["identical"] = all(
+        np.array_equal(getattr(a, k), getattr(b, k))
+        for k in ("safe", "exit_time", "min_h", "fallbacks", "final_state", "paths", "u_paths")
+    )
+    out["safe_rate"] = float(b.safe.mean())
+    out["speedup_cpu"] = out["before"]["cpu_seconds"] / max(out["after"]["cpu_seconds"], 1e-9)
+    return out
+
+
+def _enum_before(solver, batch):
+    """The enumeration as it was before (reference for :func:`bench_enum_qp`): every state, ``solve_ex`` and
+    ``det`` on the 1×1/2×2 Gram systems, the rows' products as a broadcast ``(B, n, M, p)`` sum."""
+    B, k, p = batch.B, batch.k, batch.p
+    M = k + 2 * p
+    R, u0 = batch.R, batch.u_nom
+    eye = torch.eye(p, dtype=R.dtype)
+    G = torch.cat([-batch.c, eye.expand(B, p, p), -eye.expand(B, p, p)], 1)
+    h = torch.cat([batch.a, batch.hi.expand(B, p), -batch.lo.expand(B, p)], 1)
+    W = G @ torch.linalg.inv(R)
+    r = (G @ u0.unsqueeze(-1)).squeeze(-1) - h
+    scale = 1 + h.abs() + (G.abs() * u0.abs().unsqueeze(1)).sum(-1)
+    ok0 = (r <= solver.feas_tol * scale).all(-1)
+    best_cost = torch.where(ok0, 0.0, torch.inf).to(R.dtype)
+    best_u = u0.clone()
+    for idx in solver.subsets(M):
+        GS, WS = G[:, idx], W[:, idx]
+        gram = WS @ GS.transpose(-1, -2)
+        lam, info = torch.linalg.solve_ex(gram, r[:, idx].unsqueeze(-1))
+        lam = lam.squeeze(-1)
+        det_ok = torch.linalg.det(gram).abs() > 1e-12 * gram.diagonal(dim1=-2, dim2=-1).prod(-1)
+        u = u0.unsqueeze(1) - (WS.transpose(-1, -2) @ lam.unsqueeze(-1)).squeeze(-1)
+        viol = (G.unsqueeze(1) @ u.unsqueeze(-1)).squeeze(-1) - h.unsqueeze(1)
+        sc = 1 + h.abs().unsqueeze(1) + (G.abs().unsqueeze(1) * u.abs().unsqueeze(2)).sum(-1)
+        feas = (viol <= solver.feas_tol * sc).all(-1) & det_ok & (info == 0)
+        d = u - u0.unsqueeze(1)
+        cost = torch.where(feas, 0.5 * ((d @ R) * d).sum(-1), torch.inf)
+        cmin, j = cost.min(1)
+        better = cmin < best_cost
+        best_cost = torch.where(better, cmin, best_cost)
+        best_u = torch.where(better.unsqueeze(-1), u[torch.arange(B), j], best_u)
+    return best_u.clamp(batch.lo, batch.hi)
+
+
+def bench_enum_qp(timed, K: int, repeats: int) -> dict:
+    """The enum QP on the obstacles constraints at K states of C: the earlier and the current enumeration."""
+    exp, system, filt, x0 = _obstacles_rollout_setup(K)
+    u_nom = system.dynamics.inputs.clip(filt.nominal(x0))
+    a, c = filt.constraints(x0)
+    solver = filt.solver
+    batch = solver.spec.batch(u_nom, a, c)
+    before, ub = timed(lambda: _enum_before(solver, batch), repeats=repeats, warmup=1)
+    after, ua = timed(lambda: solver._solve(batch)[0], repeats=repeats, warmup=1)
+    return {
+        "states": K,
+        "before_seconds": before,
+        "after_seconds": after,
+        "speedup": before["median"] / max(after["median"], 1e-12),
+        "max_abs_u_difference": float((ua - ub).abs().max()),
+    }
+
+
+def bench_dask_malloc(K: int) -> dict:
+    """The obstacles CBF rollout in a fresh process with and without the Dask nanny's malloc setting."""
+    out: dict = {"trajectories": K}
+    code = (
+        "import json, resource, time, torch; torch.set_num_threads(1)\n"
+        "from reports.bench_budget import _rollout_once\n"
+        f"t = time.perf_counter(); _rollout_once({K}); w = time.perf_counter() - t\n"
+        "print(json.dumps({'wall_seconds': w, 'minor_faults': resource.getrusage(resource.RUSAGE_SELF).ru_minflt}))"
+    )
+    for mode, extra in (("trim_65536", {"MALLOC_TRIM_THRESHOLD_": "65536"}), ("glibc_default", {})):
+        env = {k: v for k, v in os.environ.items() if k != "MALLOC_TRIM_THRESHOLD_"}
+        load0 = _load()
+        proc = subprocess.run(
+            [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, env={**env, **extra}
+        )
+        if proc.returncode != 0:
+            out[mode] = {"error": proc.stderr[-1000:]}
+            continue
+        out[mode] = {**json.loads(proc.stdout.strip().splitlines()[-1]), "loadavg": [load0, _load()]}
+    if "wall_seconds" in out.get("trim_65536", {}) and "wall_seconds" in out.get("glibc_default", {}):
+        out["speedup"] = out["trim_65536"]["wall_seconds"] / max(out["glibc_default"]["wall_seconds"], 1e-9)
+    return out
+
+
 def bench_budget(sz, timed) -> dict:
     """The ``budget`` stage of :mod:`reports.bench` (see the module docstring)."""
     return {
@@ -151,6 +290,9 @@ def bench_budget(sz, timed) -> dict:
         "psi_hessian": bench_psi_hessian(
             timed, sz.budget_hessian_states, sz.budget_hessian_points, sz.budget_hessian_repeats
         ),
+        "live_rows": bench_live_rows(sz.budget_rollout_trajectories),
+        "enum_qp": bench_enum_qp(timed, sz.budget_rollout_trajectories, sz.budget_hessian_repeats),
+        "dask_malloc": bench_dask_malloc(sz.budget_rollout_trajectories),
     }
 
 
@@ -183,9 +325,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{v['shared']['cpu_seconds']:.1f} s shared (identical payloads: {v['identical']})"
     )
     h = b["psi_hessian"]
-    print(
-        f"ψ̂ Hessian B={h['states']}: ×{h['speedup']:.1f} (max rel diff {h['max_rel_difference']:.1e}); wrote {args.out}"
-    )
+    print(f"ψ̂ Hessian B={h['states']}: ×{h['speedup']:.1f} (max rel diff {h['max_rel_difference']:.1e})")
+    lr, eq, dm = b["live_rows"], b["enum_qp"], b["dask_malloc"]
+    print(f"live rows K={lr['trajectories']}: CPU ×{lr['speedup_cpu']:.2f} (identical: {lr['identical']})")
+    if "speedup" in eq:
+        print(f"enum QP B={eq['states']}: ×{eq['speedup']:.1f} (max |Δu| {eq['max_abs_u_difference']:.1e})")
+    print(f"Dask malloc setting: ×{dm.get('speedup', float('nan')):.2f} slower with it; wrote {args.out}")
     return 0
 
 
