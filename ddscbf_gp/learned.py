@@ -468,6 +468,7 @@ def learn(
     restarts: int = 3,
     optimizer: str = "lbfgs",
     cells_per_dim: int | None = 24,
+    max_cells: int | None = 600,
     noise_structure=None,
     noise_model: str = "plugin",
     basis: str | None = None,
@@ -481,7 +482,8 @@ def learn(
     Args:
         source: a :class:`System` (Algorithm 1 collects ``points`` × ``draws`` transitions through its sampler),
             a :class:`~ddscbf_gp.data.Dataset` or the path of a dataset ``.npz`` (Δ estimates, ``target="delta"``),
-            or a :class:`~ddscbf_gp.logs.TransitionLog` of trajectories (cells of ``cells_per_dim`` per axis).
+            or a :class:`~ddscbf_gp.logs.TransitionLog` of trajectories (cells of ``cells_per_dim`` per axis, coarser
+            where more than ``max_cells`` would be occupied: :data:`~ddscbf_gp.learners.sigma.MAX_CELLS`).
         target: ``delta`` (a GP on Δ of the system's barrier h) or ``sigma`` (one GP per entry of Σ = b bᵀ, with
             margins for every barrier of ``system.barriers`` and ψ̂ of each degree-2 barrier — one union bound
             over the entries covers them all).
@@ -551,6 +553,7 @@ def learn(
             fit_cfg=cells_cfg,
             basis=basis,
             cells_per_dim=cells_per_dim,
+            max_cells=max_cells,
             structure=noise_structure,
             margin=margin,
             delta=delta,
@@ -723,6 +726,7 @@ def _learn_cells(
     cells_per_dim,
     structure,
     margin: str,
+    max_cells=600,
     delta: float,
     beta: float | None,
     epsilon: float,
@@ -760,7 +764,9 @@ def _learn_cells(
             )
         from .learners.sigma import drift_cells
 
-        drift_model = drift.fit(drift_cells(source, system, cells_per_dim=cells_per_dim), system)
+        drift_model = drift.fit(
+            drift_cells(source, system, cells_per_dim=cells_per_dim, max_cells=max_cells), system
+        )
         delta = drift.share(system)
     if isinstance(source, TransitionLog):
         data = {
@@ -771,10 +777,19 @@ def _learn_cells(
         }
         if target == "sigma":
             cells = sigma_cells(
-                source, system, cells_per_dim=cells_per_dim, structure=structure, drift=drift_model
+                source,
+                system,
+                cells_per_dim=cells_per_dim,
+                structure=structure,
+                drift=drift_model,
+                max_cells=max_cells,
             )
         else:
-            cells = delta_cells(source, system, cells_per_dim=cells_per_dim, drift=drift_model)
+            cells = delta_cells(
+                source, system, cells_per_dim=cells_per_dim, drift=drift_model, max_cells=max_cells
+            )
+        data["cells_per_dim"] = cells.cells_per_dim  # coarser than asked above learners.sigma.MAX_CELLS
+        data["cells_per_dim_requested"] = cells_per_dim
     else:
         data = {"source": "algorithm1", "collect": collect_cfg.to_dict()}
         cells = sigma_cells_replicates(system, collect_cfg, structure=structure)

@@ -153,9 +153,13 @@ class Sizes:
     budget_hessian_states: int = 1_000
     budget_hessian_points: int = 200
     budget_hessian_repeats: int = 20
-    budget_rollout_trajectories: int = (
-        1_000  # obstacles CBF rollouts of the live-row, enum and malloc entries
-    )
+    # obstacles CBF rollouts of the live-row, enum and malloc entries
+    budget_rollout_trajectories: int = 1_000
+    budget_rollout_horizon: float | None = None  # None: the experiment's
+    # a user's run from logs (benchmark4d and a 3-state system); max_cells None: the experiments' default
+    budget_logs_transitions: int = 100_000
+    budget_logs_trajectories: int = 1_000
+    budget_logs_max_cells: int | None = None
 
     @classmethod
     def full(cls) -> Sizes:
@@ -211,6 +215,10 @@ class Sizes:
             budget_hessian_points=40,
             budget_hessian_repeats=5,
             budget_rollout_trajectories=20,
+            budget_rollout_horizon=1.0,
+            budget_logs_transitions=3_000,
+            budget_logs_trajectories=20,
+            budget_logs_max_cells=100,
         )
 
 
@@ -980,6 +988,22 @@ def targets(result: dict, sz: Sizes) -> dict:
             "<=",
             600.0,
         )
+    for name, u in result.get("budget", {}).get("user_logs", {}).items():
+        if isinstance(u, dict) and sz.name == "full":  # the issue's user run from 10⁵ logged transitions
+            rows[f"budget.user_logs.{name}.run"] = (
+                "budget",
+                f"{name}: run from logs (s)",
+                u["run_seconds"],
+                "<=",
+                180.0,
+            )
+            rows[f"budget.user_logs.{name}.fit"] = (
+                "budget",
+                f"{name}: collection + Σ fit from logs (s)",
+                u["collect_fit_seconds"],
+                "<=",
+                30.0,
+            )
     out = {}
     for key, (stage, figure, value, op, thr) in rows.items():
         met = value <= thr if op == "<=" else value >= thr

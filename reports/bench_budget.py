@@ -24,6 +24,13 @@
    nanny gives a worker unless :func:`ddscbf_gp.sweeps.dask_client` removes it) and without: wall seconds and
    minor page faults of each.
 
+7. ``user_logs`` — a user's run from logs: ``run_experiment`` of the built-in ``benchmark4d`` and of a 3-state
+   system written as a user would (:func:`three_state`: Σ not a polynomial) learned from
+   ``Sizes.budget_logs_transitions`` logged rollout transitions (``[gp] target = "sigma"``, K =
+   ``Sizes.budget_logs_trajectories``): the fit and the whole run's wall seconds, the cells the fit used, and the
+   calibration of the uniform margin on 20 000 points of C (max of |Δ − Δ̂| − m, the ratio |Δ − Δ̂|/m and the
+   1- and 2-SD coverage; the true Σ read at these evaluation points only).
+
 Machines are shared: every entry records wall and CPU seconds and the load average around it.
 """
 
@@ -153,23 +160,25 @@ def bench_psi_hessian(timed, states: int, points: int, repeats: int) -> dict:
     }
 
 
-def _obstacles_rollout_setup(K: int):
+def _obstacles_rollout_setup(K: int, horizon: float | None = None):
     from ddscbf_gp.experiments import load_experiment, nominal_controller
     from ddscbf_gp.experiments.barriers import multi_initial_states
     from ddscbf_gp.filters import make_multi_filter
     from ddscbf_gp.systems import load_system
 
-    exp = load_experiment("obstacles").with_overrides(trajectories=K, methods=["cbf"])
+    exp = load_experiment("obstacles").with_overrides(
+        trajectories=K, methods=["cbf"], **({} if horizon is None else {"horizon": horizon})
+    )
     system = load_system(exp.system, noise_scale=exp.noise_scale)
     nominal = nominal_controller(exp, system)
     filt = make_multi_filter("cbf", system, nominal, exp.filter)
     return exp, system, filt, multi_initial_states(exp, system)
 
 
-def _rollout_once(K: int, active_only: bool = True):
+def _rollout_once(K: int, active_only: bool = True, horizon: float | None = None):
     from ddscbf_gp.montecarlo import rollout
 
-    exp, system, filt, x0 = _obstacles_rollout_setup(K)
+    exp, system, filt, x0 = _obstacles_rollout_setup(K, horizon)
     return rollout(
         system,
         filt,
@@ -182,15 +191,15 @@ def _rollout_once(K: int, active_only: bool = True):
     )
 
 
-def bench_live_rows(K: int) -> dict:
+def bench_live_rows(K: int, horizon: float | None = None) -> dict:
     """The obstacles CBF rollout with the policy on every row (before) and on the live rows only (after)."""
     import numpy as np
 
-    out: dict = {"trajectories": K}
+    out: dict = {"trajectories": K, "horizon": horizon}
     res = {}
     for mode, flag in (("before", False), ("after", True)):
         load0, t, c = _load(), time.perf_counter(), time.process_time()
-        res[mode] = _rollout_once(K, active_only=flag)
+        res[mode] = _rollout_once(K, active_only=flag, horizon=horizon)
         out[mode] = {
             "wall_seconds": time.perf_counter() - t,
             "cpu_seconds": time.process_time() - c,
@@ -258,13 +267,13 @@ def bench_enum_qp(timed, K: int, repeats: int) -> dict:
     }
 
 
-def bench_dask_malloc(K: int) -> dict:
+def bench_dask_malloc(K: int, horizon: float | None = None) -> dict:
     """The obstacles CBF rollout in a fresh process with and without the Dask nanny's malloc setting."""
-    out: dict = {"trajectories": K}
+    out: dict = {"trajectories": K, "horizon": horizon}
     code = (
         "import json, resource, time, torch; torch.set_num_threads(1)\n"
         "from reports.bench_budget import _rollout_once\n"
-        f"t = time.perf_counter(); _rollout_once({K}); w = time.perf_counter() - t\n"
+        f"t = time.perf_counter(); _rollout_once({K}, horizon={horizon!r}); w = time.perf_counter() - t\n"
         "print(json.dumps({'wall_seconds': w, 'minor_faults': resource.getrusage(resource.RUSAGE_SELF).ru_minflt}))"
     )
     for mode, extra in (("trim_65536", {"MALLOC_TRIM_THRESHOLD_": "65536"}), ("glibc_default", {})):
@@ -282,6 +291,108 @@ def bench_dask_malloc(K: int) -> dict:
     return out
 
 
+def three_state(noise_scale: float = 1.0):
+    """A 3-state system as a user would write it: a weakly expanding rotation in (x₀, x₁) coupled to a damped x₂,
+    inputs on x₁ and x₂, state-dependent noise that is not a polynomial in x (``1 + ½ sin 2x₀`` and
+    ``½ + x₁²``), the unit ball as the barrier."""
+    from ddscbf_gp import Box, make_system
+
+    s = 0.1 * noise_scale
+    A = torch.tensor([[0.1, 1.0, 0.0], [-1.0, 0.1, 0.3], [0.0, -0.3, -0.2]], dtype=torch.float64)
+    G = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
+
+    def b(x):
+        d = torch.stack(
+            [1.0 + 0.5 * torch.sin(2.0 * x[:, 0]), 0.5 + x[:, 1] ** 2, torch.full_like(x[:, 2], 0.3)], -1
+        )
+        return s * torch.diag_embed(d)
+
+    return make_system(
+        name="three-state",
+        f=lambda x: x @ A.T.to(x),
+        g=lambda x: G.to(x).expand(x.shape[0], 3, 2),
+        b=b,
+        h=lambda x: 1.0 - (x * x).sum(-1),
+        domain=Box.symmetric((1.05,) * 3),
+        inputs=Box.symmetric((5.0, 5.0)),
+        nominal=lambda x: torch.zeros(x.shape[0], 2, dtype=x.dtype),
+        description="3-state user system: rotation + damped coupling, non-polynomial Σ, ball barrier",
+    )
+
+
+def _user_logs_experiment(system: str, transitions: int, trajectories: int, max_cells: int | None):
+    from ddscbf_gp.experiments import load_experiment
+
+    episodes = max(100, transitions // 100)
+    return load_experiment("pendulum-x10-logs").with_overrides(
+        name=f"{system}-logs",
+        system=system,
+        noise_scale=1.0,
+        horizon=5.0,
+        trajectories=trajectories,
+        **{
+            "x0.h_min": 0.1,
+            "data.episodes": episodes,
+            "data.episode_horizon": 2.0,
+            "data.transitions": transitions,
+            "filter.alpha": 1.0,
+            **({} if max_cells is None else {"data.max_cells": max_cells}),
+        },
+    )
+
+
+def bench_user_logs(transitions: int, trajectories: int, max_cells: int | None = None) -> dict:
+    """``run_experiment`` from logs, Σ-mode, on benchmark4d and :func:`three_state` (see the module docstring)."""
+    from ddscbf_gp.experiments import run_experiment
+    from ddscbf_gp.margins import compute_margin
+
+    out: dict = {"transitions": transitions, "trajectories": trajectories}
+    for name in ("benchmark4d", "reports.bench_budget:three_state"):
+        exp = _user_logs_experiment(name, transitions, trajectories, max_cells)
+        load0, t = _load(), time.perf_counter()
+        run = run_experiment(exp)
+        wall = time.perf_counter() - t
+        s = run.summary()
+        fit = s.get("logged", {}).get("fit", {})
+        system, lr = run.system, run.gp
+        pts = system.barrier.dense_points(20_000, seed=1)
+        true = system.oracle.delta(pts, system.barrier)
+        pr = lr.predict(pts)
+        m = compute_margin(
+            "lederer",
+            lr,
+            grid=system.margin_grid(seed=0),
+            domain=system.dynamics.domain,
+            delta=exp.gp.delta,
+            beta=None,
+            epsilon=0.0,
+            seed=0,
+        ).pointwise(pts)
+        err = (pr.mean - true).abs()
+        out[system.name] = {
+            "run_seconds": wall,
+            "collect_fit_seconds": run.timings.get("collect+fit"),
+            "timings": dict(run.timings),
+            "loadavg": [load0, _load()],
+            "cells": fit.get("cells"),
+            "cells_per_dim": fit.get("cells_per_dim"),
+            "cells_per_dim_requested": fit.get("cells_per_dim_requested"),
+            "residual_kept": [
+                bool(r.get("kept")) for r in fit.get("basis_residual", []) if isinstance(r, dict)
+            ],
+            "safe_rates": {k: v["safe_rate"] for k, v in s["methods"].items()},
+            "calibration": {
+                "sup_delta": float(true.abs().max()),
+                "sup_error": float(err.max()),
+                "max_excess": float((err - m).max()),
+                "max_error_over_margin": float((err / m.clamp_min(1e-300)).max()),
+                "coverage_1sd": float((err <= pr.sd).double().mean()),
+                "coverage_2sd": float((err <= 2 * pr.sd).double().mean()),
+            },
+        }
+    return out
+
+
 def bench_budget(sz, timed) -> dict:
     """The ``budget`` stage of :mod:`reports.bench` (see the module docstring)."""
     return {
@@ -290,9 +401,12 @@ def bench_budget(sz, timed) -> dict:
         "psi_hessian": bench_psi_hessian(
             timed, sz.budget_hessian_states, sz.budget_hessian_points, sz.budget_hessian_repeats
         ),
-        "live_rows": bench_live_rows(sz.budget_rollout_trajectories),
+        "live_rows": bench_live_rows(sz.budget_rollout_trajectories, sz.budget_rollout_horizon),
         "enum_qp": bench_enum_qp(timed, sz.budget_rollout_trajectories, sz.budget_hessian_repeats),
-        "dask_malloc": bench_dask_malloc(sz.budget_rollout_trajectories),
+        "dask_malloc": bench_dask_malloc(sz.budget_rollout_trajectories, sz.budget_rollout_horizon),
+        "user_logs": bench_user_logs(
+            sz.budget_logs_transitions, sz.budget_logs_trajectories, sz.budget_logs_max_cells
+        ),
     }
 
 
@@ -330,7 +444,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"live rows K={lr['trajectories']}: CPU ×{lr['speedup_cpu']:.2f} (identical: {lr['identical']})")
     if "speedup" in eq:
         print(f"enum QP B={eq['states']}: ×{eq['speedup']:.1f} (max |Δu| {eq['max_abs_u_difference']:.1e})")
-    print(f"Dask malloc setting: ×{dm.get('speedup', float('nan')):.2f} slower with it; wrote {args.out}")
+    print(f"Dask malloc setting: ×{dm.get('speedup', float('nan')):.2f} slower with it")
+    for name, u in b["user_logs"].items():
+        if isinstance(u, dict):
+            c = u["calibration"]
+            print(
+                f"{name} from {b['user_logs']['transitions']} logged transitions: collect+fit {u['collect_fit_seconds']:.1f} s, "
+                f"run {u['run_seconds']:.1f} s, {u['cells']} cells ({u['cells_per_dim']}/axis), "
+                f"max excess {c['max_excess']:.1e}"
+            )
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -85,3 +85,32 @@ def test_refine_makes_the_sigma_fit_on_logs_more_efficient():
             )
             rel[refine] = float((lr.predict(grid).sd / true.abs())[big].median())
         assert rel[True] < 0.95 * rel[False], (seed, rel)
+
+
+def test_max_cells_coarsens_the_grid_only_where_the_cells_would_exceed_it():
+    """The exact GP costs O(C³), and a grid of 24 per axis in 4-D leaves ~10⁴ cells occupied: above ``max_cells``
+    the grid is coarsened to the finest resolution that fits (recorded), below it the cells are exactly the
+    uncapped ones. Fails if the cap is ignored, if it coarsens a grid that fits (the pinned 2-D logs would
+    change), or if it overshoots to a coarser grid than needed."""
+    import pytest
+
+    from ddscbf_gp.errors import ConfigError
+
+    g = torch.Generator().manual_seed(0)
+    box4 = Box.symmetric((1.0,) * 4)
+    x = torch.rand(20_000, 4, generator=g, dtype=torch.float64) * 2 - 1
+    t = torch.ones(20_000, 1, dtype=torch.float64)
+    capped = aggregate(x, t, domain=box4, cells_per_dim=24, entries=[(0, 0)], max_cells=600)
+    assert capped.x.shape[0] <= 600 and capped.cells_per_dim < 24
+    finer = aggregate(
+        x, t, domain=box4, cells_per_dim=capped.cells_per_dim + 1, entries=[(0, 0)], max_cells=None
+    )
+    assert finer.x.shape[0] > 600  # the finest resolution that fits, not a coarser one
+    assert capped.meta["cells_per_dim_requested"] == 24
+    assert aggregate(x, t, domain=box4, cells_per_dim=24, entries=[(0, 0)], max_cells=None).x.shape[0] > 600
+    x2, _, _ = _cells(M=5_000)
+    a = aggregate(x2, x2[:, :1], domain=BOX, cells_per_dim=24, entries=[(0, 0)])  # 576 ≤ the default cap
+    b = aggregate(x2, x2[:, :1], domain=BOX, cells_per_dim=24, entries=[(0, 0)], max_cells=None)
+    assert a.cells_per_dim == 24 and torch.equal(a.x, b.x) and torch.equal(a.mean, b.mean)
+    with pytest.raises(ConfigError, match="max_cells"):
+        aggregate(x, t, domain=box4, cells_per_dim=24, entries=[(0, 0)], max_cells=0)

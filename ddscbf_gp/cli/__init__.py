@@ -455,7 +455,12 @@ def fit(
     target: str = typer.Option(
         "delta", help="delta | sigma (Σ = b bᵀ, any barrier; needs a trajectory log or --source data)"
     ),
-    cells_per_dim: int = typer.Option(24, help="logs: aggregation cells per axis of X"),
+    cells_per_dim: int = typer.Option(24, help="logs: aggregation cells per axis of X (the finest)"),
+    max_cells: int = typer.Option(
+        600,
+        min=1,
+        help="logs: the most occupied cells; a finer grid is coarsened to fit (the exact GP is O(C³))",
+    ),
     noise_model: str = typer.Option("plugin", help="logs/Σ: plugin | empirical"),
     basis: str | None = typer.Option(
         None, help="explicit GP basis: none | linear | quadratic (default: quadratic on logs, none otherwise)"
@@ -489,6 +494,7 @@ def fit(
                 out=out,
                 json_path=json_path,
                 cells_per_dim=cells_per_dim,
+                max_cells=max_cells,
                 noise_model=noise_model,
                 basis=basis,
                 drift=drift,

@@ -116,6 +116,7 @@ def fit_log_command(
     basis=None,
     drift="known",
     drift_structure=None,
+    max_cells=600,
 ) -> None:
     from ..learned import learn
     from ..learners.sigma import DEFAULT_BASIS, data_reach
@@ -149,6 +150,7 @@ def fit_log_command(
         delta=delta,
         seed=seed,
         cells_per_dim=cells_per_dim,
+        max_cells=max_cells,
         noise_model=noise_model,
         basis=basis,
         drift=drift,
@@ -160,7 +162,7 @@ def fit_log_command(
     model, m = learned.delta_model(system)
     grid = system.margin_grid(seed=seed)
     reach = data_reach(
-        model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells_per_dim
+        model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells.cells_per_dim
     )
     ev = (
         evaluate(model, m, grid, system.oracle.delta(grid, system.barrier))

@@ -112,7 +112,9 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
                 "on Algorithm-1 data use gp.target = 'delta'"
             )
         data = collect_log(exp, system)
-        drift = fit_drift_model(exp, system, drift_cells(data, system, cells_per_dim=d.cells_per_dim))
+        drift = fit_drift_model(
+            exp, system, drift_cells(data, system, cells_per_dim=d.cells_per_dim, max_cells=d.max_cells)
+        )
         info["drift"] = drift
     if model is not None:
         sm = load_sigma_model(model)
@@ -127,7 +129,12 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         else:
             data = data if data is not None else collect_log(exp, system)
             cells = sigma_cells(
-                data, system, cells_per_dim=d.cells_per_dim, structure=g.noise_structure, drift=drift
+                data,
+                system,
+                cells_per_dim=d.cells_per_dim,
+                structure=g.noise_structure,
+                drift=drift,
+                max_cells=d.max_cells,
             )
         sm = fit_sigma_model(exp, system, cells)
         learner = sm.for_barrier(system.barrier)
@@ -135,7 +142,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         cells_x, cpd = cells.x, cells.cells_per_dim
     else:
         data = data if data is not None else collect_log(exp, system)
-        cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim, drift=drift)
+        cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim, drift=drift, max_cells=d.max_cells)
         learner = fit_delta_cells(
             cells,
             kernel=g.kernel,

@@ -53,7 +53,8 @@ class DataConfig:
     episode_horizon: float = 1.0  # rollouts: seconds per episode
     log: str | None = None  # source = "log": the log file (CSV or .npz), relative to the TOML
     transitions: int | None = None  # cap on the transitions used (unset: all)
-    cells_per_dim: int = 24  # logs: aggregation cells per axis of X
+    cells_per_dim: int = 24  # logs: aggregation cells per axis of X (the finest; coarser above max_cells)
+    max_cells: int | None = 600  # logs: the most occupied cells (learners/sigma.py MAX_CELLS; unset: no cap)
 
     def __post_init__(self):
         Estimator.parse(self.estimator)

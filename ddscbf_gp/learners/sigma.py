@@ -259,8 +259,38 @@ def _cell_index(x: Tensor, low: Tensor, width: Tensor, per_dim: int) -> Tensor:
     return (idx * mult).sum(-1)
 
 
-def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, entries: list) -> CellData:
-    """Bin ``x (M, n)`` with ``targets (M, E)`` into cells of X (or exact duplicates when ``cells_per_dim`` is None)."""
+#: The most occupied cells an aggregation keeps (before refinement, which at most doubles them): the exact GP per
+#: Σ entry costs O(C³) to fit and O(C²) per predicted state. A grid of ``cells_per_dim`` per axis has up to
+#: ``cells_per_dim^n`` cells — 576 in 2-D at the default 24, ~10⁴ occupied in 4-D from 10⁵ transitions — so above
+#: this cap the grid is coarsened to the finest resolution ≤ ``cells_per_dim`` that fits (the bias of coarser
+#: cells is what the centroid correction removes; ``meta["cells_per_dim_requested"]`` records the request).
+MAX_CELLS = 600
+
+
+def _coarsened(
+    x: Tensor, low: Tensor, width: Tensor, per_dim: int, max_cells: int | None
+) -> tuple[int, Tensor]:
+    """The finest resolution ≤ ``per_dim`` whose occupied cells number ≤ ``max_cells``, and its cell keys."""
+    while True:
+        key = _cell_index(x, low, width, per_dim)
+        if max_cells is None or per_dim == 1 or int(torch.unique(key).numel()) <= max_cells:
+            return per_dim, key
+        per_dim -= 1
+
+
+def aggregate(
+    x: Tensor,
+    targets: Tensor,
+    *,
+    domain,
+    cells_per_dim: int | None,
+    entries: list,
+    max_cells: int | None = MAX_CELLS,
+) -> CellData:
+    """Bin ``x (M, n)`` with ``targets (M, E)`` into cells of X (or exact duplicates when ``cells_per_dim`` is None).
+
+    ``max_cells``: coarsen the grid below ``cells_per_dim`` per axis until at most this many cells are occupied
+    (:data:`MAX_CELLS`; None: never)."""
     if x.ndim != 2 or targets.ndim != 2 or targets.shape[0] != x.shape[0]:
         raise ShapeError(
             f"aggregate: got x {tuple(x.shape)} and targets {tuple(targets.shape)}, expected (M, n) and (M, E)"
@@ -277,13 +307,17 @@ def aggregate(x: Tensor, targets: Tensor, *, domain, cells_per_dim: int | None, 
             raise ConfigError(
                 f"cells_per_dim: got {cells_per_dim!r}, need an integer >= 1 (or None for exact replicates)"
             )
+        if max_cells is not None and (not isinstance(max_cells, int) or max_cells < 1):
+            raise ConfigError(f"max_cells: got {max_cells!r}, need an integer >= 1 (or None for no cap)")
         low, high = domain.tensors(dtype=x.dtype)
-        key = _cell_index(x, low, high - low, cells_per_dim)
+        requested = cells_per_dim
+        cells_per_dim, key = _coarsened(x, low, high - low, cells_per_dim, max_cells)
         _, inv = torch.unique(key, return_inverse=True)
     out = _aggregate_by(x, targets, inv, entries=entries, cells_per_dim=cells_per_dim)
     if cells_per_dim is None:
         return out
-    return CellData(**{**out.__dict__, "box": (low, high)})
+    meta = {**out.meta, "cells_per_dim_requested": requested, "max_cells": max_cells}
+    return CellData(**{**out.__dict__, "box": (low, high), "meta": meta})
 
 
 def _refined_cells(z: Tensor, lev: Tensor, per_dim: int) -> tuple[Tensor, int]:
@@ -342,7 +376,9 @@ def _innovations(tr, system, drift) -> Tensor:
     return e
 
 
-def drift_cells(log, system, *, cells_per_dim: int | None = 24) -> CellData:
+def drift_cells(
+    log, system, *, cells_per_dim: int | None = 24, max_cells: int | None = MAX_CELLS
+) -> CellData:
     """Drift targets ``e/dt`` (means ``d(x) = f_true − f``) of the transitions of ``log`` starting in C ∩ X,
     aggregated into cells: one entry per state coordinate."""
     tr = log.transitions(system)
@@ -353,10 +389,19 @@ def drift_cells(log, system, *, cells_per_dim: int | None = 24) -> CellData:
         domain=system.dynamics.domain,
         cells_per_dim=cells_per_dim,
         entries=[(i, i) for i in range(system.n)],
+        max_cells=max_cells,
     )
 
 
-def sigma_cells(log, system, *, cells_per_dim: int | None = 24, structure=None, drift=None) -> CellData:
+def sigma_cells(
+    log,
+    system,
+    *,
+    cells_per_dim: int | None = 24,
+    structure=None,
+    drift=None,
+    max_cells: int | None = MAX_CELLS,
+) -> CellData:
     """Σ targets ``e eᵀ/dt`` of the transitions of ``log`` that start in C ∩ X, aggregated into cells
     (``drift``: a learned drift error subtracted from e first)."""
     tr = log.transitions(system)
@@ -368,11 +413,14 @@ def sigma_cells(log, system, *, cells_per_dim: int | None = 24, structure=None, 
         domain=system.dynamics.domain,
         cells_per_dim=cells_per_dim,
         entries=ent,
+        max_cells=max_cells,
     )
     return cd
 
 
-def delta_cells(log, system, *, cells_per_dim: int | None = 24, drift=None) -> CellData:
+def delta_cells(
+    log, system, *, cells_per_dim: int | None = 24, drift=None, max_cells: int | None = MAX_CELLS
+) -> CellData:
     """Δ-mode targets ``q = ½ eᵀ∇²h(x) e/dt`` of the transitions of ``log`` starting in C ∩ X, aggregated
     (``drift``: a learned drift error subtracted from e first)."""
     tr = log.transitions(system)
@@ -388,6 +436,7 @@ def delta_cells(log, system, *, cells_per_dim: int | None = 24, drift=None) -> C
         domain=system.dynamics.domain,
         cells_per_dim=cells_per_dim,
         entries=[("q", "q")],
+        max_cells=max_cells,
     )
     return CellData(**{**cd.__dict__, "hess_semidefinite": semidef})
 
