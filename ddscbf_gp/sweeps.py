@@ -389,8 +389,8 @@ def dask_client(
 
         # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand memory back to the OS). Any
         # explicit malloc setting also switches off glibc's dynamic mmap threshold, so every temporary tensor
-        # above 128 kB is mmap-ed and page-faulted afresh: the Monte-Carlo loops ran 2-4x slower in workers
-        # than in a plain process (docs/decisions.md). The workers keep glibc's defaults.
+        # above 128 kB is mmap-ed and page-faulted afresh, and the Monte-Carlo loops run several times slower
+        # in workers than in a plain process (measured: docs/decisions.md). The workers keep glibc's defaults.
         with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
             owned = distributed.LocalCluster(
                 n_workers=workers or (os.cpu_count() or 1),

@@ -1,4 +1,4 @@
-"""Issue 12 (8): files from another package version or format give one message naming both versions, never a KeyError."""
+"""Files from another package version or format give one message naming both versions, never a KeyError."""
 
 from __future__ import annotations
 

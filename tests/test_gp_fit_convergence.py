@@ -1,4 +1,4 @@
-"""Issue 12 (3, 4): the exact GP fit reports convergence, warns when it did not converge or lost restarts,
+"""The exact GP fit reports convergence, warns when it did not converge or lost restarts,
 surfaces gpytorch NumericalWarnings, and the L-BFGS fit on the analytic MLL matches gpytorch's MLL."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 15, the rest: one Σ model for several barriers (and ψ), slack mode from TOML, recordings of multi-barrier runs."""
+"""Several barriers: one Σ model for several barriers (and ψ), slack mode from TOML, recordings of multi-barrier runs."""
 
 from __future__ import annotations
 

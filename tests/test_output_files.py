@@ -1,4 +1,4 @@
-"""Issue 12 (1, 2): unwritable output paths fail up front naming the option; written files respect the umask."""
+"""Unwritable output paths fail up front naming the option; written files respect the umask."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 12 (5, 6): non-finite rollout states are numerical failures (counted, warned, not "left C"), and
+"""Non-finite rollout states are numerical failures (counted, warned, not "left C"), and
 the nominal controller's own fallbacks (CLF-QP infeasible in U, L_gV = 0) are counted per run."""
 
 from __future__ import annotations

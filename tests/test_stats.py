@@ -1,4 +1,4 @@
-"""``ddscbf_gp.stats``: the Cramér–Rao floor on the relative SD of Δ̂ (the price-of-a-margin study, issue 14)."""
+"""``ddscbf_gp.stats``: the Cramér–Rao floor on the relative SD of Δ̂ (the price-of-a-margin study)."""
 
 from __future__ import annotations
 

@@ -261,9 +261,10 @@ def _cell_index(x: Tensor, low: Tensor, width: Tensor, per_dim: int) -> Tensor:
 
 #: The most occupied cells an aggregation keeps (before refinement, which at most doubles them): the exact GP per
 #: Σ entry costs O(C³) to fit and O(C²) per predicted state. A grid of ``cells_per_dim`` per axis has up to
-#: ``cells_per_dim^n`` cells — 576 in 2-D at the default 24, ~10⁴ occupied in 4-D from 10⁵ transitions — so above
-#: this cap the grid is coarsened to the finest resolution ≤ ``cells_per_dim`` that fits (the bias of coarser
-#: cells is what the centroid correction removes; ``meta["cells_per_dim_requested"]`` records the request).
+#: ``cells_per_dim^n`` cells — 576 in 2-D at the default 24, but 24⁴ in 4-D, where nearly every transition of a log
+#: opens its own cell — so above this cap the grid is coarsened to the finest resolution ≤ ``cells_per_dim``
+#: that fits (the bias of coarser cells is what the centroid correction removes;
+#: ``meta["cells_per_dim_requested"]`` records the request; the calibration per cap: ``docs/decisions.md``).
 MAX_CELLS = 600
 
 
