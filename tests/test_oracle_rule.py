@@ -57,6 +57,10 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
         "true_drift_error",
     ): "evaluation: the true drift error f_true − f against d̂ (the mismatch section's statistics and figure)",
     ("reports/replicates_study.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",
+    (
+        "reports/bench_budget.py",
+        "bench_user_logs",
+    ): "evaluation: the margin's calibration against the true Δ in the user-from-logs bench",
 }
 HIDDEN = ("__oracle", "_EulerMaruyamaSampler__oracle")
 
