@@ -228,16 +228,25 @@ class Sizes:
 
 
 def timed(fn: Callable[[], object], *, repeats: int, warmup: int) -> tuple[dict, object]:
-    """Median wall time of ``fn()`` over ``repeats`` calls after ``warmup`` untimed ones; returns (stats, last result)."""
+    """Median wall time of ``fn()`` over ``repeats`` calls after ``warmup`` untimed ones; returns (stats, last result).
+
+    As ``timeit`` does: one garbage collection before the repeats and none during them (a full collection per
+    repeat cost up to 0.3 s in a bench process holding every earlier stage's objects, more than many timed calls)."""
     out = None
     for _ in range(warmup):
         out = fn()
     times = []
-    for _ in range(repeats):
-        gc.collect()
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
+    gc.collect()
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = fn()
+            times.append(time.perf_counter() - t0)
+    finally:
+        if enabled:
+            gc.enable()
     stats = {
         "median": statistics.median(times),
         "min": min(times),
