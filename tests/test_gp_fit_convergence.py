@@ -177,3 +177,24 @@ def test_cli_fit_json_reports_convergence(tmp_path):
         # a fit that did not converge is said once, in one line
         assert res.output.count("warning:") == (0 if out["converged"] else 1)
         assert ("NOT converged" in res.output) == (not out["converged"])
+
+
+def test_loss_noise_probe_sees_rounding_noise_and_not_a_smooth_objective():
+    """``_exact_mll._loss_noise`` judges a failed line search: it must report the objective's own jitter (here
+    1e-7, as an ill-conditioned K̃ gives) and next to nothing on a smooth objective. Fails if the probe steps are
+    so large that the curvature reads as noise (the smooth case), or if it ignores the jitter."""
+    import numpy as np
+
+    from ddscbf_gp.learners._exact_mll import _loss_noise
+
+    th = np.array([0.3, -1.2, 2.0])
+    g = 2.0 * th
+
+    def smooth(x, grad=False):
+        return float(x @ x), None
+
+    def jittery(x, grad=False):
+        return float(x @ x) + 1e-7 * float(np.sin(1e12 * x).sum()), None
+
+    assert _loss_noise(smooth, th, float(th @ th), g) < 1e-14
+    assert _loss_noise(jittery, th, jittery(th)[0], g) > 1e-8
