@@ -115,6 +115,7 @@ CASES = [
     ("run-unknown-key", ["run", "unknown_key.toml"], "unknown key 'kernal'"),
     ("run-wrong-type-in-toml", ["run", "wrongtype.toml"], "trajectories"),
     ("run-beta-text-in-toml", ["run", "betatext.toml"], "gp.beta: got 'wide'"),
+    ("run-two-epsilons-in-toml", ["run", "twoeps.toml"], "epsilon: set in [gp]"),
     ("verify-negative-in-toml", ["verify", "negative.toml", "--quick"], "trajectories: got -5"),
     # user systems
     (
@@ -206,6 +207,9 @@ def _make_files(d: Path) -> None:
     (d / "wrongtype.toml").write_text('name = "x"\nsystem = "pendulum"\ntrajectories = "many"\n')
     (d / "betatext.toml").write_text('name = "x"\nsystem = "pendulum"\n[gp]\nbeta = "wide"\n')
     (d / "negative.toml").write_text('name = "x"\nsystem = "pendulum"\ntrajectories = -5\n')
+    (d / "twoeps.toml").write_text(
+        'name = "x"\nsystem = "pendulum"\n[gp]\nepsilon = 0.01\n[filter]\nmode = "strict"\nepsilon = 0.01\n'
+    )
     (d / "nan.toml").write_text(
         'name = "nan"\nsystem = "nan_sys.py:make"\nhorizon = 1.0\ntrajectories = 20\n'
         'methods = ["cbf"]\n[data]\npoints = 60\ndraws = 50\n'

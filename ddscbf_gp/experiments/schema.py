@@ -169,6 +169,11 @@ class Experiment:
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ConfigError(f"methods: unknown {bad}; valid methods are {list(METHODS)}")
+        if self.gp.epsilon > 0 and self.filter.epsilon > 0:  # Proposition 1 has one ε: Âh ≥ σ + ε
+            raise ConfigError(
+                f"epsilon: set in [gp] ({self.gp.epsilon:g}, added to the margin) and in [filter] "
+                f"({self.filter.epsilon:g}, the strict condition's): both would enter Âh ≥ σ + ε; set one of them"
+            )
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
