@@ -532,7 +532,10 @@ def _x0(system, K: int, seed: int, h_min: float) -> torch.Tensor:
 
 
 def bench_closed_loop(sz: Sizes, system, model, margin) -> dict:
-    """Stage 4: the pendulum loop with the exact QP, against per-state PIQP and cvxpy (scaled per step)."""
+    """Stage 4: the pendulum loop with the exact QP, against per-state PIQP and cvxpy (scaled per step).
+
+    Per-state costs in this and the scaling and multi-constraint stages are over all K rows at every step
+    (``rollout(active_only=False)``), so that methods with different exit times compare on the same work."""
     from ddscbf_gp.montecarlo import rollout
 
     K, steps, dt = sz.cl_trajectories, sz.cl_steps, sz.cl_dt
@@ -540,7 +543,7 @@ def bench_closed_loop(sz: Sizes, system, model, margin) -> dict:
 
     def run(qp: str, n_steps: int):
         filt = _gp_filter(system, model, margin, qp)
-        return lambda: rollout(system, filt, x0, dt=dt, horizon=n_steps * dt, seed=3)
+        return lambda: rollout(system, filt, x0, dt=dt, horizon=n_steps * dt, seed=3, active_only=False)
 
     ex, res = timed(run("exact", steps), repeats=sz.repeats, warmup=sz.warmup)
     ex_sub, _ = timed(run("exact", sz.cl_piqp_steps), repeats=sz.repeats, warmup=sz.warmup)
@@ -601,7 +604,7 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
     for K in sz.scale_K:
         x0 = _x0(system, K, 31, 0.1)
         st, _ = timed(
-            lambda x0=x0: rollout(system, filt, x0, dt=dt, horizon=steps * dt, seed=4),
+            lambda x0=x0: rollout(system, filt, x0, dt=dt, horizon=steps * dt, seed=4, active_only=False),
             repeats=sz.repeats,
             warmup=sz.warmup,
         )
@@ -615,7 +618,9 @@ def bench_scaling(sz: Sizes, system, model, margin) -> dict:
         fn = make_filter("cbf", sysn, sysn.nominal, FilterConfig(qp="exact"))
         x0 = _x0(sysn, K, 41, 0.1)
         st, _ = timed(
-            lambda sysn=sysn, fn=fn, x0=x0: rollout(sysn, fn, x0, dt=dt, horizon=steps * dt, seed=5),
+            lambda sysn=sysn, fn=fn, x0=x0: rollout(
+                sysn, fn, x0, dt=dt, horizon=steps * dt, seed=5, active_only=False
+            ),
             repeats=sz.repeats,
             warmup=sz.warmup,
         )
@@ -896,7 +901,9 @@ def bench_multi_constraint(sz: Sizes) -> dict:
         )
         filt = make_multi_filter("cbf", system, system.nominal, FilterConfig(qp=qp), check_degree=False)
         stats, _ = timed(
-            lambda system=system, filt=filt: rollout(system, filt, x0, dt=0.01, horizon=steps * 0.01, seed=1),
+            lambda system=system, filt=filt: rollout(
+                system, filt, x0, dt=0.01, horizon=steps * 0.01, seed=1, active_only=False
+            ),
             repeats=sz.repeats,
             warmup=sz.warmup,
         )
