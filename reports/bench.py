@@ -230,23 +230,18 @@ class Sizes:
 def timed(fn: Callable[[], object], *, repeats: int, warmup: int) -> tuple[dict, object]:
     """Median wall time of ``fn()`` over ``repeats`` calls after ``warmup`` untimed ones; returns (stats, last result).
 
-    As ``timeit`` does: one garbage collection before the repeats and none during them (a full collection per
-    repeat cost up to 0.3 s in a bench process holding every earlier stage's objects, more than many timed calls)."""
+    One full garbage collection before the repeats, not one per repeat (that cost up to 0.3 s each in a bench
+    process holding every earlier stage's objects, more than many timed calls); the collector stays on during
+    the repeats, so code that allocates (a Python loop over states) pays its own collections."""
     out = None
     for _ in range(warmup):
         out = fn()
     times = []
     gc.collect()
-    enabled = gc.isenabled()
-    gc.disable()
-    try:
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            out = fn()
-            times.append(time.perf_counter() - t0)
-    finally:
-        if enabled:
-            gc.enable()
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
     stats = {
         "median": statistics.median(times),
         "min": min(times),
