@@ -48,6 +48,9 @@ STUDY_CHECKS = ("band_coverage",)
 #: pendulum-mismatch-noisy observes the drift row with noise, where the check discriminates. The other checks
 #: stay off both (the report's budget).
 CHECK_EXPERIMENTS = {"drift_coverage": ("pendulum-mismatch", "pendulum-mismatch-noisy")}
+#: the full build runs the degree-2 bound on ``obstacles`` (its two discs and the double-integrator wall) in place of
+#: the wall alone on each VERIFY system (neither has a degree-2 barrier); the quick build keeps the wall (a minute less)
+FULL_CHECK_EXPERIMENTS = {**CHECK_EXPERIMENTS, "degree2_bound": ("obstacles",)}
 RRD_TRAJECTORIES = 20
 OBSTACLES = "obstacles"  # the multi-barrier experiment: reports/obstacles_*.py
 #: the experiments of the ``mismatch`` stage (reports/mismatch_*.py), one unit each; the first one's fit is the figure
@@ -58,6 +61,7 @@ SIZES = {
         "overrides": {},
         "sweep_trajectories": None,
         "verify_quick": False,
+        "check_experiments": FULL_CHECK_EXPERIMENTS,
         # (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
         # (Δ- and Σ-mode coincide when Σ has one non-zero entry and ∇²h is constant, as on both systems: both only where the
         # issue asks; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
@@ -107,6 +111,7 @@ SIZES = {
         "overrides": {"data.points": 60, "data.draws": 5000, "mlp.epochs": 100, "gp.restarts": 1},
         "sweep_trajectories": 100,
         "verify_quick": True,
+        "check_experiments": CHECK_EXPERIMENTS,
         "logs": (
             ("pendulum", 10.0, "rollouts", (10_000,), ("sigma",)),
             ("pendulum", 10.0, "algorithm1", (10_000,), ("delta",)),
@@ -134,7 +139,7 @@ COST = {
     "verify/sup_error_vs_sigma": 45,
     "verify/prob_bound_strict": 40,
     "verify/prob_bound_finite": 45,
-    "verify/degree2_bound": 15,
+    "verify/degree2_bound": 75,
     "verify/gp_coverage": 25,
     "verify/sigma_coverage": 20,
     "verify/drift_coverage": 5,
@@ -220,9 +225,9 @@ def plan(size: str, *, study: bool = False) -> list[dict]:
         for check in REGISTRY:
             if (name, check) in sz.get("verify_skip", ()):
                 continue
-            if check not in STUDY_CHECKS and check not in CHECK_EXPERIMENTS:
+            if check not in STUDY_CHECKS and check not in sz["check_experiments"]:
                 add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
-    for check, names in CHECK_EXPERIMENTS.items():
+    for check, names in sz["check_experiments"].items():
         for name in names:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
     specs += efficiency_units(size)
@@ -700,7 +705,7 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
                 f"the sweep runs use K = {sz['sweep_trajectories'] or K} trajectories per method and the same data sizes as the pinned runs"
             ),
             "verify_text": f"{'--quick' if sz['verify_quick'] else 'full'} size, on {', '.join(VERIFY)}"
-            + "".join(f"; {c} only on {', '.join(n)}" for c, n in CHECK_EXPERIMENTS.items())
+            + "".join(f"; {c} only on {', '.join(n)}" for c, n in sz["check_experiments"].items())
             + f", seed {SEED}",
         },
     }

@@ -154,10 +154,11 @@ def test_finite_certificate_conclusive(quick_ctx):
 def test_strict_certificate_on_the_band_where_the_hypothesis_holds(quick_ctx):
     """On all of C the pendulum's strict check stays gated (Proposition 1's hypothesis fails at the maximiser
     of h, where ∇h = 0, and at ×10 also near the boundary on the line L_g h = 0); the certificate is then
-    judged on the band {0 < h < top} below the lowest failing grid point, at the largest noise of the scan
-    with a band ≥ 20% of sup h (×5: top ≈ 0.98 sup h). There DDSCBF-GP and the oracle SCBF meet h(x₀)/top and
-    the planted learning error falls far below it (measured −0.37 at the worst level, seed 0). The plain CBF
-    is within about one SE of the certificate at K = 500 (measured upper − certificate +0.027), so the
+    judged on the band {0 < h < top} below the lowest failing grid point and the lowest visited fallback,
+    at the largest noise of the scan with a band ≥ 20% of sup h (×5), over 3× the horizon. There DDSCBF-GP
+    and the oracle SCBF meet h(x₀)/top and the planted learning error falls far below it (measured −0.26 at
+    the worst level, seed 0). Under --quick's smaller data the plain CBF is within about one SE of the
+    certificate (measured upper − certificate −0.01; −0.05 to −0.10 at full size on seeds 0–2), so the
     verdict may be inconclusive, never a fail. False failure ≤ 3e-3 (two one-sided 99.9% Wilson families
     over 3 levels); the planted control holding needs a > 10 SD deviation."""
     (res,) = run_checks(["prob_bound_strict"], context=quick_ctx)
@@ -173,10 +174,11 @@ def test_strict_certificate_on_the_band_where_the_hypothesis_holds(quick_ctx):
 
 @pytest.mark.statistical
 def test_degree2_bound_on_the_wall(quick_ctx):
-    """The degree-2 bound P[ψ̂ ≥ 0 on [0, T]] ≥ (ψ̂(x₀)/λ)e^{−α₂T} on the double-integrator wall (the pendulum
-    has no degree-2 barrier, so only the wall runs): DDSCBF-GP and the oracle SCBF meet it and its h
-    consequence (no path reaches h ≤ 0 while ψ̂ ≥ 0), the planted Δ̂_ψ + c fails the bound (measured 0 of
-    1 000 successes against a bound 0.048) and the planted Δ̂_h + c_h breaks the implication (≈ 600 paths).
+    """The degree-2 bound P[ψ̂ ≥ 0 on [0, T] until ψ̂ reaches λ] ≥ (ψ̂(x₀)/λ)e^{−α₂T} on the double-integrator
+    wall (the pendulum has no degree-2 barrier, so only the wall runs; λ = 2ψ̂(x₀)): DDSCBF-GP and the oracle
+    SCBF meet it and its h consequence (no path reaches h ≤ 0 while ψ̂ ≥ 0), the planted Δ̂_ψ + c fails the
+    bound (measured 0 of 1 000 successes against a bound 0.11) and the planted Δ̂_h + c_h breaks the
+    implication (≈ 600 paths).
 
     False failure ≤ 1e-3 per filter if the bound holds (one-sided Wilson at 99.95%, union over the ψ̂ and h
     rates); a control holding would need ≥ 20 successes where 0 were measured, or 0 implication violations

@@ -29,7 +29,10 @@ What holds is a finite-horizon Kushner-type bound: where the true ``Aψ̂ ≥ �
 states where the QP is solved, i.e. no fallback, and the learned ``Δ̂_ψ − m_ψ`` is below the true
 ``½tr(Σ∇²ψ̂)``), ``e^{α₂t}ψ̂(X_t)`` is a submartingale until X leaves D, and for ``λ_ψ ≥ sup_D ψ̂``
 
-    P[ψ̂(X_t) ≥ 0 for all t ∈ [0, T] (until X leaves D)] ≥ (ψ̂(x₀)/λ_ψ)·e^{−α₂T}.
+    P[ψ̂(X_t) ≥ 0 for all t ∈ [0, T] (until X leaves D)] ≥ (ψ̂(x₀)/λ_ψ)·e^{−α₂T};
+
+with D the band ``{0 ≤ ψ̂ < λ_ψ}`` the same holds for any ``λ_ψ > ψ̂(x₀)``, the event then ending when ψ̂
+first reaches λ_ψ.
 
 On that event, if ``∇h·b = 0`` (h's value carries no diffusion: e.g. a position barrier of a system whose
 noise enters only the velocities) h is C¹ along paths with ``dh = (L_f h + Δ_h) dt`` (``∇h·b ≡ 0`` does

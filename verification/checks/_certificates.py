@@ -39,6 +39,10 @@ def planted_filter(system, nominal, config: FilterConfig, c: float) -> SafetyFil
     return SafetyFilter(system, nominal, fn, config, name=PLANTED)
 
 
+#: the filters whose visited failures of Proposition 1's hypothesis lower the band's top (they must meet it)
+MEETS_HYPOTHESIS = ("ddscbf-gp", POSITIVE)
+
+
 def level_set_rates(
     ctx: Context,
     config: FilterConfig,
@@ -48,15 +52,20 @@ def level_set_rates(
     check: str,
     planted_c: float,
     top: float | None = None,
-) -> tuple[dict, object]:
+) -> tuple[dict, object, float | None]:
     """Safe rates with Wilson intervals, fallbacks and box exits per level set ``h(x₀) = c·sup_C h`` for the
     DDSCBF-GP filter, the oracle SCBF (positive control) and the negative controls (the plain CBF, Δ̂ ≡ 0 and
     no margin: a filter that ignores its model; the planted learning error Δ̂ = Δ + ``planted_c``), on
-    common random numbers: ``({filter: rows}, margin)``.
+    common random numbers: ``({filter: rows}, margin, top)``.
 
     ``top``: the band ``{0 < h < top}`` of Proposition 1 restricted to where its hypothesis holds: a path
     then counts as safe when h stays > 0 until T or until h first reaches ``top`` (the exit of the band at
-    the top is a success of Kushner's argument; counted as ``reached_top``)."""
+    the top is a success of Kushner's argument; counted as ``reached_top``). The argument uses the
+    hypothesis only at the states a path visits, and a QP fallback is exactly a visited state where it
+    failed (no input of U meets the strict condition there), so ``top`` is lowered to the lowest h at a
+    fallback of the filters that must meet it (DDSCBF-GP and the oracle): the grid finds the failing set's
+    bulk, not its thin slivers (on the pendulum, along the line L_g h = 0 next to the maximiser of h). A
+    level whose start states reach that top is dropped; the top used is returned (None without a band)."""
     s = ctx.system
     _, gp, margin = fitted(ctx)
     nom = nominal(ctx)
@@ -67,12 +76,12 @@ def level_set_rates(
         PLANTED: planted_filter(s, nom, config, planted_c),
     }
     steps = int(round(horizon / ctx.experiment.dt))
-    out = {name: [] for name in filters}
+    runs = []
     for i, c in enumerate(levels):
         x0 = level_set_states(ctx, c, K, check, i)
         h0 = float((s.barrier.value(x0) / s.barrier.sup()).mean())
-        for name, filt in filters.items():
-            res = rollout(
+        res = {
+            name: rollout(
                 s,
                 filt,
                 x0,
@@ -81,11 +90,25 @@ def level_set_rates(
                 seed=ctx.seed_for(check, i),
                 record=K if top is not None else 0,
             )
-            safe, reached, fb = res.safe, None, int(res.fallbacks.sum())
+            for name, filt in filters.items()
+        }
+        runs.append((c, h0, x0, res))
+    if top is not None:
+        visited = [r[n].h_paths[:, :-1][r[n].fallback_paths] for _, _, _, r in runs for n in MEETS_HYPOTHESIS]
+        failed = np.concatenate(visited)
+        if failed.size:
+            top = min(top, float(failed.min()))
+    out: dict = {name: [] for name in filters}
+    for c, h0, x0, res in runs:
+        if top is not None and float(s.barrier.value(x0).max()) >= top:
+            continue  # starts above the band's top: nothing for Kushner's argument to bound
+        for name in filters:
+            r = res[name]
+            safe, reached, fb = r.safe, None, int(r.fallbacks.sum())
             if top is not None:
-                safe, reached, fb = band_safe(res, top, steps)
+                safe, reached, fb = band_safe(r, top, steps)
             prop = wilson(int(safe.sum()), K)
-            alive = np.where(np.isfinite(res.exit_time), np.round(res.exit_time / ctx.experiment.dt), steps)
+            alive = np.where(np.isfinite(r.exit_time), np.round(r.exit_time / ctx.experiment.dt), steps)
             out[name].append(
                 {
                     "level": c,
@@ -97,12 +120,12 @@ def level_set_rates(
                     "fallbacks": fb,
                     "steps": int(alive.sum()),
                     "fallback_share": float(fb / max(alive.sum(), 1)),
-                    "trajectories_with_fallback": int((res.fallbacks > 0).sum()),
-                    "exits_via_box": int(res.left_domain.sum()),
+                    "trajectories_with_fallback": int((r.fallbacks > 0).sum()),
+                    "exits_via_box": int(r.left_domain.sum()),
                     **({} if reached is None else {"reached_top": int(reached.sum())}),
                 }
             )
-    return out, margin
+    return out, margin, top
 
 
 def band_safe(res, top: float, steps: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -138,7 +161,7 @@ def run_settings(
     out = {}
     for label, factor in (("pinned noise", 1.0), (f"noise ×{DISCRIMINATING_NOISE:g}", DISCRIMINATING_NOISE)):
         sub = ctx.with_noise(factor)
-        rows, margin = level_set_rates(sub, config, levels, K, horizon, check, planted_c)
+        rows, margin, _ = level_set_rates(sub, config, levels, K, horizon, check, planted_c)
         held = {name: judge(r, certificate, confidence) for name, r in rows.items()}
         res = {
             "noise_factor": factor,
@@ -202,33 +225,68 @@ def control_list(primary: dict, label: str):
     )
 
 
+#: the local search of :func:`strict_hypothesis`: this many uniform points in the grid cell around each of at most
+#: ``REFINE_CENTRES`` failing grid points of lowest h (the maximiser of h included)
+REFINE_POINTS = 64
+REFINE_CENTRES = 256
+
+
 def strict_hypothesis(ctx: Context, margin_value: float, epsilon: float) -> dict:
-    """Where Proposition 1's hypothesis sup_{u∈U} Âh(x) ≥ σ + ε fails on a grid of C."""
+    """Where Proposition 1's hypothesis sup_{u∈U} Âh(x) ≥ σ + ε fails on a grid of C, and the largest band
+    ``{0 < h < band_top}`` on which it holds.
+
+    The failing set is open (the hypothesis is a strict inequality of continuous functions), so around every
+    failing grid point — the maximiser of h first, where ∇h = 0 and no input can act — it is a neighbourhood
+    the grid does not resolve: its lowest h sits up to a grid cell away. ``band_top`` is therefore the lowest h
+    over the failing grid points *and* a local search of ``REFINE_POINTS`` uniform points in the grid cell
+    around each of the ``REFINE_CENTRES`` failing points of lowest h (without it, the band reached up to
+    h(x*) = sup h, and paths started next to the maximiser fell back there without the band's top stopping
+    them)."""
     s = ctx.system
     _, gp, _ = fitted(ctx)
-    # the grid plus the maximiser of h, where ∇h = 0 (grids rarely hit it exactly)
-    grid = grid_of_C(ctx, 10_000)  # its last point is the maximiser of h, where ∇h = 0 (grids rarely hit it)
     dyn = s.dynamics
-    grad = s.barrier.gradient(grid)
-    lf, lg = s.barrier.lie(dyn.f(grid), dyn.g(grid), grad)
-    lo, hi = dyn.inputs.tensors(grid)
-    best = lf + torch.maximum(lg * lo, lg * hi).sum(-1) + gp.predict(grid).mean
-    fails = best < margin_value + epsilon
-    oracle_fails = lf + torch.maximum(lg * lo, lg * hi).sum(-1) + s.oracle.delta(grid, s.barrier) < epsilon
-    gnorm = grad.norm(dim=-1)
+    grid = grid_of_C(ctx, 10_000)  # its last point is the maximiser of h, where ∇h = 0 (grids rarely hit it)
+
+    def failing(x):
+        grad = s.barrier.gradient(x)
+        lf, lg = s.barrier.lie(dyn.f(x), dyn.g(x), grad)
+        lo, hi = dyn.inputs.tensors(x)
+        best_u = lf + torch.maximum(lg * lo, lg * hi).sum(-1)
+        fails = best_u + gp.predict(x).mean < margin_value + epsilon
+        return fails, best_u + s.oracle.delta(x, s.barrier) < epsilon, grad
+
+    fails, oracle_fails, grad = failing(grid)
     hv = s.barrier.value(grid)
     either = fails | oracle_fails
+    band_top = float(hv[either].min()) if either.any() else float(s.barrier.sup())
+    refined = 0
+    if either.any():
+        centres = grid[either][torch.argsort(hv[either])[:REFINE_CENTRES]]
+        cols = [torch.unique(grid[:-1, i]) for i in range(grid.shape[1])]
+        cell = torch.stack([(c[1:] - c[:-1]).min() if c.numel() > 1 else c.new_tensor(0.0) for c in cols])
+        gen = ctx.generator("strict_hypothesis", 0)
+        z = torch.rand((centres.shape[0], REFINE_POINTS, grid.shape[1]), generator=gen, dtype=grid.dtype)
+        local = s.dynamics.domain.clip(centres.unsqueeze(1) + (2 * z - 1) * cell).reshape(-1, grid.shape[1])
+        local = local[s.barrier.value(local) > 0]
+        if local.shape[0]:
+            lf_, lo_, _ = failing(local)
+            lhit = lf_ | lo_
+            refined = int(lhit.sum())
+            if lhit.any():
+                band_top = min(band_top, float(s.barrier.value(local[lhit]).min()))
+    gnorm = grad.norm(dim=-1)
     return {
-        # the largest band {0 < h < top} on whose grid points both the learned (σ + ε) and the oracle (ε)
-        # forms of the hypothesis hold: Proposition 1's argument applies there (checked on the grid only)
-        "band_top": float(hv[either].min()) if either.any() else float(s.barrier.sup()),
+        # the largest band {0 < h < top} on which both the learned (σ + ε) and the oracle (ε) forms of the
+        # hypothesis hold at the grid and local-search points: Proposition 1's argument applies there
+        "band_top": band_top,
+        "local_search_failing_points": refined,
         "fraction_infeasible_oracle": float(oracle_fails.double().mean()),
         "grid_points": int(grid.shape[0]),
         "fraction_infeasible": float(fails.double().mean()),
         "infeasible_at_argmax_h": bool(fails[-1]),
         "argmax_h": grid[-1],
         "min_grad_norm_where_infeasible": float(gnorm[fails].min()) if fails.any() else None,
-        "median_h_where_infeasible": float(s.barrier.value(grid[fails]).median()) if fails.any() else None,
+        "median_h_where_infeasible": float(hv[fails].median()) if fails.any() else None,
         "note": "where sup_u Âh < σ+ε the strict QP is infeasible and the filter applies the most-safe input "
         "(counted as fallbacks); near ∇h = 0 (e.g. the pendulum's origin, the maximiser of h) L_g h = 0 "
         "and no input can meet the strict condition, so Proposition 1's hypothesis fails there.",

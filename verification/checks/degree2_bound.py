@@ -1,14 +1,22 @@
 """Relative degree 2: P[ψ̂ ≥ 0 on [0, T]] against the Kushner-type bound (ψ̂(x₀)/λ_ψ)·e^{−α₂T}.
 
 The stochastic HOCBF of :mod:`ddscbf_gp.filters` enforces ``Aψ̂ ≥ −α₂ψ̂``. Where that holds for the
-true generator on a region D (here D = C ∩ X, the states the rollout keeps; QP fallbacks leave it and are
-gated), ``e^{α₂t}ψ̂(X_t)`` is a submartingale until X leaves D, so for ``λ ≥ sup_D ψ̂``
+true generator on a region D, ``e^{α₂t}ψ̂(X_t)`` is a submartingale until X leaves D. Take D the band
+``{0 ≤ ψ̂ < λ}`` of C ∩ X (the states the rollout keeps; QP fallbacks leave the argument and are gated):
+stopped at the exit τ, ``ψ̂₀ ≤ E[e^{α₂(τ∧T)}ψ̂(X_{τ∧T})] ≤ e^{α₂T}·λ·P[ψ̂ does not reach 0 first]``, so
 
-    P[ψ̂(X_t) ≥ 0 for every t ≤ T, until X leaves D] ≥ E[max(ψ̂(x₀), 0)]/λ · e^{−α₂T}.
+    P[ψ̂(X_t) ≥ 0 for every t ≤ T, until X leaves C ∩ X or ψ̂ first reaches λ] ≥ E[max(ψ̂(x₀), 0)]/λ · e^{−α₂T}
 
-Where ``∇h·b ≡ 0`` and the margin covers Δ_h (``Δ̂_h − m̄_h ≤ Δ_h``) that event implies h > 0 on [0, T], so
-then also ``P[h > 0 on [0, T]]`` must meet the bound and no path may reach h ≤ 0 while ψ̂ ≥ 0 so far
-("implication violations"). Nothing almost-sure is claimed (So, Clark & Fan, arXiv 2312.02430).
+for any λ > max ψ̂(x₀): reaching the top λ is a success of the argument (counted as ``reached_top``).
+With λ = sup_C ψ̂ the top is never reached, but on the obstacles that bound is below what K paths resolve
+(ψ̂ grows with the distance to a disc, and the starts where a disc's constraint binds lie next to it), so
+λ = ``BAND_LAMBDA``·max ψ̂(x₀), capped at sup ψ̂ on a grid of C: the claim then covers the paths until
+ψ̂ first reaches λ.
+
+Where ``∇h·b ≡ 0`` and the margin covers Δ_h (``Δ̂_h − m̄_h ≤ Δ_h``) that event implies h > 0 on the same
+time interval, so then also ``P[h > 0 until T or ψ̂ reaches λ]`` must meet the bound, and no path may
+reach h ≤ 0 while ψ̂ ≥ 0 so far ("implication violations"). Nothing almost-sure is claimed (So, Clark &
+Fan, arXiv 2312.02430).
 
 Negative controls (planted defects of the oracle's terms, judged by the same rule, which must fail):
 - "Δ̂_ψ + c": the Itô term of ψ̂ over-estimated by ``c = α₂·E ψ̂(x₀)``, the class-K budget at the start.
@@ -51,7 +59,11 @@ from ._common import control
 
 CONFIDENCE = 0.999
 GATE_FALLBACK = 0.01
-GRID_POINTS = 20_000  # grid of C for λ = sup ψ̂ (the max over the visited states is added)
+GRID_POINTS = 20_000  # grid of C for sup ψ̂
+#: the band's top λ in multiples of the largest ψ̂(x₀) (capped at sup ψ̂ on the grid of C): with λ = sup_C ψ̂
+#: the bound (E ψ̂₀/λ)e^{−α₂T} is below what K paths resolve on the obstacles (ψ̂ grows with the distance
+#: to a disc, and the starts where a disc's constraint is active lie next to it)
+BAND_LAMBDA = 2.0
 FILTERS = ("ddscbf-gp", "scbf", "cbf", "Δ̂_ψ + c", "Δ̂_h + c_h")
 CONTROLS = ("Δ̂_ψ + c", "Δ̂_h + c_h")
 POSITIVE = "scbf"
@@ -98,10 +110,17 @@ WALL_START = (1.0, 0.0)
 WALL_HORIZON = 1.5
 
 
+#: the obstacles' starts lie on a level set of the oracle's ψ̂: within ±``PSI_BAND`` of the median ψ̂ of the states
+#: of C where the nominal input violates the barrier's constraint, so that E ψ̂₀/max ψ̂₀ ≈ 1 (the bound is then
+#: about 1/(BAND_LAMBDA·3), and the planted c = α₂·E ψ̂₀ drives ψ̂ to 0 within T on every path)
+PSI_BAND = 0.05
+
+
 def _starts(label: str, system, j: int, K: int, gen: torch.Generator) -> tuple[torch.Tensor, float | None]:
     """``(K, n)`` initial states and the horizon (None: ln 3/α₂) of barrier ``j`` in a setting: the wall's
     fixed start, else uniform states of C where the nominal input violates barrier j's oracle constraint
-    (the filter acts there, so a wrong Itô term matters within the short horizon) and ψ(x₀) > 0."""
+    (the filter acts there, so a wrong Itô term matters within the short horizon) and ψ̂(x₀) lies within
+    ±``PSI_BAND`` of the median ψ̂ over those states."""
     if label == "wall":
         return torch.tensor([WALL_START], dtype=torch.float64).repeat(K, 1), WALL_HORIZON
     spec = system.barriers[j]
@@ -114,13 +133,19 @@ def _starts(label: str, system, j: int, K: int, gen: torch.Generator) -> tuple[t
         name="probe",
         check_degree=False,
     )
-    kept, have = [], 0
-    for _ in range(200):
+    kept, have, level = [], 0, None
+    for _ in range(400):
         cand = system.barrier.sample(20_000, gen, h_min=1e-3 * system.barrier.sup())
         a, c = probe.constraints(cand)
         u = system.dynamics.inputs.clip(system.nominal(cand))
         active = (a + (c @ u.unsqueeze(-1)).squeeze(-1))[:, 0] < 0
-        sel = cand[active & (_psi_values(probe, 0, cand) > 0)]
+        psi = _psi_values(probe, 0, cand)
+        pos = active & (psi > 0)
+        if level is None:
+            if int(pos.sum()) < 20:
+                continue
+            level = float(psi[pos].median())
+        sel = cand[pos & ((psi - level).abs() <= PSI_BAND * level)]
         kept.append(sel)
         have += sel.shape[0]
         if have >= K:
@@ -156,9 +181,11 @@ def _filters(system, j: int, learned, x0: torch.Tensor, T: float, qp: str) -> tu
     return out, {"c_psi": c_psi, "c_h": c_h}
 
 
-def _judge_paths(system, filt, j: int, res, dt: float) -> dict:
-    """Per path: ψ̂_j ≥ 0 at every step until the exit from C ∩ X and h_j > 0 at the exit ("success"), and
-    the paths with h_j ≤ 0 before ψ̂_j first drops below 0 ("implication violations")."""
+def _judge_paths(system, filt, j: int, res, dt: float, lam: float) -> dict:
+    """Per path: ψ̂_j ≥ 0 at every step until the exit from C ∩ X or the first step with ψ̂_j ≥ ``lam`` (the
+    top of the band {0 ≤ ψ̂ < λ}), and h_j > 0 at an exit before that ("success"); h_j > 0 at every step
+    before that first visit of λ ("h_ok"); and the paths with h_j ≤ 0 while ψ̂_j ≥ 0 at every step so far
+    ("implication violations": that implication needs no band)."""
     paths = torch.as_tensor(res.paths)  # (K, S+1, n), frozen after the exit
     K, S1, n = paths.shape
     exit_step = torch.as_tensor(res.exit_time / dt).round()
@@ -166,16 +193,21 @@ def _judge_paths(system, filt, j: int, res, dt: float) -> dict:
     psi = _psi_values(filt, j, paths.reshape(-1, n)).reshape(K, S1)
     steps = torch.arange(S1).unsqueeze(0)
     valid = steps < exit_step.unsqueeze(-1)
-    psi_ok = ((psi >= 0) | ~valid).all(-1)
+    at_top = (psi >= lam) & valid
+    first_top = torch.where(at_top.any(-1), at_top.int().argmax(-1), torch.full_like(exit_step, S1 + 1))
+    in_band = valid & (steps < first_top.unsqueeze(-1))
+    psi_ok = ((psi >= 0) | ~in_band).all(-1)
     last = paths[torch.arange(K), exit_step.clamp(max=S1 - 1)]
     hit = (exit_step < S1) & (filt.specs[j].h(last) <= 0)
+    hit_in_band = hit & (exit_step < first_top)
+    psi_ok_all = ((psi >= 0) | ~valid).all(-1)
     return {
-        "success": psi_ok & ~hit,
-        "h_ok": ~hit,
-        "implication_violations": int((psi_ok & hit).sum()),
-        "left_region_with_psi_ok": int((psi_ok & ~hit & (exit_step < S1)).sum()),
+        "success": psi_ok & ~hit_in_band,
+        "h_ok": ~hit_in_band,
+        "reached_top": int((first_top <= S1).sum()),
+        "implication_violations": int((psi_ok_all & hit).sum()),
+        "left_region_with_psi_ok": int((psi_ok & ~hit_in_band & (exit_step < S1)).sum()),
         "psi_max_visited": float(torch.where(valid, psi, torch.full_like(psi, -math.inf)).max()),
-        "psi0": psi[:, 0],
     }
 
 
@@ -197,9 +229,11 @@ def _setting(label: str, system, learned, ctx: Context, K: int, dt: float, qp: s
         seed = ctx.seed_for("degree2_bound", _task(label, j), 1)
         for name, filt in filters.items():
             res = rollout(system, filt, x0, dt=dt, horizon=T, seed=seed, record=K)
-            paths = _judge_paths(system, filt, j, res, dt)
-            lam = max(float(_psi_values(filt, j, grid).max()), paths["psi_max_visited"])
-            bound = float(paths["psi0"].clamp_min(0).mean()) / lam * math.exp(-spec.alpha2 * T)
+            psi0 = _psi_values(filt, j, x0)
+            sup_grid = float(_psi_values(filt, j, grid).max())
+            lam = min(sup_grid, BAND_LAMBDA * float(psi0.max()))
+            paths = _judge_paths(system, filt, j, res, dt, lam)
+            bound = float(psi0.clamp_min(0).mean()) / lam * math.exp(-spec.alpha2 * T)
             prop = wilson(int(paths["success"].sum()), K, CONFIDENCE)
             h_prop = wilson(int(paths["h_ok"].sum()), K, CONFIDENCE)
             steps = int(round(T / dt)) * K
@@ -209,6 +243,8 @@ def _setting(label: str, system, learned, ctx: Context, K: int, dt: float, qp: s
                 "upper": prop.hi,
                 "bound": bound,
                 "lambda": lam,
+                "sup_psi_on_grid": sup_grid,
+                "reached_top": paths["reached_top"],
                 "holds": prop.hi >= bound,
                 "h_rate": h_prop.rate,
                 "h_upper": h_prop.hi,
@@ -342,10 +378,11 @@ def degree2_bound(ctx: Context) -> CheckResult:
             "P[ψ̂ ≥ 0 on [0, T]] − (E max(ψ̂(x₀), 0)/λ)·e^{−α₂T}) of DDSCBF-GP",
             "pass_rule": f"no {100 * CONFIDENCE:g}% Wilson upper bound below the bound, and no implication "
             "violation where ∇h·b ≡ 0",
-            "event": "ψ̂ ≥ 0 at every Euler step until T or the first exit from C ∩ X, and h_j > 0 at that exit; "
+            "event": "ψ̂ ≥ 0 at every Euler step until T, the first exit from C ∩ X or the first step with ψ̂ ≥ λ, "
+            "and h_j > 0 at an exit before that; "
             "exits through X or another barrier with ψ̂ ≥ 0 are successes of the theorem (counted)",
-            "lambda_is": "max of ψ̂ over a grid of C and the visited states (a lower bound of sup_D ψ̂, so the "
-            "bound used is at least the theorem's: stricter for the filter)",
+            "lambda_is": f"the band's top: min(sup of ψ̂ on a grid of C, {BAND_LAMBDA:g}·max ψ̂(x₀)), per filter "
+            "(each filter's ψ̂ carries its own Δ̂_h)",
             "false_failure_probability": f"≤ {2 * len(rows) * (1 - CONFIDENCE) / 2:.1e} per filter if the bound holds "
             "(one-sided Wilson at the upper end of a two-sided 99.9% interval, union over rows and over the ψ̂ and "
             "h rates); the implication is deterministic given the hypothesis (exact on the Euler grid for convex h)",

@@ -9,9 +9,10 @@ pinned-noise run is reported beside it. Proposition 1's hypothesis (sup_{u∈U} 
 x ∈ C) is a gate: where it fails at any point of the grid of C, or more than 1% of the simulated steps
 fall back to the most-safe input, the all-of-C certificate is inconclusive with that reason (the theorem
 does not apply, so a shortfall is no contradiction). Then the certificate is tested where the
-hypothesis holds, on the band {0 < h < top} below the lowest failing grid point (:func:`_band`: it
-covers leaving C before h first reaches ``top``), when that band is at least ``MIN_BAND`` of sup_C h;
-otherwise the gate stays. (At a smooth maximiser x* of h inside X, ∇h = 0 gives L_f h = L_g h = 0 and
+hypothesis holds, on the band {0 < h < top} below the lowest failing grid or local-search point and the
+lowest visited state where DDSCBF-GP or the oracle fell back (:func:`_band`: it covers leaving C before h
+first reaches ``top``), over ``BAND_HORIZON`` times the experiment's horizon, when that band is at least
+``MIN_BAND`` of sup_C h; otherwise the gate stays. (At a smooth maximiser x* of h inside X, ∇h = 0 gives L_f h = L_g h = 0 and
 ∇²h ⪯ 0 gives Δ(x*) = ½tr(Σ∇²h) ≤ 0 < σ + ε: the hypothesis on all of C needs sup_C h on the boundary of X.)
 """
 
@@ -41,6 +42,10 @@ CONFIDENCE = 0.999
 BAND_LEVELS = (0.5, 0.75, 0.95)  # start levels as fractions of top
 MIN_BAND = 0.2  # a band {0 < h < top} thinner than this share of sup_C h is not tested (the gate stays)
 BAND_NOISE = (DISCRIMINATING_NOISE, 5.0, 3.0, 2.0)  # the band is tested at the largest of these with a band
+#: the band's horizon in multiples of the experiment's: Proposition 1 bounds P[stay in C for all t ≥ 0], so a
+#: longer simulated horizon is closer to what it claims; over the experiment's own horizon the plain CBF (whose
+#: omitted Itô term Δ < 0 pulls h down only slowly) stays within about one SE of the certificate
+BAND_HORIZON = 3.0
 
 
 def _band(ctx: Context, cfg, K: int, eps: float) -> dict:
@@ -71,9 +76,16 @@ def _band(ctx: Context, cfg, K: int, eps: float) -> dict:
         }
     fr = list(BAND_LEVELS)
     levels = [c * top / sup for c in fr]
-    T = sub.experiment.horizon
+    T = BAND_HORIZON * sub.experiment.horizon
     planted = PLANTED_FACTOR * (eps + max(fr) * top / T)
-    rows, margin = level_set_rates(sub, cfg, levels, K, T, "prob_bound_strict_band", planted, top=top)
+    grid_top = top
+    rows, margin, top = level_set_rates(sub, cfg, levels, K, T, "prob_bound_strict_band", planted, top=top)
+    if not rows["ddscbf-gp"]:
+        return {
+            "run": None,
+            "band_top_over_sup": scanned,
+            "why": f"every level starts above the band's top {top:.4g} (the lowest h at a fallback)",
+        }
     held = {n: judge(r, lambda r: r["h0_over_sup"] * sup / top, CONFIDENCE) for n, r in rows.items()}
     share = sum(r["fallbacks"] for r in rows["ddscbf-gp"]) / max(
         sum(r["steps"] for r in rows["ddscbf-gp"]), 1
@@ -104,6 +116,8 @@ def _band(ctx: Context, cfg, K: int, eps: float) -> dict:
         "run": run,
         "top": top,
         "top_over_sup": top / sup,
+        "grid_top_over_sup": grid_top / sup,
+        "horizon": T,
         "levels_of_top": fr,
         "band_top_over_sup": scanned,
     }
