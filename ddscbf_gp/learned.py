@@ -482,8 +482,8 @@ def learn(
     Args:
         source: a :class:`System` (Algorithm 1 collects ``points`` × ``draws`` transitions through its sampler),
             a :class:`~ddscbf_gp.data.Dataset` or the path of a dataset ``.npz`` (Δ estimates, ``target="delta"``),
-            or a :class:`~ddscbf_gp.logs.TransitionLog` of trajectories (cells of ``cells_per_dim`` per axis, coarser
-            where more than ``max_cells`` would be occupied: :data:`~ddscbf_gp.learners.sigma.MAX_CELLS`).
+            or a :class:`~ddscbf_gp.data.logs.TransitionLog` of trajectories (cells of ``cells_per_dim`` per axis, coarser
+            where more than ``max_cells`` would be occupied: :data:`~ddscbf_gp.data.cells.MAX_CELLS`).
         target: ``delta`` (a GP on Δ of the system's barrier h) or ``sigma`` (one GP per entry of Σ = b bᵀ, with
             margins for every barrier of ``system.barriers`` and ψ̂ of each degree-2 barrier — one union bound
             over the entries covers them all).
@@ -508,7 +508,7 @@ def learn(
     experiment with seed ``s`` (same collect settings, same grid).
     """
     from .data import CollectConfig, Dataset, collect
-    from .logs import TransitionLog, check_compatible_log
+    from .data.logs import TransitionLog, check_compatible_log
 
     if target not in TARGETS:
         raise ConfigError(f"target: got {target!r}, expected one of {', '.join(TARGETS)}")
@@ -734,16 +734,11 @@ def _learn_cells(
     drift=None,
 ) -> Learned:
     """:func:`learn` on cells: a Σ model (from a log or Algorithm-1 replicates) or a Δ-GP on a log's cells."""
+    from .data.cells import delta_cells, sigma_cells, sigma_cells_replicates
+    from .data.logs import TransitionLog
     from .filters import margin_family, sigma_margin_fn, sigma_terms
-    from .learners.sigma import (
-        DEFAULT_BASIS,
-        delta_cells,
-        fit_delta_cells,
-        fit_sigma,
-        sigma_cells,
-        sigma_cells_replicates,
-    )
-    from .logs import TransitionLog
+    from .learners.cell_fit import DEFAULT_BASIS, fit_delta_cells
+    from .learners.sigma import fit_sigma
     from .margins import compute_margin, margin_state
     from .provenance import versions as pkg_versions
 
@@ -762,7 +757,7 @@ def _learn_cells(
             raise ConfigError(
                 "drift: 'learn' with target='sigma' needs a TransitionLog; on Algorithm-1 data use target='delta'"
             )
-        from .learners.sigma import drift_cells
+        from .data.cells import drift_cells
 
         drift_model = drift.fit(
             drift_cells(source, system, cells_per_dim=cells_per_dim, max_cells=max_cells), system
@@ -788,7 +783,7 @@ def _learn_cells(
             cells = delta_cells(
                 source, system, cells_per_dim=cells_per_dim, drift=drift_model, max_cells=max_cells
             )
-        data["cells_per_dim"] = cells.cells_per_dim  # coarser than asked above learners.sigma.MAX_CELLS
+        data["cells_per_dim"] = cells.cells_per_dim  # coarser than asked above data.cells.MAX_CELLS
         data["cells_per_dim_requested"] = cells_per_dim
     else:
         data = {"source": "algorithm1", "collect": collect_cfg.to_dict()}

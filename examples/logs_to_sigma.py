@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 
 from ddscbf_gp import Barrier, Learned, Shield, learn, load_system
-from ddscbf_gp.logs import RolloutConfig, collect_rollouts, load_log
+from ddscbf_gp.data import RolloutConfig, collect_rollouts, load_log
 from ddscbf_gp.margins import compute_margin
 
 

@@ -754,7 +754,7 @@ def bench_latency_several(sz: Sizes) -> dict:
     """µs per ``Shield`` call on ``obstacles`` (6 barriers, two of degree 2) with a Σ model, at B = 1 and per
     state at a batch: the m-constraint filter (enum QP, ψ̂ and its Itô term through autograd)."""
     from ddscbf_gp import Shield, learn, load_system
-    from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+    from ddscbf_gp.data import RolloutConfig, collect_rollouts
 
     system = load_system("obstacles", noise_scale=2.0)
     log = collect_rollouts(system, RolloutConfig(episodes=40, episode_horizon=1.0, exploration=0.5, seed=0))

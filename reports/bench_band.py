@@ -43,8 +43,9 @@ def bench_band(sz, system, gp, timed) -> dict:
         construct[f"delta_{hyper}"] = {**st, "grid_nodes": m.breakdown["grid_nodes"], "c": m.breakdown["c"]}
         margins[hyper] = m
     # Σ-mode: one Σ model from a rollout log (not timed), then the band over its learned entries
-    from ddscbf_gp.learners.sigma import fit_sigma, sigma_cells
-    from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+    from ddscbf_gp.data import RolloutConfig, collect_rollouts
+    from ddscbf_gp.data.cells import sigma_cells
+    from ddscbf_gp.learners.sigma import fit_sigma
 
     M = 2_000 if quick else 10_000
     log = collect_rollouts(

@@ -15,12 +15,12 @@ import torch
 
 def bench_drift(sz, timed) -> dict:
     from ddscbf_gp import Learned, Shield
-    from ddscbf_gp.data import CollectConfig, collect
+    from ddscbf_gp.data import CollectConfig, RolloutConfig, collect, collect_rollouts
+    from ddscbf_gp.data.cells import drift_cells, sigma_cells
     from ddscbf_gp.filters import FilterConfig, make_filter
     from ddscbf_gp.learned import system_fingerprint
     from ddscbf_gp.learners import fit_gp
-    from ddscbf_gp.learners.sigma import drift_cells, fit_sigma, sigma_cells
-    from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+    from ddscbf_gp.learners.sigma import fit_sigma
     from ddscbf_gp.margins import compute_margin
     from ddscbf_gp.margins.drift import fit_drift_with_margins
     from ddscbf_gp.systems import load_system

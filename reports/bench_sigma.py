@@ -13,8 +13,9 @@ import torch
 
 
 def bench_sigma(sz, system, timed) -> dict:
-    from ddscbf_gp.learners.sigma import fit_sigma, sigma_cells
-    from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+    from ddscbf_gp.data import RolloutConfig, collect_rollouts
+    from ddscbf_gp.data.cells import sigma_cells
+    from ddscbf_gp.learners.sigma import fit_sigma
 
     out: dict = {"system": system.name, "fit_seconds": {}, "cells": {}, "log_seconds": {}}
     model = None

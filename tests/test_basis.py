@@ -7,13 +7,14 @@ import pytest
 import torch
 
 from ddscbf_gp.box import Box
+from ddscbf_gp.data import RolloutConfig, collect_rollouts
+from ddscbf_gp.data.cells import sigma_cells
 from ddscbf_gp.errors import ConfigError, ModelError
 from ddscbf_gp.learners import fit_gp
 from ddscbf_gp.learners._exact_mll import ExactMLL, Layout
 from ddscbf_gp.learners.gp import GPModel
 from ddscbf_gp.learners.kernels import basis_features, basis_jacobian_bound, kernel_matrix
-from ddscbf_gp.learners.sigma import fit_sigma, sigma_cells
-from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+from ddscbf_gp.learners.sigma import fit_sigma
 from ddscbf_gp.margins import compute_margin, evaluate
 from ddscbf_gp.systems import make_system
 from ddscbf_gp.systems.pendulum import pendulum

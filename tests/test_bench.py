@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from ddscbf_gp.learners.sigma import REFINE_GROWTH
+from ddscbf_gp.data.cells import REFINE_GROWTH
 from reports import bench
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -1,12 +1,13 @@
-"""Cell refinement of the aggregated Σ / Δ targets (:meth:`ddscbf_gp.learners.sigma.CellData.refine`): where
+"""Cell refinement of the aggregated Σ / Δ targets (:meth:`ddscbf_gp.data.cells.CellData.refine`): where
 the transitions' noise SDs differ by a large factor inside a cell the cell mean wastes information, so such
 cells are halved along the axis that separates the SDs; it must help exactly there and nowhere else."""
 
 import torch
 
 from ddscbf_gp.box import Box
-from ddscbf_gp.learners.sigma import REFINE_EFFICIENCY, aggregate, fit_sigma, sigma_cells
-from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+from ddscbf_gp.data import RolloutConfig, collect_rollouts
+from ddscbf_gp.data.cells import REFINE_EFFICIENCY, aggregate, sigma_cells
+from ddscbf_gp.learners.sigma import fit_sigma
 from ddscbf_gp.systems.pendulum import pendulum
 
 BOX = Box(low=(-0.5, -0.5), high=(0.5, 0.5))

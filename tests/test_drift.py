@@ -366,7 +366,7 @@ def test_sigma_bundle_with_a_drift_serves_several_barriers(tmp_path):
     """A Σ model with a learned drift from a log of a several-barrier system: the bundle's barrier terms carry
     ∇h·d̂ (the Shield's constraints move by it). Catches a bundle that drops the drift for several barriers."""
     from ddscbf_gp import Learned, Shield, learn
-    from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+    from ddscbf_gp.data import RolloutConfig, collect_rollouts
 
     f = tmp_path / "slope.py"
     f.write_text(WALL_FACTORY)

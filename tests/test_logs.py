@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from ddscbf_gp.data import RolloutConfig, TransitionLog, collect_rollouts, load_log
 from ddscbf_gp.errors import ConfigError, DataError
-from ddscbf_gp.logs import RolloutConfig, TransitionLog, collect_rollouts, load_log
 from ddscbf_gp.systems import load_system
 
 

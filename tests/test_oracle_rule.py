@@ -140,7 +140,7 @@ def test_only_allowed_modules_read_the_true_diffusion():
     [
         ("ddscbf_gp/learners/gp.py", "def leak(system, x):\n    return system.oracle.b(x)\n"),
         (
-            "ddscbf_gp/data.py",
+            "ddscbf_gp/data/algorithm1.py",
             "def leak(system, x):\n    return system.sampler()._EulerMaruyamaSampler__oracle.b(x)\n",
         ),
         (

@@ -92,7 +92,12 @@ def test_report_plan_has_the_mismatch_stage_and_drift_coverage_only_there(full):
     verify = [s for s in specs if s["stage"] == "verify"]
     drift = [s for s in verify if s["check"] == "drift_coverage"]
     assert [s["experiment"] for s in drift] == ["pendulum-mismatch", "pendulum-mismatch-noisy"]
-    assert {s["experiment"] for s in verify if s["check"] != "drift_coverage"} == set(VERIFY)
+    assert {s["experiment"] for s in verify if s["check"] not in ("drift_coverage", "degree2_bound")} == set(
+        VERIFY
+    )
+    # the full build runs the degree-2 bound on obstacles (its discs and the wall), the quick build on VERIFY (the wall)
+    assert [s["experiment"] for s in verify if s["check"] == "degree2_bound"] == ["obstacles"]
+    assert {s["experiment"] for s in plan("quick") if s.get("check") == "degree2_bound"} <= set(VERIFY)
     assert "verify/drift_coverage" in COST
 
 

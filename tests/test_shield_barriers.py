@@ -9,7 +9,7 @@ import torch
 
 from ddscbf_gp import ConfigError, Learned, ModelError, Shield, learn, load_system
 from ddscbf_gp.barriers import composite_barrier, half_space
-from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+from ddscbf_gp.data import RolloutConfig, collect_rollouts
 from ddscbf_gp.systems import make_system
 
 ROOT = Path(__file__).resolve().parent.parent

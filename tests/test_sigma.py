@@ -5,21 +5,12 @@ import math
 import pytest
 import torch
 
-from ddscbf_gp.data import CollectConfig, collect
+from ddscbf_gp.data import CollectConfig, RolloutConfig, collect, collect_rollouts
+from ddscbf_gp.data.cells import aggregate, delta_cells, entries_for, sigma_cells, sigma_cells_replicates
 from ddscbf_gp.errors import ModelError
 from ddscbf_gp.learners import fit_gp
-from ddscbf_gp.learners.sigma import (
-    SigmaModel,
-    aggregate,
-    data_reach,
-    delta_cells,
-    entries_for,
-    fit_delta_cells,
-    fit_sigma,
-    sigma_cells,
-    sigma_cells_replicates,
-)
-from ddscbf_gp.logs import RolloutConfig, collect_rollouts
+from ddscbf_gp.learners.cell_fit import fit_delta_cells
+from ddscbf_gp.learners.sigma import SigmaModel, data_reach, fit_sigma
 from ddscbf_gp.margins import compute_margin, evaluate
 from ddscbf_gp.systems import load_system
 from ddscbf_gp.systems.pendulum import pendulum

@@ -474,7 +474,7 @@ def fit(
 ) -> None:
     """Fit a learner of Δ (or of Σ with --target sigma) and its margin — one bundle (Learned.load, Shield,
     run --model); with the oracle, evaluate on a grid of C."""
-    from ..logs import LOG_FORMAT
+    from ..data.logs import LOG_FORMAT
 
     if target not in ("delta", "sigma"):
         _fail(DDSCBFError(f"target: got {target!r}, expected delta or sigma"))

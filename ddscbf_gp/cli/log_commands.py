@@ -45,8 +45,8 @@ def collect_log_command(
     out,
     json_path,
 ) -> None:
+    from ..data.logs import RolloutConfig, collect_rollouts, load_log
     from ..errors import ConfigError
-    from ..logs import RolloutConfig, collect_rollouts, load_log
     from ..provenance import atomic_write_json, provenance
     from ..systems import load_system
 
@@ -118,9 +118,10 @@ def fit_log_command(
     drift_structure=None,
     max_cells=600,
 ) -> None:
+    from ..data.logs import LOG_FORMAT, load_log
     from ..learned import learn
-    from ..learners.sigma import DEFAULT_BASIS, data_reach
-    from ..logs import LOG_FORMAT, load_log
+    from ..learners.cell_fit import DEFAULT_BASIS
+    from ..learners.sigma import data_reach
     from ..margins import evaluate
     from ..provenance import atomic_write_json, provenance
     from ..systems import load_system

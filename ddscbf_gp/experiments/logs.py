@@ -13,19 +13,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from ..data.cells import delta_cells, drift_cells, sigma_cells, sigma_cells_replicates
+from ..data.logs import RolloutConfig, TransitionLog, collect_rollouts, load_log
 from ..errors import ConfigError
-from ..learners.sigma import (
-    DEFAULT_BASIS,
-    SigmaModel,
-    data_reach,
-    delta_cells,
-    drift_cells,
-    fit_delta_cells,
-    fit_sigma,
-    sigma_cells,
-    sigma_cells_replicates,
-)
-from ..logs import RolloutConfig, TransitionLog, collect_rollouts, load_log
+from ..learners.cell_fit import DEFAULT_BASIS, fit_delta_cells
+from ..learners.sigma import SigmaModel, data_reach, fit_sigma
 from ..margins import compute_margin
 from ..systems import System, load_system
 
@@ -33,7 +25,7 @@ __all__ = ["collect_log", "fit_logged", "fit_sigma_model", "run_logged", "episod
 
 
 def fit_sigma_model(exp, system: System, cells, *, seed: int | None = None) -> SigmaModel:
-    """One Σ model on ``cells`` (:class:`~ddscbf_gp.learners.sigma.CellData`) with the experiment's ``[gp]``
+    """One Σ model on ``cells`` (:class:`~ddscbf_gp.data.cells.CellData`) with the experiment's ``[gp]``
     kernel, restarts and noise model; ``seed`` defaults to the experiment's."""
     g = exp.gp
     return fit_sigma(

@@ -45,7 +45,7 @@ class DataConfig:
     design: str = "uniform"  # sample points: uniform | sobol
     h_min: float = 0.0  # sample points in {h ≥ h_min}
     memory_mb: float = 32.0  # memory bound of one collection block
-    # trajectory logs (see ddscbf_gp/logs.py and experiments/logs.py)
+    # trajectory logs (see ddscbf_gp/data/logs.py and experiments/logs.py)
     source: str = "algorithm1"  # or "rollouts" | "log"
     policy: str = "nominal"  # rollouts: the logging policy
     exploration: float = 0.0  # rollouts: SD of the exploration noise added to the policy's input
@@ -54,7 +54,7 @@ class DataConfig:
     log: str | None = None  # source = "log": the log file (CSV or .npz), relative to the TOML
     transitions: int | None = None  # cap on the transitions used (unset: all)
     cells_per_dim: int = 24  # logs: aggregation cells per axis of X (the finest; coarser above max_cells)
-    max_cells: int | None = 600  # logs: the most occupied cells (learners/sigma.py MAX_CELLS; unset: no cap)
+    max_cells: int | None = 600  # logs: the most occupied cells (data/cells.py MAX_CELLS; unset: no cap)
 
     def __post_init__(self):
         Estimator.parse(self.estimator)
@@ -80,7 +80,7 @@ class GPConfig:
     noise_structure: tuple | None = None  # rows of b that may be non-zero (Σ-mode)
     noise_model: str = "plugin"  # or "empirical" (Σ-mode and Δ-mode on logs)
     # explicit polynomial basis of the GP prior: none | linear | quadratic; unset: quadratic for Σ-mode and
-    # Δ-mode on logs (learners/sigma.py DEFAULT_BASIS), none for Δ-mode on Algorithm-1 data (the paper's GP)
+    # Δ-mode on logs (learners/cell_fit.py DEFAULT_BASIS), none for Δ-mode on Algorithm-1 data (the paper's GP)
     basis: str | None = None
     # with a basis: "test" keeps the residual GP only where the evidence needs it, "keep" always (gp_fit.py)
     basis_residual: str = "test"

@@ -21,8 +21,8 @@ simultaneously — no further split over the m barriers, and no second, noisier 
 
 from __future__ import annotations
 
+from ..data.cells import sigma_cells_replicates
 from ..filters import BarrierTerms, margin_family, sigma_margin_fn, sigma_terms
-from ..learners.sigma import sigma_cells_replicates
 from ..systems import System
 from .logs import fit_sigma_model
 

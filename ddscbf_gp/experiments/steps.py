@@ -62,7 +62,7 @@ def drift_delta_share(exp: Experiment, system: System) -> float:
 
 def fit_drift_model(exp: Experiment, system: System, source, *, share: float | None = None):
     """The drift error model of ``gp.drift = "learn"`` (``None`` if ``known``) from a :class:`Dataset`'s
-    per-point innovations or the drift cells of a trajectory log (:func:`~ddscbf_gp.learners.sigma.drift_cells`).
+    per-point innovations or the drift cells of a trajectory log (:func:`~ddscbf_gp.data.cells.drift_cells`).
     ``share``: each tested row's δ when the caller splits δ itself (several barriers: one union bound)."""
     if exp.gp.drift != "learn":
         return None

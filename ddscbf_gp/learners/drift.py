@@ -216,7 +216,7 @@ def refine_on_cells(model: DriftModel, cells, gp_config) -> DriftModel:
     pilot, each learned row is refitted on targets corrected to the centroid, ``ȳ_c − (mean_c μ(x_j) − μ(x̄_c))``,
     with standard errors from the residuals ``e_j/dt − μ(x_j)`` (their sample variance over the cell, ddof 1,
     over its count; the pooled variance where a cell has one transition) — the Σ model's cell correction
-    (:meth:`~ddscbf_gp.learners.sigma.CellData.correction`) applied to d.
+    (:meth:`~ddscbf_gp.data.cells.CellData.correction`) applied to d.
     """
     from .gp import fit_gp_config
 

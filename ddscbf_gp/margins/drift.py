@@ -35,7 +35,7 @@ def drift_share(delta: float, structure, n: int) -> float:
 
 def drift_estimates(source):
     """``(X (N, n), d̃ (N, n), se (N, n))`` from a :class:`~ddscbf_gp.data.Dataset` (per-point means of e/dt) or
-    from the drift cells of a log (:func:`~ddscbf_gp.learners.sigma.drift_cells`: cell means, SE from the
+    from the drift cells of a log (:func:`~ddscbf_gp.data.cells.drift_cells`: cell means, SE from the
     per-transition sample variance)."""
     from ..data import Dataset
 

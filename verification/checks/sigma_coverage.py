@@ -31,8 +31,8 @@ import dataclasses
 import torch
 
 from ddscbf_gp.barriers import Barrier
+from ddscbf_gp.data.cells import sigma_cells
 from ddscbf_gp.experiments.logs import collect_log, episodes_for, fit_sigma_model
-from ddscbf_gp.learners.sigma import sigma_cells
 from ddscbf_gp.margins import compute_margin, evaluate
 
 from ..base import CheckResult, Context, Curve

@@ -20,13 +20,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import __version__
-from ._checks import check_finite
-from .errors import ConfigError, DataError, DDSCBFError, DomainError, FormatError, ShapeError
-from .estimators import ESTIMATORS, Estimator, draw_terms, estimate, point_terms, raw_terms, stats_from_raw
-from .provenance import atomic_write_bytes, atomic_write_json, provenance
-from .sde import check_dt, make_generator
-from .systems.base import System
+from .. import __version__
+from .._checks import check_finite
+from ..errors import ConfigError, DataError, DDSCBFError, DomainError, FormatError, ShapeError
+from ..estimators import ESTIMATORS, Estimator, draw_terms, estimate, point_terms, raw_terms, stats_from_raw
+from ..provenance import atomic_write_bytes, atomic_write_json, provenance
+from ..sde import check_dt, make_generator
+from ..systems.base import System
+
+__all__ = [
+    "CollectConfig",
+    "Dataset",
+    "collect",
+    "load_transitions",
+    "from_transitions",
+    "FORMAT_VERSION",
+    "RECORDED_KEYS",
+]
 
 FORMAT_VERSION = 1
 _ARRAYS = ("points", "inputs", "counts", "bias_paper", "sums", "sumsq")

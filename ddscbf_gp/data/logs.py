@@ -34,12 +34,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import __version__
-from ._checks import checked
-from .errors import ConfigError, DataError, ShapeError
-from .provenance import atomic_write_bytes, provenance
-from .sde import check_dt, make_generator
-from .systems.base import System
+from .. import __version__
+from .._checks import checked
+from ..errors import ConfigError, DataError, ShapeError
+from ..provenance import atomic_write_bytes, provenance
+from ..sde import check_dt, make_generator
+from ..systems.base import System
 
 __all__ = ["TransitionLog", "RolloutConfig", "collect_rollouts", "load_log", "load_policy", "Transitions"]
 
@@ -393,7 +393,7 @@ def load_policy(spec: str, system: System) -> Callable[[torch.Tensor], torch.Ten
         return checked(system.nominal, system.p, "nominal policy")
     if ":" not in spec:
         raise ConfigError(f"policy: got {spec!r}, expected 'nominal', 'zero' or 'file.py:function'")
-    from .systems import _load_factory
+    from ..systems import _load_factory
 
     fn = _load_factory(spec)
     return checked(fn, system.p, f"policy {spec}")

@@ -1,0 +1,214 @@
+r"""The exact GP of cell means: the noise model of a cell's mean target, the polynomial pilots, and Δ-mode on cells.
+
+**Noise model (which and why).** ``noise="plugin"`` (default): the exact per-transition variance
+``v_kl = Σ_kk Σ_ll + Σ_kl²`` evaluated at a pilot estimate Σ̂ — iteration 0 fits with a pooled
+(homoscedastic) variance — with a basis (the default) the pilot is instead the polynomial alone, fitted by
+IRLS (:func:`_poly_pilots`) — each further iteration (``plugin_iters``) plugs the previous means in
+(diagonals clamped at ≥ 0, a floor of 1e−8·max v) and refits. It is right for Gaussian innovations
+and stable in thin cells. The pilot's |Σ̂_kl| is taken at its upper value ``|μ| + plugin_upper·sd``
+(:data:`PLUGIN_UPPER` = 2): where the logs are thin an underestimated pilot would understate the
+noise and make the GP overconfident. The alternative ``noise="empirical"`` uses each cell's sample variance
+of the targets (pooled where a cell has < 2 transitions); with few transitions per cell (the
+exploration-log case) those variances are themselves χ²-noisy, often far too small, which makes
+the GP overconfident exactly where the data are thin — ``tests/test_sigma.py``
+(``test_plugin_noise_model_vs_empirical``) measures both on the same data: at 10⁴ pendulum ×10
+transitions the empirical model's uniform margin is exceeded (max excess > 0), the plug-in's is not. (Fitting the Gaussian likelihood of e itself
+would need a non-Gaussian-likelihood GP per entry and is not done.)
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..data.cells import CellData, _pooled_var
+from ..errors import ConfigError
+from .base import Prediction
+from .gp import GPModel, fit_gp
+from .kernels import basis_degree, basis_features
+
+__all__ = ["NOISE_MODELS", "DEFAULT_BASIS", "PLUGIN_UPPER", "fit_cells", "fit_delta_cells"]
+
+NOISE_MODELS = ("plugin", "empirical")
+#: Relative variance floor of the plug-in noise model.
+VAR_FLOOR = 1e-8
+
+DEFAULT_BASIS = "quadratic"
+
+#: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target. The pilot is
+#: least accurate where the logs are thin, and there an underestimated Σ̂ gives an underestimated noise
+#: variance 2Σ̂²/n — the GP then trusts a few low targets (χ²₁-distributed, skewed to small values) and is
+#: overconfident. Evaluating the variance at the upper value is pessimistic exactly there and changes
+#: little where the data are dense (sd ≪ μ). With the quadratic basis and its IRLS pilot the choice matters
+#: less. The coverage measured with 0 and 2 is in ``docs/decisions.md`` ("The plug-in variance").
+PLUGIN_UPPER = 2.0
+
+
+def _plugin_var(
+    pilots: dict, x: Tensor, learn: list, ent: list, n: int, upper: float, *, signed: bool = False
+) -> Tensor:
+    """Per-transition plug-in variances ``(B, E)`` of the targets at ``x``: ``Σ̂_kkΣ̂_ll + Σ̂_kl²`` with the
+    pilots' means (diagonals clamped ≥ 0 unless ``signed``: a Δ target, variance 2Δ̂²), each |Σ̂_kl| taken at
+    its upper value ``|μ| + upper·sd``."""
+    S = torch.zeros(x.shape[0], n, n, dtype=torch.float64)
+    for i in learn:
+        k, l_ = ent[i]
+        pr = pilots[i].predict(x)
+        mu = pr.mean.to(torch.float64)
+        if k == l_ and not signed:
+            mu = mu.clamp_min(0.0)
+        if upper:  # pessimistic plug-in: |Σ_kl| at its upper confidence value
+            mu = mu + upper * pr.sd.to(torch.float64) * (1.0 if k == l_ else torch.sign(mu))
+        S[:, k, l_] = mu
+        S[:, l_, k] = mu
+    return torch.stack([S[:, k, k] * S[:, l_, l_] + S[:, k, l_] ** 2 for k, l_ in ent], -1)
+
+
+#: Reweightings of the iteration-0 pilot with a basis (IRLS of the polynomial alone; converged well before).
+PILOT_IRLS_ITERS = 5
+
+
+class _PolyPilot:
+    """The polynomial pilot of one entry: ``μ = φ(z)ᵀc`` with its GLS standard deviation ``√(φᵀ V φ)``."""
+
+    def __init__(self, low, width, degree, coef, cov):
+        self.low, self.width, self.degree, self.coef, self.cov = low, width, degree, coef, cov
+
+    def predict(self, x: Tensor) -> Prediction:
+        P = basis_features((x.to(torch.float64) - self.low) / self.width, self.degree)
+        return Prediction(mean=P @ self.coef, sd=((P @ self.cov) * P).sum(-1).clamp_min(0.0).sqrt())
+
+
+def _poly_pilots(
+    cells: CellData, learn: list, ent: list, n: int, degree: int, *, signed: bool = False
+) -> dict:
+    """Iteration-0 pilots with a basis: per learned entry the polynomial of ``degree`` fitted to the cell means
+    by iteratively reweighted least squares with the plug-in variances ``(Σ_kkΣ_ll + Σ_kl²)/count`` (from a
+    pooled variance, :data:`PILOT_IRLS_ITERS` reweightings). Why not a GP with a pooled variance (the pilot
+    without a basis): where Σ → 0 the pooled variance is far too large and elsewhere too small, and the
+    pooled-variance GP then fitted a tiny lengthscale to the χ² scatter on some logs (``docs/decisions.md``,
+    "The polynomial pilot")."""
+    X, cnt = cells.x, cells.count.to(torch.float64)
+    low = X.min(0).values
+    width = (X.max(0).values - low).clamp_min(1e-12)
+    P = basis_features((X - low) / width, degree)
+    var = _pooled_var(cells).expand_as(cells.mean).clone()
+    out: dict = {}
+    for _ in range(PILOT_IRLS_ITERS):
+        for i in learn:
+            v = var[:, i].clamp_min(VAR_FLOOR * float(var[:, i].max()) + 1e-300) / cnt
+            w = v.rsqrt()
+            # gelsd (SVD): CPU's default gelsy is not bitwise reproducible from run to run
+            coef = torch.linalg.lstsq(P * w[:, None], cells.mean[:, i] * w, driver="gelsd").solution
+            cov = torch.linalg.pinv((P * (w * w)[:, None]).T @ P, hermitian=True)
+            out[i] = _PolyPilot(low, width, degree, coef, cov)
+        var = _plugin_var(out, X, learn, ent, n, 0.0, signed=signed)
+    return out
+
+
+def fit_cells(
+    x, y, var, count, *, kernel, restarts, seed, basis=DEFAULT_BASIS, basis_residual="test"
+) -> GPModel:
+    """Exact GP on cell means ``y (C,)`` with noise variances ``var/count`` (per-transition ``var`` floored)."""
+    v = var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300)
+    return fit_gp(
+        x,
+        y,
+        (v / count).sqrt(),
+        kernel=kernel,
+        restarts=restarts,
+        seed=seed,
+        sparse=False,
+        basis=basis,
+        basis_residual=basis_residual,
+    )
+
+
+def fit_delta_cells(
+    cells: CellData,
+    *,
+    kernel: str = "rbf",
+    restarts: int = 2,
+    noise: str = "plugin",
+    plugin_iters: int = 1,
+    plugin_upper: float = PLUGIN_UPPER,
+    cell_correction: bool = True,
+    seed: int = 0,
+    basis: str = DEFAULT_BASIS,
+    cell_variance: bool = True,
+    basis_residual: str = "test",
+    refine: bool = True,
+) -> GPModel:
+    """Δ-mode on logs: the existing heteroscedastic GP on aggregated ``q = ½eᵀ∇²h e/dt`` (with the explicit
+    basis ``basis``, :data:`DEFAULT_BASIS`: Δ_h = ½ tr(Σ∇²h) is quadratic when b is affine and ∇²h constant).
+
+    Plug-in variance of one q: ``½ tr((∇²hΣ)²) ≤ 2Δ²`` when ∇²h is semi-definite (eigenvalues of
+    ∇²hΣ share a sign, Σλ² ≤ (Σλ)²; equality for rank-one b), so ``2Δ̂²`` is used there; otherwise
+    (indefinite ∇²h) the cells' empirical variance is used and ``fit_info['noise']`` says so. As in
+    :func:`fit_sigma`, the pilot is taken at ``|Δ̂| + plugin_upper·sd`` (:data:`PLUGIN_UPPER`), averaged
+    over each cell's start states (``cell_variance``).
+    """
+    if noise not in NOISE_MODELS:
+        raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
+    cnt = cells.count.to(torch.float64)
+    y = cells.mean[:, 0]
+    emp = cells.empirical_var()[:, 0]
+    used = noise if (noise == "empirical" or cells.hess_semidefinite) else "empirical (indefinite Hessian)"
+
+    def fit(x, y_, v, c):
+        return fit_cells(
+            x,
+            y_,
+            v,
+            c,
+            kernel=kernel,
+            restarts=restarts,
+            seed=seed,
+            basis=basis,
+            basis_residual=basis_residual,
+        )
+
+    if used.startswith("empirical"):
+        gp = fit(cells.x, y, emp, cnt)
+    else:
+        var = _pooled_var(cells)[0].expand_as(y)
+        shift = torch.zeros_like(y)
+        fits = plugin_iters + 1
+
+        def plug(model) -> Tensor:  # pessimistic plug-in, as in fit_sigma: 2(|Δ̂| + plugin_upper·sd)²
+            def v(x):
+                pr = model.predict(x)
+                return 2.0 * (pr.mean.to(torch.float64).abs() + plugin_upper * pr.sd.to(torch.float64)) ** 2
+
+            return cells.average_over_starts(v, cell_variance)
+
+        if basis_degree(basis) >= 0 and plugin_iters >= 1:  # the IRLS pilot of fit_sigma (n = 1, Σ ≡ Δ)
+            pilot = _poly_pilots(cells, [0], [(0, 0)], 1, basis_degree(basis), signed=True)[0]
+            if refine and cells.starts is not None:  # as in fit_sigma; the SD of one q is √2|Δ̂|
+                cells = cells.refine(pilot.predict(cells.starts).mean.to(torch.float64).abs().unsqueeze(-1))
+                cnt, y = cells.count.to(torch.float64), cells.mean[:, 0]
+                shift = torch.zeros_like(y)
+            var = plug(pilot)
+            shift = cells.correction(pilot) if cell_correction else shift
+            fits = plugin_iters
+        for it in range(fits):
+            gp = fit(cells.x, y - shift, var, cnt)
+            if it < fits - 1:
+                var = plug(gp)
+                if cell_correction:
+                    shift = cells.correction(gp)
+    gp.fit_info.update(
+        {
+            "target": "delta",
+            "noise": used,
+            "cell_correction": bool(
+                cell_correction and not used.startswith("empirical") and cells.starts is not None
+            ),
+            "cells": int(cells.x.shape[0]),
+            "transitions": int(cells.transitions),
+            "cells_per_dim": cells.cells_per_dim,
+            "refined": cells.meta.get("refined"),
+            "max_cell_spread": float(cells.spread.max()),
+        }
+    )
+    return gp
