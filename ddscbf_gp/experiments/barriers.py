@@ -93,12 +93,13 @@ def _sub_system(system: System, barrier: Barrier) -> System:
 
 
 def _fit(kind: str, exp, X, y, se, grid, domain, delta):
-    from ..learners import fit_gp, fit_mlp
+    from ..learners import fit_mlp
+    from ..learners.gp import fit_gp_config
     from ..margins import compute_margin
 
     if kind == "mlp":
         return fit_mlp(X, y, epochs=exp.mlp.epochs, lr=exp.mlp.lr, seed=exp.seed), None
-    gp = fit_gp(X, y, se, kernel=exp.gp.kernel, mean=exp.gp.mean, restarts=exp.gp.restarts, seed=exp.seed)
+    gp = fit_gp_config(X, y, se, exp.gp.fit_config(seed=exp.seed))
     margin = compute_margin(
         exp.gp.margin,
         gp,

@@ -17,6 +17,7 @@ from ..data import CollectConfig
 from ..errors import ConfigError
 from ..estimators import Estimator
 from ..filters import DEFAULT_METHODS, METHODS, FilterConfig
+from ..learners.gp import GPFitConfig
 
 HERE = Path(__file__).resolve().parent
 PINNED = ("pendulum", "polynomial-s010", "polynomial-s015")
@@ -66,16 +67,18 @@ class DataConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class GPConfig:
-    kernel: str = "rbf"  # rbf | matern52
-    mean: str = "constant"  # constant | zero
+    """``[gp]``: the GP fit's options (:class:`~ddscbf_gp.learners.gp.GPFitConfig` owns their defaults and
+    their validation: :meth:`fit_config`) and what the experiment adds around it (margin, target, drift)."""
+
+    kernel: str = GPFitConfig.kernel  # rbf | matern52
+    mean: str = GPFitConfig.mean  # constant | zero
     margin: str = "lederer"  # lederer | paper | beta | none (see the margins' guarantees in the docs)
     delta: float = 0.05  # the margins' confidence is 1 − δ
     beta: float | None = None  # the `beta` margin's β; unset: z_(1−δ) (margins/core.py resolve_beta)
     epsilon: float = 0.0  # the user ε added to the margin
-    restarts: int = 3  # random restarts of the hyper-parameter optimiser
-    optimizer: str = (
-        "lbfgs"  # lbfgs (L-BFGS-B on the analytic exact MLL) | adam (the original fixed-step Adam)
-    )
+    restarts: int = GPFitConfig.restarts  # random restarts of the hyper-parameter optimiser
+    # lbfgs (L-BFGS-B on the analytic exact MLL) | adam (the original fixed-step Adam)
+    optimizer: str = GPFitConfig.optimizer
     target: str = "delta"  # or "sigma": a barrier-agnostic model of Σ = b bᵀ (learners/sigma.py)
     noise_structure: tuple | None = None  # rows of b that may be non-zero (Σ-mode)
     noise_model: str = "plugin"  # or "empirical" (Σ-mode and Δ-mode on logs)
@@ -83,11 +86,24 @@ class GPConfig:
     # Δ-mode on logs (learners/cell_fit.py DEFAULT_BASIS), none for Δ-mode on Algorithm-1 data (the paper's GP)
     basis: str | None = None
     # with a basis: "test" keeps the residual GP only where the evidence needs it, "keep" always (gp_fit.py)
-    basis_residual: str = "test"
+    basis_residual: str = GPFitConfig.basis_residual
     # the model's drift f: "known" (trusted as the plant's) or "learn" (the drift error d = f_true − f is
     # learned from the same transitions, learners/drift.py)
     drift: str = "known"
     drift_structure: tuple | None = None  # rows of f the model may get wrong (unset: all)
+
+    def fit_config(self, *, seed: int, basis: str | None = None) -> GPFitConfig:
+        """The :class:`~ddscbf_gp.learners.gp.GPFitConfig` of these options (``basis`` overrides ``self.basis``;
+        both unset: ``none``, the paper's GP on Algorithm-1 Δ estimates)."""
+        return GPFitConfig(
+            kernel=self.kernel,
+            mean=self.mean,
+            restarts=self.restarts,
+            seed=seed,
+            optimizer=self.optimizer,
+            basis=basis or self.basis or "none",
+            basis_residual=self.basis_residual,
+        )
 
     def __post_init__(self):
         if self.drift not in ("known", "learn"):
@@ -95,10 +111,10 @@ class GPConfig:
         from ..learners.drift import DriftConfig
 
         DriftConfig(structure=self.drift_structure)
-        if self.optimizer not in ("lbfgs", "adam"):
-            raise ConfigError(f"gp.optimizer: got {self.optimizer!r}, expected 'lbfgs' or 'adam'")
-        if not isinstance(self.restarts, int) or self.restarts < 1:
-            raise ConfigError(f"gp.restarts: got {self.restarts!r}, need an integer >= 1")
+        try:  # kernel, mean, restarts, optimizer, basis, basis_residual: validated where they are used
+            self.fit_config(seed=0)
+        except ConfigError as e:
+            raise ConfigError(f"gp.{e}") from None
         if self.beta is not None and (
             isinstance(self.beta, bool)
             or not isinstance(self.beta, int | float)
@@ -107,12 +123,8 @@ class GPConfig:
             raise ConfigError(
                 f"gp.beta: got {self.beta!r}, need a finite number > 0 (or leave it unset: z_(1-delta))"
             )
-        if self.basis_residual not in ("test", "keep"):
-            raise ConfigError(f"gp.basis_residual: got {self.basis_residual!r}, expected 'test' or 'keep'")
         if self.target not in ("delta", "sigma"):
             raise ConfigError(f"gp.target: got {self.target!r}, expected 'delta' or 'sigma'")
-        if self.basis is not None and self.basis not in ("none", "linear", "quadratic"):
-            raise ConfigError(f"gp.basis: got {self.basis!r}, expected 'none', 'linear' or 'quadratic'")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -91,7 +91,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
     With ``gp.drift = "learn"`` the targets are the quadratic-variation estimates centred on each point's
     mean innovation (:meth:`Dataset.centred_estimate`: the drift error does not bias them) and the margin
     takes its share of δ (:func:`drift_delta_share`)."""
-    from ..learners import fit_gp
+    from ..learners.gp import fit_gp_config
     from ..margins import compute_margin
 
     if exp.gp.drift == "learn":
@@ -103,18 +103,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
         y, se = ds.centred_estimate(system.barrier)
     else:
         y, se = ds.estimate()
-    gp = fit_gp(
-        ds.points,
-        y,
-        se,
-        kernel=exp.gp.kernel,
-        mean=exp.gp.mean,
-        restarts=exp.gp.restarts,
-        seed=exp.seed,
-        optimizer=exp.gp.optimizer,
-        basis=exp.gp.basis or "none",
-        basis_residual=exp.gp.basis_residual,
-    )
+    gp = fit_gp_config(ds.points, y, se, exp.gp.fit_config(seed=exp.seed))
     grid = system.margin_grid(seed=exp.seed)
     bias_fn = ds.bias_function(system)
     margin = compute_margin(
