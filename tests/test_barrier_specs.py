@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from ddscbf_gp import Box, make_system
-from ddscbf_gp.barriers import Barrier, BarrierSpec, ball, box_limits, ellipsoid, first_violated, half_space
+from ddscbf_gp.barriers import Barrier, ball, box_limits, ellipsoid, first_violated, half_space
 from ddscbf_gp.errors import ConfigError, ShapeError
 from ddscbf_gp.filters import (
     FilterConfig,
@@ -44,7 +44,7 @@ def test_factories_analytic_derivatives_match_autograd():
     x = DOM.uniform(200, torch.Generator().manual_seed(0))
     for spec in _specs():
         ev = Barrier(spec.h, domain=DOM, name=spec.name).autograd(x)
-        assert torch.allclose(spec.grad(x), ev.grad, atol=1e-12), spec.name
+        assert torch.allclose(spec.analytic_grad(x), ev.grad, atol=1e-12), spec.name
         assert torch.allclose(spec.hessian(x), ev.hess, atol=1e-12), spec.name
 
 
@@ -70,9 +70,9 @@ def test_factory_errors_name_the_parameter():
     with pytest.raises(ConfigError, match="positive definite"):
         ellipsoid([0.0, 0.0], [[1.0, 0.0], [0.0, -1.0]], n=4, coords=[0, 1], name="e")
     with pytest.raises(ConfigError, match="degree"):
-        BarrierSpec(h=lambda x: x[:, 0], name="h", degree=3)
+        Barrier(h=lambda x: x[:, 0], name="h", degree=3)
     with pytest.raises(ConfigError, match="alpha1"):
-        BarrierSpec(h=lambda x: x[:, 0], name="h", degree=2, alpha1=0.0)
+        Barrier(h=lambda x: x[:, 0], name="h", degree=2, alpha1=0.0)
     with pytest.raises(ConfigError, match="low < high"):
         box_limits([1.0], [0.0], n=4, coords=[2], name="b")
 
@@ -105,7 +105,9 @@ def test_make_system_with_barriers_composite_safe_set():
         *box_limits([-1.0], [1.0], n=4, coords=[2], name="vx"),
     ]
     sysm = _di(barriers=specs)
-    assert sysm.barriers == tuple(specs)
+    # the system holds its barriers bound to its state box X (same h, degree and gains)
+    assert [(b.h, b.name, b.degree) for b in sysm.barriers] == [(s.h, s.name, s.degree) for s in specs]
+    assert all(b.domain is DOM for b in sysm.barriers)
     x = DOM.uniform(500, torch.Generator().manual_seed(1))
     vals = torch.stack([s.h(x) for s in specs], -1)
     assert torch.equal(sysm.barrier.value(x), vals.amin(-1))
@@ -122,7 +124,7 @@ def test_make_system_barrier_errors():
     with pytest.raises(ConfigError, match="repeat"):
         _di(barriers=[spec, spec])
     with pytest.raises(ShapeError, match="barrier bad h"):
-        _di(barriers=[BarrierSpec(h=lambda x: x[:, :2], name="bad")])
+        _di(barriers=[Barrier(h=lambda x: x[:, :2], name="bad")])
     with pytest.raises(ConfigError, match="barriers\\[0\\]"):
         _di(barriers=[lambda x: x[:, 0]])
 
@@ -265,7 +267,7 @@ def test_wall_oracle_terms_vanish_and_noise_free_hocbf_is_safe():
     x = sysm.barrier.sample(80, torch.Generator().manual_seed(4))
     assert torch.allclose(scbf.constraints(x)[0], cbf.constraints(x)[0], rtol=0, atol=1e-12)
     b = sysm.oracle.b(x)
-    assert float(torch.einsum("bn,bnd->bd", spec.grad(x), b).abs().max()) == 0.0
+    assert float(torch.einsum("bn,bnd->bd", spec.analytic_grad(x), b).abs().max()) == 0.0
     x0 = torch.tensor([[0.5, 0.0]], dtype=torch.float64).repeat(4, 1)
     assert not rollout(sysm, nominal_policy(sysm), x0, dt=0.01, horizon=10.0, seed=0, noise=False).safe.any()
     res = rollout(sysm, scbf, x0, dt=0.01, horizon=10.0, seed=0, noise=False)
@@ -285,3 +287,21 @@ def test_wall_oracle_is_not_pathwise_safe_under_noise(stat_seed):
     res = rollout(sysm, scbf, x0, dt=0.01, horizon=3.0, seed=stat_seed)
     assert 0.25 <= res.safe.mean() <= 0.75, res.safe.mean()
     assert scbf.stats["fallback"] == 0
+
+
+def test_one_barrier_type_binds_to_its_state_box():
+    """A factory's barrier has calculus without X, needs X (one-line error naming the fix) for what is about C,
+    and ``on(domain)`` binds it with the same h, derivatives, degree and gains."""
+    disc = ball([1.0, 0.5], 0.7, n=4, coords=[0, 1], name="disc", degree=2, alpha1=2.0, alpha2=3.0)
+    x = DOM.uniform(50, torch.Generator().manual_seed(0))
+    assert disc.value(x).shape == (50,) and disc.gradient(x).shape == (50, 4)
+    with pytest.raises(
+        ConfigError, match=r"barrier 'disc': this needs the state box X; bind it with barrier\.on"
+    ):
+        disc.sample(10, torch.Generator().manual_seed(0))
+    bound = disc.on(DOM)
+    assert (bound.degree, bound.alpha1, bound.alpha2, bound.name) == (2, 2.0, 3.0, "disc")
+    assert torch.equal(bound.hessian(x), disc.analytic_hessian(x))
+    assert bool((bound.value(bound.sample(10, torch.Generator().manual_seed(0))) >= 0).all())
+    with pytest.raises(ConfigError, match="degree got 3"):
+        Barrier(lambda z: z[:, 0], name="h", degree=3)

@@ -127,7 +127,7 @@ def test_degree_two_half_space_wall_with_cbf_terms():
 def test_psi_hessian_at_one_state_matches_autograd_on_a_curved_face(obstacles_sigma):
     """∇²ψ̂ of a degree-2 barrier with a non-constant ∇²h (an exponential face in v_x) at B = 1 and at
     B = 40 equals autograd's: the constant-Hessian shortcut is decided from the barrier, not from the batch."""
-    from ddscbf_gp.barriers import Barrier, BarrierSpec
+    from ddscbf_gp.barriers import Barrier
     from ddscbf_gp.filters import sigma_margin_fn, sigma_terms
 
     system, learned = obstacles_sigma
@@ -145,7 +145,7 @@ def test_psi_hessian_at_one_state_matches_autograd_on_a_curved_face(obstacles_si
         H[:, 2, 2] = -4.0 * torch.exp(2.0 * (x[:, 2] - 1.5))
         return H
 
-    face = BarrierSpec(h=h, name="face", degree=2, alpha1=2.0, alpha2=5.0, grad=grad, hessian=hess)
+    face = Barrier(h=h, name="face", degree=2, alpha1=2.0, alpha2=5.0, grad=grad, hessian=hess)
     sysf = make_system(
         name="face",
         f=system.dynamics.f,

@@ -1,10 +1,9 @@
-"""Barriers: one barrier's calculus (:mod:`.core`: value, ∇h, ∇²h, sampling and grids of C) and the
-specifications of several barriers with their relative degree and gains (:mod:`.specs`: factories with
-analytic derivatives, the composite safe set, ψ of a degree-2 barrier)."""
+"""Barriers: one type, :class:`Barrier` (:mod:`.core`: value, ∇h, ∇²h, relative degree and gains, sampling
+and grids of C), and the factories of several barriers (:mod:`.specs`: half-space, ellipsoid/ball, box
+limits with analytic derivatives, the composite safe set, ψ of a degree-2 barrier)."""
 
 from .core import Barrier, BarrierEval
 from .specs import (
-    BarrierSpec,
     ball,
     box_limits,
     composite_barrier,
@@ -17,7 +16,6 @@ from .specs import (
 __all__ = [
     "Barrier",
     "BarrierEval",
-    "BarrierSpec",
     "half_space",
     "ellipsoid",
     "ball",

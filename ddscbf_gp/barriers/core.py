@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -25,38 +26,111 @@ class BarrierEval:
 
 
 class Barrier:
-    """A barrier function ``h: (B, n) -> (B,)`` with its safe set ``C = {h >= 0} ∩ X``.
+    """A barrier function ``h: (B, n) -> (B,)``, safe where ``h >= 0``, with its relative degree and gains.
 
-    Gradient and Hessian come from torch autograd (double backward, one pass per state
-    dimension, batched over states) unless analytic ``grad``/``hessian`` overrides are given.
-    ``sup_value`` may give ``sup_C h`` in closed form; otherwise it is found on a grid of X
-    refined by local optimisation.
+    One type for every barrier: the single ``h`` of a system, each of several barriers
+    (``make_system(barriers=[...])``) and the factories of :mod:`ddscbf_gp.barriers` (half-space,
+    ellipsoid/ball, box limits). Gradient and Hessian come from torch autograd (double backward, one pass
+    per state dimension, batched over states) unless analytic ``grad``/``hessian`` are given
+    (``analytic_grad``/``analytic_hessian``). ``sup_value`` may give ``sup_C h`` in closed form; otherwise
+    it is found on a grid of X refined by local optimisation.
+
+    ``domain``: the state box X, needed for what is about the safe set ``C = {h >= 0} ∩ X`` (sampling,
+    grids, ``sup``); a barrier written before its system has none until :meth:`on` binds it (a
+    :class:`~ddscbf_gp.systems.System` binds its barriers to its X).
+
+    ``degree``: relative degree, 1 (``L_g h ≠ 0``: constraint ``Ah ≥ −αh``, with ``alpha`` or the filter's
+    α when None) or 2 (``L_g h ≡ 0``: the stochastic high-order CBF ``ψ = L_f h + Δ_h + α₁h``,
+    ``Aψ ≥ −α₂ψ`` of :mod:`ddscbf_gp.filters`, gains ``alpha1``, ``alpha2``).
     """
 
     def __init__(
         self,
         h: BarrierFn,
         *,
-        domain: Box,
+        domain: Box | None = None,
         grad: Callable[[torch.Tensor], torch.Tensor] | None = None,
         hessian: Callable[[torch.Tensor], torch.Tensor] | None = None,
         sup_value: float | None = None,
         name: str = "h",
+        degree: int = 1,
+        alpha: float | None = None,
+        alpha1: float = 1.0,
+        alpha2: float = 1.0,
     ) -> None:
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"barrier name: got {name!r}, expected a non-empty string")
+        if not callable(h):
+            raise ConfigError(f"barrier {name!r}: h must be a callable (B, n) -> (B,)")
+        if degree not in (1, 2):
+            raise ConfigError(f"barrier {name!r}: degree got {degree!r}, expected 1 or 2")
+        for key, v in (("alpha", alpha), ("alpha1", alpha1), ("alpha2", alpha2)):
+            if v is not None and not (
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            ):
+                raise ConfigError(
+                    f"barrier {name!r}: {key} got {v!r}, a class-K gain must be a finite number > 0"
+                )
         self.h = h
-        self.domain = domain
-        self.n = domain.dim
-        self._grad = grad
-        self._hessian = hessian
+        self._domain = domain
+        self.analytic_grad = grad
+        self.analytic_hessian = hessian
         self._sup = sup_value
         self.name = name
-        probe = domain.grid(3)
-        val = h(probe)
-        if not isinstance(val, torch.Tensor):
+        self.degree = degree
+        self.alpha = alpha
+        self.alpha1 = alpha1
+        self.alpha2 = alpha2
+        if domain is not None:
+            probe = domain.grid(3)
+            val = h(probe)
+            if not isinstance(val, torch.Tensor):
+                raise ConfigError(
+                    f"barrier {name}: h returned {type(val).__name__}, expected a torch.Tensor of shape (B,)"
+                )
+            check_shape(val, (probe.shape[0],), f"barrier {name}: h(x) for x of shape {tuple(probe.shape)}")
+
+    @property
+    def domain(self) -> Box:
+        """The state box X (:class:`ConfigError` for a barrier not yet bound with :meth:`on`)."""
+        if self._domain is None:
             raise ConfigError(
-                f"barrier {name}: h returned {type(val).__name__}, expected a torch.Tensor of shape (B,)"
+                f"barrier {self.name!r}: this needs the state box X; bind it with barrier.on(domain) "
+                "(make_system(barriers=[...]) binds every barrier to its X)"
             )
-        check_shape(val, (probe.shape[0],), f"barrier {name}: h(x) for x of shape {tuple(probe.shape)}")
+        return self._domain
+
+    @property
+    def n(self) -> int:
+        return self.domain.dim
+
+    def on(self, domain: Box) -> Barrier:
+        """This barrier on the state box ``domain`` (same h, derivatives, degree and gains; h is probed there)."""
+        return Barrier(
+            self.h,
+            domain=domain,
+            grad=self.analytic_grad,
+            hessian=self.analytic_hessian,
+            sup_value=self._sup,
+            name=self.name,
+            degree=self.degree,
+            alpha=self.alpha,
+            alpha1=self.alpha1,
+            alpha2=self.alpha2,
+        )
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "degree": self.degree,
+            "alpha": self.alpha,
+            "alpha1": self.alpha1,
+            "alpha2": self.alpha2,
+        }
+
+    def __repr__(self) -> str:
+        gains = f"alpha={self.alpha}" if self.degree == 1 else f"alpha1={self.alpha1}, alpha2={self.alpha2}"
+        return f"Barrier(name={self.name!r}, degree={self.degree}, {gains})"
 
     # -- calculus -----------------------------------------------------------------------------
     def value(self, x: torch.Tensor) -> torch.Tensor:
@@ -65,8 +139,8 @@ class Barrier:
 
     def gradient(self, x: torch.Tensor) -> torch.Tensor:
         """``∇h(x)``: ``(B, n)``."""
-        if self._grad is not None:
-            return self._grad(x)
+        if self.analytic_grad is not None:
+            return self.analytic_grad(x)
         with torch.enable_grad():  # first derivatives only: no Hessian passes on the filter's hot path
             xr = x.detach().clone().requires_grad_(True)
             (grad,) = torch.autograd.grad(self.h(xr).sum(), xr)
@@ -74,16 +148,18 @@ class Barrier:
 
     def hessian(self, x: torch.Tensor) -> torch.Tensor:
         """``∇²h(x)``: ``(B, n, n)``; raises :class:`NumericalError` if non-finite."""
-        hess = self._hessian(x) if self._hessian is not None else self.autograd(x).hess
+        hess = self.analytic_hessian(x) if self.analytic_hessian is not None else self.autograd(x).hess
         return self._checked_hessian(hess)
 
     def evaluate(self, x: torch.Tensor) -> BarrierEval:
         """Value, gradient and Hessian in one call (analytic overrides where given)."""
-        if self._grad is not None and self._hessian is not None:
-            return BarrierEval(self.h(x), self._grad(x), self._checked_hessian(self._hessian(x)))
+        if self.analytic_grad is not None and self.analytic_hessian is not None:
+            return BarrierEval(
+                self.h(x), self.analytic_grad(x), self._checked_hessian(self.analytic_hessian(x))
+            )
         ev = self.autograd(x)
-        grad = self._grad(x) if self._grad is not None else ev.grad
-        hess = self._hessian(x) if self._hessian is not None else ev.hess
+        grad = self.analytic_grad(x) if self.analytic_grad is not None else ev.grad
+        hess = self.analytic_hessian(x) if self.analytic_hessian is not None else ev.hess
         return BarrierEval(ev.value, grad, self._checked_hessian(hess))
 
     def _checked_hessian(self, hess: torch.Tensor) -> torch.Tensor:
@@ -102,7 +178,7 @@ class Barrier:
             val = self.h(xr)
             (grad,) = torch.autograd.grad(val.sum(), xr, create_graph=True)
             rows = []
-            for i in range(self.n):
+            for i in range(x.shape[-1]):
                 if grad.requires_grad:
                     (hi,) = torch.autograd.grad(grad[:, i].sum(), xr, retain_graph=True, allow_unused=True)
                 else:

@@ -1,7 +1,7 @@
-"""Several barriers: specifications, factories with analytic derivatives, and the composite safe set.
+"""Several barriers: factories with analytic derivatives, and the composite safe set.
 
-A :class:`BarrierSpec` is one barrier ``h_j`` of a specification ``C = ∩_j {h_j ≥ 0} ∩ X``: a batched
-function with optional analytic ``∇h_j``/``∇²h_j``, a name, a relative degree (1 or 2) and its
+Each barrier ``h_j`` of a specification ``C = ∩_j {h_j ≥ 0} ∩ X`` is a :class:`~ddscbf_gp.barriers.Barrier`:
+a batched function with optional analytic ``∇h_j``/``∇²h_j``, a name, a relative degree (1 or 2) and its
 class-K gains (``alpha`` for degree 1; ``alpha1``, ``alpha2`` for degree 2, see
 :mod:`ddscbf_gp.filters`). The factories build the usual shapes with analytic derivatives:
 
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import torch
 
@@ -30,7 +29,6 @@ from .core import Barrier
 TensorFn = Callable[[torch.Tensor], torch.Tensor]
 
 __all__ = [
-    "BarrierSpec",
     "half_space",
     "ellipsoid",
     "ball",
@@ -39,57 +37,6 @@ __all__ = [
     "first_violated",
     "psi_function",
 ]
-
-
-@dataclass(frozen=True, kw_only=True)
-class BarrierSpec:
-    """One barrier of a multi-barrier specification.
-
-    Attributes:
-        h: ``(B, n) -> (B,)``, safe where ``h >= 0``.
-        name: unique label (used in the per-barrier reports).
-        degree: relative degree, 1 (``L_g h ≠ 0``: constraint ``Ah ≥ −αh``) or 2 (``L_g h ≡ 0``: the
-            stochastic high-order CBF of :mod:`ddscbf_gp.filters`).
-        alpha: class-K gain of a degree-1 barrier (``None``: the filter's ``alpha``).
-        alpha1, alpha2: gains of a degree-2 barrier, ``ψ = L_f h + Δ_h + α₁h``, ``Aψ ≥ −α₂ψ``.
-        grad, hessian: optional analytic ``(B, n)`` / ``(B, n, n)`` derivatives (autograd otherwise).
-    """
-
-    h: TensorFn
-    name: str
-    degree: int = 1
-    alpha: float | None = None
-    alpha1: float = 1.0
-    alpha2: float = 1.0
-    grad: TensorFn | None = None
-    hessian: TensorFn | None = None
-
-    def __post_init__(self) -> None:
-        if not callable(self.h):
-            raise ConfigError(f"barrier {self.name!r}: h must be a callable (B, n) -> (B,)")
-        if not isinstance(self.name, str) or not self.name:
-            raise ConfigError(f"barrier name: got {self.name!r}, expected a non-empty string")
-        if self.degree not in (1, 2):
-            raise ConfigError(f"barrier {self.name!r}: degree got {self.degree!r}, expected 1 or 2")
-        for key in ("alpha", "alpha1", "alpha2"):
-            v = getattr(self, key)
-            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(
-                    f"barrier {self.name!r}: {key} got {v!r}, a class-K gain must be a finite number > 0"
-                )
-
-    def barrier(self, domain: Box) -> Barrier:
-        """This barrier as a :class:`~ddscbf_gp.barriers.Barrier` on the state box (value, ∇h, ∇²h, sampling)."""
-        return Barrier(self.h, domain=domain, grad=self.grad, hessian=self.hessian, name=self.name)
-
-    def to_dict(self) -> dict:
-        return {
-            "name": self.name,
-            "degree": self.degree,
-            "alpha": self.alpha,
-            "alpha1": self.alpha1,
-            "alpha2": self.alpha2,
-        }
 
 
 def _coords(coords: Sequence[int], n: int | None, what: str) -> torch.Tensor:
@@ -117,7 +64,7 @@ def half_space(
     name: str,
     degree: int = 1,
     **gains,
-) -> BarrierSpec:
+) -> Barrier:
     """``h = offset − normalᵀ x_S`` (safe on the side ``normalᵀ x_S ≤ offset``); ∇²h = 0.
 
     ``coords``: the state indices S (default all n); ``normal`` has one entry per index of S.
@@ -144,7 +91,7 @@ def half_space(
     def hess(x):
         return x.new_zeros(x.shape[0], n, n)
 
-    return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
+    return Barrier(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
 def ellipsoid(
@@ -157,7 +104,7 @@ def ellipsoid(
     inside: bool = False,
     degree: int = 1,
     **gains,
-) -> BarrierSpec:
+) -> Barrier:
     """An ellipsoid ``E = {(x_S − c)ᵀQ(x_S − c) ≤ 1}`` on the coordinates S, ``Q`` symmetric positive definite.
 
     ``inside=False`` (an obstacle): ``h = (x_S − c)ᵀQ(x_S − c) − 1``, safe outside E;
@@ -195,7 +142,7 @@ def ellipsoid(
     def hess(x):
         return H.to(x).expand(x.shape[0], n, n).clone()
 
-    return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
+    return Barrier(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
 def ball(
@@ -208,7 +155,7 @@ def ball(
     inside: bool = False,
     degree: int = 1,
     **gains,
-) -> BarrierSpec:
+) -> Barrier:
     """A disc/ball of ``radius`` around ``center`` on the coordinates S, scaled so that ``h = |x_S − c|² − r²``.
 
     (Keep out for ``inside=False``, keep in for ``inside=True``.) Same shape as :func:`ellipsoid` with
@@ -228,8 +175,8 @@ def ball(
         **gains,
     )
     r2 = float(radius) ** 2
-    h0, g0, H0 = base.h, base.grad, base.hessian
-    return BarrierSpec(
+    h0, g0, H0 = base.h, base.analytic_grad, base.analytic_hessian
+    return Barrier(
         h=lambda x: r2 * h0(x),
         grad=lambda x: r2 * g0(x),
         hessian=lambda x: r2 * H0(x),
@@ -250,7 +197,7 @@ def box_limits(
     quadratic: bool = False,
     sharpness: float | None = None,
     **gains,
-) -> list[BarrierSpec]:
+) -> list[Barrier]:
     """Box limits ``low ≤ x_S ≤ high``.
 
     Default: one affine barrier per face, ``x_i − low_i ≥ 0`` (``{name}.{i}.lo``) and ``high_i − x_i ≥ 0``
@@ -291,7 +238,7 @@ def box_limits(
     return out
 
 
-def _axis_quadratic(i: int, lo: float, hi: float, *, n: int, name: str, degree: int, **gains) -> BarrierSpec:
+def _axis_quadratic(i: int, lo: float, hi: float, *, n: int, name: str, degree: int, **gains) -> Barrier:
     """``h = (x_i − lo)(hi − x_i)`` with analytic ∇h = (lo + hi − 2x_i) e_i and ∇²h = −2 e_i e_iᵀ."""
 
     def h(x):
@@ -308,12 +255,12 @@ def _axis_quadratic(i: int, lo: float, hi: float, *, n: int, name: str, degree: 
         out[:, i, i] = -2.0
         return out
 
-    return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
+    return Barrier(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
 def _exp_face(
     i: int, bound: float, sign: float, k: float, *, n: int, name: str, degree: int, **gains
-) -> BarrierSpec:
+) -> Barrier:
     """``h = 1 − exp(k·sign·(x_i − bound))``: safe on the side ``sign·(x_i − bound) ≤ 0``; analytic derivatives."""
 
     def e(x):
@@ -333,11 +280,11 @@ def _exp_face(
         out[:, i, i] = -(k**2) * e(x)
         return out
 
-    return BarrierSpec(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
+    return Barrier(h=h, grad=grad, hessian=hess, name=name, degree=degree, **gains)
 
 
 def psi_function(
-    spec: BarrierSpec,
+    spec: Barrier,
     f: Callable[[torch.Tensor], torch.Tensor],
     delta_mean: Callable[[torch.Tensor], torch.Tensor],
     mbar: float,
@@ -346,15 +293,15 @@ def psi_function(
 
     ``f``: the drift ``(B, n) -> (B, n)``; ``delta_mean``: Δ̂_h ``(B, n) -> (B,)``, differentiable in x;
     ``mbar``: the global margin of Δ̂_h. Returns ``ψ̂: (B, n) -> (B,)``, differentiable in x when x requires
-    grad (∇h from ``spec.grad`` or autograd), detached otherwise.
+    grad (∇h from ``spec.analytic_grad`` or autograd), detached otherwise.
     """
 
     def psi(x):
         with torch.enable_grad():
             xr = x if x.requires_grad else x.detach().clone().requires_grad_(True)
             grad = (
-                spec.grad(xr)
-                if spec.grad is not None
+                spec.analytic_grad(xr)
+                if spec.analytic_grad is not None
                 else torch.autograd.grad(spec.h(xr).sum(), xr, create_graph=True)[0]
             )
             out = (grad * f(xr)).sum(-1) + delta_mean(xr) - mbar + spec.alpha1 * spec.h(xr)
@@ -363,7 +310,7 @@ def psi_function(
     return psi
 
 
-def composite_barrier(specs: Sequence[BarrierSpec], domain: Box, *, name: str = "min") -> Barrier:
+def composite_barrier(specs: Sequence[Barrier], domain: Box, *, name: str = "min") -> Barrier:
     """The composite ``h = min_j h_j`` (``(B,)``) on ``domain``: C = {every h_j ≥ 0} ∩ X.
 
     Used for the safety test, the sampling of C and sup/grids; it is not differentiated (min is not
@@ -371,7 +318,7 @@ def composite_barrier(specs: Sequence[BarrierSpec], domain: Box, *, name: str = 
     """
     specs = tuple(specs)
     if not specs:
-        raise ConfigError("barriers: got an empty list; give at least one BarrierSpec")
+        raise ConfigError("barriers: got an empty list; give at least one Barrier")
     names = [s.name for s in specs]
     dup = sorted({x for x in names if names.count(x) > 1})
     if dup:
@@ -383,7 +330,7 @@ def composite_barrier(specs: Sequence[BarrierSpec], domain: Box, *, name: str = 
     return Barrier(h, domain=domain, name=name)
 
 
-def first_violated(specs: Sequence[BarrierSpec], x: torch.Tensor) -> torch.Tensor:
+def first_violated(specs: Sequence[Barrier], x: torch.Tensor) -> torch.Tensor:
     """``(B,)`` long: index of the barrier with the smallest value at ``x (B, n)`` where some ``h_j ≤ 0``, else −1."""
     vals = torch.stack([s.h(x) for s in specs], -1)
     j = vals.argmin(-1)

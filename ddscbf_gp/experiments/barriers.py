@@ -120,8 +120,8 @@ def _plus(f, d):
 
 
 def _grad_of(spec, x):
-    if spec.grad is not None:
-        return spec.grad(x)
+    if spec.analytic_grad is not None:
+        return spec.analytic_grad(x)
     with torch.enable_grad():
         xr = x.detach().clone().requires_grad_(True)
         return torch.autograd.grad(spec.h(xr).sum(), xr)[0]
@@ -154,7 +154,7 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
     X = system.barrier.sample(d.points, make_generator(exp.seed), h_min=d.h_min, method=d.design)
     grid = system.margin_grid(seed=exp.seed)
     datasets = [
-        collect(_sub_system(system, s.barrier(domain)), cfg, estimator=d.estimator, points=X) for s in specs
+        collect(_sub_system(system, s.on(domain)), cfg, estimator=d.estimator, points=X) for s in specs
     ]
     drift = None
     if learn_drift:  # one drift model from the innovations (the same draws serve every barrier)

@@ -59,7 +59,7 @@ from dataclasses import dataclass
 import torch
 
 from .._checks import Controller, checked
-from ..barriers import Barrier, BarrierSpec, psi_function
+from ..barriers import Barrier, psi_function
 from ..errors import ConfigError
 from ..qp import ElasticPiqpSolver, make_solver
 from ..systems.base import System
@@ -120,18 +120,18 @@ def _zeros(x: torch.Tensor) -> torch.Tensor:
     return torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
 
 
-def _grad_h(spec: BarrierSpec, x: torch.Tensor, create_graph: bool) -> torch.Tensor:
+def _grad_h(spec: Barrier, x: torch.Tensor, create_graph: bool) -> torch.Tensor:
     """``∇h (B, n)`` at ``x`` (which requires grad), differentiable when ``create_graph``."""
-    if spec.grad is not None:
-        return spec.grad(x)
+    if spec.analytic_grad is not None:
+        return spec.analytic_grad(x)
     (g,) = torch.autograd.grad(spec.h(x).sum(), x, create_graph=create_graph)
     return g
 
 
-def _hess_h(spec: BarrierSpec, x: torch.Tensor) -> torch.Tensor:
+def _hess_h(spec: Barrier, x: torch.Tensor) -> torch.Tensor:
     """``∇²h (B, n, n)`` at ``x`` (differentiable in x when analytic; autograd double backward otherwise)."""
-    if spec.hessian is not None:
-        return spec.hessian(x)
+    if spec.analytic_hessian is not None:
+        return spec.analytic_hessian(x)
     g = _grad_h(spec, x, create_graph=True)
     rows = [
         torch.autograd.grad(g[:, i].sum(), x, create_graph=True, allow_unused=True)[0]
@@ -140,7 +140,7 @@ def _hess_h(spec: BarrierSpec, x: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.zeros_like(x) if r is None else r for r in rows], 1)
 
 
-def cbf_terms(spec: BarrierSpec) -> BarrierTerms:
+def cbf_terms(spec: Barrier) -> BarrierTerms:
     """The deterministic CBF: Δ̂ ≡ 0, Σ ≡ 0, no margins."""
     return BarrierTerms(
         first=lambda x: (_zeros(x), _zeros(x)),
@@ -149,7 +149,7 @@ def cbf_terms(spec: BarrierSpec) -> BarrierTerms:
     )
 
 
-def oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
+def oracle_terms(system: System, spec: Barrier) -> BarrierTerms:
     """The oracle SCBF: the true ``½tr(bbᵀ∇²h)`` and ``½tr(bbᵀ∇²ψ)``. Reads b: only the SCBF baseline may use it."""
     if system.oracle is None:
         raise ConfigError(
@@ -182,7 +182,7 @@ def oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
     return BarrierTerms(first=lambda x: (delta_h(x), _zeros(x)), psi_delta=delta_h, second=second)
 
 
-def _full_oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
+def _full_oracle_terms(system: System, spec: Barrier) -> BarrierTerms:
     """The full oracle: :func:`oracle_terms` with the true drift error f_true − f (:func:`drift_terms`)."""
     terms = oracle_terms(system, spec)
     if not system.oracle.has_drift_error:
@@ -191,7 +191,7 @@ def _full_oracle_terms(system: System, spec: BarrierSpec) -> BarrierTerms:
 
 
 def drift_terms(
-    terms: BarrierTerms, spec: BarrierSpec, mean, drift=None, *, scope: str = "pointwise"
+    terms: BarrierTerms, spec: Barrier, mean, drift=None, *, scope: str = "pointwise"
 ) -> BarrierTerms:
     """``terms`` with a drift error ``mean(x) (B, n)`` (differentiable) added to the model's f.
 
@@ -289,7 +289,7 @@ def learned_terms(
 
 
 def degree_warning(
-    system: System, specs: Sequence[BarrierSpec], *, points: int = 2000, share: float = 0.25, seed: int = 0
+    system: System, specs: Sequence[Barrier], *, points: int = 2000, share: float = 0.25, seed: int = 0
 ) -> list[str]:
     """Warn for each barrier declared degree 1 whose ``L_g h`` vanishes on more than ``share`` of C.
 
@@ -303,7 +303,7 @@ def degree_warning(
 
 
 def degree_problems(
-    system: System, specs: Sequence[BarrierSpec], *, points: int = 2000, share: float = 0.25, seed: int = 0
+    system: System, specs: Sequence[Barrier], *, points: int = 2000, share: float = 0.25, seed: int = 0
 ) -> list[str]:
     """The messages of :func:`degree_warning` without warning: one per degree-1 barrier whose ``L_g h``
     vanishes on more than ``share`` of C (the :class:`~ddscbf_gp.Shield` refuses such a system)."""
@@ -322,7 +322,7 @@ def degree_problems(
         if frac > share:
             msg = (
                 f"barrier {spec.name!r}: declared relative degree 1 but L_g h ≈ 0 on {100 * frac:.0f}% of C; "
-                "the constraint cannot act there — declare degree=2 (BarrierSpec(..., degree=2))"
+                "the constraint cannot act there — declare degree=2 (Barrier(..., degree=2))"
             )
             msgs.append(msg)
     return msgs
@@ -388,7 +388,7 @@ def _psi_hessian(spec, f, model):
     Whether ∇²h is constant is decided once, from the barrier — its weights at ``CONSTANT_HESSIAN_PROBE``
     fixed states of X — never from the batch being filtered (a single state would always look constant).
     """
-    H0 = spec.hessian
+    H0 = spec.analytic_hessian
     if H0 is None:
         return None
     domain = model.barrier.domain
@@ -400,8 +400,8 @@ def _psi_hessian(spec, f, model):
 
     def cheap(x):
         grad = (
-            spec.grad(x)
-            if spec.grad is not None
+            spec.analytic_grad(x)
+            if spec.analytic_grad is not None
             else torch.autograd.grad(spec.h(x).sum(), x, create_graph=True)[0]
         )
         return (grad * f(x)).sum(-1) + spec.alpha1 * spec.h(x)
@@ -497,7 +497,7 @@ def sigma_terms(
     shared = _SharedSigma(sigma)
     terms, parts = [], {}
     for spec in system.barriers:
-        model_h = SigmaDelta(shared, spec.barrier(domain))
+        model_h = SigmaDelta(shared, spec.on(domain))
         margin_h = margin_for(spec.name, "h", model_h)
         model_psi = margin_psi = None
         if spec.degree == 2:
@@ -537,7 +537,7 @@ class MultiBarrierFilter:
         self,
         system: System,
         nominal: Controller,
-        specs: Sequence[BarrierSpec],
+        specs: Sequence[Barrier],
         terms: Sequence[BarrierTerms],
         config: FilterConfig = FilterConfig(qp="piqp"),
         *,
@@ -550,7 +550,7 @@ class MultiBarrierFilter:
         self.nominal = checked(nominal, system.p, "nominal controller")
         self.config, self.name, self.elastic = config, name, bool(elastic)
         if not self.specs:
-            raise ConfigError("specs: got no barriers; give at least one BarrierSpec")
+            raise ConfigError("specs: got no barriers; give at least one Barrier")
         if len(self.terms) != len(self.specs):
             raise ConfigError(
                 f"terms: got {len(self.terms)} for {len(self.specs)} barriers; give one BarrierTerms per barrier"
@@ -594,7 +594,7 @@ class MultiBarrierFilter:
             "infeasible_like": 0,
         }
 
-    def psi(self, spec: BarrierSpec, terms: BarrierTerms) -> DiffFn:
+    def psi(self, spec: Barrier, terms: BarrierTerms) -> DiffFn:
         """The differentiable auxiliary ``ψ = ∇h·f + Δ̂_h + α₁h`` of a degree-2 barrier."""
         f = self.system.dynamics.f
 

@@ -277,7 +277,7 @@ def make_system(
     (a :class:`Box` or a ``(low, high)`` pair). Every callable is probed on a dummy batch of X;
     a wrong shape, a non-finite output or a missing piece raises an error naming the function.
 
-    ``barriers``: instead of ``h``, several :class:`~ddscbf_gp.barriers.BarrierSpec` (safe where every
+    ``barriers``: instead of ``h``, several :class:`~ddscbf_gp.barriers.Barrier` (safe where every
     ``h_j >= 0``); each is probed like ``h`` and ``System.barrier`` becomes their composite ``min_j h_j``.
 
     ``f_true``: the plant's drift when the model's ``f`` is wrong (``(B, n) -> (B, n)``): the simulator steps
@@ -316,7 +316,7 @@ def make_system(
     dyn.validate(probe)
     if nominal is not None:
         _probe(nominal, probe, ("B", inputs.dim), "nominal")
-    specs = _barrier_specs(barriers, h, (h_grad, h_hessian, sup_h), probe, domain.dim)
+    specs = _barrier_specs(barriers, h, (h_grad, h_hessian, sup_h), probe, domain)
     if specs:
         from ..barriers import composite_barrier
 
@@ -359,11 +359,13 @@ def make_system(
     )
 
 
-def _barrier_specs(barriers, h, single_extras, probe: torch.Tensor, n: int) -> tuple:
-    """Validate ``barriers`` (or ``()`` for the single-``h`` path); probe every h_j and analytic derivative."""
+def _barrier_specs(barriers, h, single_extras, probe: torch.Tensor, domain) -> tuple:
+    """Validate ``barriers`` (or ``()`` for the single-``h`` path); probe every h_j and analytic derivative;
+    the barriers bound to the state box ``domain``."""
+    n = domain.dim
     if barriers is None:
         return ()
-    from ..barriers import BarrierSpec
+    from ..barriers import Barrier
 
     if h is not None or any(e is not None for e in single_extras):
         raise ConfigError(
@@ -371,15 +373,15 @@ def _barrier_specs(barriers, h, single_extras, probe: torch.Tensor, n: int) -> t
         )
     specs = tuple(barriers)
     if not specs:
-        raise ConfigError("barriers: got an empty list; give at least one BarrierSpec or use h=")
+        raise ConfigError("barriers: got an empty list; give at least one Barrier or use h=")
     for j, spec in enumerate(specs):
-        if not isinstance(spec, BarrierSpec):
+        if not isinstance(spec, Barrier):
             raise ConfigError(
-                f"barriers[{j}]: got {type(spec).__name__}, expected a ddscbf_gp.barriers.BarrierSpec"
+                f"barriers[{j}]: got {type(spec).__name__}, expected a ddscbf_gp.barriers.Barrier"
             )
         _probe(spec.h, probe, ("B",), f"barrier {spec.name} h")
-        if spec.grad is not None:
-            _probe(spec.grad, probe, ("B", n), f"barrier {spec.name} grad")
-        if spec.hessian is not None:
-            _probe(spec.hessian, probe, ("B", n, n), f"barrier {spec.name} hessian")
-    return specs
+        if spec.analytic_grad is not None:
+            _probe(spec.analytic_grad, probe, ("B", n), f"barrier {spec.name} grad")
+        if spec.analytic_hessian is not None:
+            _probe(spec.analytic_hessian, probe, ("B", n, n), f"barrier {spec.name} hessian")
+    return tuple(spec.on(domain) for spec in specs)

@@ -223,7 +223,7 @@ def _setting(label: str, system, learned, ctx: Context, K: int, dt: float, qp: s
         T = T or math.log(3.0) / spec.alpha2
         filters, sizes = _filters(system, j, learned, x0, T, qp)
         b = system.oracle.b(grid)
-        grad = spec.barrier(system.dynamics.domain).gradient(grid)  # analytic ∇h, or autograd
+        grad = spec.on(system.dynamics.domain).gradient(grid)  # analytic ∇h, or autograd
         no_diffusion = float(torch.einsum("bn,bnd->bd", grad, b).abs().max()) == 0.0
         per = {}
         seed = ctx.seed_for("degree2_bound", _task(label, j), 1)
