@@ -8,7 +8,7 @@ check and the phase portrait. Every sentence with a number is generated from the
 
 from __future__ import annotations
 
-from .render.format import LABELS, cell, fmt, results_name
+from .render.format import LABELS, cell, fmt, margin_label, results_name
 
 METHODS = ("cbf", "scbf", "ddscbf-nn", "ddscbf-gp")
 TITLE = "Several barriers: obstacles"
@@ -53,7 +53,7 @@ def study_blocks(rep) -> list[dict]:
     st = json.loads(path.read_text())
     rows = [
         [
-            f"{v['target']} / {v['margin']}",
+            f"{v['target']} / {margin_label(v['margin'])}",
             fmt(v["safe_rate"], "pct"),
             fmt(v["ci95"], "ci"),
             fmt(v["diff_vs_scbf"], "pp"),

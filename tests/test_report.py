@@ -339,9 +339,13 @@ def test_logs_table_matches_results_json(report):
     the wrong unit, or a rate not from its flags, fails); so are the margin-price rows."""
     from ddscbf_gp.stats import paired_difference
     from reports.logs_stage import unflag
+    from reports.render.format import margin_label
 
     out, tables = report["out"], report["page"].tables
     header, *rows = tables["table-logs"]
+    # a β·sd number never appears without what it is: a pointwise band, no uniform or closed-loop guarantee
+    betas = [[t for _, t in r][5] for r in rows if [t for _, t in r][5].startswith("β·sd")]
+    assert betas and all("pointwise" in b and "no uniform or closed-loop guarantee" in b for b in betas)
     units = {p.name: json.loads(p.read_text()) for p in (out / "results").glob("logs-*.json")}
 
     def scbf_of(system, ns):
@@ -363,7 +367,7 @@ def test_logs_table_matches_results_json(report):
                 f"×{u['noise_scale']:g}",
                 f"{u['transitions']:,}",
                 u["target"],
-                r["margin"],
+                margin_label(r["margin"]),
                 u["source"],
             )
             want[key] = (f"{100 * r['safe_rate']:.1f}%", pp(d))

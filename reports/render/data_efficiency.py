@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from .format import pct
+from .format import margin_label, pct
 
 if TYPE_CHECKING:
     from .report import Report
@@ -36,7 +36,7 @@ def data_efficiency(rep: Report) -> None:
             r["group"]["experiment"],
             f"×{r['group']['noise_scale']:g}",
             "QV" if r["group"]["data.estimator"] == "quadratic_variation" else r["group"]["data.estimator"],
-            r["group"]["gp.margin"],
+            margin_label(r["group"]["gp.margin"]),
             str(r["N"]),
             str(r["n"]),
             f"{r['budget']:.0e}",
@@ -54,7 +54,7 @@ def data_efficiency(rep: Report) -> None:
             b["group"]["experiment"],
             f"×{b['group']['noise_scale']:g}",
             "QV" if b["group"]["data.estimator"] == "quadratic_variation" else b["group"]["data.estimator"],
-            b["group"]["gp.margin"],
+            margin_label(b["group"]["gp.margin"]),
             f"none ≤ {top:.0e}" if b["within_1pp"] is None else f"{b['within_1pp']:.0e}",
             f"none ≤ {top:.0e}" if b["within_3pp"] is None else f"{b['within_3pp']:.0e}",
         ]

@@ -71,3 +71,19 @@ def x0_text(e: dict) -> str:
         f"uniform in C ∩ X among the states from which the noise-free nominal controller alone leaves C within "
         f"{x0['horizon'] or e['horizon']:g} s"
     )
+
+
+#: What each margin's numbers may be read as, written beside its name wherever one of them appears.
+MARGIN_GUARANTEE = {
+    "beta": "β·sd: a pointwise one-sided posterior band, no uniform or closed-loop guarantee",
+    "lederer": "lederer: uniform on C at 1 − δ (Lederer et al., its assumptions in the docs)",
+    "lederer-patched": "lederer-patched: uniform on C at 1 − δ (kernel-metric modulus, τ union paid)",
+    "band": "band: simultaneous posterior band on C at 1 − δ (under the GP posterior)",
+    "paper": "paper: the paper's σ construction",
+    "none": "none: no margin",
+}
+
+
+def margin_label(name: str) -> str:
+    """``name`` with what its numbers guarantee (:data:`MARGIN_GUARANTEE`; an unknown name as it is)."""
+    return MARGIN_GUARANTEE.get(name, name)

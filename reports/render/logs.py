@@ -12,6 +12,7 @@ import io
 import numpy as np
 
 from ..logs_stage import unflag
+from .format import margin_label
 
 SOURCE = {"rollouts": "logs (rollouts)", "algorithm1": "Algorithm 1 (resets)"}
 
@@ -74,7 +75,10 @@ def _price_block(price: dict) -> dict:
     for r in price["runs"]:
         d = paired_difference(unflag(r["safe"]), scbf)
         if r["kind"] == "learned":
-            what = f"DDSCBF-GP, {r['target']}-mode, {r['transitions']:,} logged transitions, margin {r['margin']}"
+            what = (
+                f"DDSCBF-GP, {r['target']}-mode, {r['transitions']:,} logged transitions, "
+                f"margin {margin_label(r['margin'])}"
+            )
             rel = "—"
         else:
             what = (
@@ -143,7 +147,7 @@ def section(report) -> None:
                         f"{v['transitions']:,}",
                         SOURCE.get(v["source"], v["source"]),
                         v["target"],
-                        r["margin"],
+                        margin_label(r["margin"]),
                         _pct(r),
                         _pp(d),
                         f"{r['max_excess']:.3g}",
@@ -208,9 +212,16 @@ def section(report) -> None:
             }
         )
     if summary:
+        uniform = {(system, t): d for system, t, m, d, _ in summary if m == "lederer"}
         items = [
-            f"{system} ×10, 10⁴ logged transitions, {t}-mode, margin {m}: {_pp(d)} pp vs SCBF ({k} trajectories)"
+            f"{system} ×10, 10⁴ logged transitions, {t}-mode, margin {margin_label(m)}: {_pp(d)} pp vs SCBF "
+            f"({k} trajectories)"
             + (" — within 1 pp" if -0.01 <= d[1] and d[2] <= 0.01 else "")
+            + (
+                f"; the uniform margin (lederer) costs {_pp(uniform[(system, t)])} pp here"
+                if m == "beta" and (system, t) in uniform
+                else ""
+            )
             for system, t, m, d, k in summary
         ]
         for (system, ns, M), (d, price) in floors.items():
@@ -225,7 +236,8 @@ def section(report) -> None:
                 if r["kind"] == "learned":
                     items.append(
                         f"{system} ×{ns:g}, {price['trajectories']} trajectories: DDSCBF-GP ({r['target']}-mode, "
-                        f"10⁴ logged transitions, margin {r['margin']}) {_pp(paired_difference(unflag(r['safe']), own))} pp "
+                        f"10⁴ logged transitions, margin {margin_label(r['margin'])}) "
+                        f"{_pp(paired_difference(unflag(r['safe']), own))} pp "
                         "vs SCBF"
                     )
         blocks.append({"kind": "ul", "items": items})
@@ -249,7 +261,7 @@ def section(report) -> None:
                 ]
                 + [
                     [
-                        r["margin"],
+                        margin_label(r["margin"]),
                         _pct(r),
                         _pp(paired_difference(unflag(r["safe"]), scbf2)),
                         f"{r['max_excess']:.3g}",
