@@ -100,17 +100,23 @@ def test_sigma_coverage_on_logs_and_mutations(quick_ctx, quick_poly, system):
     False-failure probability ≤ δ = 0.05 per system under Lederer's assumption (each entry of Σ a GP
     sample); Σ is a fixed function here. Measured (seed 0, 10⁴ transitions, with the residual test and the
     cell refinement): max excess −1.6e-5 (pendulum), −1.6e-4 (polynomial-s010), while every control exceeds
-    0 by ≥ 1.4e-5 (the margin ÷ 100 covers 9 % / 41 % of C), so the outcome is decided by the model, not by
-    chance: it is the regression test of the Σ-mode uniform bound on logs.
+    0 by ≥ 1.4e-5 (the margin ÷ 100 covers 9 % / 41 % of C at seed 0), so the outcome is decided by the model,
+    not by chance: it is the regression test of the Σ-mode uniform bound on logs. The margin ÷ 100 is the
+    control closest to passing: on polynomial-s010 at --stat-seed 10 (1 of seeds 0–19) the fit is accurate
+    enough that it still covers all of C, and the check then says inconclusive — allowed here (a control that
+    holds is reported, never retuned); margin 0 and the wrong noise_structure must fail on every seed.
     """
     ctx = quick_ctx if system == "pendulum" else quick_poly
     (res,) = run_checks(["sigma_coverage"], context=ctx)
     per = res.details["per_transitions"]["10000"]
     assert per["h"]["max_excess"] <= 0 and per["h2"]["max_excess"] <= 0, per
     assert res.details["grid_points"] >= 10_000
-    assert res.passed and res.conclusive and res.verdict == "pass", _brief(res)
+    assert res.passed and res.verdict in ("pass", "inconclusive"), _brief(res)
     names = {c.name for c in res.negative_controls}
     assert any(n.startswith("noise_structure") for n in names) and len(names) == 6, names
+    held = {c.name for c in res.negative_controls if c.passed}
+    assert all(n.startswith("margin ÷ 100") for n in held), held
+    assert res.conclusive == (not held) and (res.verdict == "pass") == (not held), _brief(res)
 
 
 @pytest.mark.statistical
