@@ -76,7 +76,7 @@ TOP_LEVEL_KEYS = (
 
 @dataclass(frozen=True, kw_only=True)
 class Sizes:
-    """Every size and repeat count of one bench run (``full`` = the issue's sizes, ``quick`` = for the test)."""
+    """Every size and repeat count of one bench run (``full`` = the target sizes, ``quick`` = for the test)."""
 
     name: str
     repeats: int = 5
@@ -991,7 +991,7 @@ def targets(result: dict, sz: Sizes) -> dict:
         "latency.cbf_b1_us": ("latency", "Shield B=1, CBF (us)", result["latency"]["cbf_b1_us"], "<=", 50.0),
     }
     rep = result.get("budget", {}).get("report", {})
-    if "wall_seconds" in rep:  # the issue's budget: a fresh `make report` (setup aside) within 10 minutes
+    if "wall_seconds" in rep:  # the budget: a fresh `make report` (setup aside) within 10 minutes
         rows["budget.report_wall"] = (
             "budget",
             f"fresh report build, size {rep['size']} (s)",
@@ -1000,7 +1000,7 @@ def targets(result: dict, sz: Sizes) -> dict:
             600.0,
         )
     for name, u in result.get("budget", {}).get("user_logs", {}).items():
-        if isinstance(u, dict) and sz.name == "full":  # the issue's user run from 10⁵ logged transitions
+        if isinstance(u, dict) and sz.name == "full":  # the user run from 10⁵ logged transitions
             rows[f"budget.user_logs.{name}.run"] = (
                 "budget",
                 f"{name}: run from logs (s)",

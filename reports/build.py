@@ -63,8 +63,8 @@ SIZES = {
         "verify_quick": False,
         "check_experiments": FULL_CHECK_EXPERIMENTS,
         # (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
-        # (Δ- and Σ-mode coincide when Σ has one non-zero entry and ∇²h is constant, as on both systems: both only where the
-        # issue asks; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
+        # (Δ- and Σ-mode coincide when Σ has one non-zero entry and ∇²h is constant, as on both systems: Δ-mode only at
+        # 10⁴ transitions; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
         "logs": (
             ("pendulum", 10.0, "rollouts", (10_000,), ("sigma", "delta")),
             ("pendulum", 10.0, "rollouts", (1_000, 100_000), ("sigma",)),

@@ -1,7 +1,7 @@
 """Σ model from trajectory logs: its uniform margin covers |Δ_h − Δ̂_h| at every point of C, for the experiment's
 barrier and for a second barrier the model never saw (max excess ≤ 0), at 10⁴ and 10⁵ logged transitions.
 
-Protocol (no resets, the issue-14 logs): K episodes of ≤ 2 s started uniformly in C under the system's
+Protocol (no resets, the rollout logs of `experiments.logs.collect_log`): K episodes of ≤ 2 s started uniformly in C under the system's
 nominal law + N(0, 1²) exploration on u (clipped to U), ended on leaving C ∩ X, truncated to M transitions;
 one exact heteroscedastic GP per entry of Σ = b bᵀ on cell means with the plug-in noise model
 (:mod:`ddscbf_gp.learners.sigma`); the margin combines the per-entry Lederer bounds (union bound over the
