@@ -95,17 +95,15 @@ def test_gp_coverage_uniform_and_mutations(quick_ctx, quick_poly, system):
 def test_sigma_coverage_on_logs_and_mutations(quick_ctx, quick_poly, system):
     """The Σ model fitted on 10⁴ rollout-logged transitions (no resets) covers |Δ_h − Δ̂_h| at every grid point
     and along the local search, for the system's barrier and a second barrier it never saw; a wrong
-    noise_structure, the margin ÷ 100 and the margin 0 all leave points uncovered.
+    noise_structure and the margin 0 leave points uncovered on every seed.
 
     False-failure probability ≤ δ = 0.05 per system under Lederer's assumption (each entry of Σ a GP
-    sample); Σ is a fixed function here. Measured (seed 0, 10⁴ transitions, with the residual test and the
-    cell refinement): max excess −1.6e-5 (pendulum), −1.6e-4 (polynomial-s010), while every control exceeds
-    0 by ≥ 1.4e-5 (the margin ÷ 100 covers 9 % / 41 % of C at seed 0), so the outcome is decided by the model,
-    not by chance: it is the regression test of the Σ-mode uniform bound on logs. The margin ÷ 100 is the
-    control closest to passing: on polynomial-s010 at --stat-seed 10 (1 of seeds 0–19) the fit is accurate
-    enough that it still covers all of C, and the check then says inconclusive — allowed here (a control that
-    holds is reported, never retuned); margin 0 and the wrong noise_structure must fail on every seed.
-    """
+    sample); Σ is a fixed function here. Measured (seed 0, 10⁴ transitions): max excess −1.6e-5 (pendulum),
+    −1.6e-4 (polynomial-s010). The plausible defects of the fit (no plug-in upper value / cell correction /
+    refinement; no basis) are still covered by the loose Lederer margin on both systems, and so is the margin
+    ÷ 30 on polynomial-s010 (tightness ≈ 0.02–0.03): the verdict is then *inconclusive*, which is what the
+    check must say when a plausible defect passes it — this test pins that honesty: a pass only when every
+    control fails."""
     ctx = quick_ctx if system == "pendulum" else quick_poly
     (res,) = run_checks(["sigma_coverage"], context=ctx)
     per = res.details["per_transitions"]["10000"]
@@ -113,10 +111,15 @@ def test_sigma_coverage_on_logs_and_mutations(quick_ctx, quick_poly, system):
     assert res.details["grid_points"] >= 10_000
     assert res.passed and res.verdict in ("pass", "inconclusive"), _brief(res)
     names = {c.name for c in res.negative_controls}
-    assert any(n.startswith("noise_structure") for n in names) and len(names) == 6, names
-    held = {c.name for c in res.negative_controls if c.passed}
-    assert all(n.startswith("margin ÷ 100") for n in held), held
+    assert any(n.startswith("noise_structure") for n in names) and len(names) == 10, names
+    by = {c.name: c for c in res.negative_controls}
+    for name, c in by.items():
+        if name.startswith(("noise_structure", "margin 0")):
+            assert not c.passed, c  # the gross defects are caught on every seed
+    held = {n for n, c in by.items() if c.passed}
     assert res.conclusive == (not held) and (res.verdict == "pass") == (not held), _brief(res)
+    if held:
+        assert held <= {n for n in names if n.startswith(("margin ÷ 30", "no plug-in", "basis = none"))}, held
 
 
 @pytest.mark.statistical

@@ -24,20 +24,21 @@ from ..systems import System, load_system
 __all__ = ["collect_log", "fit_logged", "fit_sigma_model", "run_logged", "episodes_for"]
 
 
-def fit_sigma_model(exp, system: System, cells, *, seed: int | None = None) -> SigmaModel:
+def fit_sigma_model(exp, system: System, cells, *, seed: int | None = None, **options) -> SigmaModel:
     """One Σ model on ``cells`` (:class:`~ddscbf_gp.data.cells.CellData`) with the experiment's ``[gp]``
-    kernel, restarts and noise model; ``seed`` defaults to the experiment's."""
+    kernel, restarts and noise model; ``seed`` defaults to the experiment's; ``options`` go to
+    :func:`~ddscbf_gp.learners.sigma.fit_sigma` over these (e.g. ``basis``, ``plugin_upper``)."""
     g = exp.gp
-    return fit_sigma(
-        cells,
-        system_spec=system.spec(),
-        kernel=g.kernel,
-        restarts=g.restarts,
-        noise=g.noise_model,
-        seed=exp.seed if seed is None else seed,
-        basis=g.basis or DEFAULT_BASIS,
-        basis_residual=g.basis_residual,
-    )
+    kw = {
+        "kernel": g.kernel,
+        "restarts": g.restarts,
+        "noise": g.noise_model,
+        "seed": exp.seed if seed is None else seed,
+        "basis": g.basis or DEFAULT_BASIS,
+        "basis_residual": g.basis_residual,
+        **options,
+    }
+    return fit_sigma(cells, system_spec=system.spec(), **kw)
 
 
 def load_sigma_model(path) -> SigmaModel:

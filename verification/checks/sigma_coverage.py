@@ -9,19 +9,20 @@ learned entries) as ½ Σ_kl |∇²h_kl(x)| m_kl(x). The second barrier is a til
 h₂ = 1 − (x − c)ᵀQ(x − c) with Q = D⁻¹((1 − ρ)I + ρ11ᵀ)D⁻¹, ρ = 0.4, D = 0.45 × the half-widths of X:
 its off-diagonal Hessian uses the off-diagonal entries of Σ̂. The rule, as in ``gp_coverage``: the maximum
 of the excess over a grid of ≥ 10⁴ points of C and a local search from its worst points, for both
-barriers at every M. Negative controls (the same logs, the same rule; they must fail): a wrong
-``noise_structure`` (the user declares only the row of b that carries the least noise over C, so the
-noisy entries are never learned), the margin ÷ 100 and the margin 0. (The posterior band 1·sd(Δ̂_h) in
-place of the bound is no control: on polynomial-s010 it covered every grid point — one draw of an error
-that is a smooth function, here within 1 sd everywhere.) The ``empirical`` noise model (each
-cell's sample variance of the targets, χ²-noisy and often far too small in thin cells) is not a control:
-its overconfidence is a matter of chance — measured at 2·10³ transitions, seeds 0–5, its margin failed on
-5 of 6 seeds on the pendulum and 2 of 6 on polynomial-s010. The bound is loose — ``tightness`` = max |Δ_h − Δ̂_h| / m_h over the grid
-is ≈ 0.02–0.09 on the pinned systems (Lederer's √β ≈ 11 posterior SDs; 0.1–0.3 before the residual test and
-the cell refinement made Δ̂ more accurate, when the scaled control was the margin ÷ 30, which then
-stopped failing on polynomial-s010 at tightness 0.023–0.032 < 1/30) — so neither the margin ÷ 3 nor
-h's margin reused for h₂ (Hessian weights not recomputed; 1.2× too small on polynomial-s010) is
-caught, and neither is listed as a control.
+barriers at every M. Negative controls (the same logs, the same rule; they must fail, and where one holds the
+verdict is inconclusive — they are never retuned until they fail): a wrong ``noise_structure`` (the user
+declares only the row of b that carries the least noise over C, so the noisy entries are never learned), the
+margin ÷ 30, the margin 0, and two plausible defects of the fit itself: the noise model without its three
+corrections (the pilot at its mean instead of ``|μ| + 2 sd``, no cell-centroid correction, no cell
+refinement) and the fit without the explicit polynomial basis. The Lederer margin is loose (``tightness`` =
+max |Δ_h − Δ̂_h| / m_h over the grid is ≈ 0.02–0.09 on the pinned systems: √β ≈ 11 posterior SDs), so on
+the pinned systems the two fit defects are still covered and the margin ÷ 30 is still covered on
+polynomial-s010: the check then says *inconclusive* — it cannot tell those defects from the real fit, and
+its pass is evidence only against the defects that fail (a wrong noise structure, no margin). (The
+posterior band 1·sd(Δ̂_h) in place of the bound is no control: on polynomial-s010 it covered every grid
+point — one draw of an error that is a smooth function, here within 1 sd everywhere. The ``empirical``
+noise model is not one either: its overconfidence is a matter of chance — measured at 2·10³ transitions,
+seeds 0–5, its margin failed on 5 of 6 seeds on the pendulum and 2 of 6 on polynomial-s010.)
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ QUICK_SIZES = (10_000,)
 EXPLORATION = 1.0
 EPISODE_HORIZON = 2.0
 RHO = 0.4
+SCALED = 30.0  # the scaled control: the margin ÷ 30 (a control that holds makes the verdict inconclusive)
+PLAIN = "no plug-in upper value, no cell correction, no refinement"
+NO_BASIS = "basis = none"
 
 
 def second_barrier(system) -> Barrier:
@@ -115,8 +119,15 @@ def sigma_coverage(ctx: Context) -> CheckResult:
         wrong = sigma_cells(log, s, cells_per_dim=exp.data.cells_per_dim, structure=(quiet,))
         fits = {
             "plugin": fit_sigma_model(exp, s, cells, seed=ctx.seed),
-            # the planted defect: noise_structure declares only the row of b that carries the least noise
+            # the planted defects: noise_structure declares only the row of b that carries the least noise …
             "wrong structure": fit_sigma_model(exp, s, wrong, seed=ctx.seed),
+            # … the fit without the three corrections of the noise model (pilot at its mean, no cell-centroid
+            # correction, no cell refinement) …
+            PLAIN: fit_sigma_model(
+                exp, s, cells, seed=ctx.seed, plugin_upper=0.0, cell_correction=False, refine=False
+            ),
+            # … and without the explicit polynomial basis
+            NO_BASIS: fit_sigma_model(exp, s, cells, seed=ctx.seed, basis="none"),
         }
         mgrid = s.margin_grid(seed=exp.seed)
         res: dict = {"transitions": log.num_transitions, "episodes": log.episodes}
@@ -132,10 +143,12 @@ def sigma_coverage(ctx: Context) -> CheckResult:
                     r["tightness"] = float((err / m.pointwise(grid).clamp_min(1e-300)).max())
                     res[name] = {k: v for k, v in r.items() if k != "evaluation"}
                     worst = max(worst, r["max_excess"])
-                    plants["margin ÷ 100"] = (learner, _scaled(m, 1 / 100))
+                    plants[f"margin ÷ {SCALED:g}"] = (learner, _scaled(m, 1 / SCALED))
                     plants["margin 0"] = (learner, compute_margin("none", learner))
-                else:
+                elif kind == "wrong structure":
                     plants[f"noise_structure = [{quiet}] (the quietest row of b only)"] = (learner, m)
+                else:
+                    plants[kind] = (learner, m)
             for pname, (learner, m) in plants.items():
                 r = judge_margin(ctx, learner, m, grid, truth[name], f"sigma/{M}/{name}/{pname}", barrier=b)
                 ev = evaluate(learner, m, grid, truth[name])
