@@ -382,8 +382,9 @@ CONSTANT_HESSIAN_PROBE = 64
 
 
 def _psi_hessian(spec, f, model):
-    """``∇²ψ̂ (B, n, n)``: autograd on ``∇h·f + α₁h`` (no learner in it) plus ``Σ_e w_e ∇²μ_e`` in closed form,
-    valid when ∇²h is constant (w constant, e.g. a disc); None when that does not apply (autograd then).
+    """``∇²ψ̂ (B, n, n)``: autograd on ``∇h·f + α₁h`` (no learner in it; a constant, computed once, where it is
+    constant at the probe states) plus ``Σ_e w_e ∇²μ_e`` in closed form, valid when ∇²h is constant (w constant,
+    e.g. a disc); None when that does not apply (autograd then).
 
     Whether ∇²h is constant is decided once, from the barrier — its weights at ``CONSTANT_HESSIAN_PROBE``
     fixed states of X — never from the batch being filtered (a single state would always look constant).
@@ -407,9 +408,17 @@ def _psi_hessian(spec, f, model):
         return (grad * f(x)).sum(-1) + spec.alpha1 * spec.h(x)
 
     cheap_bar = Barrier(cheap, domain=domain, name=f"{spec.name}.psi0")
+    # ∇²(∇h·f + α₁h) is constant when h is quadratic and f affine (a disc of a double integrator): decided once,
+    # like w, from bitwise-equal Hessians at the probe states — then it is the same arithmetic at every x
+    H_probe = cheap_bar.autograd(probe).hess
+    H_const = H_probe[0] if bool((H_probe == H_probe[:1]).all()) else None
 
     def hess(x):
-        out = cheap_bar.autograd(x).hess
+        out = (
+            cheap_bar.autograd(x).hess
+            if H_const is None
+            else H_const.to(x).expand(x.shape[0], *H_const.shape).clone()
+        )
         for i, used in enumerate((w0 != 0).tolist()):
             gp = model.sigma.models[i]
             if used and gp is not None:
