@@ -29,7 +29,6 @@ import numpy as np
 import torch
 
 from ._checks import as_inputs_like, as_state_or_batch
-from .barriers import Barrier
 from .errors import ConfigError
 from .filters import (
     DeltaFn,
@@ -220,7 +219,7 @@ class Shield:
         qp = qp or "exact"
         if qp not in ("exact", "piqp"):
             raise ConfigError(f"qp: got {qp!r}, expected 'exact' or 'piqp' for one barrier")
-        spec = specs[0] if specs else Barrier(h=bar.value, name=bar.name or "h")
+        spec = specs[0] if specs else bar  # the single h is a Barrier of degree 1 already
         problems = degree_problems(system, [spec], share=DEGREE_SHARE)
         if problems:
             raise ConfigError(problems[0] + " and give the system barriers=[...] (ddscbf_gp.barriers)")

@@ -167,6 +167,27 @@ def test_psi_hessian_at_one_state_matches_autograd_on_a_curved_face(obstacles_si
         assert float((fast - auto).abs().max()) <= 1e-9 * (1 + float(auto.abs().max()))
 
 
+def test_psi_hessian_of_a_disc_matches_autograd(obstacles_sigma):
+    """∇²ψ̂ of the obstacles' discs (quadratic h, affine f: ∇²(∇h·f + α₁h) is constant and taken once from the
+    probe states, plus the closed-form Σ_e w_e ∇²μ_e) equals autograd's Hessian of ψ̂ at B = 1 and B = 40."""
+    from ddscbf_gp.barriers import Barrier
+    from ddscbf_gp.filters import sigma_margin_fn, sigma_terms
+
+    system, learned = obstacles_sigma
+    grid = system.dynamics.domain.uniform(200, torch.Generator().manual_seed(0))
+    fn = sigma_margin_fn("none", grid=grid, domain=system.dynamics.domain, delta=0.05, beta=None, epsilon=0.0)
+    _, parts = sigma_terms(learned.model, system, fn)
+    x = system.barrier.sample(40, torch.Generator().manual_seed(3))
+    discs = [b.name for b in system.barriers if b.degree == 2]
+    assert discs
+    for name in discs:
+        model = parts[name]["model_psi"]
+        for xb in (x[:1], x):
+            fast = model.barrier.hessian(xb)
+            auto = Barrier(model.barrier.h, domain=system.dynamics.domain).autograd(xb).hess
+            assert float((fast - auto).abs().max()) <= 1e-9 * (1 + float(auto.abs().max())), name
+
+
 def test_readme_several_barriers_snippet_runs(tmp_path, monkeypatch):
     """README's several-barriers block, verbatim: a Σ model from a TransitionLog, saved, loaded, filtered in a
     user loop through both discs (degree 2) and the speed limits; the loop stays in C."""

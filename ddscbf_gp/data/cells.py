@@ -40,6 +40,8 @@ from ..errors import ConfigError, DataError, ShapeError
 __all__ = [
     "CellData",
     "MAX_CELLS",
+    "cell_index",
+    "pooled_var",
     "entries_for",
     "aggregate",
     "sigma_cells",
@@ -212,17 +214,19 @@ class CellData:
         """Per-transition sample variance ``(C, E)`` (pooled over all transitions where count < 2)."""
         c = self.count.to(torch.float64).unsqueeze(-1)
         var = (self.sumsq - c * self.mean**2).clamp_min(0.0) / (c - 1).clamp_min(1)
-        return torch.where(c >= 2, var, _pooled_var(self).expand_as(var))
+        return torch.where(c >= 2, var, pooled_var(self).expand_as(var))
 
 
-def _pooled_var(cells: CellData) -> Tensor:
+def pooled_var(cells: CellData) -> Tensor:
     """Pooled per-transition variance ``(E,)`` of the targets over all transitions."""
     c = cells.count.to(torch.float64).unsqueeze(-1)
     tot = (cells.mean * c).sum(0) / c.sum()
     return (cells.sumsq.sum(0) / c.sum() - tot**2).clamp_min(1e-300) * c.sum() / (c.sum() - 1).clamp_min(1)
 
 
-def _cell_index(x: Tensor, low: Tensor, width: Tensor, per_dim: int) -> Tensor:
+def cell_index(x: Tensor, low: Tensor, width: Tensor, per_dim: int) -> Tensor:
+    """Flat index ``(B,)`` of the cell of ``x (B, n)`` in the grid of ``per_dim`` cells per axis over the box
+    ``[low, low + width]`` (``(n,)`` each; points outside are clamped to the border cells)."""
     idx = ((x - low) / width * per_dim).floor().clamp(0, per_dim - 1).long()
     mult = per_dim ** torch.arange(x.shape[1] - 1, -1, -1)
     return (idx * mult).sum(-1)
@@ -242,7 +246,7 @@ def _coarsened(
 ) -> tuple[int, Tensor]:
     """The finest resolution ≤ ``per_dim`` whose occupied cells number ≤ ``max_cells``, and its cell keys."""
     while True:
-        key = _cell_index(x, low, width, per_dim)
+        key = cell_index(x, low, width, per_dim)
         if max_cells is None or per_dim == 1 or int(torch.unique(key).numel()) <= max_cells:
             return per_dim, key
         per_dim -= 1

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..data.cells import CellData, _pooled_var
+from ..data.cells import CellData, pooled_var
 from ..errors import ConfigError
 from .base import Prediction
 from .gp import GPModel, fit_gp
@@ -92,7 +92,7 @@ def _poly_pilots(
     low = X.min(0).values
     width = (X.max(0).values - low).clamp_min(1e-12)
     P = basis_features((X - low) / width, degree)
-    var = _pooled_var(cells).expand_as(cells.mean).clone()
+    var = pooled_var(cells).expand_as(cells.mean).clone()
     out: dict = {}
     for _ in range(PILOT_IRLS_ITERS):
         for i in learn:
@@ -171,7 +171,7 @@ def fit_delta_cells(
     if used.startswith("empirical"):
         gp = fit(cells.x, y, emp, cnt)
     else:
-        var = _pooled_var(cells)[0].expand_as(y)
+        var = pooled_var(cells)[0].expand_as(y)
         shift = torch.zeros_like(y)
         fits = plugin_iters + 1
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..data.cells import CellData, _cell_index, _pooled_var
+from ..data.cells import CellData, cell_index, pooled_var
 from ..errors import ConfigError, DataError, ModelError
 from ..provenance import plain
 from .base import Prediction, check_query, save_atomic
@@ -306,7 +306,7 @@ def fit_sigma(
                 X, mean, cnt = cells.x, cells.mean, cells.count.to(torch.float64)
                 shift = torch.zeros_like(mean)
         else:  # iteration 0: a GP with one pooled variance
-            fit_all(_pooled_var(cells).expand_as(mean).clone(), 0)
+            fit_all(pooled_var(cells).expand_as(mean).clone(), 0)
             pilots = {i: models[i] for i in learn}
             pilot_kind = "GP, pooled variance"
         for it in range(1, plugin_iters + 1):
@@ -377,8 +377,8 @@ def data_reach(
     out = {"sd_ratio": sd_ratio, "fraction_sd_below_ratio_of_prior": float(ok.double().mean())}
     if cells_per_dim is not None:
         low, high = domain.tensors(dtype=torch.float64)
-        occupied = set(_cell_index(cells_x, low, high - low, cells_per_dim).tolist())
-        gk = _cell_index(grid, low, high - low, cells_per_dim)
+        occupied = set(cell_index(cells_x, low, high - low, cells_per_dim).tolist())
+        gk = cell_index(grid, low, high - low, cells_per_dim)
         out["fraction_in_occupied_cells"] = float(
             torch.tensor([int(k) in occupied for k in gk.tolist()]).double().mean()
         )

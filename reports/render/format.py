@@ -76,9 +76,9 @@ def x0_text(e: dict) -> str:
 #: What each margin's numbers may be read as, written beside its name wherever one of them appears.
 MARGIN_GUARANTEE = {
     "beta": "β·sd: a pointwise one-sided posterior band, no uniform or closed-loop guarantee",
-    "lederer": "lederer: uniform on C at 1 − δ (Lederer et al., its assumptions in the docs)",
-    "lederer-patched": "lederer-patched: uniform on C at 1 − δ (kernel-metric modulus, τ union paid)",
-    "band": "band: simultaneous posterior band on C at 1 − δ (under the GP posterior)",
+    "lederer": "lederer: uniform on C at 1 − δ if Δ (each Σ entry) is a sample of the fitted GP prior",
+    "lederer-patched": "lederer-patched: uniform on C at 1 − δ if Δ (each Σ entry) is a sample of the fitted GP prior",
+    "band": "band: simultaneous on C at 1 − δ under the fitted GP posterior (grid plus continuum term)",
     "paper": "paper: the paper's σ construction",
     "none": "none: no margin",
 }

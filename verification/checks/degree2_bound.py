@@ -112,7 +112,8 @@ WALL_HORIZON = 1.5
 
 #: the obstacles' starts lie on a level set of the oracle's ψ̂: within ±``PSI_BAND`` of the median ψ̂ of the states
 #: of C where the nominal input violates the barrier's constraint, so that E ψ̂₀/max ψ̂₀ ≈ 1 (the bound is then
-#: about 1/(BAND_LAMBDA·3), and the planted c = α₂·E ψ̂₀ drives ψ̂ to 0 within T on every path)
+#: about 1/(BAND_LAMBDA·3); where the constraint binds throughout, the planted c = α₂·E ψ̂₀ would drive ψ̂ to 0
+#: by t = ln 2/α₂ < T — where another barrier's constraint binds instead it does not, and the control can hold)
 PSI_BAND = 0.05
 
 
@@ -207,7 +208,6 @@ def _judge_paths(system, filt, j: int, res, dt: float, lam: float) -> dict:
         "reached_top": int((first_top <= S1).sum()),
         "implication_violations": int((psi_ok_all & hit).sum()),
         "left_region_with_psi_ok": int((psi_ok & ~hit_in_band & (exit_step < S1)).sum()),
-        "psi_max_visited": float(torch.where(valid, psi, torch.full_like(psi, -math.inf)).max()),
     }
 
 

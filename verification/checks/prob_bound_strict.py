@@ -90,9 +90,9 @@ def _band(ctx: Context, cfg, K: int, eps: float) -> dict:
     share = sum(r["fallbacks"] for r in rows["ddscbf-gp"]) / max(
         sum(r["steps"] for r in rows["ddscbf-gp"]), 1
     )
+    # no fallback-share gate on the band: its top lies at or below every fallback of DDSCBF-GP and the oracle
+    # (level_set_rates), so the share of fallbacks inside the band is 0 by construction (reported, not gated)
     why = []
-    if share > GATE_FALLBACK:
-        why.append(f"{100 * share:.1f}% of the band's steps fell back (> {100 * GATE_FALLBACK:g}%)")
     if not held[POSITIVE]:
         why.append("positive control failed: the oracle SCBF falls below h(x₀)/top on the band")
     run = {

@@ -15,14 +15,12 @@ declares only the row of b that carries the least noise over C, so the noisy ent
 margin ÷ 30, the margin 0, and two plausible defects of the fit itself: the noise model without its three
 corrections (the pilot at its mean instead of ``|μ| + 2 sd``, no cell-centroid correction, no cell
 refinement) and the fit without the explicit polynomial basis. The Lederer margin is loose (``tightness`` =
-max |Δ_h − Δ̂_h| / m_h over the grid is ≈ 0.02–0.09 on the pinned systems: √β ≈ 11 posterior SDs), so on
-the pinned systems the two fit defects are still covered and the margin ÷ 30 is still covered on
-polynomial-s010: the check then says *inconclusive* — it cannot tell those defects from the real fit, and
-its pass is evidence only against the defects that fail (a wrong noise structure, no margin). (The
-posterior band 1·sd(Δ̂_h) in place of the bound is no control: on polynomial-s010 it covered every grid
-point — one draw of an error that is a smooth function, here within 1 sd everywhere. The ``empirical``
-noise model is not one either: its overconfidence is a matter of chance — measured at 2·10³ transitions,
-seeds 0–5, its margin failed on 5 of 6 seeds on the pendulum and 2 of 6 on polynomial-s010.)
+max |Δ_h − Δ̂_h| / m_h over the grid, reported; Lederer's √β is many posterior SDs), so where a fit defect or
+the margin ÷ 30 is still covered the check says *inconclusive* — it cannot tell that defect from the real
+fit, and its pass is evidence only against the defects that fail. Which controls hold on the pinned systems,
+and why the posterior band 1·sd(Δ̂_h) and the ``empirical`` noise model are not controls (one covers by
+chance on a smooth error, the other fails by chance), is measured in ``docs/decisions.md`` ("Checks that can
+fail").
 """
 
 from __future__ import annotations
