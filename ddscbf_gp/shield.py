@@ -33,7 +33,6 @@ from .errors import ConfigError
 from .filters import (
     DeltaFn,
     FilterConfig,
-    MultiBarrierFilter,
     SafetyFilter,
     cbf_terms,
     degree_problems,
@@ -42,7 +41,7 @@ from .filters import (
 )
 from .learned import Learned, _parts
 from .margins import Margin
-from .qp import ENUM_MAX_INPUTS, ENUM_MAX_ROWS, ElasticPiqpSolver, QPStatus
+from .qp import ENUM_MAX_INPUTS, ENUM_MAX_ROWS, QPStatus
 from .single_state import SingleState, check_single_state
 from .systems.base import System
 
@@ -209,7 +208,7 @@ class Shield:
             )
         self.system, self.learned = system, learned
         self.n, self.p = dyn.n, dyn.p
-        self._several: MultiBarrierFilter | None = None
+        self._several = False
         specs = tuple(system.barriers)
         if len(specs) > 1 or any(sp.degree == 2 for sp in specs):
             self._init_several(specs, alpha, mode, epsilon, qp, margin_scope, R, elastic)
@@ -238,11 +237,12 @@ class Shield:
             )
             name = "ddscbf-" + ("nn" if learned.learner == "mlp" else "gp")
         self.config, self.method = config, name
-        self._filter = SafetyFilter(system, _no_nominal, fn, config, name=name)  # u_nom comes with each call
+        # u_nom comes with each call; the degree was checked above
+        self._filter = SafetyFilter(system, _no_nominal, fn, config, name=name, check_degree=False)
         self._setup_fast_path(single_state)
 
     def _init_several(self, specs, alpha, mode, epsilon, qp, margin_scope, R, elastic) -> None:
-        """The m-constraint filter (:class:`~ddscbf_gp.filters.MultiBarrierFilter`) for ``specs``."""
+        """The m-constraint :class:`~ddscbf_gp.filters.SafetyFilter` for ``specs``."""
         system, learned = self.system, self.learned
         problems = degree_problems(system, specs, share=DEGREE_SHARE)
         if problems:
@@ -260,28 +260,28 @@ class Shield:
             qp = "enum" if self.p <= ENUM_MAX_INPUTS and len(specs) + 2 * self.p <= ENUM_MAX_ROWS else "piqp"
         if qp not in ("enum", "piqp"):
             raise ConfigError(f"qp: got {qp!r}, expected 'enum' or 'piqp' for {len(specs)} barriers")
-        config = FilterConfig(mode=mode, alpha=alpha, epsilon=epsilon, qp=qp, margin_scope=margin_scope, R=R)
+        config = FilterConfig(
+            mode=mode,
+            alpha=alpha,
+            epsilon=epsilon,
+            qp=qp,
+            margin_scope=margin_scope,
+            R=R,
+            slack="elastic" if elastic else "none",
+        )
         self.config, self.method = config, name
-        self._several = MultiBarrierFilter(
-            system, _no_nominal, specs, terms, config, name=name, elastic=elastic, check_degree=False
+        self._several = True
+        self._filter = SafetyFilter(
+            system, _no_nominal, terms, config, name=name, barriers=specs, check_degree=False
         )
         self._fast = False
         self._names = tuple(sp.name for sp in specs)
 
     def _filter_several(self, x, u_nom) -> ShieldOutput:
-        filt = self._several
-        assert filt is not None  # set by _init_several
         xt, single = as_state_or_batch(x, self.n, "x")
-        un = self.system.dynamics.inputs.clip(as_inputs_like(u_nom, xt.shape[0], self.p, single))
-        ev = filt.evaluate(xt)
-        if isinstance(filt.solver, ElasticPiqpSolver):
-            u, _, fallback = filt.solver.solve(un, ev.a, ev.c)
-            status = tuple("failed" if f else "solved" for f in fallback.tolist())
-        else:
-            res = filt.solver.solve(un, ev.a, ev.c)
-            u, fallback = res.u, res.fallback
-            status = tuple(_STATUS_NAMES[c] for c in res.code.tolist())
-        con = ev.a + (ev.c @ u.unsqueeze(-1)).squeeze(-1)
+        sol = self._filter.solve(xt, as_inputs_like(u_nom, xt.shape[0], self.p, single))
+        ev, u, fallback, con = sol.values, sol.u, sol.fallback, sol.constraint
+        status = tuple(_STATUS_NAMES[c] for c in sol.code.tolist())
         return ShieldOutput(
             u=_out(u, x, single),
             status=status[0] if single else status,
@@ -321,7 +321,7 @@ class Shield:
                     self._offset, self._coef = float(m.offset), float(m.sd_coefficient)
                 self._gp = _FastGP(self._model)
             else:  # other learners (MLP, sparse GP, a Σ model's Δ̂_h): their own Δ̂ and margin functions
-                self._delta_fn = self._filter.delta_fn
+                self._delta_fn = self._filter.terms[0].first
 
     def _setup_fast_drift(self, scope: str) -> bool:
         """The learned drift's rows for the float path: ``(row, _FastGP, offset, coef, table)`` per learned row and
@@ -456,7 +456,7 @@ class Shield:
     # -- the API -------------------------------------------------------------------------------
     def __call__(self, x, u_nom):
         """The filtered input ``u``: ``(p,)`` for ``x (n,)``, ``(B, p)`` for ``x (B, n)``, in the type of ``x``."""
-        if self._several is not None:
+        if self._several:
             return self._filter_several(x, u_nom).u
         if self._fast:
             one = self._single(x, u_nom)
@@ -468,12 +468,12 @@ class Shield:
         xt, single = as_state_or_batch(x, self.n, "x")
         if self._fast and xt.shape[0] == 1:
             return self.filter(x, u_nom).u
-        res, _ = self._filter.solve(xt, as_inputs_like(u_nom, xt.shape[0], self.p, single))
-        return _out(res.u, x, single)
+        sol = self._filter.solve(xt, as_inputs_like(u_nom, xt.shape[0], self.p, single))
+        return _out(sol.u, x, single)
 
     def filter(self, x, u_nom) -> ShieldOutput:
         """The filtered input with the QP status, constraint value, margin, Δ̂, h and the fallback flag."""
-        if self._several is not None:
+        if self._several:
             return self._filter_several(x, u_nom)
         if self._fast and getattr(x, "ndim", 0) == 1:
             one = self._single(x, u_nom)
@@ -501,32 +501,33 @@ class Shield:
                 h_b,
                 _out(torch.tensor([fb]), x, False),
             )
-        res, t = self._filter.solve(xt, un)
-        values = res.batch.values(res.u)[:, 0]
-        status = tuple(_STATUS_NAMES[c] for c in res.code.tolist())
+        sol = self._filter.solve(xt, un)
+        t = sol.values
+        values, margin, delta, h = sol.constraint[:, 0], t.margin[:, 0], t.delta[:, 0], t.h[:, 0]
+        status = tuple(_STATUS_NAMES[c] for c in sol.code.tolist())
         if single:
             return ShieldOutput(
-                _out(res.u, x, True),
+                _out(sol.u, x, True),
                 status[0],
                 float(values[0]),
-                float(t.margin[0]),
-                float(t.delta[0]),
-                float(t.h[0]),
-                bool(res.fallback[0]),
+                float(margin[0]),
+                float(delta[0]),
+                float(h[0]),
+                bool(sol.fallback[0]),
             )
-        con_b, margin_b, delta_b, h_b = (_out(v, x, False) for v in (values, t.margin, t.delta, t.h))
+        con_b, margin_b, delta_b, h_b = (_out(v, x, False) for v in (values, margin, delta, h))
         return ShieldOutput(
-            _out(res.u, x, False), status, con_b, margin_b, delta_b, h_b, _out(res.fallback, x, False)
+            _out(sol.u, x, False), status, con_b, margin_b, delta_b, h_b, _out(sol.fallback, x, False)
         )
 
     def __repr__(self) -> str:
         c = self.config
-        several = "" if self._several is None else f", barriers={list(self._names)}"
+        several = "" if not self._several else f", barriers={list(self._names)}"
         margin = ""
         if self.learned is not None:
             kind = (
                 next(iter(self.learned.margins.values()))["h"]["kind"]
-                if self._several is not None or self._margin is None
+                if self._several or self._margin is None
                 else self._margin.kind.value
             )
             margin = f", margin={kind} {c.margin_scope}"

@@ -471,7 +471,7 @@ def bench_qp(sz: Sizes, system, model, margin) -> dict:
     B = max(sz.qp_states, sz.qp_exact_large_states)
     x = system.barrier.sample(B, torch.Generator().manual_seed(11))
     u_nom = inputs.clip(system.nominal(x))
-    a, c = filt.constraint(x)
+    a, c = filt.constraints(x)
     solvers = {name: make_solver(name, lo=inputs.low, hi=inputs.high) for name in ("exact", "piqp", "cvxpy")}
     sl, slc = slice(0, sz.qp_states), slice(0, sz.qp_cvxpy_states)
 
@@ -853,7 +853,7 @@ def bench_multi_constraint(sz: Sizes) -> dict:
     import dataclasses
 
     from ddscbf_gp.barriers import box_limits, composite_barrier
-    from ddscbf_gp.filters import FilterConfig, make_multi_filter
+    from ddscbf_gp.filters import FilterConfig, make_filter
     from ddscbf_gp.montecarlo import rollout
     from ddscbf_gp.systems.obstacles import obstacles, start_states
 
@@ -894,7 +894,7 @@ def bench_multi_constraint(sz: Sizes) -> dict:
         system = dataclasses.replace(
             full, barriers=specs, barrier=composite_barrier(specs, full.dynamics.domain)
         )
-        filt = make_multi_filter("cbf", system, system.nominal, FilterConfig(qp=qp), check_degree=False)
+        filt = make_filter("cbf", system, system.nominal, FilterConfig(qp=qp), check_degree=False)
         stats, _ = timed(
             lambda system=system, filt=filt: rollout(
                 system, filt, x0, dt=0.01, horizon=steps * 0.01, seed=1, active_only=False

@@ -12,10 +12,10 @@ from ddscbf_gp.barriers import Barrier, ball, box_limits, ellipsoid, first_viola
 from ddscbf_gp.errors import ConfigError, ShapeError
 from ddscbf_gp.filters import (
     FilterConfig,
-    MultiBarrierFilter,
+    SafetyFilter,
     cbf_terms,
     degree_warning,
-    make_multi_filter,
+    make_filter,
     oracle_terms,
 )
 from ddscbf_gp.montecarlo import nominal_policy, rollout
@@ -150,13 +150,13 @@ def test_oracle_psi_term_matches_full_hessian():
     state dependence). Catches a missing column, a missing ½ or HVPs taken along the wrong vectors."""
     sysm = obstacles(noise_scale=2.0)
     spec = sysm.barriers[0]
-    filt = MultiBarrierFilter(
+    filt = SafetyFilter(
         sysm,
         sysm.nominal,
-        [spec],
         [oracle_terms(sysm, spec)],
         FilterConfig(qp="piqp"),
         name="scbf",
+        barriers=[spec],
         check_degree=False,
     )
     psi = filt.psi(spec, filt.terms[0])
@@ -178,7 +178,7 @@ def test_degree_two_filter_keeps_discs_noise_free(method):
     x0 = start_states(40, torch.Generator().manual_seed(5))
     free = rollout(sysm, nominal_policy(sysm), x0, dt=0.01, horizon=8.0, seed=0, noise=False)
     assert (~free.safe).mean() > 0.3
-    filt = make_multi_filter(method, sysm, sysm.nominal, FilterConfig(qp="piqp"))
+    filt = make_filter(method, sysm, sysm.nominal, FilterConfig(qp="piqp"))
     res = rollout(sysm, filt, x0, dt=0.01, horizon=8.0, seed=0, noise=False)
     assert bool(res.safe.all())
     assert float(res.min_h.min()) > 0
@@ -192,13 +192,13 @@ def test_per_constraint_fallback_counts():
     hi = half_space([-1.0], -0.5, n=4, coords=[2], name="vmin")  # v_x − 0.5 ≥ 0
     far = half_space([1.0], 100.0, n=4, coords=[3], name="far")
     sysm = _di(barriers=[far], nominal=lambda x: torch.zeros(x.shape[0], 2, dtype=x.dtype))
-    filt = MultiBarrierFilter(
+    filt = SafetyFilter(
         sysm,
         sysm.nominal,
-        [lo, hi, far],
         [cbf_terms(s) for s in (lo, hi, far)],
         FilterConfig(qp="piqp", alpha=1.0),
         name="cbf",
+        barriers=[lo, hi, far],
     )
     x = torch.zeros(7, 4, dtype=torch.float64)
     act = filt(x)
@@ -241,8 +241,8 @@ def test_oracle_degree_two_affine_psi_half_space():
     sysm = load_system("wall")
     hs = half_space([-1.0], 0.0, n=2, coords=[0], name="hs", degree=2, alpha1=2.0, alpha2=5.0)
     kw = dict(config=FilterConfig(qp="exact"), check_degree=False)
-    scbf = MultiBarrierFilter(sysm, sysm.nominal, [hs], [oracle_terms(sysm, hs)], name="scbf", **kw)
-    cbf = MultiBarrierFilter(sysm, sysm.nominal, [hs], [cbf_terms(hs)], name="cbf", **kw)
+    scbf = SafetyFilter(sysm, sysm.nominal, [oracle_terms(sysm, hs)], name="scbf", barriers=[hs], **kw)
+    cbf = SafetyFilter(sysm, sysm.nominal, [cbf_terms(hs)], name="cbf", barriers=[hs], **kw)
     x = sysm.barrier.sample(50, torch.Generator().manual_seed(2))
     a_s, c_s = scbf.constraints(x)
     a_c, c_c = cbf.constraints(x)
@@ -262,8 +262,8 @@ def test_wall_oracle_terms_vanish_and_noise_free_hocbf_is_safe():
     h > 0 for 10 s from x₀ = (0.5, 0) against u_nom = −1 (which alone hits the wall)."""
     sysm = load_system("wall")
     spec = sysm.barriers[0]
-    scbf = make_multi_filter("scbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
-    cbf = make_multi_filter("cbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
+    scbf = make_filter("scbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
+    cbf = make_filter("cbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
     x = sysm.barrier.sample(80, torch.Generator().manual_seed(4))
     assert torch.allclose(scbf.constraints(x)[0], cbf.constraints(x)[0], rtol=0, atol=1e-12)
     b = sysm.oracle.b(x)
@@ -282,7 +282,7 @@ def test_wall_oracle_is_not_pathwise_safe_under_noise(stat_seed):
     constraint makes it an Ornstein–Uhlenbeck-like process around 0. Asserted: safe rate ≤ 0.75 and ≥ 0.25
     (false failure: a Binomial(400, 0.51) outside [100, 300] is > 9 SDs away, probability < 1e-15)."""
     sysm = load_system("wall")
-    scbf = make_multi_filter("scbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
+    scbf = make_filter("scbf", sysm, sysm.nominal, FilterConfig(qp="exact"))
     x0 = torch.tensor([[0.5, 0.0]], dtype=torch.float64).repeat(400, 1)
     res = rollout(sysm, scbf, x0, dt=0.01, horizon=3.0, seed=stat_seed)
     assert 0.25 <= res.safe.mean() <= 0.75, res.safe.mean()

@@ -254,7 +254,7 @@ def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
 
 
 def test_closed_form_mean_hessian_includes_the_basis():
-    """The closed-form ∇²μ used for ψ̂ of degree-2 barriers (filters/several.py) equals autograd's with a quadratic
+    """The closed-form ∇²μ used for ψ̂ of degree-2 barriers (filters/terms.py) equals autograd's with a quadratic
     basis (planted defect: leaving out the basis Hessian is off by ≈ 2, the θ² curvature of the truth)."""
     X, y, se, _ = _quadratic_data(N=80)
     m = fit_gp(X, y, se, basis="quadratic", restarts=1)

@@ -150,7 +150,7 @@ def test_full_oracle_knows_the_drift_and_scbf_does_not():
     nominal = lambda z: torch.zeros(z.shape[0], 1, dtype=z.dtype)  # noqa: E731
     fo = make_filter("oracle", system, nominal, FilterConfig())
     sc = make_filter("scbf", system, nominal, FilterConfig())
-    gap = fo.terms(x).delta - sc.terms(x).delta
+    gap = fo.evaluate(x).delta[:, 0] - sc.evaluate(x).delta[:, 0]
     assert torch.allclose(gap, system.oracle.drift_effect(x, system.barrier))
     assert float(gap.abs().max()) > 0.5
     assert system.params["payload"] == MISMATCH["payload"]
@@ -337,7 +337,7 @@ def test_degree_two_barrier_with_a_drift_error(tmp_path):
     from ddscbf_gp.experiments import Experiment
     from ddscbf_gp.experiments.barriers import fit_barrier_models
     from ddscbf_gp.experiments.schema import DataConfig, GPConfig
-    from ddscbf_gp.filters import make_multi_filter
+    from ddscbf_gp.filters import make_filter
     from ddscbf_gp.montecarlo import rollout
 
     f = tmp_path / "slope.py"
@@ -356,7 +356,7 @@ def test_degree_two_barrier_with_a_drift_error(tmp_path):
     x0 = torch.stack([p0, torch.zeros_like(p0)], -1)
     rates = {}
     for method in ("scbf", "oracle", "ddscbf-gp"):
-        filt = make_multi_filter(method, system, system.nominal, exp.filter, learned=models.get(method))
+        filt = make_filter(method, system, system.nominal, exp.filter, learned=models.get(method))
         rates[method] = float(rollout(system, filt, x0, dt=0.01, horizon=4.0, seed=0).safe.mean())
     assert rates["oracle"] >= 0.8 and rates["scbf"] <= rates["oracle"] - 0.5, rates
     assert rates["ddscbf-gp"] >= rates["oracle"] - 0.05, rates

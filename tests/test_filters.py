@@ -94,7 +94,7 @@ def test_strict_mode_and_fallback_counting():
     x0 = s.barrier.sample(50, make_generator(3), h_min=0.2)
     f = make_filter("cbf", s, s.nominal, FilterConfig(mode="strict", epsilon=0.5))
     act = f(x0)
-    a, c = f.constraint(x0)
+    a, c = f.constraints(x0)
     assert act.u.shape == (50, 1)
     # where the strict condition cannot be met in U the most-safe input (box vertex maximising c u) is applied
     feasible = (a[:, 0] + (c[:, 0].abs() * 5).sum(-1)) >= 0

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from ddscbf_gp.filters import ElasticPiqpSolver
-from ddscbf_gp.qp import make_solver, most_safe_input
+from ddscbf_gp.qp import ElasticPiqpSolver, make_solver, most_safe_input
 
 
 def _instances(gen: torch.Generator, B: int, m: int, p: int, *, shift: float = 0.0):

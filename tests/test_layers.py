@@ -112,7 +112,7 @@ SUBLAYERS = {
     "margins": ["core", "heuristic", "lederer", "paper", "sigma", "band", "serialise", "compute", "drift"],
     "barriers": ["core", "specs"],
     "data": ["algorithm1", "logs", "cells"],
-    "filters": ["single", "several"],
+    "filters": ["config", "terms", "safety_filter"],
     "cli": ["log_commands"],
     "qp": ["problem", "exact", "enum", "per_state", "piqp_backend", "cvxpy_backend"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles", "wall"],

@@ -13,7 +13,7 @@ import torch
 from ddscbf_gp.errors import ConfigError
 from ddscbf_gp.experiments import experiment_from_dict, load_experiment, nominal_controller
 from ddscbf_gp.experiments.barriers import run_multi_experiment
-from ddscbf_gp.filters import make_multi_filter, oracle_terms
+from ddscbf_gp.filters import make_filter, oracle_terms
 from ddscbf_gp.systems import load_system
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,7 +33,7 @@ def sigma_fit():
 
 def _excess(system, exp, terms, scale: float) -> dict[str, float]:
     """max over the margin grid of |Δ − Δ̂| − scale·m(x), per barrier h_j and per learned ψ̂_j."""
-    filt = make_multi_filter("ddscbf-gp", system, nominal_controller(exp, system), exp.filter, learned=terms)
+    filt = make_filter("ddscbf-gp", system, nominal_controller(exp, system), exp.filter, learned=terms)
     x = system.margin_grid(seed=exp.seed)
     out = {}
     for spec, t in zip(system.barriers, terms, strict=True):
@@ -173,7 +173,7 @@ def test_psi_hessian_closed_form_matches_autograd(sigma_fit):
     from ddscbf_gp.barriers import Barrier
 
     exp, system, terms, _, learners = sigma_fit
-    filt = make_multi_filter("ddscbf-gp", system, nominal_controller(exp, system), exp.filter, learned=terms)
+    filt = make_filter("ddscbf-gp", system, nominal_controller(exp, system), exp.filter, learned=terms)
     x = system.barrier.sample(300, torch.Generator().manual_seed(3))
     for spec, t, (_, model) in zip(system.barriers, terms, learners, strict=True):
         if spec.degree != 2:

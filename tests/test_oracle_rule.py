@@ -22,14 +22,14 @@ ALLOWED_FILES = (
 )
 ALLOWED_DIRS = ("verification/",)
 ALLOWED_FUNCTIONS = {  # (file, top-level function): why
-    ("ddscbf_gp/filters/single.py", "oracle_delta"): "the SCBF oracle baseline",
-    ("ddscbf_gp/filters/single.py", "full_oracle_delta"): "the full oracle baseline (true b and true drift)",
+    ("ddscbf_gp/filters/terms.py", "oracle_delta"): "the SCBF oracle baseline",
+    ("ddscbf_gp/filters/terms.py", "full_oracle_delta"): "the full oracle baseline (true b and true drift)",
     (
-        "ddscbf_gp/filters/several.py",
+        "ddscbf_gp/filters/terms.py",
         "_full_oracle_terms",
     ): "the full oracle baseline of several barriers (true drift error added)",
     (
-        "ddscbf_gp/filters/several.py",
+        "ddscbf_gp/filters/terms.py",
         "oracle_terms",
     ): "the SCBF oracle baseline of several barriers (Δ_h and Δ_ψ)",
     (

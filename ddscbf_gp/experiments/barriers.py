@@ -22,7 +22,7 @@ import torch
 from ..barriers import Barrier, first_violated, psi_function
 from ..data import collect
 from ..errors import ConfigError
-from ..filters import BarrierTerms, MultiBarrierFilter, drift_terms, learned_terms, make_multi_filter
+from ..filters import BarrierTerms, SafetyFilter, drift_terms, learned_terms, make_filter
 from ..montecarlo import RolloutResult, rollout
 from ..provenance import provenance
 from ..sde import make_generator
@@ -42,7 +42,7 @@ class MultiExperimentRun:
     models: dict
     x0: torch.Tensor
     results: dict[str, RolloutResult]
-    filters: dict[str, MultiBarrierFilter]
+    filters: dict[str, SafetyFilter]
     timings: dict[str, float]
 
     def summary(self) -> dict:
@@ -214,12 +214,12 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
 
 
 def run_multi_experiment(
-    exp, *, system: System | None = None, record: int = 0, progress: bool = False, elastic: bool | None = None
+    exp, *, system: System | None = None, record: int = 0, progress: bool = False
 ) -> MultiExperimentRun:
     """collect → fit per barrier → closed-loop Monte Carlo of every method (common random numbers).
 
     ``record``: keep the full paths of the first ``record`` trajectories per method (for recordings and
-    figures). ``elastic``: the slack QP (default: ``exp.filter.slack == 'elastic'``).
+    figures). ``exp.filter.slack = 'elastic'`` runs the slack QP.
     """
     from ..systems import load_system
     from .steps import nominal_controller
@@ -237,15 +237,7 @@ def run_multi_experiment(
     noise_seed = exp.seed + 1000
     for method in exp.methods:
         t = time.perf_counter()
-        filt = make_multi_filter(
-            method,
-            system,
-            nominal,
-            exp.filter,
-            learned=models.get(method),
-            elastic=exp.filter.slack == "elastic" if elastic is None else elastic,
-            slack_weight=exp.filter.slack_weight,
-        )
+        filt = make_filter(method, system, nominal, exp.filter, learned=models.get(method))
         results[method] = rollout(
             system, filt, x0, dt=exp.dt, horizon=exp.horizon, seed=noise_seed, record=record
         )

@@ -1,72 +1,63 @@
 """Safety filters: the constraints of every method and the QP around a nominal input.
 
-:mod:`.single` is the paper's filter — one barrier of relative degree 1, its exact closed-form QP; :mod:`.several`
-the m-constraint filter for several barriers of degree 1 or 2 (the stochastic HOCBF), with the Itô terms of
-each method (CBF, oracle SCBF, learned — a Δ model per barrier or one Σ model for all).
+One :class:`SafetyFilter` (:mod:`.safety_filter`) for m ≥ 1 barriers of relative degree 1 or 2 — with one
+barrier of degree 1 the paper's filter and its exact closed-form QP; :mod:`.terms` holds the Itô terms of
+each method as values of one type (:class:`BarrierTerms`: CBF, oracle SCBF, full oracle, learned — a Δ
+model per barrier or one Σ model for all, with a learned drift error where one is fitted); :mod:`.config`
+the settings (:class:`FilterConfig`) and a policy's output (:class:`Action`).
 """
 
-from .several import (
-    BarrierTerms,
+from .config import DEFAULT_METHODS, METHODS, Action, FilterConfig, Method, Mode
+from .safety_filter import (
     ConstraintValues,
-    ElasticPiqpSolver,
-    MultiBarrierFilter,
-    cbf_terms,
+    FilterSolution,
+    SafetyFilter,
     degree_problems,
     degree_warning,
+    make_filter,
+)
+from .terms import (
+    BarrierTerms,
+    DeltaFn,
+    cbf_terms,
     drift_terms,
+    full_oracle_delta,
+    learned_delta,
     learned_terms,
-    make_multi_filter,
     margin_family,
+    oracle_delta,
     oracle_terms,
     sigma_drift_terms,
     sigma_margin_fn,
     sigma_terms,
-)
-from .single import (
-    DEFAULT_METHODS,
-    METHODS,
-    Action,
-    ConstraintTerms,
-    DeltaFn,
-    FilterConfig,
-    Method,
-    Mode,
-    SafetyFilter,
-    full_oracle_delta,
-    learned_delta,
-    make_filter,
-    oracle_delta,
     zero_delta,
 )
 
 __all__ = [
     "Action",
-    "ConstraintTerms",
+    "BarrierTerms",
+    "ConstraintValues",
+    "DEFAULT_METHODS",
     "DeltaFn",
     "FilterConfig",
-    "DEFAULT_METHODS",
+    "FilterSolution",
     "METHODS",
     "Method",
     "Mode",
     "SafetyFilter",
-    "learned_delta",
-    "make_filter",
-    "full_oracle_delta",
-    "oracle_delta",
-    "zero_delta",
-    "BarrierTerms",
-    "ConstraintValues",
-    "MultiBarrierFilter",
-    "ElasticPiqpSolver",
     "cbf_terms",
-    "oracle_terms",
-    "learned_terms",
+    "degree_problems",
     "degree_warning",
     "drift_terms",
-    "degree_problems",
-    "make_multi_filter",
+    "full_oracle_delta",
+    "learned_delta",
+    "learned_terms",
+    "make_filter",
+    "margin_family",
+    "oracle_delta",
+    "oracle_terms",
     "sigma_drift_terms",
     "sigma_margin_fn",
-    "margin_family",
     "sigma_terms",
+    "zero_delta",
 ]

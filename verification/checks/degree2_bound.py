@@ -49,7 +49,7 @@ import math
 import torch
 
 from ddscbf_gp.experiments.barriers import fit_barrier_models
-from ddscbf_gp.filters import BarrierTerms, FilterConfig, MultiBarrierFilter, cbf_terms, oracle_terms
+from ddscbf_gp.filters import BarrierTerms, FilterConfig, SafetyFilter, cbf_terms, oracle_terms
 from ddscbf_gp.montecarlo import rollout
 from ddscbf_gp.stats import wilson
 from ddscbf_gp.systems.wall import wall
@@ -92,9 +92,9 @@ def _planted_h(base: BarrierTerms, c: float) -> BarrierTerms:
     return BarrierTerms(first=first, psi_delta=psi_delta, second=base.second)
 
 
-def _psi_values(filt: MultiBarrierFilter, j: int, x: torch.Tensor, chunk: int = 20_000) -> torch.Tensor:
+def _psi_values(filt: SafetyFilter, j: int, x: torch.Tensor, chunk: int = 20_000) -> torch.Tensor:
     """``ψ̂_j (B,)`` of filter ``filt`` at ``x (B, n)``, batched in chunks, detached."""
-    psi = filt.psi(filt.specs[j], filt.terms[j])
+    psi = filt.psi(filt.barriers[j], filt.terms[j])
     out = []
     for part in x.split(chunk):
         with torch.enable_grad():
@@ -125,13 +125,13 @@ def _starts(label: str, system, j: int, K: int, gen: torch.Generator) -> tuple[t
     if label == "wall":
         return torch.tensor([WALL_START], dtype=torch.float64).repeat(K, 1), WALL_HORIZON
     spec = system.barriers[j]
-    probe = MultiBarrierFilter(
+    probe = SafetyFilter(
         system,
         system.nominal,
-        [spec],
         [oracle_terms(system, spec)],
         FilterConfig(qp="exact"),
         name="probe",
+        barriers=[spec],
         check_degree=False,
     )
     kept, have, level = [], 0, None
@@ -163,7 +163,7 @@ def _filters(system, j: int, learned, x0: torch.Tensor, T: float, qp: str) -> tu
     oracle = [oracle_terms(system, s) for s in specs]
     h0 = spec.h(x0)
     a1, a2 = spec.alpha1, spec.alpha2
-    probe = MultiBarrierFilter(system, system.nominal, specs, oracle, FilterConfig(qp=qp), name="p")
+    probe = SafetyFilter(system, system.nominal, oracle, FilterConfig(qp=qp), name="p", barriers=specs)
     psi0 = _psi_values(probe, j, x0).clamp_min(0)
     c_psi, c_h = a2 * float(psi0.mean()), a1 * float(h0.mean())  # the class-K budgets at the start
     terms = {
@@ -176,7 +176,7 @@ def _filters(system, j: int, learned, x0: torch.Tensor, T: float, qp: str) -> tu
         terms["ddscbf-gp"] = learned
     cfg = FilterConfig(qp=qp, alpha=1.0)
     out = {
-        name: MultiBarrierFilter(system, system.nominal, specs, t, cfg, name=name, check_degree=False)
+        name: SafetyFilter(system, system.nominal, t, cfg, name=name, barriers=specs, check_degree=False)
         for name, t in terms.items()
     }
     return out, {"c_psi": c_psi, "c_h": c_h}
@@ -199,7 +199,7 @@ def _judge_paths(system, filt, j: int, res, dt: float, lam: float) -> dict:
     in_band = valid & (steps < first_top.unsqueeze(-1))
     psi_ok = ((psi >= 0) | ~in_band).all(-1)
     last = paths[torch.arange(K), exit_step.clamp(max=S1 - 1)]
-    hit = (exit_step < S1) & (filt.specs[j].h(last) <= 0)
+    hit = (exit_step < S1) & (filt.barriers[j].h(last) <= 0)
     hit_in_band = hit & (exit_step < first_top)
     psi_ok_all = ((psi >= 0) | ~valid).all(-1)
     return {

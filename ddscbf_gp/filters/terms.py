@@ -1,90 +1,51 @@
-"""The m-constraint safety filter: several barriers, relative degree one and two, one QP per state.
+"""The Itô terms of each method, per barrier: what a constraint adds to ``L_f h`` and what it subtracts as margin.
 
-Per state (batched), with one affine constraint per barrier ``j = 1..m``,
+One type, :class:`BarrierTerms`, holds them for every method and barrier degree:
 
-    min ½(u − u_nom)ᵀR(u − u_nom)   s.t.   a_j(x) + c_j(x)ᵀu ≥ 0  (j = 1..m),   u ∈ U.
+- ``cbf`` (:func:`cbf_terms`): Δ̂ ≡ 0, no margin (the deterministic CBF);
+- ``scbf`` (:func:`oracle_terms`): the true ``½tr(bbᵀ∇²h)`` (and ``½tr(bbᵀ∇²ψ)``) with the model's f — with the
+  full oracle the only places outside verification/ that read b;
+- ``oracle``: the full oracle, the true Δ plus ``∇h·(f_true − f)`` (it also knows the plant's drift);
+- learned (:func:`learned_terms`, :func:`sigma_terms`): a model's mean and its margin — a Δ model per barrier
+  (and per ψ̂ of a degree-2 barrier) or one Σ model for all, optionally with a learned drift error
+  (:func:`drift_terms`).
 
-**Relative degree 1** (``L_g h_j ≠ 0``): ``a_j = L_f h_j + Δ̂_j − m_j + α_j h_j``, ``c_j = L_g h_j`` — the
-single-barrier constraint of :mod:`ddscbf_gp.filters`, one per barrier, each with its own Δ̂_j and
-margin m_j(x).
-
-**Relative degree 2** (``L_g h ≡ 0``): the stochastic high-order CBF of Sarkar, Ghose and Theodorou,
-"High-relative degree stochastic control Lyapunov and barrier functions" (arXiv 2004.03856): with the
-auxiliary function
-
-    ψ(x) = L_f h(x) + Δ̂_h(x) + α₁ h(x)          (Δ̂_h = ½tr(Σ∇²h) minus its margin),
-
-enforce ``Aψ = L_fψ + L_gψ u + ½tr(Σ∇²ψ) ≥ −α₂ ψ`` (minus the margin of the learned ``½tr(Σ∇²ψ)``),
-i.e. ``a = L_fψ + Δ̂_ψ − m_ψ + α₂ψ``, ``c = L_gψ``. ∇ψ comes from autograd through ``∇h``, ``f`` and
-Δ̂_h (through the learner's differentiable mean); for the oracle SCBF ``½tr(bbᵀ∇²ψ)`` is computed with
-Hessian-vector products of ψ along the columns of b; for the CBF Σ ≡ 0; for a learner Δ̂_ψ is a second
-model fitted on quadratic-variation estimates for the (known, learned) function ψ as a barrier.
-
-What is guaranteed and when. ``Aψ ≥ −α₂ψ`` is a stochastic *zeroing* condition on ψ (here ψ̂, the ψ the
-filter uses: ``ψ̂ = L_f h + Δ̂_h − m̄_h + α₁h``), and ψ̂ has its own diffusion ``∇ψ̂·b`` (it contains ``∇h·f``,
-which depends on the velocities), so ψ̂ ≥ 0 for all t has probability → 0 over long horizons even when
-``∇h·b = 0``; nothing almost-sure or pathwise is claimed (So, Clark and Fan, arXiv 2312.02430, show why almost-sure
-claims for stochastic zeroing conditions fail).
-What holds is a finite-horizon Kushner-type bound: where the true ``Aψ̂ ≥ −α₂ψ̂`` holds on a region D (the
-states where the QP is solved, i.e. no fallback, and the learned ``Δ̂_ψ − m_ψ`` is below the true
-``½tr(Σ∇²ψ̂)``), ``e^{α₂t}ψ̂(X_t)`` is a submartingale until X leaves D, and for ``λ_ψ ≥ sup_D ψ̂``
-
-    P[ψ̂(X_t) ≥ 0 for all t ∈ [0, T] (until X leaves D)] ≥ (ψ̂(x₀)/λ_ψ)·e^{−α₂T};
-
-with D the band ``{0 ≤ ψ̂ < λ_ψ}`` the same holds for any ``λ_ψ > ψ̂(x₀)``, the event then ending when ψ̂
-first reaches λ_ψ.
-
-On that event, if ``∇h·b = 0`` (h's value carries no diffusion: e.g. a position barrier of a system whose
-noise enters only the velocities) h is C¹ along paths with ``dh = (L_f h + Δ_h) dt`` (``∇h·b ≡ 0`` does
-not make ``Δ_h = ½tr(bbᵀ∇²h)`` vanish), and if the margin covers Δ_h (``Δ̂_h − m̄_h ≤ Δ_h`` along the
-path), ``ψ̂ ≥ 0`` gives ``ḣ ≥ −α₁h``, hence h ≥ 0 on [0, T]. When ``∇h·b ≠ 0`` (noise in the positions, as
-in the ``obstacles`` experiment) the ψ̂-bound still holds but h ≥ 0 does not follow from it; safety rates
-are then measured by Monte Carlo. The bound is checked by ``verification/checks/degree2_bound.py``.
-Noise-free (b = 0), both conditions are the deterministic HOCBF and forward invariance of
-{h ≥ 0} ∩ {ψ ≥ 0} holds in continuous time (up to the Euler step).
-
-Fail-closed as in :mod:`ddscbf_gp.qp`: a state whose QP is not SOLVED gets the input in U that maximises
-the worst constraint (the max-min LP for m > 1); every fallback is counted, and per constraint the
-fallbacks where that constraint is still negative at the applied input. ``elastic=True`` solves the
-always-feasible slack QP instead (box hard, ``a_j + c_jᵀu + s_j ≥ 0``, ``s ≥ 0``, penalty ``ρ₁1ᵀs + ½ρ₂|s|²``)
-and reports the slacks.
+For one barrier of degree 1 the terms are a single pair function ``x -> (Δ̂ (B,), m (B,))`` (:data:`DeltaFn`:
+:func:`zero_delta`, :func:`oracle_delta`, :func:`full_oracle_delta`, :func:`learned_delta`);
+``BarrierTerms(first=fn)`` carries it into the filter.
 """
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
-from .._checks import Controller, checked
 from ..barriers import Barrier, psi_function
 from ..errors import ConfigError
-from ..qp import ElasticPiqpSolver, make_solver
 from ..systems.base import System
-from .single import Action, FilterConfig, Mode
 
 __all__ = [
     "BarrierTerms",
-    "ConstraintValues",
-    "MultiBarrierFilter",
-    "ElasticPiqpSolver",
+    "DeltaFn",
     "cbf_terms",
-    "oracle_terms",
-    "learned_terms",
-    "degree_warning",
-    "degree_problems",
     "drift_terms",
-    "make_multi_filter",
+    "full_oracle_delta",
+    "learned_delta",
+    "learned_terms",
+    "margin_family",
+    "oracle_delta",
+    "oracle_terms",
     "sigma_drift_terms",
     "sigma_margin_fn",
-    "margin_family",
     "sigma_terms",
+    "zero_delta",
 ]
 
 DiffFn = Callable[[torch.Tensor], torch.Tensor]  # differentiable (B, n) -> (B,)
 PairFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # x -> (Δ̂ (B,), m (B,))
+DeltaFn = PairFn  # the terms of one barrier of degree 1: x (B, n) -> (Δ̂ (B,), m (B,))
 
 
 @dataclass(frozen=True)
@@ -99,21 +60,6 @@ class BarrierTerms:
     first: PairFn
     psi_delta: DiffFn | None = None
     second: Callable[[torch.Tensor, DiffFn], tuple[torch.Tensor, torch.Tensor]] | None = None
-
-
-@dataclass(frozen=True)
-class ConstraintValues:
-    """The m constraints ``a + c u ≥ 0`` at a batch of states, with their parts.
-
-    ``a (B, m)``, ``c (B, m, p)``; ``delta (B, m)`` and ``margin (B, m)`` the Itô term and margin in each
-    constraint (of Aψ for a degree-2 barrier); ``h (B, m)`` the barrier values.
-    """
-
-    a: torch.Tensor
-    c: torch.Tensor
-    delta: torch.Tensor
-    margin: torch.Tensor
-    h: torch.Tensor
 
 
 def _zeros(x: torch.Tensor) -> torch.Tensor:
@@ -264,8 +210,6 @@ def sigma_drift_terms(terms: list, system: System, drift, *, scope: str = "point
 
 
 def _pair(model, margin, scope: str) -> PairFn:
-    from .single import learned_delta
-
     return learned_delta(model, margin, scope=scope)
 
 
@@ -286,46 +230,6 @@ def learned_terms(
         pair = _pair(model_psi, margin_psi, scope)
         second = lambda x, psi: pair(x)  # noqa: E731
     return BarrierTerms(first=first, psi_delta=psi_delta, second=second)
-
-
-def degree_warning(
-    system: System, specs: Sequence[Barrier], *, points: int = 2000, share: float = 0.25, seed: int = 0
-) -> list[str]:
-    """Warn for each barrier declared degree 1 whose ``L_g h`` vanishes on more than ``share`` of C.
-
-    ``L_g h ≈ 0`` means ``‖L_g h‖ ≤ 1e-9·(1 + ‖∇h‖·‖g‖_F)``, tested at ``points`` uniform states of C.
-    Returns the warning messages (also issued with :func:`warnings.warn`).
-    """
-    msgs = degree_problems(system, specs, points=points, share=share, seed=seed)
-    for msg in msgs:
-        warnings.warn(msg, stacklevel=2)
-    return msgs
-
-
-def degree_problems(
-    system: System, specs: Sequence[Barrier], *, points: int = 2000, share: float = 0.25, seed: int = 0
-) -> list[str]:
-    """The messages of :func:`degree_warning` without warning: one per degree-1 barrier whose ``L_g h``
-    vanishes on more than ``share`` of C (the :class:`~ddscbf_gp.Shield` refuses such a system)."""
-    x = system.barrier.sample(points, torch.Generator().manual_seed(seed))
-    g = system.dynamics.g(x)
-    msgs = []
-    for spec in specs:
-        if spec.degree != 1:
-            continue
-        with torch.enable_grad():
-            xr = x.detach().clone().requires_grad_(True)
-            grad = _grad_h(spec, xr, create_graph=False).detach()
-        lg = torch.einsum("bn,bnp->bp", grad, g)
-        tiny = lg.norm(dim=-1) <= 1e-9 * (1 + grad.norm(dim=-1) * g.flatten(1).norm(dim=-1))
-        frac = float(tiny.double().mean())
-        if frac > share:
-            msg = (
-                f"barrier {spec.name!r}: declared relative degree 1 but L_g h ≈ 0 on {100 * frac:.0f}% of C; "
-                "the constraint cannot act there — declare degree=2 (Barrier(..., degree=2))"
-            )
-            msgs.append(msg)
-    return msgs
 
 
 class _SharedSigma:
@@ -432,8 +336,6 @@ def _psi_hessian(spec, f, model):
 
 
 def _terms(model_h, margin_h, model_psi, margin_psi, scope: str) -> BarrierTerms:
-    from .single import learned_delta
-
     first = learned_delta(model_h, margin_h, scope=scope)
     mbar = 0.0 if margin_h is None else float(margin_h.global_value)
     second = None
@@ -532,200 +434,60 @@ def sigma_terms(
     return terms, parts
 
 
-class MultiBarrierFilter:
-    """The m-constraint QP filter of one method around ``nominal``; callable as a Monte-Carlo policy.
-
-    ``terms[j]`` are the Itô terms of barrier ``specs[j]`` (:func:`cbf_terms`, :func:`oracle_terms`,
-    :func:`learned_terms`). Per-step diagnostics accumulate in :attr:`stats` over the states that are
-    still in C (every h_j > 0 and x ∈ X), the states the rollout counts: ``steps``, ``fallback``,
-    ``fallback_by_constraint (m,)`` (fallbacks where barrier j's constraint is negative at the applied
-    input), and with ``elastic``, ``slack_active (m,)`` (steps with s_j > 1e-9) and ``slack_max (m,)``.
-    """
-
-    def __init__(
-        self,
-        system: System,
-        nominal: Controller,
-        specs: Sequence[Barrier],
-        terms: Sequence[BarrierTerms],
-        config: FilterConfig = FilterConfig(qp="piqp"),
-        *,
-        name: str,
-        elastic: bool = False,
-        slack_weight: float = 1e4,
-        check_degree: bool = True,
-    ) -> None:
-        self.system, self.specs, self.terms = system, tuple(specs), tuple(terms)
-        self.nominal = checked(nominal, system.p, "nominal controller")
-        self.config, self.name, self.elastic = config, name, bool(elastic)
-        if not self.specs:
-            raise ConfigError("specs: got no barriers; give at least one Barrier")
-        if len(self.terms) != len(self.specs):
-            raise ConfigError(
-                f"terms: got {len(self.terms)} for {len(self.specs)} barriers; give one BarrierTerms per barrier"
-            )
-        if config.mode != Mode.RELAXED.value:
-            raise ConfigError(
-                f"mode: the multi-barrier filter enforces the relaxed form (Ah ≥ −αh); got {config.mode!r}, use 'relaxed'"
-            )
-        for spec, t in zip(self.specs, self.terms, strict=True):
-            if spec.degree == 2 and (t.psi_delta is None or t.second is None):
-                raise ConfigError(
-                    f"terms: barrier {spec.name!r} has degree 2 but its terms lack psi_delta/second; learn Δ_ψ too"
-                )
-        m = len(self.specs)
-        inputs = system.dynamics.inputs
-        R = None if config.R is None else torch.as_tensor(config.R, dtype=torch.float64)
-        if self.elastic:
-            self.solver = ElasticPiqpSolver(R=R, lo=inputs.low, hi=inputs.high, linear_weight=slack_weight)
-        else:
-            if config.qp == "exact" and m > 1:
-                raise ConfigError(
-                    f"qp: 'exact' solves one constraint, this filter has m = {m}; use qp = 'piqp'"
-                )
-            self.solver = make_solver(config.qp, R=R, lo=inputs.low, hi=inputs.high)
-        self.warnings = degree_warning(system, self.specs) if check_degree else []
-        self.reset_stats()
-
-    @property
-    def m(self) -> int:
-        return len(self.specs)
-
-    def reset_stats(self) -> None:
-        m = self.m
-        z = lambda: torch.zeros(m, dtype=torch.long)  # noqa: E731
-        self.stats = {
-            "steps": 0,
-            "fallback": 0,
-            "fallback_by_constraint": z(),
-            "slack_active": z(),
-            "slack_max": torch.zeros(m, dtype=torch.float64),
-            "infeasible_like": 0,
-        }
-
-    def psi(self, spec: Barrier, terms: BarrierTerms) -> DiffFn:
-        """The differentiable auxiliary ``ψ = ∇h·f + Δ̂_h + α₁h`` of a degree-2 barrier."""
-        f = self.system.dynamics.f
-
-        def psi(x):
-            return (
-                (_grad_h(spec, x, create_graph=True) * f(x)).sum(-1)
-                + terms.psi_delta(x)
-                + spec.alpha1 * spec.h(x)
-            )
-
-        return psi
-
-    def constraints(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``a (B, m)``, ``c (B, m, p)`` of the constraints ``a + c u ≥ 0`` at ``x (B, n)``."""
-        ev = self.evaluate(x)
-        return ev.a, ev.c
-
-    def evaluate(self, x: torch.Tensor) -> ConstraintValues:
-        """The constraints at ``x (B, n)`` with the per-barrier Itô term, margin and barrier value.
-
-        For a degree-2 barrier ``delta``/``margin`` are those of Aψ (Δ̂_ψ, m_ψ) and ``h`` is ψ̂'s own barrier h.
-        """
-        dyn = self.system.dynamics
-        f, g = dyn.f(x), dyn.g(x)
-        cols_a, cols_c, cols_d, cols_m, cols_h = [], [], [], [], []
-        for spec, t in zip(self.specs, self.terms, strict=True):
-            if spec.degree == 1:
-                with torch.enable_grad():
-                    xr = x.detach().clone().requires_grad_(True)
-                    grad = _grad_h(spec, xr, create_graph=False).detach()
-                delta, margin = t.first(x)
-                alpha = self.config.alpha if spec.alpha is None else spec.alpha
-                hx = spec.h(x)
-                a = (grad * f).sum(-1) + delta - margin + alpha * hx
-                c = torch.einsum("bn,bnp->bp", grad, g)
-            else:
-                psi = self.psi(spec, t)
-                with torch.enable_grad():
-                    xr = x.detach().clone().requires_grad_(True)
-                    pv = psi(xr)
-                    (gpsi,) = torch.autograd.grad(pv.sum(), xr)
-                pv = pv.detach()
-                delta, margin = t.second(x, psi)
-                a = (gpsi * f).sum(-1) + delta - margin + spec.alpha2 * pv
-                c = torch.einsum("bn,bnp->bp", gpsi, g)
-                hx = spec.h(x)
-            cols_a.append(a.detach())
-            cols_c.append(c.detach())
-            cols_d.append(torch.as_tensor(delta).detach().expand(x.shape[0]))
-            cols_m.append(torch.as_tensor(margin).detach().expand(x.shape[0]))
-            cols_h.append(hx.detach())
-        return ConstraintValues(
-            a=torch.stack(cols_a, -1),
-            c=torch.stack(cols_c, 1),
-            delta=torch.stack(cols_d, -1),
-            margin=torch.stack(cols_m, -1),
-            h=torch.stack(cols_h, -1),
-        )
-
-    def __call__(self, x: torch.Tensor) -> Action:
-        u_nom = self.system.dynamics.inputs.clip(self.nominal(x))
-        a, c = self.constraints(x)
-        if self.elastic:
-            u, slack, fallback = self.solver.solve(u_nom, a, c)
-        else:
-            res = self.solver.solve(u_nom, a, c)
-            u, slack, fallback = res.u, None, res.fallback
-        alive = (self.system.barrier.value(x) > 0) & self.system.dynamics.domain.contains(x)
-        st = self.stats
-        st["steps"] += int(alive.sum())
-        fb = fallback & alive
-        st["fallback"] += int(fb.sum())
-        if bool(fb.any()):
-            vals = a + (c @ u.unsqueeze(-1)).squeeze(-1)
-            st["fallback_by_constraint"] += ((vals < 0) & fb.unsqueeze(-1)).sum(0)
-        if slack is not None:
-            sa = slack.masked_fill(~alive.unsqueeze(-1), 0.0)
-            st["slack_active"] += (sa > 1e-9).sum(0)
-            st["slack_max"] = torch.maximum(st["slack_max"], sa.amax(0).to(torch.float64).cpu())
-        return Action(u=u, fallback=fallback)
-
-    def stats_dict(self) -> dict:
-        """JSON-ready per-constraint diagnostics (names in barrier order)."""
-        st = self.stats
-        names = [s.name for s in self.specs]
-        out = {
-            "steps": st["steps"],
-            "fallback": st["fallback"],
-            "fallback_share": st["fallback"] / max(st["steps"], 1),
-            "fallback_by_constraint": dict(zip(names, st["fallback_by_constraint"].tolist(), strict=True)),
-        }
-        if self.elastic:
-            out["slack_active"] = dict(zip(names, st["slack_active"].tolist(), strict=True))
-            out["slack_max"] = dict(zip(names, st["slack_max"].tolist(), strict=True))
-        return out
-
-
-def make_multi_filter(
-    method: str, system: System, nominal: Controller, config: FilterConfig, *, learned=None, **kw
-) -> MultiBarrierFilter:
-    """The multi-barrier filter of ``method`` on ``system.barriers``.
-
-    ``cbf`` and ``scbf`` need nothing else; ``ddscbf-nn``/``ddscbf-gp`` need ``learned``: one
-    :class:`BarrierTerms` per barrier (build them with :func:`learned_terms`).
-    """
-    specs = system.barriers
-    if not specs:
+def oracle_delta(system: System) -> DeltaFn:
+    """The true Δ (SCBF baseline). Reads the hidden diffusion: only the oracle baseline may call this."""
+    if system.oracle is None:
         raise ConfigError(
-            f"system {system.name}: has no barriers=[...]; use ddscbf_gp.filters.make_filter for a single h"
+            f"scbf: system {system.name} has no oracle (recorded data only); the SCBF baseline needs the true b"
         )
-    if method == "cbf":
-        terms = [cbf_terms(s) for s in specs]
-    elif method == "scbf":
-        terms = [oracle_terms(system, s) for s in specs]
-    elif method == "oracle":
-        terms = [_full_oracle_terms(system, s) for s in specs]
-    elif method in ("ddscbf-nn", "ddscbf-gp"):
-        if learned is None:
-            raise ConfigError(
-                f"{method}: needs learned=[BarrierTerms per barrier] (see filters.learned_terms)"
-            )
-        terms = list(learned)
-    else:
-        raise ConfigError(f"method: got {method!r}, expected one of cbf, scbf, oracle, ddscbf-nn, ddscbf-gp")
-    return MultiBarrierFilter(system, nominal, specs, terms, config, name=method, **kw)
+    oracle, barrier = system.oracle, system.barrier
+
+    def fn(x):
+        return oracle.delta(x, barrier), torch.zeros(x.shape[0], dtype=x.dtype)
+
+    return fn
+
+
+def full_oracle_delta(system: System) -> DeltaFn:
+    """The true Δ plus the true drift error's effect ∇h·(f_true − f) (the full oracle baseline): :func:`oracle_delta`
+    with the plant's drift."""
+    base = oracle_delta(system)
+    oracle, barrier = system.oracle, system.barrier
+
+    def fn(x):
+        delta, margin = base(x)
+        return delta + oracle.drift_effect(x, barrier), margin
+
+    return fn
+
+
+def learned_delta(model, margin=None, *, scope: str = "pointwise", drift=None, barrier=None) -> DeltaFn:
+    """Δ̂ = the learner's mean; m = ``margin.pointwise(x)`` or its global value (0 without a margin).
+
+    ``drift``: a learned drift error (:class:`~ddscbf_gp.learners.drift.DriftModel`) for ``barrier``: Δ̂ gains
+    ∇h·d̂ and m the drift margin (union bound, see there)."""
+    if drift is not None and barrier is None:
+        raise ConfigError("barrier: a learned drift needs the barrier whose gradient it enters through")
+    if drift is not None and scope == "global":
+        drift.global_value(barrier.gradient, barrier.name)
+
+    def fn(x):
+        pred = model.predict(x)
+        mean = pred.mean.to(x.dtype)
+        if margin is None:
+            m = torch.zeros_like(mean)
+        elif scope == "global":
+            m = torch.full_like(mean, float(margin.global_value))
+        else:  # the margin at x from the same prediction (one learner call per step)
+            m = margin.at(x, pred).to(x.dtype)
+        if drift is not None:
+            eff, md = drift.terms(x, barrier.gradient(x), scope=scope, key=barrier.name)
+            mean, m = mean + eff, m + md
+        return mean, m
+
+    return fn
+
+
+def zero_delta(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    z = torch.zeros(x.shape[0], dtype=x.dtype)
+    return z, z
