@@ -163,7 +163,7 @@ def make(noise_scale=1.0):
         out = -0.2 * x
         bad = (x[:, 0] > 0.31) & (x[:, 0] < 0.39)
         return torch.where(bad.unsqueeze(-1), torch.full_like(out, float("nan")), out)
-    return make_system(name="nan-f", f=f, g=lambda x: torch.zeros(x.shape[0], 2, 1, dtype=x.dtype),
+    return make_system(name="nan-f", f=f, g=lambda x: torch.ones(x.shape[0], 2, 1, dtype=x.dtype),
                        b=lambda x: 0.3 * torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2),
                        h=lambda x: 1.0 - (x * x).sum(-1), domain=Box(low=(-1.5, -1.5), high=(1.5, 1.5)),
                        inputs=Box(low=(-1.0,), high=(1.0,)), nominal=lambda x: torch.zeros(x.shape[0], 1, dtype=x.dtype))
