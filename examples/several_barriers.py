@@ -6,7 +6,7 @@ Safe means every h_j ≥ 0 (and x ∈ X). A disc obstacle on the positions of a 
 relative degree 2 (L_g h ≡ 0): the filter enforces the stochastic high-order condition on
 ψ = L_f h + Δ̂_h − m_h + α₁h, i.e. L_f ψ + L_g ψ u + Δ̂_ψ − m_ψ ≥ −α₂ψ; the speed limits have degree 1.
 All constraints go into one QP per state: ``Shield`` in a control loop, and the experiment runner
-(``experiments.barriers.run_multi_experiment``, the path of ``ddscbf-gp run obstacles``) for Monte Carlo.
+(``experiments.run_experiment``, the path of ``ddscbf-gp run obstacles``) for Monte Carlo.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import torch
 
 from ddscbf_gp import Box, Shield, make_system
 from ddscbf_gp.barriers import ball, box_limits
-from ddscbf_gp.experiments.barriers import run_multi_experiment
+from ddscbf_gp.experiments import run_experiment
 from ddscbf_gp.experiments.schema import experiment_from_dict
 
 
@@ -83,7 +83,7 @@ def main(*, trajectories: int = 100, points: int = 40, draws: int = 1_000, horiz
             "filter": {"alpha": 1.0, "qp": "piqp"},
         }
     )
-    run = run_multi_experiment(exp, system=system)
+    run = run_experiment(exp, system=system)
     rates = {m: r["safe_rate"] for m, r in run.summary()["methods"].items()}
     for m, r in rates.items():
         print(f"{m:>10}: safe rate {100 * r:.1f}% of {trajectories}")

@@ -162,7 +162,7 @@ def bench_psi_hessian(timed, states: int, points: int, repeats: int) -> dict:
 
 def _obstacles_rollout_setup(K: int, horizon: float | None = None):
     from ddscbf_gp.experiments import load_experiment, nominal_controller
-    from ddscbf_gp.experiments.barriers import multi_initial_states
+    from ddscbf_gp.experiments.barriers import barrier_initial_states
     from ddscbf_gp.filters import make_filter
     from ddscbf_gp.systems import load_system
 
@@ -172,7 +172,7 @@ def _obstacles_rollout_setup(K: int, horizon: float | None = None):
     system = load_system(exp.system, noise_scale=exp.noise_scale)
     nominal = nominal_controller(exp, system)
     filt = make_filter("cbf", system, nominal, exp.filter)
-    return exp, system, filt, multi_initial_states(exp, system)
+    return exp, system, filt, barrier_initial_states(exp, system)
 
 
 def _rollout_once(K: int, active_only: bool = True, horizon: float | None = None):

@@ -37,18 +37,19 @@ def noise_free(run, count: int) -> dict:
 
 
 def compute(spec: dict, unit) -> tuple[dict, dict]:
-    from ddscbf_gp.experiments.barriers import run_multi_experiment
+    from ddscbf_gp.experiments import run_experiment
     from ddscbf_gp.montecarlo import rollout
-    from ddscbf_gp.recording.barriers import plane_boundaries, record_multi_run
+    from ddscbf_gp.recording import record_run
+    from ddscbf_gp.recording.barriers import plane_boundaries
 
     from .stages import resolve
 
     exp = resolve(spec)
     R = min(int(spec.get("portrait", PORTRAIT)), exp.trajectories)
-    run = run_multi_experiment(exp, record=R)
+    run = run_experiment(exp, record=R)
     summary = run.summary()  # before the noise-free runs reset the filters' statistics
     if spec.get("rrd"):
-        record_multi_run(run, unit.rrd, max_trajectories=int(spec["rrd"]))
+        record_run(run, unit.rrd, max_trajectories=int(spec["rrd"]))
     system = run.system
     arrays: dict[str, np.ndarray] = {}
     for method, res in run.results.items():

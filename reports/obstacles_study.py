@@ -36,8 +36,7 @@ def _row(res, ref) -> dict:
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from ddscbf_gp.experiments import load_experiment
-    from ddscbf_gp.experiments.barriers import run_multi_experiment
+    from ddscbf_gp.experiments import load_experiment, run_experiment
     from ddscbf_gp.provenance import atomic_write_json, provenance
 
     ap = argparse.ArgumentParser(
@@ -53,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     small = {"data.points": 60, "data.draws": 4000, "gp.restarts": 1} if args.quick else {}
     base = load_experiment("obstacles").with_overrides(trajectories=args.trajectories, **small)
     t = time.perf_counter()
-    ref_run = run_multi_experiment(base.with_overrides(methods=("cbf", "scbf")))
+    ref_run = run_experiment(base.with_overrides(methods=("cbf", "scbf")))
     ref = ref_run.results["scbf"]
     out: dict = {
         "experiment": base.to_dict(),
@@ -63,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     for target, margin in VARIANTS:
         t0 = time.perf_counter()
         exp = base.with_overrides(methods=("ddscbf-gp",), **{"gp.target": target, "gp.margin": margin})
-        run = run_multi_experiment(exp)
+        run = run_experiment(exp)
         s = run.summary()
         out["variants"].append(
             {

@@ -212,14 +212,13 @@ def test_per_constraint_fallback_counts():
 def test_obstacles_experiment_summary_reports_per_barrier_outcomes():
     """The pinned TOML loads; a short CBF/SCBF run of it reports, per method, which barrier was hit first
     (the counts add up to the unsafe trajectories) and the per-constraint filter diagnostics."""
-    from ddscbf_gp.experiments import PINNED, load_experiment
-    from ddscbf_gp.experiments.barriers import run_multi_experiment
+    from ddscbf_gp.experiments import PINNED, load_experiment, run_experiment
 
     exp = load_experiment("obstacles").with_overrides(
         trajectories=12, horizon=3.0, methods=("cbf", "scbf"), noise_scale=4.0
     )
     assert "obstacles" not in PINNED  # the report builds it as its own stage (reports/obstacles_stage.py)
-    s = run_multi_experiment(exp).summary()
+    s = run_experiment(exp).summary()
     names = [b["name"] for b in s["barriers"]]
     assert names == ["disc1", "disc2", "speed.2.lo", "speed.2.hi", "speed.3.lo", "speed.3.hi"]
     for m in ("cbf", "scbf"):

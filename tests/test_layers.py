@@ -117,7 +117,7 @@ SUBLAYERS = {
     "qp": ["problem", "exact", "enum", "per_state", "piqp_backend", "cvxpy_backend"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles", "wall"],
     "experiments": ["schema", "results", "steps", "logs", "sigma", "barriers", "run"],
-    "recording": ["validate", "blueprint", "recorder", "read", "run", "barriers"],
+    "recording": ["validate", "blueprint", "recorder", "read", "barriers", "run"],
 }
 
 

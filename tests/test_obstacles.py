@@ -11,8 +11,7 @@ import pytest
 import torch
 
 from ddscbf_gp.errors import ConfigError
-from ddscbf_gp.experiments import experiment_from_dict, load_experiment, nominal_controller
-from ddscbf_gp.experiments.barriers import run_multi_experiment
+from ddscbf_gp.experiments import experiment_from_dict, load_experiment, nominal_controller, run_experiment
 from ddscbf_gp.filters import make_filter, oracle_terms
 from ddscbf_gp.systems import load_system
 
@@ -111,23 +110,23 @@ def test_elastic_mode_from_toml_reports_slacks_per_constraint():
     Catches the key being parsed but not passed on (then no ``slack_active``/``slack_max`` in the JSON)."""
     exp = _short()
     exp = exp.with_overrides(filter=type(exp.filter)(**{**exp.filter.to_dict(), "slack": "elastic"}))
-    s = run_multi_experiment(exp).summary()
+    s = run_experiment(exp).summary()
     names = [b["name"] for b in s["barriers"]]
     for m in ("cbf", "scbf"):
         f = s["methods"][m]["filter"]
         assert list(f["slack_active"]) == names and list(f["slack_max"]) == names
         assert all(v >= 0 for v in f["slack_max"].values())
     assert s["config"]["filter"]["slack"] == "elastic"
-    plain = run_multi_experiment(_short()).summary()
+    plain = run_experiment(_short()).summary()
     assert "slack_active" not in plain["methods"]["cbf"]["filter"]
 
 
-def test_record_multi_run_writes_a_valid_recording(tmp_path):
-    from ddscbf_gp.recording import read_entities, verify_file
-    from ddscbf_gp.recording.barriers import plane_boundaries, record_multi_run
+def test_record_run_of_barriers_writes_a_valid_recording(tmp_path):
+    from ddscbf_gp.recording import read_entities, record_run, verify_file
+    from ddscbf_gp.recording.barriers import plane_boundaries
 
-    run = run_multi_experiment(_short(), record=5)
-    path = record_multi_run(run, tmp_path / "o.rrd", max_trajectories=4)
+    run = run_experiment(_short(), record=5)
+    path = record_run(run, tmp_path / "o.rrd", max_trajectories=4)
     ents = read_entities(path)
     for e in (
         "/world/safe_set",
@@ -208,3 +207,26 @@ def test_cli_bad_slack_is_one_error_line(tmp_path, line, key):
     assert proc.returncode != 0 and "Traceback" not in out
     errors = [ln for ln in out.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and key in errors[0], out[-1000:]
+
+
+def test_obstacles_from_a_log_runs_every_barrier_through_one_sigma_model():
+    """The runner's barrier branch takes trajectory logs: one Σ model from the log's cells serves both discs
+    (degree 2) and the speed faces, the summary names the log and the skipped MLP. Catches a log run of a
+    system with barriers falling back to the composite min_j h_j as one degree-1 barrier (then no
+    per-barrier ``first_violated``/``filter`` entries), and Δ-mode from logs being accepted silently."""
+    exp = load_experiment("obstacles").with_overrides(
+        methods=("cbf", "ddscbf-gp", "ddscbf-nn"),
+        trajectories=6,
+        horizon=1.0,
+        noise_scale=4.0,
+        **{"data.source": "rollouts", "data.max_cells": 150},
+    )
+    s = run_experiment(exp).summary()
+    names = [b["name"] for b in s["barriers"]]
+    assert set(s["methods"]) == {"cbf", "ddscbf-gp"}
+    assert list(s["methods"]["ddscbf-gp"]["filter"]["fallback_by_constraint"]) == names
+    assert s["models"]["target"] == "sigma" and s["models"]["source"]["log"] == "rollouts"
+    assert s["logged"]["skipped_methods"] == ["ddscbf-nn"]
+    assert all(f"ddscbf-gp:{n}" in s["models"] for n in names)
+    with pytest.raises(ConfigError, match="gp.target"):
+        run_experiment(exp.with_overrides(**{"gp.target": "delta"}))

@@ -710,10 +710,7 @@ def run(
     if json_path:
         atomic_write_json(json_path, summary)
     if record:
-        if hasattr(result, "filters"):  # several barriers (experiments/barriers.py)
-            from ..recording.barriers import record_multi_run as record_run
-        else:
-            from ..recording import record_run
+        from ..recording import record_run
 
         record_run(result, record)
         console.print(f"recording → {record}  (open with `rerun {record}`)")

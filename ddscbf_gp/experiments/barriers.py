@@ -1,10 +1,12 @@
-"""Multi-barrier experiments (a system built with ``barriers=[...]``): collect → fit per barrier → Monte Carlo.
+"""Experiments on a system with barriers (``barriers=[...]``): collect → fit per barrier → Monte Carlo,
+the branch of :func:`~ddscbf_gp.experiments.run_experiment` for m ≥ 1 barriers of degree 1 or 2.
 
-For the learned methods every barrier gets its own model of its Itô term, fitted on data at the same
+In Δ-mode every barrier gets its own model of its Itô term, fitted on Algorithm-1 data at the same
 points of C (the composite safe set): Δ_h for every barrier and, for a degree-2 barrier, also Δ_ψ for
 the learned auxiliary ψ̂ = L_f h + μ_h − m̄_h + α₁h (its quadratic-variation data use ψ̂'s Hessian by
-autograd through the learner's mean; only points of C with ψ̂ ≥ 0 are used). This is the "one Δ-model
-per barrier" path; it does not use a learned Σ(x).
+autograd through the learner's mean; only points of C with ψ̂ ≥ 0 are used). In Σ-mode
+(``gp.target = "sigma"``, and always from logs or a saved Σ model) one Σ model serves every barrier
+(:mod:`.sigma`).
 
 Uniform guarantee: with M GP models the margins are computed at confidence δ/M each (union bound),
 so all M uniform bounds hold together with probability ≥ 1 − δ.
@@ -14,66 +16,23 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from pathlib import Path
 
-import numpy as np
 import torch
 
-from ..barriers import Barrier, first_violated, psi_function
+from ..barriers import Barrier, psi_function
 from ..data import collect
 from ..errors import ConfigError
-from ..filters import BarrierTerms, SafetyFilter, drift_terms, learned_terms, make_filter
-from ..montecarlo import RolloutResult, rollout
-from ..provenance import provenance
+from ..filters import BarrierTerms, drift_terms, learned_terms, make_filter
+from ..montecarlo import rollout
 from ..sde import make_generator
-from ..stats import paired_difference
 from ..systems import System
-from .results import summary_header
+from .results import ExperimentRun
 
-__all__ = ["MultiExperimentRun", "run_multi_experiment", "fit_barrier_models", "multi_initial_states"]
-
-
-@dataclass
-class MultiExperimentRun:
-    """Configs, per-barrier models, per-method rollouts and filter diagnostics of one multi-barrier run."""
-
-    experiment: object
-    system: System
-    models: dict
-    x0: torch.Tensor
-    results: dict[str, RolloutResult]
-    filters: dict[str, SafetyFilter]
-    timings: dict[str, float]
-
-    def summary(self) -> dict:
-        exp, specs = self.experiment, self.system.barriers
-        names = [s.name for s in specs]
-        ref = self.results.get("scbf")
-        methods = {}
-        for name, res in self.results.items():
-            s = res.summary()
-            s.pop("diff_vs_reference", None)
-            s["diff_vs_scbf"] = None if ref is None else list(paired_difference(res.safe, ref.safe))
-            hit = first_violated(specs, torch.as_tensor(res.final_state))
-            hit = torch.where(torch.as_tensor(res.safe), torch.full_like(hit, -1), hit)
-            s["first_violated"] = {nm: int((hit == j).sum()) for j, nm in enumerate(names)}
-            s["first_violated"]["state_box"] = int(res.left_domain.sum())
-            s["filter"] = self.filters[name].stats_dict()
-            methods[name] = s
-        return {
-            **summary_header(exp),
-            "barriers": [s.to_dict() for s in specs],
-            "methods": methods,
-            "paper": dict(exp.paper),
-            "models": {k: v for k, v in self.models.get("summary", {}).items()},
-            "seconds": float(sum(self.timings.values())),
-            "timings": dict(self.timings),
-            "config": exp.to_dict(),
-            "provenance": provenance(),
-        }
+__all__ = ["run_barrier_experiment", "fit_barrier_models", "barrier_initial_states"]
 
 
-def multi_initial_states(exp, system: System) -> torch.Tensor:
+def barrier_initial_states(exp, system: System) -> torch.Tensor:
     """``(K, n)`` initial states: ``x0.kind = 'uniform'`` in {every h_j ≥ h_min} ∩ X, or ``'start'``: the
     system's own start distribution (``system.params['start_sampler']`` names a built-in sampler)."""
     gen = make_generator(exp.seed + 17)
@@ -127,18 +86,22 @@ def _grad_of(spec, x):
         return torch.autograd.grad(spec.h(xr).sum(), xr)[0]
 
 
-def fit_barrier_models(exp, system: System, methods) -> dict:
+def fit_barrier_models(exp, system: System, methods, *, model: str | Path | None = None) -> dict:
     """Per barrier and learned method, the fitted Δ_h model (and Δ_ψ model for degree 2) as :class:`BarrierTerms`.
 
-    Returns ``{"ddscbf-gp": [BarrierTerms...], "ddscbf-nn": [...], "summary": {...}}``.
+    Returns ``{"ddscbf-gp": [BarrierTerms...], "ddscbf-nn": [...], "summary": {...}}``. With
+    ``gp.target = "sigma"`` one Σ model serves every barrier (fitted on the experiment's data source or
+    loaded from ``model``); the per-barrier Δ models need Algorithm-1 data at points of C.
     """
     specs, domain, d = system.barriers, system.dynamics.domain, exp.data
     kinds = [k for k, m in (("gp", "ddscbf-gp"), ("mlp", "ddscbf-nn")) if m in methods]
     out: dict = {"summary": {}}
-    if "gp" in kinds and exp.gp.target == "sigma":  # one Σ model for every barrier (experiments/sigma.py)
+    if "gp" in kinds and (
+        exp.gp.target == "sigma" or model is not None
+    ):  # one Σ model (experiments/sigma.py)
         from .sigma import fit_sigma_barrier_terms
 
-        out["ddscbf-gp"], out["summary"] = fit_sigma_barrier_terms(exp, system, models=out)
+        out["ddscbf-gp"], out["summary"] = fit_sigma_barrier_terms(exp, system, models=out, model=model)
         kinds.remove("gp")
     if not kinds:
         return out
@@ -213,13 +176,20 @@ def fit_barrier_models(exp, system: System, methods) -> dict:
     return out
 
 
-def run_multi_experiment(
-    exp, *, system: System | None = None, record: int = 0, progress: bool = False
-) -> MultiExperimentRun:
-    """collect → fit per barrier → closed-loop Monte Carlo of every method (common random numbers).
+def run_barrier_experiment(
+    exp,
+    *,
+    system: System | None = None,
+    record: int = 0,
+    progress: bool = False,
+    model: str | Path | None = None,
+) -> ExperimentRun:
+    """collect → fit per barrier → closed-loop Monte Carlo of every method (common random numbers), for a
+    system with several barriers (or one of degree 2); called by :func:`~ddscbf_gp.experiments.run_experiment`.
 
     ``record``: keep the full paths of the first ``record`` trajectories per method (for recordings and
-    figures). ``exp.filter.slack = 'elastic'`` runs the slack QP.
+    figures). ``exp.filter.slack = 'elastic'`` runs the slack QP. From logs or a saved Σ ``model`` the
+    learned filter is the Σ-mode one; the paper's MLP needs Algorithm-1 data and is left out there.
     """
     from ..systems import load_system
     from .steps import nominal_controller
@@ -229,13 +199,20 @@ def run_multi_experiment(
     system = system or load_system(exp.system, noise_scale=exp.noise_scale)
     if not system.barriers:
         raise ConfigError(f"system {system.name}: has a single h; use ddscbf_gp.experiments.run_experiment")
-    models = fit_barrier_models(exp, system, exp.methods)
+    from_logs = exp.data.source != "algorithm1" or model is not None
+    if from_logs and "ddscbf-gp" in exp.methods and exp.gp.target != "sigma" and model is None:
+        raise ConfigError(
+            f"gp.target: {exp.gp.target!r} with several barriers and data.source = {exp.data.source!r} — "
+            "logs give one Σ model for every barrier; set gp.target = 'sigma'"
+        )
+    methods = [m for m in exp.methods if not (from_logs and m == "ddscbf-nn")]
+    models = fit_barrier_models(exp, system, methods, model=model)
     timings["collect+fit"] = time.perf_counter() - t
     nominal = nominal_controller(exp, system)
-    x0 = multi_initial_states(exp, system)
+    x0 = barrier_initial_states(exp, system)
     results, filters = {}, {}
     noise_seed = exp.seed + 1000
-    for method in exp.methods:
+    for method in methods:
         t = time.perf_counter()
         filt = make_filter(method, system, nominal, exp.filter, learned=models.get(method))
         results[method] = rollout(
@@ -243,8 +220,8 @@ def run_multi_experiment(
         )
         filters[method] = filt
         timings[f"mc:{method}"] = time.perf_counter() - t
-    return MultiExperimentRun(exp, system, models, x0, results, filters, timings)
-
-
-def _flags(hexstr: str, K: int) -> np.ndarray:
-    return np.unpackbits(np.frombuffer(bytes.fromhex(hexstr), dtype=np.uint8))[:K].astype(bool)
+    logged = None
+    if from_logs:
+        logged = {"source": "model" if model is not None else exp.data.source}
+        logged["skipped_methods"] = [m for m in exp.methods if m not in methods]
+    return ExperimentRun(exp, system, x0, results, timings, models=models, filters=filters, logged=logged)

@@ -167,13 +167,14 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
     return learner, margin, data, info
 
 
-def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
+def run_logged(exp, *, system: System | None = None, record: int = 0, model: str | Path | None = None):
+    """The run of a single-h system from a trajectory log, in Σ-mode or from a saved Σ ``model``."""
     from .results import ExperimentRun
     from .steps import initial_states, nominal_controller
 
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    system = system or load_system(exp.system, noise_scale=exp.noise_scale)
     methods = [m for m in exp.methods if m != "ddscbf-nn"]
     need = "ddscbf-gp" in methods
     learner, margin, data, info = fit_logged(exp, system, model=model) if need else (None, None, None, {})
@@ -198,6 +199,15 @@ def run_logged(exp, *, record: int = 0, model: str | Path | None = None):
         record=record,
         timings=timings,
     )
-    run = ExperimentRun(exp, system, data, learner, margin, None, x0, results, timings, drift=drift)
-    run.logged_info = {**info, "skipped_methods": [m for m in exp.methods if m not in methods]}
-    return run
+    return ExperimentRun(
+        exp,
+        system,
+        x0,
+        results,
+        timings,
+        dataset=data,
+        gp=learner,
+        margin=margin,
+        drift=drift,
+        logged={**info, "skipped_methods": [m for m in exp.methods if m not in methods]},
+    )

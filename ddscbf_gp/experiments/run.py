@@ -1,5 +1,6 @@
-"""An experiment run end to end (:func:`run_experiment`): collect → fit → initial states → closed loop of
-every method; trajectory-log (:mod:`.logged`) and multi-barrier (:mod:`.multi`) experiments branch off here."""
+"""An experiment run end to end (:func:`run_experiment`), whatever its kind: collect → fit → initial states →
+closed loop of every method. Systems with barriers branch to :mod:`.barriers`, trajectory logs and Σ
+models of a single h to :mod:`.logs`; every branch returns one :class:`~.results.ExperimentRun`."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import time
 from pathlib import Path
 
 from ..data import collect
-from ..systems import load_system
+from ..systems import System, load_system
 from .results import ExperimentRun
 from .schema import Experiment
 from .steps import (
@@ -21,28 +22,31 @@ from .steps import (
 
 
 def run_experiment(
-    exp: Experiment, *, record: int = 0, progress: bool = False, model: str | Path | None = None
+    exp: Experiment,
+    *,
+    system: System | None = None,
+    record: int = 0,
+    progress: bool = False,
+    model: str | Path | None = None,
 ) -> ExperimentRun:
     """collect → fit (GP and MLP) → closed-loop Monte Carlo of every method on common random numbers.
 
-    Trajectory logs (``data.source`` ``rollouts``/``log``), Σ-mode (``gp.target = "sigma"``) and a
-    saved Σ ``model`` (skips collection and fitting) run through :func:`.logged.run_logged`.
+    ``system``: the system to run (default: ``load_system(exp.system, noise_scale=exp.noise_scale)``).
+    Systems with barriers run through :func:`.barriers.run_barrier_experiment`; trajectory logs
+    (``data.source`` ``rollouts``/``log``), Σ-mode (``gp.target = "sigma"``) and a saved Σ ``model``
+    (skips collection and fitting) of a single h through :func:`.logs.run_logged`.
     """
-    if model is None and exp.data.source == "algorithm1" and load_system(exp.system).barriers:
-        from .barriers import run_multi_experiment  # several barriers (Δ- or Σ-mode): experiments/barriers.py
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    system = system or load_system(exp.system, noise_scale=exp.noise_scale)
+    if system.barriers:
+        from .barriers import run_barrier_experiment
 
-        return run_multi_experiment(exp, record=record, progress=progress)
+        return run_barrier_experiment(exp, system=system, record=record, progress=progress, model=model)
     if model is not None or exp.data.source != "algorithm1" or exp.gp.target != "delta":
         from .logs import run_logged
 
-        return run_logged(exp, record=record, model=model)
-    timings: dict[str, float] = {}
-    t = time.perf_counter()
-    system = load_system(exp.system, noise_scale=exp.noise_scale)
-    if system.barriers:  # several barriers: per-barrier models and the m-constraint filter
-        from .barriers import run_multi_experiment
-
-        return run_multi_experiment(exp, system=system, record=record, progress=progress)
+        return run_logged(exp, system=system, record=record, model=model)
     d = exp.data
     learned = [m for m in exp.methods if m in ("ddscbf-gp", "ddscbf-nn")]
     ds = (
@@ -78,4 +82,6 @@ def run_experiment(
         record=record,
         timings=timings,
     )
-    return ExperimentRun(exp, system, ds, gp, margin, mlp, x0, results, timings, drift=drift)
+    return ExperimentRun(
+        exp, system, x0, results, timings, dataset=ds, gp=gp, margin=margin, mlp=mlp, drift=drift
+    )

@@ -1,7 +1,8 @@
 """Several barriers from one barrier-agnostic Σ model (``[gp] target = "sigma"``): fit once, serve every h_j and ψ_j.
 
-One exact GP per entry of Σ = b bᵀ (:mod:`ddscbf_gp.learners.sigma`), fitted once on Algorithm-1
-replicates at points of the composite safe set C, gives for every barrier
+One exact GP per entry of Σ = b bᵀ (:mod:`ddscbf_gp.learners.sigma`), fitted once — on Algorithm-1
+replicates at points of the composite safe set C, on the cells of a trajectory log, or loaded from a
+saved Σ model — gives for every barrier
 
     Δ̂_h(x) = ½ tr(Σ̂(x) ∇²h(x)),    |Δ_h − Δ̂_h| ≤ ½ Σ_kl |∇²h_kl(x)| m_kl(x),
 
@@ -21,18 +22,29 @@ simultaneously — no further split over the m barriers, and no second, noisier 
 
 from __future__ import annotations
 
-from ..data.cells import sigma_cells_replicates
+from pathlib import Path
+
+from ..data.cells import drift_cells, sigma_cells, sigma_cells_replicates
+from ..errors import ConfigError
 from ..filters import BarrierTerms, margin_family, sigma_margin_fn, sigma_terms
 from ..systems import System
-from .logs import fit_sigma_model
+from .logs import collect_log, fit_sigma_model, load_sigma_model
 
 __all__ = ["fit_sigma_barrier_terms"]
 
 
 def fit_sigma_barrier_terms(
-    exp, system: System, *, learners: list | None = None, models: dict | None = None
+    exp,
+    system: System,
+    *,
+    learners: list | None = None,
+    models: dict | None = None,
+    model: str | Path | None = None,
 ) -> tuple[list[BarrierTerms], dict]:
     """``([BarrierTerms per barrier], summary)`` for ``ddscbf-gp`` from one Σ model (see the module docstring).
+
+    The Σ model is fitted on the experiment's data source — Algorithm-1 replicates, or the cells of a
+    trajectory log (``data.source = "rollouts"`` or ``"log"``) — or loaded from a saved ``model``.
 
     ``learners``: if a list is given, ``(Δ̂_h learner, Δ̂_ψ̂ learner or None)`` per barrier is appended to it;
     ``models``: if a dict is given, a learned drift model (``gp.drift = "learn"``) is stored under ``"drift"``.
@@ -41,18 +53,39 @@ def fit_sigma_barrier_terms(
     each entry's Lederer bound (its τ is chosen on that grid) is one event shared by every barrier;
     ``scope`` is ``exp.filter.margin_scope``.
     """
-    g = exp.gp
-    learn_drift = g.drift == "learn"
-    cells = sigma_cells_replicates(
-        system, exp.collect_config(), structure=g.noise_structure, centre=learn_drift
-    )
-    sm = fit_sigma_model(exp, system, cells)
-    drift, delta = None, g.delta
-    if learn_drift:  # the drift error from the same replicates; δ split between Σ's bound and the drift rows
-        from .steps import drift_delta_share, fit_drift_model
+    from .steps import drift_delta_share, fit_drift_model
 
-        delta = drift_delta_share(exp, system)
-        drift = fit_drift_model(exp, system, cells.drift, share=delta)
+    g, d = exp.gp, exp.data
+    learn_drift = g.drift == "learn"
+    drift, delta, log = None, drift_delta_share(exp, system), None
+    if model is not None:  # a saved Σ model: no collection, no fit
+        if learn_drift:
+            raise ConfigError(
+                "gp.drift: 'learn' needs data to learn from; leave it 'known' with a saved --model"
+            )
+        sm = load_sigma_model(model)
+        sm.check_compatible(system)
+    elif d.source == "algorithm1":
+        cells = sigma_cells_replicates(
+            system, exp.collect_config(), structure=g.noise_structure, centre=learn_drift
+        )
+        sm = fit_sigma_model(exp, system, cells)
+        if learn_drift:  # the drift error from the same replicates; δ split between Σ and the drift rows
+            drift = fit_drift_model(exp, system, cells.drift, share=delta)
+    else:  # a trajectory log: cells of the state box, the drift (if learned) subtracted before Σ
+        log = collect_log(exp, system)
+        if learn_drift:
+            dc = drift_cells(log, system, cells_per_dim=d.cells_per_dim, max_cells=d.max_cells)
+            drift = fit_drift_model(exp, system, dc, share=delta)
+        cells = sigma_cells(
+            log,
+            system,
+            cells_per_dim=d.cells_per_dim,
+            structure=g.noise_structure,
+            drift=drift,
+            max_cells=d.max_cells,
+        )
+        sm = fit_sigma_model(exp, system, cells)
     margin_for = sigma_margin_fn(
         g.margin,
         grid=system.margin_grid(seed=exp.seed),
@@ -79,9 +112,13 @@ def fit_sigma_barrier_terms(
     learned = len(sm.learned)
     summary["target"] = "sigma"
     summary["sigma_fit"] = {
-        k: sm.fit_info[k]
+        k: sm.fit_info.get(k)
         for k in ("learned_entries", "structural_zero_entries", "fit_seconds", "transitions")
     }
+    if model is not None:
+        summary["source"] = {"model": str(model)}
+    elif log is not None:
+        summary["source"] = {"log": d.source, "transitions": log.num_transitions, "episodes": log.episodes}
     summary["confidence_delta_each"] = delta / max(1, learned)
     if g.margin == "band":
         k = margin_family(system)

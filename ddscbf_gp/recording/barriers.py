@@ -1,4 +1,5 @@
-"""Rerun recordings of multi-barrier runs (:class:`ddscbf_gp.experiments.barriers.MultiExperimentRun`).
+"""Rerun recordings of runs on systems with barriers (an :class:`ddscbf_gp.experiments.ExperimentRun` whose
+system has ``barriers``; :func:`ddscbf_gp.recording.record_run` sends them here).
 
 Uses :class:`ddscbf_gp.recording.Recorder` (the module that talks to rerun). The phase plane shows the
 first two state coordinates (for ``obstacles`` the positions): the zero level sets of the barriers that
@@ -17,7 +18,7 @@ import torch
 
 from .recorder import Recorder
 
-__all__ = ["record_multi_run", "plane_boundaries"]
+__all__ = ["record_barrier_run", "plane_boundaries"]
 
 
 def plane_boundaries(system, *, resolution: int = 241) -> dict[str, np.ndarray]:
@@ -54,8 +55,8 @@ def plane_boundaries(system, *, resolution: int = 241) -> dict[str, np.ndarray]:
     return out
 
 
-def record_multi_run(run, path, *, max_trajectories: int | None = None) -> Path:
-    """Write the recording of a multi-barrier run to ``path`` (see the module docstring)."""
+def record_barrier_run(run, path, *, max_trajectories: int | None = None) -> Path:
+    """Write the recording of a run with barriers to ``path`` (see the module docstring)."""
     exp, system = run.experiment, run.system
     rid = f"{exp.name}-seed{exp.seed}-noise{exp.noise_scale:g}"
     box = system.dynamics.domain

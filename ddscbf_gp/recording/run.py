@@ -17,6 +17,10 @@ def record_run(run, path, *, max_trajectories: int | None = None) -> Path:
     mean and margin band over C, and per method the recorded trajectories with h(t), u(t), exits and fallbacks."""
     import torch
 
+    if run.system.barriers:  # several barriers (or one of degree 2): their level sets, per-constraint events
+        from .barriers import record_barrier_run
+
+        return record_barrier_run(run, path, max_trajectories=max_trajectories)
     exp, system = run.experiment, run.system
     rid = f"{exp.name}-seed{exp.seed}-noise{exp.noise_scale:g}"
     box = system.dynamics.domain
