@@ -69,25 +69,38 @@ def test_estimator_checks_mutation(quick_ctx, name):
 @pytest.mark.parametrize("system", ["pendulum", "polynomial-s010"])
 def test_gp_coverage_uniform_and_mutations(quick_ctx, quick_poly, system):
     """The Lederer margin covers |Δ − μ| at every grid point and along the local search (max excess ≤ 0) on
-    QV data and on paper-estimator data of both pinned systems; ÷30, 0 and (paper data) the margin
+    QV data and on paper-estimator data of both pinned systems, and the band covers μ − Δ on QV data with
+    the max standardised error inside its posterior-sample distribution; ÷30, 0 and (paper data) the margin
     without its bias term all leave points uncovered.
 
-    False-failure probability ≤ 2δ = 0.1 under Lederer's assumption (Δ a GP sample) per system; Δ is a
-    fixed function here, and the measured max excess is ≤ −1e-5 (pendulum) / −1e-4 (polynomial) while the
-    ÷30 controls exceed 0 by ≥ 2e-6 / 2.5e-4 (measured, seed 0), so in practice the outcome is decided
-    by the model, not by chance: it is the regression test of the uniform bound.
-    """
+    False-failure probability ≤ 2δ + δ₁ ≈ 0.15 under the GP-sample assumption per system; Δ is a fixed
+    function here and the outcome is decided by the model, not by chance: it is the regression test of the
+    uniform bounds. The plausible defects (Lederer's √β without its covering number, the band's c ÷ 1.15, the
+    pointwise 1.645·sd band) are covered on these smooth Δ's — the fitted posterior is conservative there
+    (the standardised error sits low in its posterior distribution) — so the verdict must then say
+    *inconclusive*: this test pins that honesty (a pass only when every control fails)."""
     ctx = quick_ctx if system == "pendulum" else quick_poly
     (res,) = run_checks(["gp_coverage"], context=ctx)
     for data, per in res.details["per_data"].items():
         assert per["lederer"]["max_excess"] <= 0, (system, data, per["lederer"]["max_excess"])
         assert res.details["grid_points"] >= 10_000
-    assert res.passed and all(not c.passed for c in res.negative_controls), _brief(res)
-    assert {c.name for c in res.negative_controls} >= {
+    qv = res.details["per_data"][ctx.experiment.data.estimator]
+    assert qv["band"]["max_excess"] <= 0 and qv["max_standardised_error"]["passed"], qv["band"]
+    assert res.passed, _brief(res)
+    by_name = {c.name: c for c in res.negative_controls}
+    for name in (
         "Lederer margin ÷ 30 (quadratic_variation data)",
         "margin 0 (quadratic_variation data)",
         "Lederer margin without its bias term (paper data)",
-    }
+    ):
+        assert not by_name[name].passed, (name, by_name[name])
+    assert {
+        "band c ÷ 1.15 (quadratic_variation data)",
+        "Lederer √β without its covering number (quadratic_variation data)",
+        "pointwise 1.645·sd band (heuristic) (quadratic_variation data)",
+    } <= set(by_name)
+    holds = [c.name for c in res.negative_controls if c.passed]
+    assert res.verdict == ("inconclusive" if holds else "pass"), (res.verdict, holds)
 
 
 @pytest.mark.statistical

@@ -4,13 +4,20 @@ Lederer et al.'s bound is uniform — with probability ≥ 1 − δ it holds at 
 is the maximum of the excess |Δ(x) − μ(x)| − m(x) over a grid of ≥ 10⁴ points of C and the points a
 local search reaches from the worst grid points, never a covered fraction (reported beside it).
 Run on the experiment's (QV) data and on paper-estimator data, where the GP learns Δ + bias and
-the margin must add the bias' sup over C. Negative controls (same data, same rule, must fail): the
-margin ÷ 30, the margin 0 and — on paper data — the Lederer margin without its bias term.
+the margin must add the bias' sup over C. On the experiment's data the ``band`` margin (a simultaneous
+posterior band, one-sided: it claims μ − Δ ≤ m, the side the filter needs) is judged by the same rule on
+that side, and the largest standardised error at the band's grid nodes against its distribution under the
+posterior (S draws of the band's own statistic; rank p-value). Negative controls (same data, same rule,
+must fail; where one holds the verdict is inconclusive, and they are never retuned until they fail): the
+margin ÷ 30, the margin 0, the Lederer √β without its covering number (the pointwise Chernoff factor),
+— on paper data — the Lederer margin without its bias term, and for the band its c ÷ 1.15 and the
+pointwise 1.645·sd band (a heuristic: under a calibrated posterior it fails somewhere on C).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import zlib
 
 import numpy as np
@@ -25,14 +32,15 @@ GRID = 10_000
 STARTS, DIRECTIONS, ROUNDS = 24, 16, 40
 
 
-def excess_fn(ctx: Context, gp, margin, barrier=None):
-    """``x ↦ |Δ_h(x) − μ(x)| − m(x)`` for ``barrier`` (the system's own h when None)."""
+def excess_fn(ctx: Context, gp, margin, barrier=None, *, one_sided: bool = False):
+    """``x ↦ |Δ_h(x) − μ(x)| − m(x)`` for ``barrier`` (the system's own h when None); ``one_sided``:
+    ``μ(x) − Δ_h(x) − m(x)``, the side the ``band`` claims (and the only side the filter needs)."""
     s = ctx.system
     h = s.barrier if barrier is None else barrier
 
     def f(x: torch.Tensor) -> torch.Tensor:
-        err = (gp.predict(x).mean.to(torch.float64) - s.oracle.delta(x, h)).abs()
-        return err - margin.pointwise(x).to(torch.float64)
+        err = gp.predict(x).mean.to(torch.float64) - s.oracle.delta(x, h)
+        return (err if one_sided else err.abs()) - margin.pointwise(x).to(torch.float64)
 
     return f
 
@@ -68,9 +76,12 @@ def local_search(
     return float(fx[k]), x[k]
 
 
-def judge_margin(ctx: Context, gp, margin, grid, true, tag: str, barrier=None) -> dict:
-    """Max excess of ``margin`` over ``grid`` (of C) and a local search from its worst points, for ``barrier``."""
-    f = excess_fn(ctx, gp, margin, barrier)
+def judge_margin(
+    ctx: Context, gp, margin, grid, true, tag: str, barrier=None, *, one_sided: bool = False
+) -> dict:
+    """Max excess of ``margin`` over ``grid`` (of C) and a local search from its worst points, for ``barrier``
+    (``one_sided``: the excess of μ − Δ, see :func:`excess_fn`)."""
+    f = excess_fn(ctx, gp, margin, barrier, one_sided=one_sided)
     ev = evaluate(gp, margin, grid, true)
     on_grid = f(grid)
     search_max, search_at = local_search(ctx, f, grid, on_grid, tag)
@@ -83,6 +94,68 @@ def judge_margin(ctx: Context, gp, margin, grid, true, tag: str, barrier=None) -
         "global_margin": margin.global_value,
         "sup_error": ev["sup_error"],
         "evaluation": ev,
+    }
+
+
+def band_c_divided(margin, factor: float):
+    """The ``band`` margin with its constant c divided by ``factor`` (the table rebuilt from its per-cell SDs:
+    m − c(1 − 1/factor)·sd), the plausible defect of a band calibrated too optimistically."""
+    t = margin.table
+    c = float(margin.breakdown["c"])
+    tab = ~torch.isnan(t.sd)
+    vals = t.values.clone()
+    vals[tab] = t.values[tab] - t.sd[tab] * c * (1.0 - 1.0 / factor)
+    out = float(vals[tab].max())
+    vals[~tab] = out  # off the tabulated cells: the table's max, as band_margin sets it
+    table = dataclasses.replace(t, values=vals, outside=out)
+    return dataclasses.replace(margin, table=table, global_value=out)
+
+
+def without_covering_number(margin):
+    """The Lederer margin with √β = √(2 log(1/δ₁)) — the pointwise Chernoff factor, without the log covering
+    number of Thm 3.1's union over the τ-cover — in both the SD term and γ's modulus term."""
+    b = margin.breakdown
+    sqb = math.sqrt(2.0 * math.log(1.0 / b["delta_thm31"]))
+    cut = (b["sqrt_beta"] - sqb) * b["omega"]
+    return dataclasses.replace(
+        margin,
+        offset=margin.offset - cut,
+        sd_coefficient=sqb,
+        global_value=margin.global_value - cut - (b["sqrt_beta"] - sqb) * b["sd_max"],
+    )
+
+
+def max_standardised_error(ctx: Context, gp, margin, grid, seed: int) -> dict:
+    """The largest standardised error ``T = max_g (μ − Δ)(g)/σ(g)`` at the band's grid nodes against its
+    distribution under the posterior: ``T_s`` of S posterior error draws at the same nodes (the band's own
+    statistic, ML-II plug-in). Calibrated posterior ⇒ the rank p-value ``(1 + #{T_s ≥ T})/(S + 1)`` is
+    uniform, and ``p ≤ δ₁`` (T above the band's rank quantile) has probability ≤ δ₁."""
+    from ddscbf_gp.margins import band as band_mod
+
+    s = ctx.system
+    b = margin.breakdown
+    ls = torch.as_tensor(gp.hyperparameters["lengthscale"], dtype=torch.float64)
+    spacing = float(torch.prod(gp.x_width) / gp.N) ** (1.0 / gp.x_width.shape[0])
+    # the band's own grid (band_margin's rule, on the grid of C it was given)
+    bg = band_mod.band_grid(grid, s.dynamics.domain, ls, spacing, max_nodes=band_mod.BAND_MAX_NODES)
+    nodes = bg.nodes
+    _gp_draws, _statistic = band_mod._gp_draws, band_mod._statistic
+    p = _gp_draws(gp, nodes, draws=int(b["draws"]), hyper="none", hyper_samples=0, seed=seed)
+    T_s = _statistic(p["plugin"], p["sd"])
+    err = gp.predict(nodes).mean.to(torch.float64) - s.oracle.delta(nodes, s.barrier)
+    keep = p["sd"] > 1e-9 * float(p["sd"].max())
+    T = float((err[keep] / p["sd"][keep]).max())
+    S = int(T_s.shape[0])
+    pval = (1 + int((T_s >= T).sum())) / (S + 1)
+    d1 = float(b["delta_split"]["grid"])
+    return {
+        "T": T,
+        "p_value": pval,
+        "delta_1": d1,
+        "passed": bool(pval > d1),
+        "draws": S,
+        "nodes": int(nodes.shape[0]),
+        "T_s_quantiles": {q: float(torch.quantile(T_s, q)) for q in (0.5, 0.9, 0.99)},
     }
 
 
@@ -135,6 +208,48 @@ def gp_coverage(ctx: Context) -> CheckResult:
                     f"covered fraction {r['covered_fraction']:.4f}",
                 )
             )
+        r = judge_margin(ctx, gp, without_covering_number(led), grid, true, f"{data}/no-cover")
+        res["Lederer sqrt(beta) without its covering number"] = {
+            k: v for k, v in r.items() if k != "evaluation"
+        }
+        ctrls.append(
+            control(
+                f"Lederer √β without its covering number ({data} data)",
+                r["max_excess"] <= 0,
+                r["max_excess"],
+                0.0,
+                f"covered fraction {r['covered_fraction']:.4f}",
+            )
+        )
+        if (
+            data == exp.data.estimator
+        ):  # the band (one-sided, the side the filter needs) on the experiment's data
+            seed = ctx.seed_for("gp_coverage", 1)
+            band = compute_margin("band", gp, bias_fn=bias_fn, seed=seed, **common)
+            rb = judge_margin(ctx, gp, band, grid, true, f"{data}/band", one_sided=True)
+            res["band"] = {k: v for k, v in rb.items() if k != "evaluation"}
+            res["band"]["breakdown"] = {
+                k: band.breakdown.get(k) for k in ("c", "c_plugin", "c_hyper", "claim", "grid_nodes", "draws")
+            }
+            mse = max_standardised_error(ctx, gp, band, grid, ctx.seed_for("gp_coverage", 2))
+            res["max_standardised_error"] = mse
+            passed &= rb["max_excess"] <= 0 and mse["passed"]
+            band_plants = {
+                "band c ÷ 1.15": band_c_divided(band, 1.15),
+                "pointwise 1.645·sd band (heuristic)": compute_margin("beta", gp, grid=grid, beta=1.645),
+            }
+            for name, m in band_plants.items():
+                r = judge_margin(ctx, gp, m, grid, true, f"{data}/{name}", one_sided=True)
+                res[name] = {k: v for k, v in r.items() if k != "evaluation"}
+                ctrls.append(
+                    control(
+                        f"{name} ({data} data)",
+                        r["max_excess"] <= 0,
+                        r["max_excess"],
+                        0.0,
+                        f"one-sided; covered fraction {r['covered_fraction']:.4f}",
+                    )
+                )
         res["estimator"], res["N"], res["draws"], res["bias_sup_over_C"] = (
             data,
             ds.N,
@@ -156,9 +271,12 @@ def gp_coverage(ctx: Context) -> CheckResult:
             "local_search": {"starts": STARTS, "directions": DIRECTIONS, "rounds": ROUNDS},
             "statistic_is": "max over data settings of max_x (|Δ − μ| − m(x)) for the Lederer margin, x on the grid of C "
             "and along the local search",
-            "pass_rule": "max excess ≤ 0 (the bound holds at every point) for the Lederer margin on every data setting; "
+            "pass_rule": "max excess ≤ 0 (the bound holds at every point) for the Lederer margin on every data setting, "
+            "and on the experiment's data the one-sided max excess of μ − Δ over the band ≤ 0 and the max "
+            "standardised error at the band's nodes below its posterior-sample (1 − δ₁) quantile (rank p-value > δ₁); "
             "the paper margin (σ = η + δ + 2θ bounds E sup, Assumption 1(ii)) is reported, not judged here",
-            "false_failure_probability": f"≤ δ = {delta} per data setting if Δ is a sample of the GP prior (Lederer Thm 3.1); "
+            "false_failure_probability": f"≤ δ = {delta} per data setting for Lederer and ≤ δ for the band and ≤ δ₁ for "
+            "the standardised-error rank if Δ is a sample of the GP prior (Lederer Thm 3.1; the band's rank argument); "
             "Δ is a fixed function here, so a failure means the prior or noise model is misspecified",
         },
         curves=(
