@@ -155,16 +155,20 @@ def test_residual_test_drops_a_residual_the_data_do_not_need():
     measured: log Bayes factors 0.0–0.94, none kept). A sinusoidal truth the basis cannot represent keeps it
     on every seed (measured log Bayes factors 2·10⁴–3·10⁴ against the threshold ½χ²₃(0.95) = 3.9).
     With ``basis_residual="keep"`` the fitted outputscale stays. Negative control: a test that always keeps
-    (threshold −∞) fails the first assertion; one that never keeps fails the second."""
+    (threshold −∞) fails the first assertion; one that never keeps fails the second. A residual the test would
+    drop is dropped only where it is negligible over the region (``contribution``); otherwise it stays."""
     kept = 0
     for seed in range(20):
         X, y, se, _ = _quadratic_data(seed)
         m = fit_gp(X, y, se, basis="quadratic", restarts=1, seed=seed)
         t = m.fit_info["basis_residual"]
         assert t["dof"] == 3 and t["threshold"] == pytest.approx(0.5 * 7.814727903251178, rel=1e-9)
-        kept += t["kept"]
+        kept += t["test_kept"]
         if not t["kept"]:
             assert m.hyperparameters["outputscale_normalised"] == pytest.approx(1e-6)
+            assert t["contribution"]["max_sd_ratio"] <= t["contribution"]["negligible_below"]
+        elif not t["test_kept"]:  # the test would drop it, but it is not negligible over the region
+            assert t["contribution"]["max_sd_ratio"] > t["contribution"]["negligible_below"]
     assert kept <= 4
     for seed in range(5):
         g = torch.Generator().manual_seed(100 + seed)
@@ -234,8 +238,9 @@ def test_quadratic_basis_on_pendulum_logs_is_more_accurate_and_still_covers():
     system = pendulum(10.0)
     for seed in range(3):
         with_b = _sigma_fit(system, 10_000, seed, "quadratic")
-        # Σ₀₀ = s²θ² is in the basis' span: the residual test switches the residual off (log BF ≤ 1.2)
-        assert not any(t["kept"] for t in with_b.sigma.fit_info["basis_residual"])
+        # Σ₀₀ = s²θ² is in the basis' span: the likelihood-ratio test finds no need for the residual (log BF
+        # ≤ 1.2); it is still kept where it is not negligible over X (thin data at the rim), the safe error
+        assert not any(t["test_kept"] for t in with_b.sigma.fit_info["basis_residual"])
         without = _sigma_fit(system, 10_000, seed, "none")
         assert _rel_rmse(system, with_b) < 0.6 * _rel_rmse(system, without)
         grid = system.barrier.grid(100)

@@ -2,6 +2,7 @@
 the transitions' noise SDs differ by a large factor inside a cell the cell mean wastes information, so such
 cells are halved along the axis that separates the SDs; it must help exactly there and nowhere else."""
 
+import pytest
 import torch
 
 from ddscbf_gp.box import Box
@@ -66,9 +67,9 @@ def test_refine_leaves_homoscedastic_cells_alone():
 def test_refine_makes_the_sigma_fit_on_logs_more_efficient():
     """Pendulum ×10, 10⁴ rollout transitions (the policy keeps them near θ = 0, where Σ₀₀ = s²θ² vanishes),
     seeds 0–3: the median posterior SD of Δ̂ where |Δ| > 20 % of its max, relative to |Δ|, is smaller with
-    refinement than without on every seed (measured 1.33/1.34/1.31/1.43 against 1.53/1.53/1.46/1.73 × the
-    Cramér–Rao floor √(2/M)). Deterministic given the seeds; with a refinement that does nothing the ratio
-    is 1 and the assertion fails."""
+    refinement than without on every seed (measured ratios with/without 0.87/0.88/0.90/0.83). The polynomial alone (``basis_residual="drop"``, Σ₀₀ is in its span): where the
+    residual GP is kept its prior variance, not the cells' weighting, sets the SD at the rim. Deterministic
+    given the seeds; with a refinement that does nothing the ratio is 1 and the assertion fails."""
     system = pendulum(10.0)
     grid = system.barrier.grid(60)
     true = system.oracle.delta(grid, system.barrier)
@@ -81,9 +82,9 @@ def test_refine_makes_the_sigma_fit_on_logs_more_efficient():
         cells = sigma_cells(log, system, cells_per_dim=24)
         rel = {}
         for refine in (True, False):
-            lr = fit_sigma(cells, system_spec=system.spec(), seed=0, refine=refine).for_barrier(
-                system.barrier
-            )
+            lr = fit_sigma(
+                cells, system_spec=system.spec(), seed=0, refine=refine, basis_residual="drop"
+            ).for_barrier(system.barrier)
             rel[refine] = float((lr.predict(grid).sd / true.abs())[big].median())
         assert rel[True] < 0.95 * rel[False], (seed, rel)
 
@@ -93,7 +94,6 @@ def test_max_cells_coarsens_the_grid_only_where_the_cells_would_exceed_it():
     the grid is coarsened to the finest resolution that fits (recorded), below it the cells are exactly the
     uncapped ones. Fails if the cap is ignored, if it coarsens a grid that fits (the pinned 2-D logs would
     change), or if it overshoots to a coarser grid than needed."""
-    import pytest
 
     from ddscbf_gp.errors import ConfigError
 

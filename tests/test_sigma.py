@@ -140,8 +140,16 @@ def test_sd_and_margin_grow_away_from_the_data():
     sd_c, sd_r = learner.predict(centre).sd, learner.predict(rim).sd
     assert float(sd_r.median()) > 3 * float(sd_c.median())
     assert float(m.pointwise(rim).median()) > 2 * float(m.pointwise(centre).median())
-    reach = data_reach(learner, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=24)
-    assert reach["fraction_in_occupied_cells"] < 0.6 and reach["fraction_sd_below_ratio_of_prior"] < 0.9
+    reach = data_reach(
+        learner,
+        grid,
+        domain=system.dynamics.domain,
+        cells_x=cells.x,
+        cells_per_dim=24,
+        cells_count=cells.count,
+    )
+    assert reach["fraction_in_occupied_cells"] < 0.6
+    assert reach["fraction_reached"] <= reach["fraction_in_occupied_cells"]
     ev = _excess(system, learner, m)
     assert ev["max_excess"] <= 0.0, ev
 

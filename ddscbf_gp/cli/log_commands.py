@@ -163,7 +163,12 @@ def fit_log_command(
     model, m = learned.delta_model(system)
     grid = system.margin_grid(seed=seed)
     reach = data_reach(
-        model, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=cells.cells_per_dim
+        model,
+        grid,
+        domain=system.dynamics.domain,
+        cells_x=cells.x,
+        cells_per_dim=cells.cells_per_dim,
+        cells_count=cells.count,
     )
     ev = (
         evaluate(model, m, grid, system.oracle.delta(grid, system.barrier))
@@ -172,8 +177,8 @@ def fit_log_command(
     )
     console.print(
         f"{target}-mode GP on {cells.transitions} transitions ({cells.x.shape[0]} cells) in {fit_seconds:.2f}s → {out}; "
-        f"{margin} margin for {system.barrier.name}: global {m.global_value:.3g}; C in occupied cells "
-        f"{100 * reach.get('fraction_in_occupied_cells', float('nan')):.1f}%"
+        f"{margin} margin for {system.barrier.name}: global {m.global_value:.3g}; C in cells with "
+        f"≥ {reach['min_transitions']} transitions {100 * reach.get('fraction_reached', float('nan')):.1f}%"
         + (
             f"; c = {m.breakdown['c']:.3g}, claim: {m.breakdown['claim_text']}"
             if "claim" in m.breakdown

@@ -114,7 +114,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         sm.check_compatible(system)
         learner = sm.for_barrier(system.barrier)
         info.update({"model": str(model), "target": "sigma", "source": "model"})
-        cells_x, cpd = sm.cells["x"], sm.cells["cells_per_dim"]
+        cells_x, cpd, cnt = sm.cells["x"], sm.cells["cells_per_dim"], sm.cells.get("count")
     elif g.target == "sigma":
         if d.source == "algorithm1":
             cfg = exp.collect_config()
@@ -132,7 +132,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         sm = fit_sigma_model(exp, system, cells)
         learner = sm.for_barrier(system.barrier)
         info["fit"] = sm.fit_info
-        cells_x, cpd = cells.x, cells.cells_per_dim
+        cells_x, cpd, cnt = cells.x, cells.cells_per_dim, cells.count
     else:
         data = data if data is not None else collect_log(exp, system)
         cells = delta_cells(data, system, cells_per_dim=d.cells_per_dim, drift=drift, max_cells=d.max_cells)
@@ -146,7 +146,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
             basis_residual=g.basis_residual,
         )
         info["fit"] = learner.fit_info
-        cells_x, cpd = cells.x, cells.cells_per_dim
+        cells_x, cpd, cnt = cells.x, cells.cells_per_dim, cells.count
     grid = system.margin_grid(seed=exp.seed)
     margin = compute_margin(
         g.margin,
@@ -159,7 +159,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         seed=exp.seed,
     )
     info["reach"] = data_reach(
-        learner, grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd
+        learner, grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd, cells_count=cnt
     )
     if data is not None:
         info["transitions"] = data.num_transitions

@@ -107,9 +107,20 @@ def _poly_pilots(
 
 
 def fit_cells(
-    x, y, var, count, *, kernel, restarts, seed, basis=DEFAULT_BASIS, basis_residual="test"
+    x,
+    y,
+    var,
+    count,
+    *,
+    kernel,
+    restarts,
+    seed,
+    basis=DEFAULT_BASIS,
+    basis_residual="test",
+    residual_region=None,
 ) -> GPModel:
-    """Exact GP on cell means ``y (C,)`` with noise variances ``var/count`` (per-transition ``var`` floored)."""
+    """Exact GP on cell means ``y (C,)`` with noise variances ``var/count`` (per-transition ``var`` floored);
+    ``residual_region``: where a dropped basis residual must be negligible (:func:`~ddscbf_gp.learners.fit_gp`)."""
     v = var.clamp_min(VAR_FLOOR * float(var.max()) + 1e-300)
     return fit_gp(
         x,
@@ -121,6 +132,7 @@ def fit_cells(
         sparse=False,
         basis=basis,
         basis_residual=basis_residual,
+        residual_region=residual_region,
     )
 
 
@@ -166,6 +178,7 @@ def fit_delta_cells(
             seed=seed,
             basis=basis,
             basis_residual=basis_residual,
+            residual_region=cells.box,
         )
 
     if used.startswith("empirical"):

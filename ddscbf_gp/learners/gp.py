@@ -34,7 +34,6 @@ in :mod:`.kernels`; the posteriors and the fitted :class:`GPModel` / :class:`Spa
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -42,9 +41,18 @@ import torch
 from torch import Tensor
 
 from ..errors import ConfigError
-from ._exact_mll import LOG_OUTPUTSCALE_BOUNDS
 from .base import Prediction, data_hash, fit_threads, validate_training_data
-from .gp_fit import BASIS_RESIDUAL, OPTIMIZERS, fit_exact_hypers, fit_sparse, residual_test, warn_fit
+from .gp_fit import (
+    BASIS_RESIDUAL,
+    OPTIMIZERS,
+    RESIDUAL_NEGLIGIBLE_SD,
+    fit_exact_hypers,
+    fit_sparse,
+    refit_null,
+    residual_contribution,
+    residual_test,
+    warn_fit,
+)
 from .gpytorch_model import get_hypers
 from .kernels import BASIS_VARIANCE, KERNELS, basis_degree, kernel_matrix, robust_cholesky
 from .posterior import ExactPosterior, GPModel, SparseGPModel
@@ -86,6 +94,7 @@ class GPFitConfig:
     optimizer: str = "lbfgs"
     basis: str = "none"
     basis_residual: str = "test"
+    residual_region: tuple | None = None  # (low, high) in the inputs' units; None: the training inputs' box
 
     def __post_init__(self) -> None:
         lr = 0.1 if self.lr is None else self.lr
@@ -132,6 +141,7 @@ def fit_gp(
     optimizer: str = "lbfgs",
     basis: str = "none",
     basis_residual: str = "test",
+    residual_region: tuple | None = None,
 ) -> GPModel | SparseGPModel:
     """Fit a heteroscedastic GP to estimates ``y (N,)`` of Δ at ``X (N, n)`` with standard errors ``se (N,)``.
 
@@ -153,8 +163,14 @@ def fit_gp(
     residual from a polynomial whose coefficients are learned, and their uncertainty is in the posterior SD.
     ``basis_residual``: ``test`` (default) keeps the residual GP only where a likelihood-ratio test at level
     :data:`~ddscbf_gp.learners.gp_fit.RESIDUAL_TEST_LEVEL` says the data need it (else its outputscale is set
-    to the lower bound: the polynomial alone; :func:`~ddscbf_gp.learners.gp_fit.residual_test`, reported as
-    ``fit_info["basis_residual"]``); ``keep`` always keeps the ML-II residual. ``threads``: intra-op threads
+    to the lower bound: the polynomial alone, its constant and additional noise re-fitted;
+    :func:`~ddscbf_gp.learners.gp_fit.residual_test`, reported as ``fit_info["basis_residual"]``) — and only
+    where the residual is also negligible over ``residual_region`` (``(low, high)``, default the training
+    inputs' box; the region the margin will be judged on, e.g. the state box X): dropping a residual the data
+    needed is the dangerous error, since the margin then is a parametric band
+    (:func:`~ddscbf_gp.learners.gp_fit.residual_contribution`); ``keep`` always keeps the ML-II residual;
+    ``drop`` never does (the polynomial alone, re-fitted: valid only if the target is in the basis' span, an
+    assumption the caller makes). ``threads``: intra-op threads
     during the fit (default 1, see :func:`fit_threads`; restored afterwards).
 
     Raises :class:`ShapeError` (mismatched shapes), :class:`DataError` (non-finite data, se <= 0),
@@ -177,6 +193,7 @@ def fit_gp(
         optimizer=optimizer,
         basis=basis,
         basis_residual=basis_residual,
+        residual_region=residual_region,
     )
     return fit_gp_config(X, y, se, cfg)
 
@@ -245,6 +262,20 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
             )
             hyp = info.pop("_hypers", None)
             ls, os_, const, add = hyp if hyp is not None else get_hypers(mod, lik)
+            if (
+                basis is not None and cfg.basis_residual == "drop"
+            ):  # the user's assumption: Σ in the basis span
+                ls, os_, const, add = refit_null(
+                    Z,
+                    yn,
+                    noise,
+                    (ls, os_, const, add),
+                    kernel=kernel,
+                    mean=mean,
+                    learn_additional_noise=learn_additional_noise,
+                    basis=basis,
+                )[0]
+                info["basis_residual"] = {"kept": False, "test_kept": None, "mode": "drop"}
             if basis is not None and cfg.basis_residual == "test":
                 test = residual_test(
                     Z,
@@ -256,9 +287,26 @@ def _fit_gp(X: Tensor, y: Tensor, se: Tensor, cfg: GPFitConfig) -> GPModel | Spa
                     learn_additional_noise=learn_additional_noise,
                     basis=basis,
                 )
-                info["basis_residual"] = {**test, "fitted_outputscale": os_}
-                if not test["kept"]:
-                    os_ = math.exp(LOG_OUTPUTSCALE_BOUNDS[0])
+                null_h = test.pop("null_hypers")
+                test["test_kept"] = test["kept"]
+                fitted_os = os_
+                if not test["kept"]:  # the test would drop it: only if it is negligible where m is judged
+                    alt = ExactPosterior(kernel, Z, yn, noise + add, ls, os_, const, jitter=None, basis=basis)
+                    ls0, os0, c0, add0 = null_h
+                    null = ExactPosterior(kernel, Z, yn, noise + add0, ls0, os0, c0, jitter=None, basis=basis)
+                    if cfg.residual_region is None:
+                        region = (torch.zeros(n, dtype=torch.float64), torch.ones(n, dtype=torch.float64))
+                    else:
+                        lo_r, hi_r = (torch.as_tensor(v, dtype=torch.float64) for v in cfg.residual_region)
+                        region = ((lo_r - x_low) / x_width, (hi_r - x_low) / x_width)
+                    contrib = residual_contribution(alt, null, region)
+                    test["contribution"] = {**contrib, "negligible_below": RESIDUAL_NEGLIGIBLE_SD}
+                    if contrib["max_sd_ratio"] <= RESIDUAL_NEGLIGIBLE_SD:
+                        ls, os_, const, add = null_h  # the polynomial alone, re-fitted
+                    else:
+                        test["kept"] = True
+                        test["kept_because"] = "not negligible over the region (thin data)"
+                info["basis_residual"] = {**test, "fitted_outputscale": fitted_os}
             post = ExactPosterior(kernel, Z, yn, noise + add, ls, os_, const, jitter=None, basis=basis)
             info.update(
                 {

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -64,7 +65,67 @@ def _exact_objective(Z, y, noise, *, kernel, mean, learn_additional_noise, basis
 
 #: Level α of the evidence test that keeps a basis' residual GP (:func:`residual_test`), and the choices.
 RESIDUAL_TEST_LEVEL = 0.05
-BASIS_RESIDUAL = ("test", "keep")
+BASIS_RESIDUAL = ("test", "keep", "drop")
+
+
+#: Dropping a residual the test does not need is allowed only where it is negligible: on a lattice of the
+#: region the margin will be judged on, the residual may raise the posterior SD and move the mean together by
+#: at most this many posterior SDs of the polynomial alone (a margin is ≥ 2–3 such SDs, so ≤ 0.3 SD is ≤ 10–15 %
+#: of it). Where the data are thin the residual's prior variance is not negligible, and the residual is kept.
+RESIDUAL_NEGLIGIBLE_SD = 0.3
+#: Lattice points (at most) on which the residual's contribution is judged.
+RESIDUAL_LATTICE = 4096
+
+
+def refit_null(Z, y, noise, hypers, *, kernel, mean, learn_additional_noise, basis):
+    """``((lengthscale, outputscale, constant, additional noise), neg. MLL per point)`` of the polynomial alone:
+    the outputscale at its lower bound and the constant and additional noise re-optimised (L-BFGS-B), so
+    that the null model is the best fit without the residual, not the residual fit with its GP switched off."""
+    from scipy.optimize import minimize
+
+    from ._exact_mll import LOG_OUTPUTSCALE_BOUNDS
+
+    obj = _exact_objective(
+        Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise, basis=basis
+    )
+    lay = obj.layout
+    th = lay.pack(*hypers)
+    th[lay.n] = LOG_OUTPUTSCALE_BOUNDS[0]
+    free = list(range(lay.n + 1, lay.size))
+    if free:
+        bounds = lay.bounds()
+
+        def f(v):
+            t = th.copy()
+            t[free] = v
+            val, g = obj(t)
+            if not math.isfinite(val) or g is None:
+                return math.inf, np.zeros(len(free))
+            return val, g[free]
+
+        start, _ = obj(th, grad=False)
+        res = minimize(f, th[free], jac=True, method="L-BFGS-B", bounds=[bounds[i] for i in free])
+        if math.isfinite(res.fun) and (not math.isfinite(start) or res.fun <= start):
+            th[free] = res.x
+    val, _ = obj(th, grad=False)
+    return lay.unpack(th), float(val)
+
+
+def residual_contribution(alt, null, region: tuple[Tensor, Tensor]) -> dict:
+    """How much the residual GP changes the posterior over ``region`` (normalised inputs, ``(low, high)``):
+    ``max_z (s_alt(z) − s_null(z) + |μ_alt(z) − μ_null(z)|) / s_null(z)`` on a lattice of at most
+    :data:`RESIDUAL_LATTICE` points, with the argmax. ``alt``/``null``: the two :class:`ExactPosterior`."""
+    lo, hi = region
+    n = int(lo.shape[0])
+    per = max(2, int(RESIDUAL_LATTICE ** (1.0 / n)))
+    axes = [torch.linspace(float(lo[i]), float(hi[i]), per, dtype=torch.float64) for i in range(n)]
+    z = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, n)
+    ma, va = alt.mean_var(z)
+    m0, v0 = null.mean_var(z)
+    sa, s0 = va.clamp_min(0.0).sqrt(), v0.clamp_min(0.0).sqrt()
+    ratio = ((sa - s0).clamp_min(0.0) + (ma - m0).abs()) / s0.clamp_min(1e-12)
+    k = int(torch.argmax(ratio))
+    return {"max_sd_ratio": float(ratio[k]), "at_normalised": z[k].tolist(), "lattice": int(z.shape[0])}
 
 
 def residual_test(
@@ -77,30 +138,42 @@ def residual_test(
     lower bound 1e−6)`` (the polynomial alone, the residual switched off). The residual is kept when it exceeds
     ``½ χ²_{n+1}(1 − level)``: the n lengthscales and the outputscale that the residual adds are fitted to the
     data, so under "the polynomial suffices" twice the statistic is at most ≈ χ² with n + 1 degrees of freedom
-    (conservative: the null keeps the fit's additional noise instead of re-optimising it, which can only make
-    the null look worse and the residual more often kept). Why a test at all: ML-II always finds *some*
+    (the null's constant and additional noise are re-optimised, :func:`refit_null`). Why a test at all: ML-II always finds *some*
     residual, also on a Σ the basis represents exactly (the pendulum's s²θ²), where the needless residual's
     posterior variance inflates the SD of Δ̂ at the rim of C — and with it the price of a calibrated margin;
     where the basis cannot represent Σ (the wavy diffusion of ``tests/test_basis.py``) the factor is large.
     The measured factors are in ``docs/decisions.md`` ("The residual-GP test").
-    Returns ``{log_bayes_factor, threshold, level, dof, kept}``.
+    Returns ``{log_bayes_factor, threshold, level, dof, kept, null_hypers}``. The test alone does not drop the
+    residual: :func:`residual_contribution` must also find it negligible where the margin is judged.
     """
     from scipy.special import chdtri  # χ²_k(1 − α) = chdtri(k, α); scipy.stats costs 1.5 s to import
-
-    from ._exact_mll import LOG_OUTPUTSCALE_BOUNDS
 
     obj = _exact_objective(
         Z, y, noise, kernel=kernel, mean=mean, learn_additional_noise=learn_additional_noise, basis=basis
     )
     th = obj.layout.pack(*hypers)
     alt, _ = obj(th, grad=False)
-    th0 = th.copy()
-    th0[obj.layout.n] = LOG_OUTPUTSCALE_BOUNDS[0]
-    null, _ = obj(th0, grad=False)
+    null_hypers, null = refit_null(
+        Z,
+        y,
+        noise,
+        hypers,
+        kernel=kernel,
+        mean=mean,
+        learn_additional_noise=learn_additional_noise,
+        basis=basis,
+    )
     dof = int(Z.shape[1]) + 1
     thr = 0.5 * float(chdtri(dof, level))
     lbf = float(Z.shape[0] * (null - alt)) if math.isfinite(null) and math.isfinite(alt) else math.inf
-    return {"log_bayes_factor": lbf, "threshold": thr, "level": level, "dof": dof, "kept": bool(lbf > thr)}
+    return {
+        "log_bayes_factor": lbf,
+        "threshold": thr,
+        "level": level,
+        "dof": dof,
+        "kept": bool(lbf > thr),
+        "null_hypers": null_hypers,
+    }
 
 
 def _train_exact(Z, y, noise, *, kernel, mean, ls0, iters, lr, learn_additional_noise, objective):

@@ -270,6 +270,9 @@ def fit_sigma(
     history = []
 
     shift = torch.zeros_like(mean)  # plug-in cell-average corrections (CellData.correction)
+    # where a dropped basis residual must be negligible: the state box X (the margin is judged on C ⊂ X)
+    dom = system_spec.get("domain")
+    region = cells.box if cells.box is not None else ((dom["low"], dom["high"]) if dom else None)
 
     def fit_all(var: Tensor, it: int) -> None:
         for i in learn:
@@ -283,6 +286,7 @@ def fit_sigma(
                 seed=seed + 97 * i,
                 basis=basis,
                 basis_residual=basis_residual,
+                residual_region=region,
             )
         history.append(
             {
@@ -354,32 +358,42 @@ def fit_sigma(
     )
 
 
-def _residual_prior_sd(gp) -> float:
-    """Prior SD of a GP's stationary part in original units — as ML-II fitted it, also where the residual test
-    then switched the residual off (its outputscale at the bound would make every point look unreached)."""
-    test = gp.fit_info.get("basis_residual")
-    if test and not test.get("kept", True):
-        return math.sqrt(float(test["fitted_outputscale"])) * gp.y_scale
-    return math.sqrt(gp.hyperparameters["outputscale"])
+#: Transitions a cell needs to count as reached: the relative SD of a cell's variance target e²/dt is
+#: √(2/M_c), ≤ 0.45 from 10 transitions on.
+REACH_MIN_TRANSITIONS = 10
 
 
 def data_reach(
-    model, grid: Tensor, *, domain, cells_x: Tensor, cells_per_dim: int | None, sd_ratio: float = 0.5
+    model,
+    grid: Tensor,
+    *,
+    domain,
+    cells_x: Tensor,
+    cells_per_dim: int | None,
+    cells_count: Tensor | None = None,
+    min_transitions: int = REACH_MIN_TRANSITIONS,
 ) -> dict:
-    """Fraction of the grid of C within the data's reach: (a) grid points whose cell holds a transition,
-    (b) points where every learned GP's posterior SD is ≤ ``sd_ratio`` × its prior SD (:func:`_residual_prior_sd`)."""
+    """Fraction of the grid of C within the data's reach, from the transitions per cell: (a) grid points whose
+    cell holds a transition, (b) grid points whose cell holds ≥ ``min_transitions`` (``cells_count (C,)``, the
+    transitions of each cell of ``cells_x``). A posterior-SD ratio is not used: it is judged against a prior
+    that the fitted model may not contain (a residual GP dropped or of vanishing outputscale). ``model`` is
+    not read; it stays for the callers' symmetry with the margin."""
+    del model
     grid = torch.as_tensor(grid, dtype=torch.float64)
-    gps = [model.sigma.models[i] for i in model.sigma.learned] if isinstance(model, SigmaDelta) else [model]
-    ok = torch.ones(grid.shape[0], dtype=torch.bool)
-    for gp in gps:
-        prior = _residual_prior_sd(gp)
-        ok &= gp.predict(grid).sd.to(torch.float64) <= sd_ratio * prior
-    out = {"sd_ratio": sd_ratio, "fraction_sd_below_ratio_of_prior": float(ok.double().mean())}
-    if cells_per_dim is not None:
-        low, high = domain.tensors(dtype=torch.float64)
-        occupied = set(cell_index(cells_x, low, high - low, cells_per_dim).tolist())
-        gk = cell_index(grid, low, high - low, cells_per_dim)
-        out["fraction_in_occupied_cells"] = float(
-            torch.tensor([int(k) in occupied for k in gk.tolist()]).double().mean()
-        )
+    out: dict = {"min_transitions": int(min_transitions)}
+    if cells_per_dim is None:
+        return out
+    low, high = domain.tensors(dtype=torch.float64)
+    ck = cell_index(cells_x, low, high - low, cells_per_dim)
+    gk = cell_index(grid, low, high - low, cells_per_dim)
+    counts = torch.zeros(int(max(int(ck.max()), int(gk.max()))) + 1, dtype=torch.float64)
+    cnt = (
+        torch.ones(ck.shape[0], dtype=torch.float64) if cells_count is None else cells_count.to(torch.float64)
+    )
+    counts.index_add_(0, ck, cnt)
+    at = counts[gk]
+    out["fraction_in_occupied_cells"] = float((at > 0).double().mean())
+    if cells_count is not None:
+        out["fraction_reached"] = float((at >= min_transitions).double().mean())
+        out["transitions_per_cell_at_C"] = {q: float(torch.quantile(at, q)) for q in (0.05, 0.5)}
     return out

@@ -153,9 +153,7 @@ def section(report) -> None:
                         f"{r['max_excess']:.3g}",
                         f"{r['coverage_2sd']:.2f}",
                         f"{r['margin_mean']:.3g}",
-                        f"{100 * v['reach']['fraction_in_occupied_cells']:.0f}%"
-                        if "fraction_in_occupied_cells" in (v.get("reach") or {})
-                        else "—",
+                        _reach(v.get("reach") or {}),
                     ]
                 )
                 if v["source"] == "rollouts" and v["transitions"] == 10_000 and ns == 10.0:
@@ -184,7 +182,7 @@ def section(report) -> None:
                     "fit and one closed loop on common random numbers; 'vs SCBF' is the paired difference of safe rates "
                     "(pp, Newcombe 95% interval); 'max excess' = max over a 100×100 grid of C of |Δ − Δ̂| − m(x) (≤ 0: the "
                     "margin covers everywhere); '2-sd' = share of that grid where |Δ − Δ̂| ≤ 2 sd; 'in cells' = share of C "
-                    "in occupied cells of the log. Δ- and Σ-mode coincide on both systems (the noise enters one state, so Σ "
+                    "in cells of the log with ≥ 10 transitions (in occupied cells, in brackets). Δ- and Σ-mode coincide on both systems (the noise enters one state, so Σ "
                     "has one non-zero entry, and ∇²h is constant), so Δ-mode is run only at 10⁴ logged transitions and on Algorithm-1 data."
                 ),
             },
@@ -305,3 +303,12 @@ def section(report) -> None:
             )
         blocks.append({"kind": "p", "text": text})
     report.section("Trajectory logs and Σ models", blocks)
+
+
+def _reach(r: dict) -> str:
+    """'reached% (occupied%)' of a run's data reach (the share of C in cells with enough transitions)."""
+    if "fraction_reached" in r:
+        return f"{100 * r['fraction_reached']:.0f}% ({100 * r['fraction_in_occupied_cells']:.0f}%)"
+    if "fraction_in_occupied_cells" in r:
+        return f"{100 * r['fraction_in_occupied_cells']:.0f}%"
+    return "—"
