@@ -239,3 +239,50 @@ def test_cell_correction_calibrates_the_posterior_sd():
         pr = learner.predict(grid)
         cov[corr] = float(((pr.mean - true).abs() <= 2 * pr.sd).double().mean())
     assert cov[True] >= 0.9 > cov[False], cov
+
+
+def _thin_rim_system(amp=1.0, at=0.40, width=0.03):
+    """The pendulum with a Σ no polynomial represents, its feature where rollout logs are thin: b₀ = sθ(1 +
+    A·exp(−((|θ| − a)/w)²)), a bump at |θ| ≈ 0.40 (the rim of C is at 0.416; ~16 of 10⁴ transitions get there)."""
+    from ddscbf_gp.systems import make_system
+
+    base = pendulum(10.0)
+
+    def b(x):
+        out = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        th = x[:, 0]
+        out[:, 0, 0] = 1.0 * th * (1.0 + amp * torch.exp(-(((th.abs() - at) / width) ** 2)))
+        return out
+
+    return make_system(
+        name="pendulum-thin-rim",
+        f=base.dynamics.f,
+        g=base.dynamics.g,
+        b=b,
+        h=base.barrier.h,
+        domain=base.dynamics.domain,
+        inputs=base.dynamics.inputs,
+        nominal=base.nominal,
+    )
+
+
+def test_reach_counts_transitions_where_a_bump_in_sigma_hides_in_thin_logs():
+    """A Σ with a narrow bump at the rim of C, 10⁴ rollout transitions (seed 0): the fitted model misses the bump
+    (ML-II finds no residual; the uniform margin does not cover it — the bound's assumption fails there, see
+    docs/decisions.md), and the reach from transition counts says so: < 80 % of C lies in cells with ≥ 10
+    transitions while > 90 % lies in occupied cells (measured 73 % and 96 %). Deterministic given the seed;
+    a reach that counted occupied cells only (or the old posterior-SD ratio, 95–100 %) fails the first assertion."""
+    system = _thin_rim_system()
+    M = 10_000
+    log = collect_rollouts(
+        system, RolloutConfig(episodes=3 * M // 50, episode_horizon=2.0, exploration=1.0, seed=0, transitions=M)
+    )
+    cells = sigma_cells(log, system, cells_per_dim=24)
+    learner = fit_sigma(cells, system_spec=system.spec(), seed=0).for_barrier(system.barrier)
+    grid = system.margin_grid(seed=0)
+    reach = data_reach(
+        learner, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=24, cells_count=cells.count
+    )
+    assert reach["fraction_reached"] < 0.8 and reach["fraction_in_occupied_cells"] > 0.9, reach
+    t = learner.sigma.fit_info["basis_residual"][0]
+    assert not t["test_kept"]  # the likelihood-ratio test cannot see the bump from these logs
