@@ -275,13 +275,19 @@ def test_reach_counts_transitions_where_a_bump_in_sigma_hides_in_thin_logs():
     system = _thin_rim_system()
     M = 10_000
     log = collect_rollouts(
-        system, RolloutConfig(episodes=3 * M // 50, episode_horizon=2.0, exploration=1.0, seed=0, transitions=M)
+        system,
+        RolloutConfig(episodes=3 * M // 50, episode_horizon=2.0, exploration=1.0, seed=0, transitions=M),
     )
     cells = sigma_cells(log, system, cells_per_dim=24)
     learner = fit_sigma(cells, system_spec=system.spec(), seed=0).for_barrier(system.barrier)
     grid = system.margin_grid(seed=0)
     reach = data_reach(
-        learner, grid, domain=system.dynamics.domain, cells_x=cells.x, cells_per_dim=24, cells_count=cells.count
+        learner,
+        grid,
+        domain=system.dynamics.domain,
+        cells_x=cells.x,
+        cells_per_dim=24,
+        cells_count=cells.count,
     )
     assert reach["fraction_reached"] < 0.8 and reach["fraction_in_occupied_cells"] > 0.9, reach
     t = learner.sigma.fit_info["basis_residual"][0]
