@@ -471,13 +471,25 @@ def learned_delta(model, margin=None, *, scope: str = "pointwise", drift=None, b
     if drift is not None and scope == "global":
         drift.global_value(barrier.gradient, barrier.name)
 
+    # the posterior SD is needed only by a margin offset + coef·s(x); a table (band), a constant or no margin
+    # looks up or repeats a number, so the learner's mean alone is computed (no triangular solve per state)
+    mean_only = callable(getattr(model, "mean", None)) and (
+        margin is None or scope == "global" or not margin.needs_sd
+    )
+
     def fn(x):
-        pred = model.predict(x)
-        mean = pred.mean.to(x.dtype)
+        if mean_only:
+            mean = model.mean(x).to(x.dtype)
+            pred = None
+        else:
+            pred = model.predict(x)
+            mean = pred.mean.to(x.dtype)
         if margin is None:
             m = torch.zeros_like(mean)
         elif scope == "global":
             m = torch.full_like(mean, float(margin.global_value))
+        elif pred is None:  # a table or a constant: no SD needed
+            m = margin.pointwise(x).to(x.dtype)
         else:  # the margin at x from the same prediction (one learner call per step)
             m = margin.at(x, pred).to(x.dtype)
         if drift is not None:

@@ -55,6 +55,12 @@ class Margin:
     model: object = field(default=None, repr=False, compare=False)
     table: object = field(default=None, repr=False, compare=False)
 
+    @property
+    def needs_sd(self) -> bool:
+        """Whether m(x) reads the learner's posterior SD at x (``offset + coef·s(x)``); a table (``band``) or a
+        constant does not, so a filter can compute the learner's mean alone."""
+        return self.table is None and self.sd_coefficient != 0.0
+
     def lookup_one(self, xs) -> float:
         """m at one state given as n floats (a table margin's single-state path)."""
         return self.table.lookup_one(xs)

@@ -58,6 +58,11 @@ class SigmaMargin:
             m = (w.abs() * (off + co * sd)).sum(-1)
         return (m + self.epsilon).to(x.dtype if x.is_floating_point() else torch.float64)
 
+    @property
+    def needs_sd(self) -> bool:
+        """True: m(x) reads the entries' posterior SDs (see :attr:`ddscbf_gp.margins.Margin.needs_sd`)."""
+        return True
+
     def at(self, x: Tensor, pred) -> Tensor:
         """m(x) ``(B,)`` at ``x (B, n)``: from the entries' prediction (cached by the model for this ``x``)."""
         return self.pointwise(x)
