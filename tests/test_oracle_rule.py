@@ -57,7 +57,10 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
         "true_drift_error",
     ): "evaluation: the true drift error f_true − f against d̂ (the mismatch section's statistics and figure)",
     ("reports/replicates_study.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",
-    ("reports/band_seeds_study.py", "seed_row"): "evaluation: the band's excess over the true Δ per data seed",
+    (
+        "reports/band_seeds_study.py",
+        "seed_row",
+    ): "evaluation: the band's excess over the true Δ per data seed",
     (
         "reports/bench_budget.py",
         "bench_user_logs",
