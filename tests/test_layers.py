@@ -113,7 +113,7 @@ SUBLAYERS = {
     "barriers": ["core", "specs"],
     "data": ["algorithm1", "logs", "cells"],
     "filters": ["config", "terms", "safety_filter"],
-    "cli": ["log_commands"],
+    "cli": ["app", "log_commands", "system_commands", "fit_command", "run_commands"],
     "qp": ["problem", "exact", "enum", "per_state", "piqp_backend", "cvxpy_backend"],
     "systems": ["base", "pendulum", "polynomial", "benchmark", "obstacles", "wall"],
     "experiments": ["schema", "results", "steps", "logs", "sigma", "barriers", "run"],

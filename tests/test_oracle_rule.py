@@ -33,10 +33,10 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
         "oracle_terms",
     ): "the SCBF oracle baseline of several barriers (Δ_h and Δ_ψ)",
     (
-        "ddscbf_gp/cli/__init__.py",
+        "ddscbf_gp/cli/system_commands.py",
         "_true_error",
     ): "evaluation: collect/inspect error of the estimates against the true Δ",
-    ("ddscbf_gp/cli/__init__.py", "fit"): "evaluation: the fitted Δ̂ against the true Δ on a grid of C",
+    ("ddscbf_gp/cli/fit_command.py", "fit"): "evaluation: the fitted Δ̂ against the true Δ on a grid of C",
     ("ddscbf_gp/recording/run.py", "record_run"): "evaluation: the true Δ drawn beside Δ̂ in a recording",
     ("reports/stages.py", "learned_stats"): "evaluation: report statistics of Δ̂ against the true Δ",
     ("reports/stages.py", "estimator_stats"): "evaluation: report errors of the estimators",
@@ -153,7 +153,7 @@ def test_only_allowed_modules_read_the_true_diffusion():
         ),
         ("ddscbf_gp/montecarlo.py", "def leak(s):\n    return getattr(s, 'oracle').b\n"),
         (
-            "ddscbf_gp/cli/__init__.py",
+            "ddscbf_gp/cli/system_commands.py",
             "def inspect(s, x):\n    return s.oracle.delta(x, s.barrier)\n",
         ),  # inspect is no evaluation point
         ("reports/bench.py", "from ddscbf_gp.systems import DiffusionOracle\n"),
