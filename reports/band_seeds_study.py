@@ -1,8 +1,8 @@
 """The ``band`` margin on an oracle system over independent data seeds: does μ − Δ ≤ m hold at every point of a
 fine grid of C on every seed, and what does it cost against the oracle SCBF?
 
-``python -m reports.band_seeds_study [--experiment pendulum-x10-logs] [--seeds 20] [--grid 200]
-[--closed-loop-seeds 0] [--trajectories 2000] [--out reports/out/band_seeds_study.json]``
+``python -m reports.band_seeds_study [--experiment pendulum-x10-logs] [--noise-scale S] [--seeds 20]
+[--grid 200] [--closed-loop-seeds 0] [--trajectories 2000] [--out reports/out/band_seeds_study.json]``
 
 Per seed s (the experiment's ``seed = s``: its own logs, fit and band draws, through the library's own
 pipeline :func:`ddscbf_gp.experiments.logs.fit_logged` with ``gp.margin = "band"``): the max over a
@@ -63,12 +63,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m reports.band_seeds_study")
     ap.add_argument("--experiment", default="pendulum-x10-logs")
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--noise-scale", type=float, default=None, help="override the experiment's noise scale")
     ap.add_argument("--grid", type=int, default=200)
     ap.add_argument("--closed-loop-seeds", type=int, default=0)
     ap.add_argument("--trajectories", type=int, default=2000)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     a = ap.parse_args(argv)
     base = load_experiment(a.experiment).with_overrides(**{"gp.margin": "band"})
+    if a.noise_scale is not None:
+        base = base.with_overrides(noise_scale=a.noise_scale)
     system = load_system(base.system, noise_scale=base.noise_scale)
     rows, loops = [], []
     for s in range(a.seeds):
