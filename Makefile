@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.stamp-setup
 PYTEST_ARGS ?=
 # pytest-xdist workers of `make test` / `make test-fast` (one per core; --dist loadfile keeps a module's
-# fixtures, e.g. the report build of tests/test_report.py, in one worker); TEST_WORKERS=0 runs in-process
+# fixtures, e.g. the report build of tests/reports/test_report.py, in one worker); TEST_WORKERS=0 runs in-process
 TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 

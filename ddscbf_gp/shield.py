@@ -121,7 +121,7 @@ class _FastGP:
 
     def _phi(self, x: list[float]) -> np.ndarray:
         """``kernels.basis_features`` at one state in float arithmetic (the same feature order; a tensor call
-        would cost more than the whole B = 1 budget). Checked against it in ``tests/test_basis.py``."""
+        would cost more than the whole B = 1 budget). Checked against it in ``tests/learners/test_basis.py``."""
         c = [(xi - lo) / w - 0.5 for xi, lo, w in zip(x, self.x_low, self.x_width, strict=True)]
         cols = [1.0]
         if self.degree >= 1:

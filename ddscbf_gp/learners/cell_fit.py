@@ -10,7 +10,7 @@ and stable in thin cells. The pilot's |Σ̂_kl| is taken at its upper value ``|�
 noise and make the GP overconfident. The alternative ``noise="empirical"`` uses each cell's sample variance
 of the targets (pooled where a cell has < 2 transitions); with few transitions per cell (the
 exploration-log case) those variances are themselves χ²-noisy, often far too small, which makes
-the GP overconfident exactly where the data are thin — ``tests/test_sigma.py``
+the GP overconfident exactly where the data are thin — ``tests/learners/test_sigma.py``
 (``test_plugin_noise_model_vs_empirical``) measures both on the same data: at 10⁴ pendulum ×10
 transitions the empirical model's uniform margin is exceeded (max excess > 0), the plug-in's is not. (Fitting the Gaussian likelihood of e itself
 would need a non-Gaussian-likelihood GP per entry and is not done.)

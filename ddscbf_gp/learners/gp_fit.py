@@ -141,7 +141,7 @@ def residual_test(
     (the null's constant and additional noise are re-optimised, :func:`refit_null`). Why a test at all: ML-II always finds *some*
     residual, also on a Σ the basis represents exactly (the pendulum's s²θ²), where the needless residual's
     posterior variance inflates the SD of Δ̂ at the rim of C — and with it the price of a calibrated margin;
-    where the basis cannot represent Σ (the wavy diffusion of ``tests/test_basis.py``) the factor is large.
+    where the basis cannot represent Σ (the wavy diffusion of ``tests/learners/test_basis.py``) the factor is large.
     The measured factors are in ``docs/decisions.md`` ("The residual-GP test").
     Returns ``{log_bayes_factor, threshold, level, dof, kept, null_hypers}``. The test alone does not drop the
     residual: :func:`residual_contribution` must also find it negligible where the margin is judged.

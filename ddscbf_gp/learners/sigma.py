@@ -213,7 +213,7 @@ class SigmaDelta:
 #: Why: Σ = b bᵀ is exactly quadratic in x when b is affine — additive plus state-multiplicative noise, the
 #: common noise models — and a stationary GP reverts to its constant mean where the logs thin out, so it
 #: flattens a growing Σ exactly at the edges of C. Where Σ is not a polynomial the residual GP carries the rest
-#: (``tests/test_basis.py``), kept only where :func:`ddscbf_gp.learners.gp_fit.residual_test` says the data
+#: (``tests/learners/test_basis.py``), kept only where :func:`ddscbf_gp.learners.gp_fit.residual_test` says the data
 #: need it. The errors with and without the basis are in ``docs/decisions.md`` ("The explicit quadratic basis").
 def fit_sigma(
     cells: CellData,

@@ -3,7 +3,7 @@
 Every case must exit non-zero with exactly one line of output, starting ``error:`` and naming the thing at
 fault, no traceback, and leave every file that already existed unchanged (and no temp files behind). The
 cases run in one module fixture, as processes forked two at a time (CI has 2 cores) from one process that has
-imported the CLI once (``tests/_cli_fork.py``: the console script's own ``app()``, exit status and output of
+imported the CLI once (``tests/cli/_cli_fork.py``: the console script's own ``app()``, exit status and output of
 each child); the Ctrl-C cases are plain subprocesses of the console script. Each case is then its own test.
 """
 

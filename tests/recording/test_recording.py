@@ -261,7 +261,7 @@ def test_palette():
 
 
 def test_only_recording_imports_rerun():
-    pkg = Path(__file__).resolve().parents[1] / "ddscbf_gp"
+    pkg = Path(__file__).resolve().parents[2] / "ddscbf_gp"
     pat = re.compile(r"^\s*(import rerun|from rerun)\b", re.MULTILINE)
     users = sorted(
         os.path.relpath(p, pkg) for p in pkg.rglob("*.py") if pat.search(p.read_text(encoding="utf-8"))

@@ -1,6 +1,6 @@
 """Run many ``ddscbf-gp`` invocations as real processes without paying the import for each one.
 
-``python tests/_cli_fork.py CASES.json OUTDIR`` imports the CLI and what its commands import once, then for
+``python tests/cli/_cli_fork.py CASES.json OUTDIR`` imports the CLI and what its commands import once, then for
 each case ``{"id", "argv", "cwd"}`` forks a child (two at a time: CI has 2 cores) that runs exactly what the
 ``ddscbf-gp`` console script runs (``ddscbf_gp.cli:app()`` with ``sys.argv``), with its stdout and stderr on one
 file of ``OUTDIR``, its exit status as Python's own (``SystemExit`` codes, 1 and a traceback for an uncaught

@@ -11,7 +11,7 @@ import pytest
 from ddscbf_gp.data.cells import REFINE_GROWTH
 from reports import bench
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _positive_finite(v, where: str) -> None:

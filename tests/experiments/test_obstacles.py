@@ -15,7 +15,7 @@ from ddscbf_gp.experiments import experiment_from_dict, load_experiment, nominal
 from ddscbf_gp.filters import make_filter, oracle_terms
 from ddscbf_gp.systems import load_system
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SMALL = {"data.points": 60, "data.draws": 4000, "gp.restarts": 1, "gp.target": "sigma"}
 
 

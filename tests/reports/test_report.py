@@ -17,7 +17,7 @@ from reports.build import SIZES
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SECTIONS = (
     "Set-up",
     "Figures 1 and 2",
