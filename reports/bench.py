@@ -990,6 +990,15 @@ def targets(result: dict, sz: Sizes) -> dict:
         ),
         "latency.cbf_b1_us": ("latency", "Shield B=1, CBF (us)", result["latency"]["cbf_b1_us"], "<=", 50.0),
     }
+    band = result.get("band", {})
+    if "shield_us" in band and "construct_seconds" in band:
+        rows["band.shield_b1000_us_per_state"] = (
+            "band",
+            "Shield B=1000, DDSCBF-GP with the band's table margin (us/state)",
+            band["shield_us"]["band"]["B1000_per_state"],
+            "<=",
+            1.0,
+        )
     rep = result.get("budget", {}).get("report", {})
     if "wall_seconds" in rep:  # the budget: a fresh `make report` (setup aside) within 10 minutes
         rows["budget.report_wall"] = (
