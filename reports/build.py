@@ -4,8 +4,8 @@ Stages (each a set of cached units, see :mod:`reports.stages`): ``pinned`` (the 
 experiments, with the data of Figs 1–3 and the recordings), ``sweep`` (noise ×3, ×10), ``estimators``
 (the GP on paper-estimator data, the MLP on QV data), ``verify`` (every check), ``obstacles`` (the
 multi-barrier experiment), ``logs`` (DDSCBF-GP from trajectory logs and Algorithm-1 data at equal transition
-counts, Δ- and Σ-mode, :mod:`reports.logs_stage`), ``mismatch`` (pendulum-mismatch: the model's f is wrong and
-the drift error is learned, from Algorithm-1 data and from logs, :mod:`reports.mismatch_stage`). ``--only record``
+counts, Δ- and Σ-mode, :mod:`reports.stages.logs`), ``mismatch`` (pendulum-mismatch: the model's f is wrong and
+the drift error is learned, from Algorithm-1 data and from logs, :mod:`reports.stages.mismatch`). ``--only record``
 computes what the recordings need (pinned, verify, obstacles) and writes only reports/out/recordings/;
 ``--only report`` (the default) builds everything and writes report.html, report.md, results/,
 figures/ and recordings/. A finished unit is reused unless ``--fresh``; the outputs are written
@@ -239,7 +239,7 @@ def plan(size: str, *, study: bool = False) -> list[dict]:
         ]
     else:
         logs_units += _logs_units(sz["logs"], sz["logs_price"], baselines=True)
-    from .logs_stage import logs_experiment
+    from .stages.logs import logs_experiment
 
     for u in logs_units:
         u = {"trajectories": sz["logs_trajectories"], **u}
@@ -649,7 +649,7 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
     first = next((p for k, p in payloads.items() if k.startswith("pinned/")), None)
     study_dir = cache_dir.parent / "study"
     study: dict = {"folder": str(study_dir)}
-    from . import study as study_mod
+    from .studies import data_efficiency as study_mod
 
     results = study_mod.load(study_dir) if (study_dir / "sweep.json").is_file() else []
     reduced = [payloads[k] for k in payloads if k.startswith("efficiency/")]
@@ -714,7 +714,7 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
 def render(
     out: Path, specs: list[dict], payloads: dict, cache_dir: Path, size: str, study_used: dict | None = None
 ) -> dict:
-    from .render import Report, write
+    from .sections import Report, write
 
     t = time.perf_counter()
     data = report_data(specs, payloads, cache_dir, size)

@@ -24,10 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CODE = (
     "ddscbf_gp",
     "verification",
-    "reports/stages.py",
-    "reports/logs_stage.py",
-    "reports/obstacles_stage.py",
-    "reports/mismatch_stage.py",
+    "reports/stages",
 )
 
 

@@ -38,31 +38,31 @@ ALLOWED_FUNCTIONS = {  # (file, top-level function): why
     ): "evaluation: collect/inspect error of the estimates against the true Δ",
     ("ddscbf_gp/cli/fit_command.py", "fit"): "evaluation: the fitted Δ̂ against the true Δ on a grid of C",
     ("ddscbf_gp/recording/run.py", "record_run"): "evaluation: the true Δ drawn beside Δ̂ in a recording",
-    ("reports/stages.py", "learned_stats"): "evaluation: report statistics of Δ̂ against the true Δ",
-    ("reports/stages.py", "estimator_stats"): "evaluation: report errors of the estimators",
-    ("reports/stages.py", "learning_arrays"): "evaluation: the true Δ in Figs. 1-2",
+    ("reports/stages/__init__.py", "learned_stats"): "evaluation: report statistics of Δ̂ against the true Δ",
+    ("reports/stages/__init__.py", "estimator_stats"): "evaluation: report errors of the estimators",
+    ("reports/stages/__init__.py", "learning_arrays"): "evaluation: the true Δ in Figs. 1-2",
     (
         "ddscbf_gp/cli/log_commands.py",
         "fit_log_command",
     ): "evaluation: fit --target sigma / logs, Δ̂ against the true Δ",
-    ("reports/logs_stage.py", "learned_run"): "evaluation: the logs stage's errors of Δ̂ against the true Δ",
-    ("reports/logs_stage.py", "figure_arrays"): "evaluation: the logs figure's error of Δ̂ beside the margin",
-    ("reports/logs_stage.py", "second_barrier"): "evaluation: errors of Δ̂ for the second barrier",
+    ("reports/stages/logs.py", "learned_run"): "evaluation: the logs stage's errors of Δ̂ against the true Δ",
+    ("reports/stages/logs.py", "figure_arrays"): "evaluation: the logs figure's error of Δ̂ beside the margin",
+    ("reports/stages/logs.py", "second_barrier"): "evaluation: errors of Δ̂ for the second barrier",
     (
-        "reports/logs_stage.py",
+        "reports/stages/logs.py",
         "margin_price",
     ): "the oracle baseline itself with a margin r·|Δ| (the margin-price study)",
     (
-        "reports/mismatch_stage.py",
+        "reports/stages/mismatch.py",
         "true_drift_error",
     ): "evaluation: the true drift error f_true − f against d̂ (the mismatch section's statistics and figure)",
-    ("reports/replicates_study.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",
+    ("reports/studies/replicates.py", "main"): "evaluation: Σ-mode vs Δ-mode errors on Algorithm-1 data",
     (
-        "reports/band_seeds_study.py",
+        "reports/studies/band_seeds.py",
         "seed_row",
     ): "evaluation: the band's excess over the true Δ per data seed",
     (
-        "reports/bench_budget.py",
+        "reports/bench/budget.py",
         "bench_user_logs",
     ): "evaluation: the margin's calibration against the true Δ in the user-from-logs bench",
 }
@@ -156,7 +156,7 @@ def test_only_allowed_modules_read_the_true_diffusion():
             "ddscbf_gp/cli/system_commands.py",
             "def inspect(s, x):\n    return s.oracle.delta(x, s.barrier)\n",
         ),  # inspect is no evaluation point
-        ("reports/bench.py", "from ddscbf_gp.systems import DiffusionOracle\n"),
+        ("reports/bench/__init__.py", "from ddscbf_gp.systems import DiffusionOracle\n"),
     ],
 )
 def test_planted_access_is_caught(rel, planted):

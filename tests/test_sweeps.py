@@ -301,9 +301,9 @@ def test_study_summary_t_interval_and_smallest_budget():
     """Seeds are the unit: mean gap ± t(0.975, S−1)·sd/√S; 'within x pp' = the interval inside ±x pp."""
     from scipy import stats as sps
 
-    from reports.render import Report
-    from reports.render.data_efficiency import data_efficiency
-    from reports.study import summarise
+    from reports.sections import Report
+    from reports.sections.data_efficiency import data_efficiency
+    from reports.studies.data_efficiency import summarise
 
     # 10³: far safer than SCBF (a conservative margin), which a one-sided rule would count as "within"
     gaps = {1000: [0.20, 0.22, 0.21], 10_000: [-0.02, -0.01, -0.015], 100_000: [0.0, -0.002, 0.001]}

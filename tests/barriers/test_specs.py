@@ -217,7 +217,7 @@ def test_obstacles_experiment_summary_reports_per_barrier_outcomes():
     exp = load_experiment("obstacles").with_overrides(
         trajectories=12, horizon=3.0, methods=("cbf", "scbf"), noise_scale=4.0
     )
-    assert "obstacles" not in PINNED  # the report builds it as its own stage (reports/obstacles_stage.py)
+    assert "obstacles" not in PINNED  # the report builds it as its own stage (reports/stages/obstacles.py)
     s = run_experiment(exp).summary()
     names = [b["name"] for b in s["barriers"]]
     assert names == ["disc1", "disc2", "speed.2.lo", "speed.2.hi", "speed.3.lo", "speed.3.hi"]

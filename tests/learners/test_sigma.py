@@ -14,7 +14,7 @@ from ddscbf_gp.learners.sigma import SigmaModel, data_reach, fit_sigma
 from ddscbf_gp.margins import compute_margin, evaluate
 from ddscbf_gp.systems import load_system
 from ddscbf_gp.systems.pendulum import pendulum
-from reports.logs_stage import second_barrier_system
+from reports.stages.logs import second_barrier_system
 
 
 def _log(system, M, seed, **kw):

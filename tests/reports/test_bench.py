@@ -1,4 +1,4 @@
-"""The bench harness (reports/bench.py): structure of bench.json only — never speed (that lives in bench.json)."""
+"""The bench harness (reports/bench/__init__.py): structure of bench.json only — never speed (that lives in bench.json)."""
 
 import json
 import math
@@ -153,6 +153,7 @@ def test_quick_bench_writes_complete_json(tmp_path):
         "closed_loop.vs_cvxpy",
         "latency.ddscbf_gp_b1_us",
         "latency.cbf_b1_us",
+        "band.shield_b1000_us_per_state",
     }
     assert set(d["targets"]) == expected
     for k, t in d["targets"].items():

@@ -136,7 +136,7 @@ class Page(HTMLParser):
 
 
 def fmt(value, kind: str) -> str:
-    """The report's number formats, written out independently of reports.render."""
+    """The report's number formats, written out independently of reports.sections."""
     if value is None:
         return "–"
     return {
@@ -338,8 +338,8 @@ def test_logs_table_matches_results_json(report):
     the paired difference from those flags and its own (system, noise) baselines' SCBF flags (a row paired with
     the wrong unit, or a rate not from its flags, fails); so are the margin-price rows."""
     from ddscbf_gp.stats import paired_difference
-    from reports.logs_stage import unflag
-    from reports.render.format import margin_label
+    from reports.sections.format import margin_label
+    from reports.stages.logs import unflag
 
     out, tables = report["out"], report["page"].tables
     header, *rows = tables["table-logs"]

@@ -1,6 +1,6 @@
 """The report's verification wording and the learner × estimator mapping, from synthetic payloads (fast)."""
 
-from reports.render import check_sentence, coverage_clause, two_by_two, verdict_of, verification_summary
+from reports.sections import check_sentence, coverage_clause, two_by_two, verdict_of, verification_summary
 
 
 def _payload(rates: dict) -> dict:

@@ -57,15 +57,17 @@ def bench_sigma(sz, system, timed) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Only this stage, at the full sizes: ``python -m reports.bench_sigma [--out FILE]``."""
+    """Only this stage, at the full sizes: ``python -m reports.bench.sigma [--out FILE]``."""
     import argparse
     from pathlib import Path
 
     from ddscbf_gp.provenance import atomic_write_json, provenance
     from reports.bench import Sizes, _pendulum, machine_info, timed
 
-    ap = argparse.ArgumentParser(prog="python -m reports.bench_sigma")
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out" / "bench_sigma.json")
+    ap = argparse.ArgumentParser(prog="python -m reports.bench.sigma")
+    ap.add_argument(
+        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "out" / "bench_sigma.json"
+    )
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)

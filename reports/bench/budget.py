@@ -46,7 +46,7 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _load() -> list[float] | None:
@@ -272,7 +272,7 @@ def bench_dask_malloc(K: int, horizon: float | None = None) -> dict:
     out: dict = {"trajectories": K, "horizon": horizon}
     code = (
         "import json, resource, time, torch; torch.set_num_threads(1)\n"
-        "from reports.bench_budget import _rollout_once\n"
+        "from reports.bench.budget import _rollout_once\n"
         f"t = time.perf_counter(); _rollout_once({K}, horizon={horizon!r}); w = time.perf_counter() - t\n"
         "print(json.dumps({'wall_seconds': w, 'minor_faults': resource.getrusage(resource.RUSAGE_SELF).ru_minflt}))"
     )
@@ -347,7 +347,7 @@ def bench_user_logs(transitions: int, trajectories: int, max_cells: int | None =
     from ddscbf_gp.margins import compute_margin
 
     out: dict = {"transitions": transitions, "trajectories": trajectories}
-    for name in ("benchmark4d", "reports.bench_budget:three_state"):
+    for name in ("benchmark4d", "reports.bench.budget:three_state"):
         exp = _user_logs_experiment(name, transitions, trajectories, max_cells)
         load0, t = _load(), time.perf_counter()
         run = run_experiment(exp)
@@ -411,13 +411,13 @@ def bench_budget(sz, timed) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Only this stage: ``python -m reports.bench_budget [--quick] [--out FILE]``."""
+    """Only this stage: ``python -m reports.bench.budget [--quick] [--out FILE]``."""
     import argparse
 
     from ddscbf_gp.provenance import atomic_write_json, provenance
     from reports.bench import Sizes, machine_info, timed
 
-    ap = argparse.ArgumentParser(prog="python -m reports.bench_budget")
+    ap = argparse.ArgumentParser(prog="python -m reports.bench.budget")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "out" / "bench_budget.json")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-report", action="store_true", help="skip the fresh report build")

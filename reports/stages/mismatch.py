@@ -10,7 +10,7 @@ learned — with its χ² statistic, p-value, level and the bound U_i a dropped 
 global margins), ``margins`` (the Δ/Σ margin's and the drift margin's global value sup over C of the barrier
 h, and the confidence each gets) and ``evaluation`` (the learned drift against the true one on a grid of C,
 :func:`true_drift_error`, the only reader of the truth here). Arrays (the unit with ``figure``, for
-:mod:`reports.mismatch_figure`): d and d̂ of the figure's row on a regular grid of the state box (NaN outside C),
+:mod:`reports.figures.mismatch`): d and d̂ of the figure's row on a regular grid of the state box (NaN outside C),
 its drift margin, the slice at ω = 0 and the data points.
 """
 
@@ -176,7 +176,7 @@ def plant(system) -> dict:
 def compute(spec: dict, unit) -> tuple[dict, dict | None]:
     from ddscbf_gp.experiments import run_experiment
 
-    from .stages import resolve
+    from . import resolve
 
     exp = resolve(spec)
     run = run_experiment(exp)

@@ -1,6 +1,6 @@
 """The report section of the ``mismatch`` stage: the pendulum whose model f is wrong.
 
-``add(report)`` appends the section to a :class:`reports.render.Report`: the plant and what each method
+``add(report)`` appends the section to a :class:`reports.sections.Report`: the plant and what each method
 knows, the methods of both units (safe rate, Wilson interval, paired differences to the full oracle and to
 SCBF, QP fallbacks), the drift learner's decision per state coordinate (χ² test, the bound a dropped row pays),
 the two parts of DDSCBF-GP's margin, the learned drift against the truth, and the figure of d and d̂. Every
@@ -9,7 +9,7 @@ sentence with a number is generated from the cached payloads.
 
 from __future__ import annotations
 
-from .render.format import cell, fmt, pct, results_name
+from .format import cell, fmt, pct, results_name
 
 TITLE = "Unknown drift: pendulum-mismatch"
 UNITS = ("pendulum-mismatch", "pendulum-mismatch-logs")  # the stage's units (reports/build.py MISMATCH)
@@ -252,7 +252,7 @@ def add(rep) -> None:
         (k for k in rep.d["arrays"] if k.startswith("mismatch/") and "fig_true" in rep.d["arrays"][k]), None
     )
     if arr_key:
-        from . import mismatch_figure
+        from ..figures import mismatch as mismatch_figure
 
         uid = arr_key.split("/", 1)[1]
         u = rep.unit("mismatch", uid)

@@ -11,7 +11,7 @@ import io
 
 import numpy as np
 
-from ..logs_stage import unflag
+from ..stages.logs import unflag
 from .format import margin_label
 
 SOURCE = {"rollouts": "logs (rollouts)", "algorithm1": "Algorithm 1 (resets)"}
@@ -106,7 +106,7 @@ def _price_block(price: dict) -> dict:
 
 
 def section(report) -> None:
-    """Append the section to ``report`` (a :class:`reports.render.report.Report`)."""
+    """Append the section to ``report`` (a :class:`reports.sections.report.Report`)."""
     from ddscbf_gp.stats import paired_difference
 
     units = {k.split("/", 1)[1]: v for k, v in report.units.items() if k.startswith("logs/")}

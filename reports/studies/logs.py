@@ -1,10 +1,10 @@
 """A study outside the report: the ``logs`` stage's units at any sizes, into one JSON file.
 
-``python -m reports.logs_study [--system pendulum|polynomial] [--sizes 1000 10000 ...] [--targets sigma delta]
+``python -m reports.studies.logs [--system pendulum|polynomial] [--sizes 1000 10000 ...] [--targets sigma delta]
 [--sources rollouts algorithm1] [--noise-scale S] [--trajectories K] [--no-price] [--beta B] [--seed S]
 [--out FILE]``
 
-The same computations as ``make report``'s logs stage (:mod:`reports.logs_stage`): per source, size and
+The same computations as ``make report``'s logs stage (:mod:`reports.stages.logs`): per source, size and
 target one fit and the closed loop with each margin on the experiment's initial states and Brownian paths,
 the CBF/SCBF baselines, the oracle with the Cramér–Rao margin (the price of any calibrated margin) and, on
 the pendulum, one Σ model serving a second barrier. Paired differences to SCBF are printed.
@@ -17,14 +17,14 @@ from pathlib import Path
 
 import torch
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "logs_study.json"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "out" / "logs_study.json"
 
 
 def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.provenance import atomic_write_json, provenance
     from ddscbf_gp.stats import paired_difference
 
-    from .logs_stage import (
+    from ..stages.logs import (
         EXPERIMENTS,
         baselines,
         learned_run,
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         unflag,
     )
 
-    ap = argparse.ArgumentParser(prog="python -m reports.logs_study")
+    ap = argparse.ArgumentParser(prog="python -m reports.studies.logs")
     ap.add_argument("--system", choices=sorted(EXPERIMENTS), default="pendulum")
     ap.add_argument("--sizes", type=int, nargs="*", default=[1_000, 10_000, 100_000, 1_000_000])
     ap.add_argument("--targets", nargs="+", default=["sigma", "delta"])

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .figures import _png, plt
+from . import _png, plt
 
 
 def drift(arr: dict, names=("θ", "ω")) -> bytes:
-    """PNG of the ``mismatch`` unit's arrays (:func:`reports.mismatch_stage.figure_arrays`): (a) d_i over C,
+    """PNG of the ``mismatch`` unit's arrays (:func:`reports.stages.mismatch.figure_arrays`): (a) d_i over C,
     (b) d̂_i over C on the same colour scale with the data points, (c) the slice ω = 0: |d_i − d̂_i| and the
     row's drift margin m_i (log scale). ``i`` is the figure's row (``fig_row``)."""
     i = int(arr["fig_row"])

@@ -132,15 +132,17 @@ def bench_drift(sz, timed) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Only this stage: ``python -m reports.bench_drift [--quick] [--out FILE]``."""
+    """Only this stage: ``python -m reports.bench.drift [--quick] [--out FILE]``."""
     import argparse
     from pathlib import Path
 
     from ddscbf_gp.provenance import atomic_write_json, provenance
     from reports.bench import Sizes, machine_info, timed
 
-    ap = argparse.ArgumentParser(prog="python -m reports.bench_drift")
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out" / "bench_drift.json")
+    ap = argparse.ArgumentParser(prog="python -m reports.bench.drift")
+    ap.add_argument(
+        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "out" / "bench_drift.json"
+    )
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)

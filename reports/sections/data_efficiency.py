@@ -12,7 +12,7 @@ if TYPE_CHECKING:
 
 def data_efficiency(rep: Report) -> None:
     """The data-efficiency study of ``make study`` (a ``ddscbf-gp sweep`` folder), if it has been run."""
-    from .. import study
+    from ..studies import data_efficiency as study
 
     st = rep.d.get("study") or {}
     summ = st.get("summary")

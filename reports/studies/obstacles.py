@@ -1,6 +1,6 @@
 """A study: which model of the Itô terms makes DDSCBF-GP on ``obstacles`` match the oracle SCBF.
 
-``python -m reports.obstacles_study [--trajectories K] [--out FILE] [--quick]``
+``python -m reports.studies.obstacles [--trajectories K] [--out FILE] [--quick]``
 
 Variants of DDSCBF-GP, each with its own fit and a closed-loop Monte Carlo on the experiment's initial
 states and Brownian paths (common random numbers, so the paired difference to SCBF uses per-trajectory
@@ -16,7 +16,7 @@ import argparse
 import time
 from pathlib import Path
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "obstacles_study.json"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "out" / "obstacles_study.json"
 VARIANTS = (("sigma", "lederer"), ("sigma", "none"), ("delta", "lederer"), ("delta", "none"))
 
 
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.provenance import atomic_write_json, provenance
 
     ap = argparse.ArgumentParser(
-        prog="python -m reports.obstacles_study", description=__doc__.split("\n\n")[0]
+        prog="python -m reports.studies.obstacles", description=__doc__.split("\n\n")[0]
     )
     ap.add_argument("--trajectories", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)

@@ -107,7 +107,7 @@ def bench_band(sz, system, gp, timed) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Only this stage: ``python -m reports.bench_band [--quick] [--out FILE]``."""
+    """Only this stage: ``python -m reports.bench.band [--quick] [--out FILE]``."""
     import argparse
     from pathlib import Path
 
@@ -116,8 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.provenance import atomic_write_json, provenance
     from reports.bench import Sizes, _pendulum, machine_info, timed
 
-    ap = argparse.ArgumentParser(prog="python -m reports.bench_band")
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out" / "bench_band.json")
+    ap = argparse.ArgumentParser(prog="python -m reports.bench.band")
+    ap.add_argument(
+        "--out", type=Path, default=Path(__file__).resolve().parents[1] / "out" / "bench_band.json"
+    )
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)

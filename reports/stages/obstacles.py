@@ -3,7 +3,7 @@
 Payload: the run's summary (all four methods, Wilson intervals, paired differences to SCBF, first-hit
 barrier per unsafe trajectory, per-constraint fallbacks and slacks) and the noise-free check (every
 method's filter on the deterministic system from the same starts: which barriers are ever hit).
-Arrays (for :mod:`reports.obstacles_figure`): the x–y paths of the first ``portrait`` trajectories
+Arrays (for :mod:`reports.figures.obstacles`): the x–y paths of the first ``portrait`` trajectories
 per method under noise and of the nominal controller without noise, their exit times, the disc
 boundaries, the goal and the start square. The unit also writes the run's rerun recording.
 """
@@ -42,7 +42,7 @@ def compute(spec: dict, unit) -> tuple[dict, dict]:
     from ddscbf_gp.recording import record_run
     from ddscbf_gp.recording.barriers import plane_boundaries
 
-    from .stages import resolve
+    from . import resolve
 
     exp = resolve(spec)
     R = min(int(spec.get("portrait", PORTRAIT)), exp.trajectories)

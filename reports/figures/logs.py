@@ -1,7 +1,7 @@
 """A figure outside the report: logged states over C beside the uniform margin m(x) and |Δ − Δ̂|.
 
-``python -m reports.logs_figure [--transitions M] [--target sigma|delta] [--out FILE.png]``: the same figure as
-the report's logs section (:func:`reports.render.logs.figure` of :func:`reports.logs_stage.figure_arrays`).
+``python -m reports.figures.logs [--transitions M] [--target sigma|delta] [--out FILE.png]``: the same figure as
+the report's logs section (:func:`reports.sections.logs.figure` of :func:`reports.stages.logs.figure_arrays`).
 """
 
 from __future__ import annotations
@@ -11,16 +11,16 @@ from pathlib import Path
 
 import torch
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "logs_margin_density.png"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "out" / "logs_margin_density.png"
 
 
 def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.systems import load_system
 
-    from .logs_stage import figure_arrays, fit, logs_experiment
-    from .render.logs import figure
+    from ..sections.logs import figure
+    from ..stages.logs import figure_arrays, fit, logs_experiment
 
-    ap = argparse.ArgumentParser(prog="python -m reports.logs_figure")
+    ap = argparse.ArgumentParser(prog="python -m reports.figures.logs")
     ap.add_argument("--transitions", type=int, default=10_000)
     ap.add_argument("--target", choices=("sigma", "delta"), default="sigma")
     ap.add_argument("--noise-scale", type=float, default=10.0)

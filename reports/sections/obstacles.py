@@ -1,6 +1,6 @@
 """The report section of the ``obstacles`` unit: several barriers, relative degree two.
 
-``add(report)`` appends the section to a :class:`reports.render.Report`: the four methods with Wilson
+``add(report)`` appends the section to a :class:`reports.sections.Report`: the four methods with Wilson
 intervals and the paired difference to SCBF, which barrier each unsafe trajectory hit first, the
 per-constraint QP fallbacks (and slacks in elastic mode), the learned models' margins, the noise-free
 check and the phase portrait. Every sentence with a number is generated from the cached payload.
@@ -8,7 +8,7 @@ check and the phase portrait. Every sentence with a number is generated from the
 
 from __future__ import annotations
 
-from .render.format import LABELS, cell, fmt, margin_label, results_name
+from .format import LABELS, cell, fmt, margin_label, results_name
 
 METHODS = ("cbf", "scbf", "ddscbf-nn", "ddscbf-gp")
 TITLE = "Several barriers: obstacles"
@@ -42,7 +42,7 @@ def sentences(s: dict) -> list[str]:
 
 
 def study_blocks(rep) -> list[dict]:
-    """The options table of ``python -m reports.obstacles_study`` (Σ vs Δ models × margins), when it has been run."""
+    """The options table of ``python -m reports.studies.obstacles`` (Σ vs Δ models × margins), when it has been run."""
     import json
     from pathlib import Path
 
@@ -70,7 +70,7 @@ def study_blocks(rep) -> list[dict]:
         {
             "kind": "p",
             "text": (
-                "Which model of the Itô terms (`python -m reports.obstacles_study`, read from "
+                "Which model of the Itô terms (`python -m reports.studies.obstacles`, read from "
                 f"`{path.name}`): DDSCBF-GP refitted per variant on the same data sizes, K = {K}, the same initial states "
                 f"and Brownian paths; SCBF {fmt(st['baselines']['scbf']['safe_rate'], 'pct')}, CBF "
                 f"{fmt(st['baselines']['cbf']['safe_rate'], 'pct')}. `none` (no margin) separates the learned mean's error "
@@ -213,7 +213,7 @@ def add(rep) -> None:
     blocks += study_blocks(rep)
     arr = rep.d["arrays"].get("obstacles/obstacles")
     if arr and "paths_nominal" in arr:
-        from . import obstacles_figure
+        from ..figures import obstacles as obstacles_figure
 
         blocks.append(
             rep.figure(

@@ -47,8 +47,9 @@ class Report:
 
 def sections() -> tuple[Callable[[Report], None], ...]:
     """The report's sections, in order: each a function that adds its section(s) to the report."""
-    from .. import mismatch_section, obstacles_section
     from . import data_efficiency, estimators, learning, logs, setup, sweep, tables, timings, verification
+    from . import mismatch as mismatch_section
+    from . import obstacles as obstacles_section
 
     return (
         setup.setup,

@@ -1,7 +1,7 @@
 """The ``band`` margin on an oracle system over independent data seeds: does μ − Δ ≤ m hold at every point of a
 fine grid of C on every seed, and what does it cost against the oracle SCBF?
 
-``python -m reports.band_seeds_study [--experiment pendulum-x10-logs] [--noise-scale S] [--seeds 20]
+``python -m reports.studies.band_seeds [--experiment pendulum-x10-logs] [--noise-scale S] [--seeds 20]
 [--grid 200] [--closed-loop-seeds 0] [--trajectories 2000] [--out reports/out/band_seeds_study.json]``
 
 Per seed s (the experiment's ``seed = s``: its own logs, fit and band draws, through the library's own
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "band_seeds_study.json"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "out" / "band_seeds_study.json"
 
 
 def seed_row(exp, system, grid_n: int) -> dict:
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.stats import clopper_pearson, paired_difference
     from ddscbf_gp.systems import load_system
 
-    ap = argparse.ArgumentParser(prog="python -m reports.band_seeds_study")
+    ap = argparse.ArgumentParser(prog="python -m reports.studies.band_seeds")
     ap.add_argument("--experiment", default="pendulum-x10-logs")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--noise-scale", type=float, default=None, help="override the experiment's noise scale")

@@ -1,4 +1,4 @@
-"""Writing a built :class:`~reports.render.report.Report` as HTML and Markdown (jinja2 templates)."""
+"""Writing a built :class:`~reports.sections.report.Report` as HTML and Markdown (jinja2 templates)."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .figures import METHOD_LABELS, _png, color, plt
+from . import METHOD_LABELS, _png, color, plt
 
 METHODS = ("cbf", "scbf", "ddscbf-nn", "ddscbf-gp")
 

@@ -10,7 +10,7 @@ one-step draws. The ``margin-price`` unit runs the oracle SCBF itself with a mar
 Cramér–Rao floor r(M) of :func:`ddscbf_gp.stats.relative_sd_floor` and at fixed r: what a calibrated
 margin costs at M transitions whatever the learner.
 
-``python -m reports.logs_study`` runs the same units outside the report (any sizes, one JSON file).
+``python -m reports.studies.logs`` runs the same units outside the report (any sizes, one JSON file).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from statistics import NormalDist
 import numpy as np
 import torch
 
-_EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "ddscbf_gp" / "experiments"
+_EXPERIMENTS_DIR = Path(__file__).resolve().parents[2] / "ddscbf_gp" / "experiments"
 #: system name → the logs experiment of that system
 EXPERIMENTS = {
     "pendulum": str(_EXPERIMENTS_DIR / "pendulum-x10-logs.toml"),

@@ -10,9 +10,9 @@ on this project's small tensors, see DESIGN.md §5) or inline with ``--jobs 1``.
 - ``estimators``: the same experiment with the GP trained on the ``paper`` estimator and the MLP on
   ``quadratic_variation`` — with the pinned run, the 2×2 of learner {MLP, GP} × estimator {paper, QV}.
 - ``verify``: one verification check.
-- ``logs``: DDSCBF-GP from trajectory logs / Algorithm-1 data at one transition count (``reports/logs_stage.py``).
+- ``logs``: DDSCBF-GP from trajectory logs / Algorithm-1 data at one transition count (``reports/stages/logs.py``).
 - ``mismatch``: one pendulum-mismatch experiment (the model's f is wrong, the drift error learned;
-  ``reports/mismatch_stage.py``).
+  ``reports/stages/mismatch.py``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import warnings
 import numpy as np
 import torch
 
-from .cache import Unit
+from ..cache import Unit
 
 #: payload keys that are measurements of the run, not results (they differ between equal runs)
 TIMING_KEYS = ("seconds", "cpu_seconds", "started", "worker", "torch_threads")
@@ -283,7 +283,7 @@ def _verify(spec: dict, unit: Unit):
 
 
 def _logs(spec: dict, unit: Unit):
-    from . import logs_stage
+    from . import logs as logs_stage
 
     exp = logs_stage.logs_experiment(
         noise_scale=spec["noise_scale"],
@@ -303,13 +303,13 @@ def _logs(spec: dict, unit: Unit):
 
 
 def _obstacles(spec: dict, unit: Unit):
-    from .obstacles_stage import compute  # several barriers
+    from .obstacles import compute  # several barriers
 
     return compute(spec, unit)
 
 
 def _mismatch(spec: dict, unit: Unit):
-    from .mismatch_stage import compute  # the plant whose drift the model gets wrong
+    from .mismatch import compute  # the plant whose drift the model gets wrong
 
     return compute(spec, unit)
 

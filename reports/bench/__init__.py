@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "bench.json"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "out" / "bench.json"
 TOP_LEVEL_KEYS = (
     "collect",
     "gp",
@@ -122,11 +122,11 @@ class Sizes:
     latency_batch_calls: int = (
         20  # batched calls per timed repeat (one 1 000-state call is ~1 ms: too short alone)
     )
-    # 7. Σ-mode from trajectory logs (reports/bench_sigma.py)
+    # 7. Σ-mode from trajectory logs (reports/bench/sigma.py)
     sigma_M: tuple[int, ...] = (100_000, 1_000_000)
     sigma_cells_per_dim: int = 24
     sigma_restarts: int = 2
-    # the drift error on pendulum-mismatch (reports/bench_drift.py)
+    # the drift error on pendulum-mismatch (reports/bench/drift.py)
     drift_points: int = 200
     drift_draws: int = 50_000
     drift_log_M: int = 100_000
@@ -140,7 +140,7 @@ class Sizes:
     # 9. several constraints (bench_multi_constraint)
     mc_trajectories: int = 1_000
     mc_steps: int = 20
-    # 10. the report's budget (reports/bench_budget.py)
+    # 10. the report's budget (reports/bench/budget.py)
     budget_report_size: str | None = "full"  # a fresh report build of this size (None: none)
     budget_experiment: str = "pendulum"
     budget_checks: tuple[str, ...] = (
@@ -1320,15 +1320,15 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         log("latency")
         result["latency"] = bench_latency(sz, system, gp, margin)
         log("sigma")
-        from reports.bench_sigma import bench_sigma
+        from reports.bench.sigma import bench_sigma
 
         result["sigma"] = bench_sigma(sz, system, timed)
         log("band")
-        result["band"] = __import__("reports.bench_band", fromlist=["bench_band"]).bench_band(
+        result["band"] = __import__("reports.bench.band", fromlist=["bench_band"]).bench_band(
             sz, system, gp, timed
         )
         log("drift")
-        from reports.bench_drift import bench_drift
+        from reports.bench.drift import bench_drift
 
         result["drift"] = bench_drift(sz, timed)
         log("sweep")
@@ -1336,7 +1336,7 @@ def run(sz: Sizes, *, log: Callable[[str], None] = lambda s: None) -> dict:
         log("multi constraint")
         result["multi_constraint"] = bench_multi_constraint(sz)
         log("budget")
-        from reports.bench_budget import bench_budget
+        from reports.bench.budget import bench_budget
 
         result["budget"] = bench_budget(sz, timed)
     machine["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None

@@ -1,6 +1,6 @@
 """Σ-mode on Algorithm-1 (replicate) data against today's Δ-mode on the same experiment.
 
-``python -m reports.replicates_study [--experiments pendulum polynomial-s010] [--noise-scale S] [--trajectories K]``
+``python -m reports.studies.replicates [--experiments pendulum polynomial-s010] [--noise-scale S] [--trajectories K]``
 
 For each experiment: Δ-mode (the existing ``run_experiment``: Algorithm 1, QV estimator, exact GP,
 Lederer margin) and Σ-mode (``gp.target = "sigma"``: the same N × n design, per-point sums of
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "out" / "replicates_study.json"
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "out" / "replicates_study.json"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     from ddscbf_gp.provenance import atomic_write_json, provenance
     from ddscbf_gp.stats import paired_difference
 
-    ap = argparse.ArgumentParser(prog="python -m reports.replicates_study")
+    ap = argparse.ArgumentParser(prog="python -m reports.studies.replicates")
     ap.add_argument("--experiments", nargs="+", default=["pendulum", "polynomial-s010"])
     ap.add_argument("--noise-scale", type=float, default=None)
     ap.add_argument("--trajectories", type=int, default=1000)

@@ -1,0 +1,5 @@
+"""``python -m reports.bench`` (``make bench``)."""
+
+from . import main
+
+raise SystemExit(main())
