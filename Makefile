@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: setup
-	$(BIN)/python -m pytest -q $(XDIST) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q --durations=12 $(XDIST) $(PYTEST_ARGS)
 
 test-fast: setup
 	$(BIN)/python -m pytest -q $(XDIST) -m "not statistical and not slow" $(PYTEST_ARGS)

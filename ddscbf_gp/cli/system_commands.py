@@ -64,7 +64,7 @@ def simulate(
     """Open-loop / nominal closed-loop Monte Carlo; prints the safe rate with a 95% Wilson interval."""
     from ..montecarlo import nominal_policy, rollout
     from ..provenance import atomic_write_json, provenance
-    from ..sde import make_generator
+    from ..sde import make_generator, named_seed
     from ..systems import load_system
 
     try:
@@ -73,7 +73,14 @@ def simulate(
         x0 = sys_.barrier.sample(trajectories, make_generator(seed), h_min=max(h_min, 1e-12))
         t0 = time.perf_counter()
         with warnings_to_console():
-            res = rollout(sys_, nominal_policy(sys_, controller), x0, dt=dt, horizon=horizon, seed=seed + 1)
+            res = rollout(
+                sys_,
+                nominal_policy(sys_, controller),
+                x0,
+                dt=dt,
+                horizon=horizon,
+                seed=named_seed(seed, "brownian"),
+            )
         secs = time.perf_counter() - t0
     except DDSCBFError as exc:
         fail(exc)

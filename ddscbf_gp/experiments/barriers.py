@@ -25,7 +25,7 @@ from ..data import collect
 from ..errors import ConfigError
 from ..filters import BarrierTerms, drift_terms, learned_terms, make_filter
 from ..montecarlo import rollout
-from ..sde import make_generator
+from ..sde import make_generator, named_seed
 from ..systems import System
 from .results import ExperimentRun
 
@@ -35,7 +35,7 @@ __all__ = ["run_barrier_experiment", "fit_barrier_models", "barrier_initial_stat
 def barrier_initial_states(exp, system: System) -> torch.Tensor:
     """``(K, n)`` initial states: ``x0.kind = 'uniform'`` in {every h_j ≥ h_min} ∩ X, or ``'start'``: the
     system's own start distribution (``system.params['start_sampler']`` names a built-in sampler)."""
-    gen = make_generator(exp.seed + 17)
+    gen = make_generator(named_seed(exp.seed, "x0"))
     if exp.x0.kind == "uniform":
         return system.barrier.sample(exp.trajectories, gen, h_min=max(exp.x0.h_min, 1e-9))
     if system.name == "obstacles":
@@ -192,7 +192,7 @@ def run_barrier_experiment(
     learned filter is the Σ-mode one; the paper's MLP needs Algorithm-1 data and is left out there.
     """
     from ..systems import load_system
-    from .steps import nominal_controller
+    from .steps import brownian_seed, nominal_controller
 
     timings: dict[str, float] = {}
     t = time.perf_counter()
@@ -211,7 +211,7 @@ def run_barrier_experiment(
     nominal = nominal_controller(exp, system)
     x0 = barrier_initial_states(exp, system)
     results, filters = {}, {}
-    noise_seed = exp.seed + 1000
+    noise_seed = brownian_seed(exp)
     for method in methods:
         t = time.perf_counter()
         filt = make_filter(method, system, nominal, exp.filter, learned=models.get(method))

@@ -12,7 +12,7 @@ from ..data import Dataset
 from ..errors import ConfigError
 from ..filters import make_filter
 from ..montecarlo import rollout
-from ..sde import make_generator
+from ..sde import make_generator, named_seed
 from ..systems import System
 from .schema import Experiment
 
@@ -25,7 +25,7 @@ def nominal_controller(exp: Experiment, system: System) -> Controller:
 
 def initial_states(exp: Experiment, system: System, nominal: Controller) -> torch.Tensor:
     """``(K, n)`` initial states per ``exp.x0`` (seeded by ``exp.seed``)."""
-    gen = make_generator(exp.seed + 17)
+    gen = make_generator(named_seed(exp.seed, "x0"))
     K = exp.trajectories
     h_min = max(exp.x0.h_min, 1e-9)
     if exp.x0.kind == "uniform":
@@ -140,7 +140,7 @@ def fit_models(exp: Experiment, system: System, ds: Dataset):
 
 def brownian_seed(exp) -> int:
     """The seed of the Brownian paths every method of ``exp`` runs on (common random numbers)."""
-    return exp.seed + 1000
+    return named_seed(exp.seed, "brownian")
 
 
 def simulate_methods(

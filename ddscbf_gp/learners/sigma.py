@@ -30,6 +30,7 @@ from torch import Tensor
 from ..data.cells import CellData, cell_index, pooled_var
 from ..errors import ConfigError, DataError, ModelError
 from ..provenance import plain
+from ..sde import named_seed
 from .base import Prediction, check_query, save_atomic
 from .cell_fit import (
     DEFAULT_BASIS,
@@ -283,7 +284,7 @@ def fit_sigma(
                 cnt,
                 kernel=kernel,
                 restarts=restarts,
-                seed=seed + 97 * i,
+                seed=named_seed(seed, f"sigma-entry-{i}"),
                 basis=basis,
                 basis_residual=basis_residual,
                 residual_region=region,

@@ -176,6 +176,7 @@ def _obstacles_rollout_setup(K: int, horizon: float | None = None):
 
 
 def _rollout_once(K: int, active_only: bool = True, horizon: float | None = None):
+    from ddscbf_gp.experiments.steps import brownian_seed
     from ddscbf_gp.montecarlo import rollout
 
     exp, system, filt, x0 = _obstacles_rollout_setup(K, horizon)
@@ -185,7 +186,7 @@ def _rollout_once(K: int, active_only: bool = True, horizon: float | None = None
         x0,
         dt=exp.dt,
         horizon=exp.horizon,
-        seed=exp.seed + 1000,
+        seed=brownian_seed(exp),
         record=10,
         active_only=active_only,
     )

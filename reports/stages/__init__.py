@@ -24,6 +24,8 @@ import warnings
 import numpy as np
 import torch
 
+from ddscbf_gp.sde import named_seed
+
 from ..cache import Unit
 
 #: payload keys that are measurements of the run, not results (they differ between equal runs)
@@ -159,7 +161,9 @@ def learning_arrays(run, axis: int) -> dict[str, np.ndarray]:
     from ddscbf_gp.experiments import fit_models
 
     exp, system, ds = run.experiment, run.system, run.dataset
-    V = system.barrier.sample(LEARNING_POINTS, torch.Generator().manual_seed(exp.seed + 99))
+    V = system.barrier.sample(
+        LEARNING_POINTS, torch.Generator().manual_seed(named_seed(exp.seed, "learning-points"))
+    )
     arr = {
         "X": ds.points.numpy(),
         "V": V.numpy(),

@@ -22,6 +22,8 @@ from statistics import NormalDist
 import numpy as np
 import torch
 
+from ddscbf_gp.sde import named_seed
+
 _EXPERIMENTS_DIR = Path(__file__).resolve().parents[2] / "ddscbf_gp" / "experiments"
 #: system name → the logs experiment of that system
 EXPERIMENTS = {
@@ -317,7 +319,9 @@ def second_barrier(exp, *, margins=MARGINS) -> dict:
     learner, _, _, _ = fit_logged(exp, system)
     s2 = second_barrier_system(exp.noise_scale)
     nominal = s2.nominal
-    x2 = s2.barrier.sample(exp.trajectories, torch.Generator().manual_seed(exp.seed + 17), h_min=0.06)
+    x2 = s2.barrier.sample(
+        exp.trajectories, torch.Generator().manual_seed(named_seed(exp.seed, "x0-second-barrier")), h_min=0.06
+    )
     base = simulate_methods(exp, s2, nominal, x2, ("cbf", "scbf"))
     l2 = learner.sigma.for_barrier(s2.barrier)
     grid = s2.barrier.grid(100)
