@@ -25,3 +25,16 @@ def stat_seed(request):
 @pytest.fixture
 def gen(stat_seed):
     return torch.Generator().manual_seed(stat_seed)
+
+
+#: the longest test files, collected first: ``make test`` hands whole files to its workers in collection order
+#: (``--dist loadfile``), so a long file started last would leave the other worker idle at the end
+LONG_FILES = ("tests/reports/test_report.py", "tests/test_sweeps.py", "tests/reports/test_bench.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    def rank(item) -> int:
+        path = str(item.path.relative_to(config.rootpath)) if hasattr(item, "path") else ""
+        return LONG_FILES.index(path) if path in LONG_FILES else len(LONG_FILES)
+
+    items.sort(key=rank)  # stable: the order within each file, and of every other file, is kept
