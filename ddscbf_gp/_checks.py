@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -81,26 +82,44 @@ def as_inputs_like(u, B: int, p: int, single: bool, name: str = "u_nom") -> torc
     return t
 
 
+@runtime_checkable
+class ReportsFallback(Protocol):
+    """A controller that reports where its last call could not meet its own specification: after a call at
+    ``x (B, n)``, ``last_fallback`` is a ``(B,)`` bool mask (or None). The CLF-QP of
+    :func:`ddscbf_gp.controllers.clf_qp`, the polynomial system's CLF law and :func:`checked` implement it."""
+
+    last_fallback: torch.Tensor | None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
 def last_fallback(ctrl) -> torch.Tensor | None:
-    """The ``(B,)`` mask of states where ``ctrl``'s last call could not meet its own specification (a
-    nominal-controller fallback), for controllers that report it (CLF-QP, the polynomial's CLF law); else None."""
-    fb = getattr(ctrl, "last_fallback", None)
-    return fb if isinstance(fb, torch.Tensor) else None
+    """The ``(B,)`` fallback mask of ``ctrl``'s last call when it implements :class:`ReportsFallback`; else None."""
+    if isinstance(ctrl, ReportsFallback) and isinstance(ctrl.last_fallback, torch.Tensor):
+        return ctrl.last_fallback
+    return None
 
 
-def checked(ctrl: Controller, p: int, name: str = "controller") -> Controller:
-    """Wrap a user controller so a wrong shape or a NaN raises an error naming it."""
+class CheckedController:
+    """A controller whose output is checked (shape ``(B, p)``, finite) with an error naming it; it passes on the
+    wrapped controller's fallbacks (:class:`ReportsFallback`)."""
 
-    def wrapped(x: torch.Tensor) -> torch.Tensor:
-        u = ctrl(x)
+    def __init__(self, ctrl: Controller, p: int, name: str = "controller") -> None:
+        self.ctrl, self.p, self.name = ctrl, int(p), name
+        self.last_fallback: torch.Tensor | None = None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        u = self.ctrl(x)
         if not isinstance(u, torch.Tensor):
             raise ConfigError(
-                f"{name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {p})"
+                f"{self.name}: returned {type(u).__name__}, expected a torch.Tensor of shape (B, {self.p})"
             )
-        check_shape(u, (x.shape[0], p), f"{name} output u")
-        check_finite(u, f"{name} output u")
-        wrapped.last_fallback = last_fallback(ctrl)  # the nominal controller's own fallbacks
+        check_shape(u, (x.shape[0], self.p), f"{self.name} output u")
+        check_finite(u, f"{self.name} output u")
+        self.last_fallback = last_fallback(self.ctrl)  # the nominal controller's own fallbacks
         return u
 
-    wrapped.last_fallback = None
-    return wrapped
+
+def checked(ctrl: Controller, p: int, name: str = "controller") -> CheckedController:
+    """Wrap a user controller so a wrong shape or a NaN raises an error naming it."""
+    return CheckedController(ctrl, p, name)

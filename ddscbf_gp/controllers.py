@@ -49,25 +49,31 @@ def clf_qp(
 
     if gamma <= 0:
         raise ConfigError(f"gamma: got {gamma}, the CLF decay rate must be > 0")
-    solver = make_solver("exact", lo=inputs.low, hi=inputs.high)
+    return _ClfQp(V, f, g, inputs, gamma, make_solver("exact", lo=inputs.low, hi=inputs.high))
 
-    def ctrl(x: torch.Tensor) -> torch.Tensor:
+
+class _ClfQp:
+    """The CLF-QP law of :func:`clf_qp`; ``last_fallback`` (:class:`~ddscbf_gp._checks.ReportsFallback`) marks
+    the states of the last call where the decrease condition could not be met inside U."""
+
+    def __init__(self, V, f, g, inputs: Box, gamma: float, solver) -> None:
+        self.V, self.f, self.g, self.inputs, self.gamma, self.solver = V, f, g, inputs, gamma, solver
+        self.last_fallback: torch.Tensor | None = None
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
         with torch.enable_grad():
             xr = x.detach().clone().requires_grad_(True)
-            v = V(xr)
+            v = self.V(xr)
             (dv,) = torch.autograd.grad(v.sum(), xr)
-        lfv = (dv * f(x)).sum(-1)
-        lgv = torch.einsum("bn,bnp->bp", dv, g(x))
-        a = (-lfv - gamma * v.detach()).unsqueeze(-1)
+        lfv = (dv * self.f(x)).sum(-1)
+        lgv = torch.einsum("bn,bnp->bp", dv, self.g(x))
+        a = (-lfv - self.gamma * v.detach()).unsqueeze(-1)
         c = (-lgv).unsqueeze(1)
-        u_nom = torch.zeros(x.shape[0], inputs.dim, dtype=x.dtype, device=x.device)
-        res = solver.solve(u_nom, a, c)
+        u_nom = torch.zeros(x.shape[0], self.inputs.dim, dtype=x.dtype, device=x.device)
+        res = self.solver.solve(u_nom, a, c)
         # where L_gV = 0 and the decrease condition fails the QP is infeasible: also a fallback
-        ctrl.last_fallback = res.fallback
+        self.last_fallback = res.fallback
         return res.u
-
-    ctrl.last_fallback = None
-    return ctrl
 
 
 NOMINAL_KINDS = ("system", "zero", "linear", "clf")
