@@ -29,6 +29,8 @@ from ..base import CheckResult, Context, Curve
 from ._common import control, fitted, grid_of_C
 
 GRID = 10_000
+#: the band of the --quick form: S draws and grid nodes (the full form uses the band's defaults)
+QUICK_BAND_DRAWS, QUICK_BAND_NODES = 999, 1600
 STARTS, DIRECTIONS, ROUNDS = 24, 16, 40
 
 
@@ -137,7 +139,8 @@ def max_standardised_error(ctx: Context, gp, margin, grid, seed: int) -> dict:
     ls = torch.as_tensor(gp.hyperparameters["lengthscale"], dtype=torch.float64)
     spacing = float(torch.prod(gp.x_width) / gp.N) ** (1.0 / gp.x_width.shape[0])
     # the band's own grid (band_margin's rule, on the grid of C it was given)
-    bg = band_mod.band_grid(grid, s.dynamics.domain, ls, spacing, max_nodes=band_mod.BAND_MAX_NODES)
+    nodes_max = ctx.size(QUICK_BAND_NODES, band_mod.BAND_MAX_NODES)
+    bg = band_mod.band_grid(grid, s.dynamics.domain, ls, spacing, max_nodes=nodes_max)
     nodes = bg.nodes
     _gp_draws, _statistic = band_mod._gp_draws, band_mod._statistic
     p = _gp_draws(gp, nodes, draws=int(b["draws"]), hyper="none", hyper_samples=0, seed=seed)
@@ -224,8 +227,22 @@ def gp_coverage(ctx: Context) -> CheckResult:
         if (
             data == exp.data.estimator
         ):  # the band (one-sided, the side the filter needs) on the experiment's data
+            from ddscbf_gp.margins.band import band_margin
+
             seed = ctx.seed_for("gp_coverage", 1)
-            band = compute_margin("band", gp, bias_fn=bias_fn, seed=seed, **common)
+            bias_max = (
+                float(torch.as_tensor(bias_fn(grid), dtype=torch.float64).abs().max()) if bias_fn else 0.0
+            )
+            band = band_margin(  # --quick: a coarser band (fewer nodes and draws), the same construction
+                gp,
+                grid=grid,
+                domain=s.dynamics.domain,
+                delta=delta,
+                bias_max=bias_max,
+                seed=seed,
+                draws=ctx.size(QUICK_BAND_DRAWS, None),
+                max_nodes=ctx.size(QUICK_BAND_NODES, None),
+            )
             rb = judge_margin(ctx, gp, band, grid, true, f"{data}/band", one_sided=True)
             res["band"] = {k: v for k, v in rb.items() if k != "evaluation"}
             res["band"]["breakdown"] = {
