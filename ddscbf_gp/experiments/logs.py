@@ -87,6 +87,20 @@ def collect_log(exp, system: System) -> TransitionLog:
     raise ConfigError(f"data.source: {d.source!r} is not a log source; expected 'rollouts' or 'log'")
 
 
+def log_sigma_cells(exp, system: System, log: TransitionLog, *, drift=None):
+    """The Σ cells of a trajectory log with the experiment's ``[data]`` cells and ``[gp]`` noise structure; a
+    learned ``drift`` is subtracted from the innovations first."""
+    d = exp.data
+    return sigma_cells(
+        log,
+        system,
+        cells_per_dim=d.cells_per_dim,
+        structure=exp.gp.noise_structure,
+        drift=drift,
+        max_cells=d.max_cells,
+    )
+
+
 def fit_logged(exp, system: System, *, model: str | Path | None = None):
     """``(learner, margin, data, info)``: Δ̂ for the experiment's barrier and its margin.
 
@@ -121,14 +135,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
             cells = sigma_cells_replicates(system, cfg, structure=g.noise_structure)
         else:
             data = data if data is not None else collect_log(exp, system)
-            cells = sigma_cells(
-                data,
-                system,
-                cells_per_dim=d.cells_per_dim,
-                structure=g.noise_structure,
-                drift=drift,
-                max_cells=d.max_cells,
-            )
+            cells = log_sigma_cells(exp, system, data, drift=drift)
         sm = fit_sigma_model(exp, system, cells)
         learner = sm.for_barrier(system.barrier)
         info["fit"] = sm.fit_info

@@ -24,11 +24,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..data.cells import drift_cells, sigma_cells, sigma_cells_replicates
+from ..data.cells import drift_cells, sigma_cells_replicates
 from ..errors import ConfigError
 from ..filters import BarrierTerms, margin_family, sigma_margin_fn, sigma_terms
 from ..systems import System
-from .logs import collect_log, fit_sigma_model, load_sigma_model
+from .logs import collect_log, fit_sigma_model, load_sigma_model, log_sigma_cells
 
 __all__ = ["fit_sigma_barrier_terms"]
 
@@ -77,14 +77,7 @@ def fit_sigma_barrier_terms(
         if learn_drift:
             dc = drift_cells(log, system, cells_per_dim=d.cells_per_dim, max_cells=d.max_cells)
             drift = fit_drift_model(exp, system, dc, share=delta)
-        cells = sigma_cells(
-            log,
-            system,
-            cells_per_dim=d.cells_per_dim,
-            structure=g.noise_structure,
-            drift=drift,
-            max_cells=d.max_cells,
-        )
+        cells = log_sigma_cells(exp, system, log, drift=drift)
         sm = fit_sigma_model(exp, system, cells)
     margin_for = sigma_margin_fn(
         g.margin,

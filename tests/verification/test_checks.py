@@ -9,6 +9,11 @@ from ddscbf_gp.cli import app
 from ddscbf_gp.recording import read_entities, verify_file
 from verification import REGISTRY, CheckResult, Context, Control, run_checks
 
+
+def _brief(res):
+    return {k: v for k, v in res.to_dict().items() if k != "details"}
+
+
 EXPECTED = [
     "lln_l1",
     "estimator_bias",
@@ -26,22 +31,6 @@ EXPECTED = [
 
 def test_registry_order():
     assert list(REGISTRY) == EXPECTED
-
-
-@pytest.fixture(scope="module")
-def quick_ctx(request):
-    offset = request.config.getoption("--stat-seed") or 0
-    return Context.build("pendulum", quick=True, seed=offset)
-
-
-@pytest.fixture(scope="module")
-def quick_poly(request):
-    offset = request.config.getoption("--stat-seed") or 0
-    return Context.build("polynomial-s010", quick=True, seed=offset)
-
-
-def _brief(res):
-    return {k: v for k, v in res.to_dict().items() if k != "details"}
 
 
 @pytest.mark.statistical

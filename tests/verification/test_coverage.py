@@ -4,19 +4,7 @@ own so that the test workers share the load (``--dist loadfile``)."""
 
 import pytest
 
-from verification import Context, run_checks
-
-
-@pytest.fixture(scope="module")
-def quick_ctx(request):
-    offset = request.config.getoption("--stat-seed") or 0
-    return Context.build("pendulum", quick=True, seed=offset)
-
-
-@pytest.fixture(scope="module")
-def quick_poly(request):
-    offset = request.config.getoption("--stat-seed") or 0
-    return Context.build("polynomial-s010", quick=True, seed=offset)
+from verification import run_checks
 
 
 def _brief(res):
