@@ -157,7 +157,7 @@ def test_residual_test_drops_a_residual_the_data_do_not_need():
     With ``basis_residual="keep"`` the fitted outputscale stays. Negative control: a test that always keeps
     (threshold −∞) fails the first assertion; one that never keeps fails the second. A residual the test would
     drop is dropped only where it is negligible over the region (``contribution``); otherwise it stays."""
-    kept = 0
+    kept = by_contribution = 0
     for seed in range(20):
         X, y, se, _ = _quadratic_data(seed)
         m = fit_gp(X, y, se, basis="quadratic", restarts=1, seed=seed)
@@ -169,7 +169,11 @@ def test_residual_test_drops_a_residual_the_data_do_not_need():
             assert t["contribution"]["max_sd_ratio"] <= t["contribution"]["negligible_below"]
         elif not t["test_kept"]:  # the test would drop it, but it is not negligible over the region
             assert t["contribution"]["max_sd_ratio"] > t["contribution"]["negligible_below"]
+            by_contribution += 1
     assert kept <= 4
+    # the contribution rule acts (measured: 9 of 20 seeds keep a residual the test alone would drop); a rule
+    # that always drops (RESIDUAL_NEGLIGIBLE_SD = ∞) keeps none and fails here. Deterministic given the seeds.
+    assert by_contribution >= 1
     for seed in range(5):
         g = torch.Generator().manual_seed(100 + seed)
         X = torch.rand(150, 2, generator=g, dtype=torch.float64) * 2 - 1
