@@ -163,7 +163,6 @@ def fit_log_command(
     model, m = learned.delta_model(system)
     grid = system.margin_grid(seed=seed)
     reach = data_reach(
-        model,
         grid,
         domain=system.dynamics.domain,
         cells_x=cells.x,

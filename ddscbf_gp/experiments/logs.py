@@ -166,7 +166,7 @@ def fit_logged(exp, system: System, *, model: str | Path | None = None):
         seed=exp.seed,
     )
     info["reach"] = data_reach(
-        learner, grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd, cells_count=cnt
+        grid, domain=system.dynamics.domain, cells_x=cells_x, cells_per_dim=cpd, cells_count=cnt
     )
     if data is not None:
         info["transitions"] = data.num_transitions

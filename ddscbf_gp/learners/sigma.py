@@ -365,7 +365,6 @@ REACH_MIN_TRANSITIONS = 10
 
 
 def data_reach(
-    model,
     grid: Tensor,
     *,
     domain,
@@ -374,12 +373,11 @@ def data_reach(
     cells_count: Tensor | None = None,
     min_transitions: int = REACH_MIN_TRANSITIONS,
 ) -> dict:
-    """Fraction of the grid of C within the data's reach, from the transitions per cell: (a) grid points whose
-    cell holds a transition, (b) grid points whose cell holds ≥ ``min_transitions`` (``cells_count (C,)``, the
-    transitions of each cell of ``cells_x``). A posterior-SD ratio is not used: it is judged against a prior
-    that the fitted model may not contain (a residual GP dropped or of vanishing outputscale). ``model`` is
-    not read; it stays for the callers' symmetry with the margin."""
-    del model
+    """Fraction of ``grid (G, n)`` (points of C) within the data's reach, from the transitions per cell of the
+    state box ``domain``: (a) grid points whose cell holds a transition, (b) grid points whose cell holds
+    ≥ ``min_transitions`` (``cells_count (C,)``, the transitions of each cell centroid of ``cells_x (C, n)``).
+    A posterior-SD ratio is not used: it is judged against a prior that the fitted model may not contain (a
+    residual GP dropped or of vanishing outputscale)."""
     grid = torch.as_tensor(grid, dtype=torch.float64)
     out: dict = {"min_transitions": int(min_transitions)}
     if cells_per_dim is None:

@@ -141,7 +141,6 @@ def test_sd_and_margin_grow_away_from_the_data():
     assert float(sd_r.median()) > 3 * float(sd_c.median())
     assert float(m.pointwise(rim).median()) > 2 * float(m.pointwise(centre).median())
     reach = data_reach(
-        learner,
         grid,
         domain=system.dynamics.domain,
         cells_x=cells.x,
@@ -282,7 +281,6 @@ def test_reach_counts_transitions_where_a_bump_in_sigma_hides_in_thin_logs():
     learner = fit_sigma(cells, system_spec=system.spec(), seed=0).for_barrier(system.barrier)
     grid = system.margin_grid(seed=0)
     reach = data_reach(
-        learner,
         grid,
         domain=system.dynamics.domain,
         cells_x=cells.x,
