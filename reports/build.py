@@ -37,10 +37,10 @@ LEARNING_AXIS = {"pendulum": 0, "polynomial-s010": 1}  # Δ depends on θ (pendu
 PORTRAIT = ("polynomial-s010",)
 ESTIMATOR_RUNS = ("pendulum", "polynomial-s010")
 VERIFY = ("pendulum", "polynomial-s010")
-#: Checks the report does not run: ``band_coverage`` calibrates the band on synthetic GP truths (it does not
-#: depend on the experiment), with ML-II + Laplace refits per replicate — hours at full size; run it with
-#: ``ddscbf-gp verify pendulum --check band_coverage``.
-STUDY_CHECKS = ("band_coverage",)
+#: Checks the report runs once, at their --quick size, on the experiment named: ``band_coverage`` calibrates the band
+#: on synthetic GP truths (it does not depend on the experiment); its full size (R = 2 000 per setting and 1 000
+#: ML-II + Laplace refits, hours) is ``ddscbf-gp verify pendulum --check band_coverage``.
+QUICK_CHECKS = {"band_coverage": "pendulum"}
 #: Checks that run only on the named experiments instead of on :data:`VERIFY`: ``drift_coverage`` judges the
 #: learned drift error, which is zero on the VERIFY systems (their f is the plant's), so there its "drift model
 #: dropped" control cannot fail and the check is inconclusive by design. On pendulum-mismatch the drift row is
@@ -51,6 +51,9 @@ CHECK_EXPERIMENTS = {"drift_coverage": ("pendulum-mismatch", "pendulum-mismatch-
 #: the full build runs the degree-2 bound on ``obstacles`` (its two discs and the double-integrator wall) in place of
 #: the wall alone on each VERIFY system (neither has a degree-2 barrier); the quick build keeps the wall (a minute less)
 FULL_CHECK_EXPERIMENTS = {**CHECK_EXPERIMENTS, "degree2_bound": ("obstacles",)}
+#: the margins of the logs units where the uniform margins are compared: the posterior-sampled band (the library's
+#: defaults: Laplace hyper-parameters), the patched Lederer bound beside the original, the pointwise heuristic, none
+UNIFORM_COMPARISON = ("band", "lederer-patched", "lederer", "beta", "none")
 RRD_TRAJECTORIES = 20
 OBSTACLES = "obstacles"  # the multi-barrier experiment: reports/obstacles_*.py
 #: the experiments of the ``mismatch`` stage (reports/mismatch_*.py), one unit each; the first one's fit is the figure
@@ -65,20 +68,17 @@ SIZES = {
         # (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
         # (Δ- and Σ-mode coincide when Σ has one non-zero entry and ∇²h is constant, as on both systems: Δ-mode only at
         # 10⁴ transitions; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
+        # Δ-mode from logs equals Σ-mode on both systems (one Σ entry, constant ∇²h; shown on Algorithm-1 data at 10⁴).
+        # A sixth element: the unit's margins instead of reports.stages.logs.MARGINS — the uniform margins'
+        # comparison (band, lederer-patched beside lederer, β·sd, none) where the issue's numbers are
         "logs": (
-            ("pendulum", 10.0, "rollouts", (10_000,), ("sigma", "delta")),
-            ("pendulum", 10.0, "rollouts", (1_000, 100_000), ("sigma",)),
+            ("pendulum", 10.0, "rollouts", (10_000, 100_000), ("sigma",), UNIFORM_COMPARISON),
+            ("pendulum", 10.0, "rollouts", (1_000,), ("sigma",)),
             ("pendulum", 10.0, "algorithm1", (10_000,), ("sigma", "delta")),
             ("pendulum", 10.0, "algorithm1", (1_000, 100_000), ("delta",)),
             ("pendulum", 1.0, "rollouts", (10_000,), ("sigma",)),
             ("pendulum", 1.0, "algorithm1", (10_000,), ("delta",)),
-            (
-                "polynomial",
-                10.0,
-                "rollouts",
-                (10_000,),
-                ("sigma",),
-            ),  # ×1: CBF ≈ SCBF, coverage in sigma_coverage
+            ("polynomial", 10.0, "rollouts", (10_000,), ("sigma",), UNIFORM_COMPARISON),
         ),
         # (system, noise scale, trajectories, DDSCBF-GP margins) of the margin-price units: the oracle with the
         # Cramér–Rao margin and, on the same K states, DDSCBF-GP from 10⁴ logs
@@ -91,7 +91,7 @@ SIZES = {
         "efficiency": ("data-efficiency-report.toml", {}),
         # overrides of the mismatch stage's experiments (beside `trajectories`; none at full size)
         "mismatch": {},
-        "study_logs": (("pendulum", 10.0, "rollouts", (1_000_000,), ("sigma",)),),
+        "study_logs": (("pendulum", 10.0, "rollouts", (1_000_000,), ("sigma",), UNIFORM_COMPARISON),),
         "study_logs_price": (("pendulum", 10.0, 5000, ("beta",)),),
     },
     "quick": {
@@ -113,7 +113,7 @@ SIZES = {
         "verify_quick": True,
         "check_experiments": CHECK_EXPERIMENTS,
         "logs": (
-            ("pendulum", 10.0, "rollouts", (10_000,), ("sigma",)),
+            ("pendulum", 10.0, "rollouts", (10_000,), ("sigma",), UNIFORM_COMPARISON),
             ("pendulum", 10.0, "algorithm1", (10_000,), ("delta",)),
         ),
         "logs_price": (("pendulum", 10.0, 100, ("beta",)),),
@@ -143,6 +143,7 @@ COST = {
     "verify/gp_coverage": 25,
     "verify/sigma_coverage": 20,
     "verify/drift_coverage": 5,
+    "verify/band_coverage": 40,
     "mismatch/pendulum-mismatch": 18,
     "mismatch/pendulum-mismatch-logs": 75,
     "pinned": 25,
@@ -225,11 +226,13 @@ def plan(size: str, *, study: bool = False) -> list[dict]:
         for check in REGISTRY:
             if (name, check) in sz.get("verify_skip", ()):
                 continue
-            if check not in STUDY_CHECKS and check not in sz["check_experiments"]:
+            if check not in QUICK_CHECKS and check not in sz["check_experiments"]:
                 add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
     for check, names in sz["check_experiments"].items():
         for name in names:
             add("verify", f"{name}-{check}", name, {}, check=check, quick=sz["verify_quick"], seed=SEED)
+    for check, name in QUICK_CHECKS.items():
+        add("verify", f"{name}-{check}", name, {}, check=check, quick=True, seed=SEED)
     specs += efficiency_units(size)
     if study:
         specs.clear()
@@ -272,7 +275,7 @@ def _logs_units(rows, price_rows, *, baselines: bool) -> list[dict]:
                     "target": "sigma",
                 }
             )
-    for system, ns, source, sizes, targets in rows:
+    for system, ns, source, sizes, targets, *margins in rows:
         for M in sizes:
             for target in targets:
                 units.append(
@@ -286,6 +289,7 @@ def _logs_units(rows, price_rows, *, baselines: bool) -> list[dict]:
                         "transitions": M,
                         "target": target,
                         "figure": (system, ns, source, M, target) == LOGS_FIGURE,
+                        **({"margins": list(margins[0])} if margins else {}),
                     }
                 )
     for system, ns, k_price, learned in price_rows:
@@ -377,7 +381,8 @@ def with_study(specs: list[dict], long: list[dict], cache_dir: Path, *, compute:
 def cost(spec: dict) -> float:
     if spec["stage"] == "logs":  # the closed loops grow with the horizon, collection and the fit with M
         k = spec["trajectories"] / 1000
-        return COST["logs"] * k * spec["config"]["horizon"] / 6.5 + 5e-5 * spec.get("transitions", 0)
+        band = 30.0 if "band" in spec.get("margins", ()) else 0.0  # the band's construction (Laplace)
+        return COST["logs"] * k * spec["config"]["horizon"] / 6.5 + 5e-5 * spec.get("transitions", 0) + band
     key = f"{spec['stage']}/{spec.get('check') or spec['id']}"  # a check's or a unit's own entry
     return COST.get(key, COST[spec["stage"]])
 
@@ -706,6 +711,7 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
             ),
             "verify_text": f"{'--quick' if sz['verify_quick'] else 'full'} size, on {', '.join(VERIFY)}"
             + "".join(f"; {c} only on {', '.join(n)}" for c, n in sz["check_experiments"].items())
+            + "".join(f"; {c} once, at its --quick size (synthetic truths)" for c in QUICK_CHECKS)
             + f", seed {SEED}",
         },
     }

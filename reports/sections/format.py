@@ -78,7 +78,8 @@ MARGIN_GUARANTEE = {
     "beta": "β·sd: a pointwise one-sided posterior band, no uniform or closed-loop guarantee",
     "lederer": "lederer: uniform on C at 1 − δ if Δ (each Σ entry) is a sample of the fitted GP prior",
     "lederer-patched": "lederer-patched: uniform on C at 1 − δ if Δ (each Σ entry) is a sample of the fitted GP prior",
-    "band": "band: simultaneous on C at 1 − δ under the fitted GP posterior (grid plus continuum term)",
+    "band": "band: one-sided (Δ̂ − Δ ≤ m) simultaneously on C at 1 − δ if Δ (each Σ entry) is a sample of the GP "
+    "prior, hyper-parameters integrated (Laplace); grid plus continuum term",
     "paper": "paper: the paper's σ construction",
     "none": "none: no margin",
 }

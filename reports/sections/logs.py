@@ -150,7 +150,7 @@ def section(report) -> None:
                         margin_label(r["margin"]),
                         _pct(r),
                         _pp(d),
-                        f"{r['max_excess']:.3g}",
+                        _excess(r),
                         f"{r['coverage_2sd']:.2f}",
                         f"{r['margin_mean']:.3g}",
                         _reach(v.get("reach") or {}),
@@ -181,7 +181,8 @@ def section(report) -> None:
                     "and Σ-mode (a GP per entry of Σ = b bᵀ), on the pendulum and on polynomial-s010. Each row is one "
                     "fit and one closed loop on common random numbers; 'vs SCBF' is the paired difference of safe rates "
                     "(pp, Newcombe 95% interval); 'max excess' = max over a 100×100 grid of C of |Δ − Δ̂| − m(x) (≤ 0: the "
-                    "margin covers everywhere); '2-sd' = share of that grid where |Δ − Δ̂| ≤ 2 sd; 'in cells' = share of C "
+                    "margin covers everywhere; for the one-sided band, of Δ̂ − Δ − m(x), the only side it claims and "
+                    "the side the filter needs); '2-sd' = share of that grid where |Δ − Δ̂| ≤ 2 sd; 'in cells' = share of C "
                     "in cells of the log with ≥ 10 transitions (in occupied cells, in brackets). Δ- and Σ-mode coincide on both systems (the noise enters one state, so Σ "
                     "has one non-zero entry, and ∇²h is constant), so Δ-mode is run only at 10⁴ logged transitions and on Algorithm-1 data."
                 ),
@@ -218,6 +219,8 @@ def section(report) -> None:
             + (
                 f"; the uniform margin (lederer) costs {_pp(uniform[(system, t)])} pp here"
                 if m == "beta" and (system, t) in uniform
+                else f"; the original uniform margin (lederer) costs {_pp(uniform[(system, t)])} pp here"
+                if m == "band" and (system, t) in uniform
                 else ""
             )
             for system, t, m, d, k in summary
@@ -303,6 +306,13 @@ def section(report) -> None:
             )
         blocks.append({"kind": "p", "text": text})
     report.section("Trajectory logs and Σ models", blocks)
+
+
+def _excess(r: dict) -> str:
+    """The row's max excess: one-sided (Δ̂ − Δ − m) for the band, which claims only that side; |Δ − Δ̂| − m else."""
+    if r["margin"] == "band" and "max_excess_one_sided" in r:
+        return f"{r['max_excess_one_sided']:.3g} (one-sided)"
+    return f"{r['max_excess']:.3g}"
 
 
 def _reach(r: dict) -> str:

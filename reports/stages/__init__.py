@@ -303,7 +303,9 @@ def _logs(spec: dict, unit: Unit):
         return logs_stage.second_barrier(exp), None
     if spec["part"] == "margin-price":
         return logs_stage.margin_price(exp, learned=tuple(spec.get("learned", ()))), None
-    return logs_stage.learned_run(exp, figure=spec.get("figure", False))
+    return logs_stage.learned_run(
+        exp, margins=tuple(spec.get("margins", logs_stage.MARGINS)), figure=spec.get("figure", False)
+    )
 
 
 def _obstacles(spec: dict, unit: Unit):

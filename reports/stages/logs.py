@@ -209,6 +209,7 @@ def learned_run(exp, *, margins=MARGINS, figure: bool = False) -> tuple[dict, di
     true = system.oracle.delta(grid, system.barrier)  # evaluation only (README, "The oracle rule")
     rows = []
     for kind in margins:
+        tm = time.perf_counter()
         margin = (
             margin0
             if kind == exp.gp.margin
@@ -219,8 +220,10 @@ def learned_run(exp, *, margins=MARGINS, figure: bool = False) -> tuple[dict, di
                 domain=system.dynamics.domain,
                 delta=exp.gp.delta,
                 beta=exp.gp.beta,
+                seed=exp.seed,  # as the pipeline seeds it (the band names its streams from it)
             )
         )
+        margin_seconds = time.perf_counter() - tm
         ev = evaluate(learner, margin, grid, true)
         t1 = time.perf_counter()
         res = simulate_methods(exp, system, nominal, x0, ("ddscbf-gp",), gp=learner, margin=margin)[
@@ -232,11 +235,13 @@ def learned_run(exp, *, margins=MARGINS, figure: bool = False) -> tuple[dict, di
                 **_rate(res.safe),
                 "fallbacks": int(res.fallbacks.sum()),
                 "max_excess": ev["max_excess"],
+                "max_excess_one_sided": ev["max_excess_one_sided"],
                 "sup_error": ev["sup_error"],
                 "sup_abs_delta": ev["sup_abs_delta"],
                 "coverage_2sd": ev["coverage"]["2sd"],
                 "margin_mean": float(margin.pointwise(grid).mean()),
                 "mc_seconds": time.perf_counter() - t1,
+                "margin_seconds": margin_seconds,
             }
         )
     payload = {
@@ -338,6 +343,7 @@ def second_barrier(exp, *, margins=MARGINS) -> dict:
                 "margin": kind,
                 **_rate(res.safe),
                 "max_excess": ev["max_excess"],
+                "max_excess_one_sided": ev["max_excess_one_sided"],
                 "sup_error": ev["sup_error"],
             }
         )

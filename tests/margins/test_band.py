@@ -189,26 +189,3 @@ def test_learn_band_bundle_and_shield(learned_band, tmp_path):
     assert torch.allclose(torch.as_tensor(out.margin), ld.margin.pointwise(x))
     one = shield.filter(x[3].numpy(), np.zeros(1))
     assert one.margin == pytest.approx(float(ld.margin.pointwise(x[3:4])[0]), rel=1e-12)
-
-
-@pytest.mark.statistical
-def test_band_simultaneous_coverage_on_synthetic_truth(stat_seed):
-    """Known-prior pipeline, R = 400 batched replicates on a lattice 4× finer than the band's grid.
-
-    False-failure probability: the band fails the rule δ + 2 SE (≤ 28 of 400) with probability 3.1 % at a true
-    violation rate of exactly δ = 0.05 (exact binomial, :func:`false_failure`); its construction (δ split, max-corner
-    σ, continuum term) puts the rate below δ, where this is far smaller. Each control is expected well above the
-    bound (measured ≈ 0.11 for c ÷ 1.15, ≈ 0.15 for ℓ × 0.9, ≈ 1 for the others); the chance that c ÷ 1.15 at a
-    rate of 0.11 still passes is ≈ 0.5 % (normal approximation).
-    """
-    from verification.checks.band_coverage import coverage_experiment, false_failure, pass_bound
-
-    R = 400
-    out = coverage_experiment(R=R, R_fit=0, ss=np.random.SeedSequence(stat_seed), draws=999)
-    bound = pass_bound(0.05, R)
-    assert false_failure(0.05, R) < 0.032
-    assert out["lattice_finer_by"] == pytest.approx(4.0)
-    rates = out["rates"]
-    assert rates["band"] <= bound, out
-    for name in ("c / 1.15", "pointwise 1.645 sd", "truth l x 0.9", "SEs / 3"):
-        assert rates[name] > bound, (name, out)

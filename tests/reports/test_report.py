@@ -46,6 +46,7 @@ TABLES = (
     "table-logs-price-pendulum",
     "table-logs-second-barrier",
     "table-verification",
+    "table-synthetic-coverage",
     "table-obstacles",
     "table-obstacles-constraints",
     "table-mismatch",
@@ -77,6 +78,8 @@ CHECKS = (
 )
 #: checks that run only on one experiment (reports/build.py CHECK_EXPERIMENTS), beside CHECKS on both VERIFY systems
 ONLY_ON = {("drift_coverage", "pendulum-mismatch"), ("drift_coverage", "pendulum-mismatch-noisy")}
+#: checks on synthetic truths (reports/build.py QUICK_CHECKS): a row of the table and their own table, no figure
+SYNTHETIC = ("band_coverage",)
 QUICK_SKIP = set(SIZES["quick"]["verify_skip"])  # (system, check) pairs the quick build leaves out
 MISMATCH_UNITS = ("pendulum-mismatch", "pendulum-mismatch-logs")  # the units of the mismatch stage
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -195,7 +198,33 @@ def test_every_table_present_and_filled(report):
     for tid in TABLES:
         assert tid in tables, f"missing table {tid}"
         assert len(tables[tid]) >= 2, f"table {tid} has no rows"
-    assert len(tables["table-verification"]) == 1 + 2 * len(CHECKS) - len(QUICK_SKIP) + len(ONLY_ON)
+    assert len(tables["table-verification"]) == 1 + 2 * len(CHECKS) - len(QUICK_SKIP) + len(ONLY_ON) + len(
+        SYNTHETIC
+    )
+    synthetic = [[t for _, t in r] for r in tables["table-verification"][1:] if r[0][1] in SYNTHETIC]
+    assert [r[1] for r in synthetic] == ["synthetic GP truths"]
+
+
+@pytest.mark.statistical
+def test_synthetic_coverage_table(report):
+    """The band's simultaneous coverage on synthetic truth (band_coverage at --quick size, seed 0): per known-prior
+    setting R = 1 000 batched replicates on a lattice 4× finer than the band's grid; the band passes the rule
+    δ + 2·SE and every planted defect exceeds it.
+
+    False-failure probability: the band fails the rule (> 63 of 1 000) with probability ≈ 2.9 % per setting at a
+    true violation rate of exactly δ = 0.05 (exact binomial, ``false_failure``); its construction (δ split,
+    max-corner σ, continuum term) puts the rate below δ, where this is far smaller. The controls were measured at
+    ≈ 0.07–0.11 (c ÷ 1.15), 0.13–0.18 (ℓ × 0.9) and ≈ 1 (the others) against a bound of 0.064."""
+    from verification.checks.band_coverage import false_failure
+
+    assert false_failure(0.05, 1000) < 0.03
+    header, *rows = report["page"].tables["table-synthetic-coverage"]
+    assert len(rows) == 3  # two known-prior settings and the ML-II row
+    for r in rows[:2]:
+        cells = [t for _, t in r]
+        bound = float(cells[7])
+        assert cells[1] == "1000" and float(cells[2]) <= bound, cells
+        assert all(float(v) > bound for v in cells[3:7]), cells
 
 
 def test_images_are_embedded_pngs(report):

@@ -1,19 +1,22 @@
 """Simultaneous coverage of the ``band`` margin on synthetic truth: does ``μ − Δ ≤ m`` hold at every point of C
 in ≥ 1 − δ of the replicates?
 
-Setting (synthetic, independent of the experiment's system): C = X = [0, 1]², Δ drawn from a known GP prior
-(RBF, ℓ = :data:`LENGTHSCALE`, s² = 1, zero mean) on a lattice, N noisy observations at lattice nodes with
-known heteroscedastic SEs. Two pipelines, each from data to margin with the library's own code:
+Settings (synthetic, independent of the experiment's system; :data:`SETTINGS`): C = X = [0, 1]², Δ drawn from a
+known GP prior (RBF, s² = 1, zero mean) on a lattice, N noisy observations at lattice nodes with known
+heteroscedastic SEs — a smooth truth with few noisy points (ℓ = 0.25, N = 60, SE 0.05–0.2) and a rougher one with
+more, more precise points (ℓ = 0.15, N = 150, SE 0.02–0.1). Two pipelines, each from data to margin with the
+library's own code:
 
 * **known prior** (the theory's setting, a positive control): the exact GP with the true hyper-parameters
   (:func:`known_gp`) and its ``band`` margin (:func:`ddscbf_gp.margins.band.band_margin`, ML-II plug-in = the
   truth here). The margin does not depend on the observed values, so every replicate shares it and the R
   replicates are batched (truths by the Kronecker factor of the lattice prior, means by one matrix product).
-* **ML-II** (the library's fit): :func:`ddscbf_gp.learners.fit_gp` per replicate, then ``band`` with the
-  Laplace hyperposterior (and the plug-in c beside it) — a loop over replicates, each batched inside.
+* **ML-II** (the library's fit; first setting only): :func:`ddscbf_gp.learners.fit_gp` per replicate, then
+  ``band`` with the Laplace hyperposterior (and the plug-in c beside it) — a loop over replicates, each batched
+  inside.
 
 Violation of a replicate: ``max_x (μ(x) − Δ(x) − m(x)) > 0`` over a lattice ≥ 4× finer than the band's grid.
-Pass rule: violation rate ≤ δ + 2·SE, ``SE = √(δ(1 − δ)/R)``. Controls, judged by the same rule, that must
+Pass rule: violation rate ≤ δ + 2·SE, ``SE = √(δ(1 − δ)/R)``, in every setting. Controls, judged by the same rule, that must
 fail: c ÷ 1.15 (the same table with c divided), the pointwise band 1.645·σ(x), a truth with ℓ × 0.9 (the
 margin for ℓ), SEs ÷ 3 in the fit. Where a control holds the verdict is inconclusive.
 """
@@ -33,11 +36,16 @@ from ddscbf_gp.margins.band import band_margin
 
 from ..base import CheckResult, Context, Control
 
-__all__ = ["band_coverage", "known_gp", "coverage_experiment", "LENGTHSCALE"]
+__all__ = ["band_coverage", "known_gp", "coverage_experiment", "LENGTHSCALE", "SETTINGS"]
 
 LENGTHSCALE = 0.25
 DELTA = 0.05
 POINTS = 60
+#: the known-prior settings (lengthscale, observations, SE range); the first is the ML-II replicates' setting
+SETTINGS = (
+    {"lengthscale": LENGTHSCALE, "points": POINTS, "se": (0.05, 0.2)},
+    {"lengthscale": 0.15, "points": 150, "se": (0.02, 0.1)},
+)
 #: nodes of the band's grid (its spacing then is ≈ ℓ/15, near the notes' rule ℓ/12); the truth lattice has
 #: 4× its cells per dimension
 CAL_NODES = 3600
@@ -115,26 +123,35 @@ def _rate(viol: torch.Tensor) -> float:
 
 
 def coverage_experiment(
-    *, R: int, R_fit: int, ss: np.random.SeedSequence, draws: int = 1999, delta: float = DELTA
+    *,
+    R: int,
+    R_fit: int,
+    ss: np.random.SeedSequence,
+    draws: int = 1999,
+    delta: float = DELTA,
+    lengthscale: float = LENGTHSCALE,
+    points: int = POINTS,
+    se_range: tuple[float, float] = (0.05, 0.2),
 ) -> dict:
-    """Violation rates of the band and its controls (see the module docstring); ``R`` batched known-prior
-    replicates, ``R_fit`` ML-II replicates (0 to skip)."""
+    """Violation rates of the band and its controls (see the module docstring) in one setting (``lengthscale``,
+    ``points`` observations, SEs uniform in ``se_range``); ``R`` batched known-prior replicates, ``R_fit`` ML-II
+    replicates (0 to skip)."""
     from ddscbf_gp.margins.band import band_grid
 
     domain = Box(low=(0.0, 0.0), high=(1.0, 1.0))
     csample = _lattice(C_SAMPLE)
     # the band's grid depends on ℓ, N and the sample of C only (not on where the data lie): take it first so that
     # the truth lattice can be aligned with it, 4× finer
-    bg = band_grid(csample, domain, torch.full((2,), LENGTHSCALE), (1.0 / POINTS) ** 0.5, max_nodes=CAL_NODES)
+    bg = band_grid(csample, domain, torch.full((2,), lengthscale), (1.0 / points) ** 0.5, max_nodes=CAL_NODES)
     k = int(bg.shape[0])
     nodes = 4 * k + 1
     lat = _lattice(nodes)
-    F, F9 = _lattice_factor(LENGTHSCALE, nodes), _lattice_factor(0.9 * LENGTHSCALE, nodes)
+    F, F9 = _lattice_factor(lengthscale, nodes), _lattice_factor(0.9 * lengthscale, nodes)
     gen = _gen(ss, "design")
-    idx = torch.randperm(lat.shape[0], generator=gen)[:POINTS]
+    idx = torch.randperm(lat.shape[0], generator=gen)[:points]
     X = lat[idx]
-    se = 0.05 + 0.15 * torch.rand(POINTS, generator=gen, dtype=torch.float64)
-    zero = torch.zeros(POINTS, dtype=torch.float64)
+    se = se_range[0] + (se_range[1] - se_range[0]) * torch.rand(points, generator=gen, dtype=torch.float64)
+    zero = torch.zeros(points, dtype=torch.float64)
 
     def margin_of(model):
         return band_margin(
@@ -154,7 +171,7 @@ def coverage_experiment(
         k = kernel_matrix("rbf", lat, post.Z, post.lengthscale, post.outputscale)
         return torch.cholesky_solve(k.T, post.L).T
 
-    gp = known_gp(X, zero, se, LENGTHSCALE)
+    gp = known_gp(X, zero, se, lengthscale)
     m = margin_of(gp)
     A = mean_operator(gp)
     m_lat = m.pointwise(lat)
@@ -162,7 +179,7 @@ def coverage_experiment(
     sd_cell = m.table.sd[_cell_index(m.table, lat)]
     m_div = m_lat - c * (1.0 - 1.0 / 1.15) * sd_cell
     pointwise = sps.norm.ppf(1.0 - delta) * gp.predict(lat).sd
-    gp_se3 = known_gp(X, zero, se / 3.0, LENGTHSCALE)
+    gp_se3 = known_gp(X, zero, se / 3.0, lengthscale)
     m_se3 = margin_of(gp_se3).pointwise(lat)
     A_se3 = mean_operator(gp_se3)
     fine_ratio = float(m.table.step.min() / (1.0 / (nodes - 1)))
@@ -177,7 +194,7 @@ def coverage_experiment(
         r = min(chunk, R - s)
         for factor, key in ((F, None), (F9, "truth l x 0.9")):
             f = _truths(r, factor, gt)
-            y = f[:, idx] + se * torch.randn(r, POINTS, generator=gn, dtype=torch.float64)
+            y = f[:, idx] + se * torch.randn(r, points, generator=gn, dtype=torch.float64)
             mu = y @ A.T
             err = mu - f  # μ − Δ on the lattice (R, L)
             if key is None:
@@ -197,7 +214,7 @@ def coverage_experiment(
         hits_h, hits_p, hits_d, cs_h, cs_p = [], [], [], [], []
         for i in range(R_fit):
             f = _truths(1, F, gf)
-            y = f[0, idx] + se * torch.randn(POINTS, generator=gf, dtype=torch.float64)
+            y = f[0, idx] + se * torch.randn(points, generator=gf, dtype=torch.float64)
             model = fit_gp(X, y, se, seed=i, restarts=2)
             mm = band_margin(
                 model,
@@ -227,6 +244,7 @@ def coverage_experiment(
             "c_plugin_median": float(np.median(cs_p)),
         }
     return {
+        "setting": {"lengthscale": lengthscale, "points": points, "se": list(se_range)},
         "rates": rates,
         "R": R,
         "c": c,
@@ -262,27 +280,44 @@ def false_failure(delta: float, R: int) -> float:
 
 
 def band_coverage(ctx: Context) -> CheckResult:
-    R = ctx.size(400, 2000)
-    R_fit = ctx.size(20, 1000)
-    out = coverage_experiment(R=R, R_fit=R_fit, ss=ctx.stream("band_coverage"))
-    rates = out["rates"]
-    bound = pass_bound(DELTA, R)
-    passed = rates["band"] <= bound
-    ctrls = tuple(
-        Control(
-            name,
-            rates[name] <= bound,
-            rates[name],
-            bound,
-            "violation rate against δ + 2 SE (same replicates)",
+    R = ctx.size(1000, 2000)
+    R_fit = ctx.size(10, 1000)
+    outs = [
+        coverage_experiment(
+            R=R,
+            R_fit=R_fit if k == 0 else 0,
+            ss=ctx.stream("band_coverage", k),
+            lengthscale=st["lengthscale"],
+            points=st["points"],
+            se_range=st["se"],
         )
-        for name in ("c / 1.15", "pointwise 1.645 sd", "truth l x 0.9", "SEs / 3")
-    )
+        for k, st in enumerate(SETTINGS)
+    ]
+    bound = pass_bound(DELTA, R)
+    passed = all(o["rates"]["band"] <= bound for o in outs)
+    ctrls: tuple = ()
+    for o in outs:
+        tag = _setting_tag(o["setting"])
+        ctrls += tuple(
+            Control(
+                f"{name} ({tag})",
+                o["rates"][name] <= bound,
+                o["rates"][name],
+                bound,
+                "violation rate against δ + 2 SE (same replicates)",
+            )
+            for name in CONTROLS
+        )
+    out = outs[0]
     details = {
         **out,
+        "settings": outs,
         "false_failure_probability": false_failure(DELTA, R),
+        "false_failure_probability_all_settings": 1.0 - (1.0 - false_failure(DELTA, R)) ** len(outs),
         "delta": DELTA,
-        "setting": f"[0,1]^2, RBF l = {LENGTHSCALE}, s^2 = 1, N = {POINTS} lattice nodes, SE in [0.05, 0.2]",
+        "setting": "; ".join(
+            f"[0,1]^2, RBF {_setting_tag(o['setting'])}, s^2 = 1, lattice nodes" for o in outs
+        ),
     }
     if out["ml2"]:
         Rf = out["ml2"]["replicates"]
@@ -299,14 +334,23 @@ def band_coverage(ctx: Context) -> CheckResult:
                 Control("ML-II: c / 1.15", r2 <= b2, r2, b2, "the fitted pipeline's band, c divided"),
             )
     details["pass_rule"] = (
-        "violation rate of the known-prior band <= delta + 2 SE over R batched replicates"
+        "in every setting, violation rate of the known-prior band <= delta + 2 SE over R batched replicates"
         + f"; and, with >= {ML2_VERDICT_MIN} ML-II replicates, the ML-II + Laplace band's rate by the same rule"
     )
     return CheckResult(
         name="band_coverage",
-        statistic=rates["band"],
+        statistic=max(o["rates"]["band"] for o in outs),
         bound=bound,
         passed=bool(passed),
         negative_controls=ctrls,
         details=details,
     )
+
+
+#: the planted defects, each judged by the pass rule on the same replicates (each must fail)
+CONTROLS = ("c / 1.15", "pointwise 1.645 sd", "truth l x 0.9", "SEs / 3")
+
+
+def _setting_tag(st: dict) -> str:
+    lo, hi = st["se"]
+    return f"l = {st['lengthscale']:g}, N = {st['points']}, SE {lo:g}-{hi:g}"
