@@ -61,6 +61,12 @@ MISMATCH = ("pendulum-mismatch", "pendulum-mismatch-logs")
 SIZES = {
     "full": {
         "trajectories": None,
+        # the budget of `make report` (≤ 10 min on a fresh 2-core clone, bootstrap included): the obstacles unit (four
+        # methods, eight constraints, 800 steps) at K = 600 instead of its TOML's 1 000 (`ddscbf-gp run obstacles`
+        # runs the 1 000), and the strict certificate on the pendulum only (on polynomial-s010 it is judged by
+        # tests/verification/test_checks.py and `ddscbf-gp verify polynomial-s010 --check prob_bound_strict`)
+        "obstacles_trajectories": 600,
+        "verify_skip": (("polynomial-s010", "prob_bound_strict"),),
         "overrides": {},
         "sweep_trajectories": None,
         "verify_quick": False,
@@ -68,7 +74,8 @@ SIZES = {
         # (system, noise scale, data source, transition counts, targets) of the logs stage, K = 1000
         # (Δ- and Σ-mode coincide when Σ has one non-zero entry and ∇²h is constant, as on both systems: Δ-mode only at
         # 10⁴ transitions; coverage at 10⁴ and 10⁵ on the pinned systems is the verification check sigma_coverage)
-        # Δ-mode from logs equals Σ-mode on both systems (one Σ entry, constant ∇²h; shown on Algorithm-1 data at 10⁴).
+        # Δ-mode from logs equals Σ-mode on both systems (one Σ entry, constant ∇²h; shown on Algorithm-1 data at 10⁴);
+        # noise ×10 only (at ×1 every margin is within its CI of the SCBF: the noise sweep shows that regime).
         # A sixth element: the unit's margins instead of reports.stages.logs.MARGINS — the uniform margins'
         # comparison (band, lederer-patched beside lederer, β·sd, none) where the issue's numbers are
         "logs": (
@@ -76,8 +83,6 @@ SIZES = {
             ("pendulum", 10.0, "rollouts", (1_000,), ("sigma",)),
             ("pendulum", 10.0, "algorithm1", (10_000,), ("sigma", "delta")),
             ("pendulum", 10.0, "algorithm1", (1_000, 100_000), ("delta",)),
-            ("pendulum", 1.0, "rollouts", (10_000,), ("sigma",)),
-            ("pendulum", 1.0, "algorithm1", (10_000,), ("delta",)),
             ("polynomial", 10.0, "rollouts", (10_000,), ("sigma",), UNIFORM_COMPARISON),
         ),
         # (system, noise scale, trajectories, DDSCBF-GP margins) of the margin-price units: the oracle with the
@@ -712,6 +717,7 @@ def report_data(specs: list[dict], payloads: dict, cache_dir: Path, size: str) -
             "verify_text": f"{'--quick' if sz['verify_quick'] else 'full'} size, on {', '.join(VERIFY)}"
             + "".join(f"; {c} only on {', '.join(n)}" for c, n in sz["check_experiments"].items())
             + "".join(f"; {c} once, at its --quick size (synthetic truths)" for c in QUICK_CHECKS)
+            + "".join(f"; not {c} on {n}" for n, c in sz.get("verify_skip", ()))
             + f", seed {SEED}",
         },
     }

@@ -659,11 +659,20 @@ def band_margin(
         hyper_info = p["hyper_info"]
     T_plug = _statistic(e_plug, sd)
     T_hyp = _statistic(e_hyp, sd) if use_hyper else None
+    # each member's statistics once per set of draws (cached beside them): a family of m barriers costs m, not m²
+    member_T: dict = parts.setdefault("member_T", {}) if sigma_mode else {}
+    member_T[id(model)] = (model, T_plug, T_hyp)
     for f in others:  # a family of barriers: the max over the family in T_s (one event for all of them)
-        sd_f, ep_f, eh_f, _, _, _ = _sigma_combination(f, pe, learned, bg)
-        T_plug = torch.maximum(T_plug, _statistic(ep_f, sd_f))
+        held = member_T.get(id(f))
+        if (
+            held is None or held[0] is not f
+        ):  # (the strong reference in the cache keeps ids from being reused)
+            sd_f, ep_f, eh_f, _, _, _ = _sigma_combination(f, pe, learned, bg)
+            held = (f, _statistic(ep_f, sd_f), _statistic(eh_f, sd_f) if use_hyper else None)
+            member_T[id(f)] = held
+        T_plug = torch.maximum(T_plug, held[1])
         if use_hyper:
-            T_hyp = torch.maximum(T_hyp, _statistic(eh_f, sd_f))
+            T_hyp = torch.maximum(T_hyp, held[2])
     c_plug, k = band_constant(T_plug, d1)
     c_hyp = band_constant(T_hyp, d1)[0] if use_hyper else None
     c = c_hyp if use_hyper else c_plug
