@@ -105,9 +105,11 @@ SYNTHETIC = "synthetic GP truths"
 def synthetic_coverage(c: dict, res: str, u: dict) -> list[dict]:
     """The band's simultaneous coverage on synthetic truths: per setting, the band's violation rate and each
     planted defect's, against the pass bound δ + 2·SE; the ML-II + Laplace pipeline's rate beside them."""
+    from verification.checks.band_coverage import CONTROLS
+
     d = c["details"]
     rows = []
-    for k, o in enumerate(d.get("settings", [d])):
+    for k, o in enumerate(d["settings"]):
         st = o["setting"]
         rates = o["rates"]
         rows.append(
@@ -115,17 +117,14 @@ def synthetic_coverage(c: dict, res: str, u: dict) -> list[dict]:
                 f"known prior: ℓ = {st['lengthscale']:g}, N = {st['points']}, SE {st['se'][0]:g}–{st['se'][1]:g}",
                 str(o["R"]),
                 cell(res, u, f"check.details.settings.{k}.rates.band", "g3"),
-                *(  # names with a dot: no cell path (the numbers are the same payload's)
-                    f"{rates[name]:.3g}"
-                    for name in ("c / 1.15", "pointwise 1.645 sd", "truth l x 0.9", "SEs / 3")
-                ),
+                *(f"{rates[name]:.3g}" for name in CONTROLS),  # names with a dot: no cell path
                 f"{c['bound']:.3g}",
                 f"{o['c']:.3g}",
             ]
         )
     ml2 = d.get("ml2") or {}
     if ml2:
-        st = d["settings"][0]["setting"] if d.get("settings") else d["setting"]
+        st = d["settings"][0]["setting"]
         rows.append(
             [
                 f"ML-II + Laplace (the library's fit), ℓ = {st['lengthscale']:g}, N = {st['points']}"
@@ -140,7 +139,7 @@ def synthetic_coverage(c: dict, res: str, u: dict) -> list[dict]:
                 f"{ml2['c_laplace_median']:.3g} (plug-in {ml2['c_plugin_median']:.3g})",
             ]
         )
-    R = d.get("R")
+    R = d["R"]
     return [
         {
             "kind": "p",

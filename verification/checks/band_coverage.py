@@ -36,11 +36,13 @@ from ddscbf_gp.margins.band import band_margin
 
 from ..base import CheckResult, Context, Control
 
-__all__ = ["band_coverage", "known_gp", "coverage_experiment", "LENGTHSCALE", "SETTINGS"]
+__all__ = ["band_coverage", "known_gp", "coverage_experiment", "CONTROLS", "LENGTHSCALE", "SETTINGS"]
 
 LENGTHSCALE = 0.25
 DELTA = 0.05
 POINTS = 60
+#: the planted defects, each judged by the pass rule on the same replicates (each must fail)
+CONTROLS = ("c / 1.15", "pointwise 1.645 sd", "truth l x 0.9", "SEs / 3")
 #: the known-prior settings (lengthscale, observations, SE range); the first is the ML-II replicates' setting
 SETTINGS = (
     {"lengthscale": LENGTHSCALE, "points": POINTS, "se": (0.05, 0.2)},
@@ -308,10 +310,11 @@ def band_coverage(ctx: Context) -> CheckResult:
             )
             for name in CONTROLS
         )
-    out = outs[0]
+    out = outs[0]  # the ML-II replicates' setting
     details = {
-        **out,
-        "settings": outs,
+        "settings": [{k: v for k, v in o.items() if k != "ml2"} for o in outs],
+        "ml2": out["ml2"],
+        "R": R,
         "false_failure_probability": false_failure(DELTA, R),
         "false_failure_probability_all_settings": 1.0 - (1.0 - false_failure(DELTA, R)) ** len(outs),
         "delta": DELTA,
@@ -345,10 +348,6 @@ def band_coverage(ctx: Context) -> CheckResult:
         negative_controls=ctrls,
         details=details,
     )
-
-
-#: the planted defects, each judged by the pass rule on the same replicates (each must fail)
-CONTROLS = ("c / 1.15", "pointwise 1.645 sd", "truth l x 0.9", "SEs / 3")
 
 
 def _setting_tag(st: dict) -> str:
