@@ -44,6 +44,11 @@ class FitWarning(UserWarning):
     """A fit finished but did not converge, lost restarts, or hit numerical trouble (the model is still usable)."""
 
 
+class MarginWarning(UserWarning):
+    """A margin that holds but is set by its construction rather than by the data (e.g. a band whose continuum
+    term between grid nodes dominates): valid, and likely too conservative for the filter to act."""
+
+
 class FormatError(DDSCBFError, ValueError):
     """A file was written by another version of ddscbf-gp in a format this version cannot read."""
 

@@ -45,6 +45,7 @@ within their spacing of one of them); plus the crude higher-order term of step 3
 from __future__ import annotations
 
 import math
+import warnings
 import zlib
 from dataclasses import dataclass
 from statistics import NormalDist
@@ -53,7 +54,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..errors import ConfigError, ModelError, ShapeError
+from ..errors import ConfigError, MarginWarning, ModelError, ShapeError
 from ..learners.sigma import SigmaDelta
 from .core import Margin, MarginKind
 
@@ -82,6 +83,9 @@ BAND_MAX_NODES = 4000
 BAND_HYPER_SAMPLES = 8
 #: δ = δ₁ (the band on the grid) + δ₂ (the continuum term) + δ₃ (the jitter term), as shares of δ.
 BAND_DELTA_SPLIT = {"grid": 0.89, "continuum": 0.10, "jitter": 0.01}
+#: the band warns (:class:`~ddscbf_gp.errors.MarginWarning`) when its continuum term exceeds the posterior band
+#: c·σ in the median cell: a grid too coarse for the dimension (the node cap in n ≥ 4), not the data, sets m
+ETA_DOMINATES = 1.0
 #: Cap on the Laplace SD of each log-hyper-parameter (a flat likelihood direction would otherwise give
 #: hyper-parameters many orders of magnitude away).
 HYPER_SD_CAP = 1.0
@@ -707,6 +711,14 @@ def band_margin(
     elif not w_const:
         why_grid = "the barrier's Hessian varies over a cell: the continuum term treats it as constant; claim on grid"
     ratio = eta / (c * sd_corner).clamp_min(1e-300)
+    if have_cont and float(ratio.median()) > ETA_DOMINATES:
+        warnings.warn(
+            f"band margin: the continuum term between grid nodes is {float(ratio.median()):.3g}x the posterior band "
+            f"in the median cell (n = {n}, {Q} cells under max_nodes = {max_nodes}): the margin is set by the grid's "
+            "coarseness, not by the data; use margin='lederer', or raise max_nodes (cost grows as nodes³)",
+            MarginWarning,
+            stacklevel=2,
+        )
     breakdown = {
         "c": c,
         "c_plugin": c_plug,

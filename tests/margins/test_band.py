@@ -189,3 +189,22 @@ def test_learn_band_bundle_and_shield(learned_band, tmp_path):
     assert torch.allclose(torch.as_tensor(out.margin), ld.margin.pointwise(x))
     one = shield.filter(x[3].numpy(), np.zeros(1))
     assert one.margin == pytest.approx(float(ld.margin.pointwise(x[3:4])[0]), rel=1e-12)
+
+
+def test_band_warns_when_its_continuum_term_sets_the_margin():
+    """In 4-D under a small node cap the cells are a third of each axis wide: the continuum term between grid
+    nodes then dwarfs the posterior band and the margin says so (MarginWarning naming the fix). The 2-D fits of
+    this file build their bands with no warning (pytest turns warnings into errors)."""
+    from ddscbf_gp.errors import MarginWarning
+
+    g = torch.Generator().manual_seed(3)
+    X = torch.rand(120, 4, generator=g, dtype=torch.float64)
+    y = torch.sin(6.0 * X[:, 0]) * torch.cos(5.0 * X[:, 1]) + 0.01 * torch.randn(
+        120, generator=g, dtype=torch.float64
+    )
+    gp = fit_gp(X, y, torch.full((120,), 0.01, dtype=torch.float64), seed=0, restarts=1)
+    box = Box(low=(0.0,) * 4, high=(1.0,) * 4)
+    grid = torch.rand(2000, 4, generator=g, dtype=torch.float64)
+    with pytest.warns(MarginWarning, match="continuum term"):
+        m = band_margin(gp, grid=grid, domain=box, delta=0.05, draws=199, max_nodes=81, hyper="none")
+    assert m.breakdown["eta_over_band_median"] > 1.0
