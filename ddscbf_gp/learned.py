@@ -475,6 +475,7 @@ def learn(
     basis_residual: str = "test",
     drift: str = "known",
     drift_structure=None,
+    drift_bound: str = "gp",
     progress: bool = False,
 ) -> Learned:
     """Collect (or take) data, fit a learner and its margins: one :class:`Learned`.
@@ -500,7 +501,8 @@ def learn(
         seed: seeds the collection, the fit and the margin grid (``System.margin_grid``).
         drift: ``known`` (the system's f is trusted) or ``learn``: the drift error d = f_true − f is learned from
             the same transitions (:mod:`~ddscbf_gp.learners.drift`; rows ``drift_structure`` of f may be wrong,
-            default all; a row the data are consistent with zero on is dropped, its bound still paid), Δ/Σ are
+            default all; a row the data are consistent with zero on is dropped, a bound on it still paid:
+            ``drift_bound`` ``gp`` (a GP band on |d_i|) or ``bonferroni`` (per point)), Δ/Σ are
             estimated with it removed, δ is split between Δ and the drift coordinates, and the filters built
             from the result add ∇h·d̂ and the drift margin. Δ on Algorithm-1 data or on a log (Δ or Σ target).
 
@@ -535,7 +537,7 @@ def learn(
         )
     if drift not in ("known", "learn"):
         raise ConfigError(f"drift: got {drift!r}, expected 'known' or 'learn'")
-    drift_opts = _DriftOpts(drift, drift_structure, delta, kernel, restarts, seed, margin, beta)
+    drift_opts = _DriftOpts(drift, drift_structure, delta, kernel, restarts, seed, margin, beta, drift_bound)
     cells_cfg = {
         "kernel": kernel,
         "restarts": restarts,
@@ -638,6 +640,7 @@ def learn(
     config = {
         "target": "delta",
         "drift": drift,
+        "drift_bound": drift_bound if drift == "learn" else None,
         "learner": learner,
         "kernel": kernel if learner != "mlp" else None,
         "margin": margin,
@@ -675,12 +678,13 @@ def learn(
 class _DriftOpts:
     """:func:`learn`'s drift options, passed to the cell fit."""
 
-    def __init__(self, mode, structure, delta, kernel, restarts, seed, margin, beta):
+    def __init__(self, mode, structure, delta, kernel, restarts, seed, margin, beta, bound="gp"):
         from .learners.drift import DriftConfig
 
         self.mode = mode
         self.structure = None if structure is None else tuple(structure)
-        DriftConfig(structure=self.structure)  # validates
+        self.bound = bound
+        DriftConfig(structure=self.structure, dropped_bound=bound)  # validates
         self.delta, self.kernel, self.restarts, self.seed, self.margin, self.beta = (
             delta,
             kernel,
@@ -706,6 +710,7 @@ class _DriftOpts:
             source,
             system,
             structure=self.structure,
+            dropped_bound=self.bound,
             delta=self.delta,
             margin=self.margin,
             beta=self.beta,

@@ -324,8 +324,10 @@ class Shield:
                 self._delta_fn = self._filter.terms[0].first
 
     def _setup_fast_drift(self, scope: str) -> bool:
-        """The learned drift's rows for the float path: ``(row, _FastGP, offset, coef, table)`` per learned row and
-        ``(row, U)`` per dropped one (or the drift's global margin); False when a row's model has no float path."""
+        """The learned drift's rows for the float path: ``(row, _FastGP, offset, coef, table, learned)`` per learned
+        row (``learned``: ∇h·μ enters the constraint) and per GP-bounded dropped row (``|∂_i h|·|μ|`` enters the
+        margin), ``(row, U)`` per Bonferroni-bounded one (or the drift's global margin); False when a row's model
+        has no float path."""
         from .learners.gp import GPModel
 
         self._drift_rows: list = []
@@ -334,18 +336,20 @@ class Shield:
         d = self._drift
         if d is None:
             return True
-        if not all(
-            isinstance(gp, GPModel) and isinstance(d.margins[i], Margin) for i, gp in d.models.items()
-        ):
+        rows = [(i, gp, True) for i, gp in d.models.items()] + [(i, gp, False) for i, gp in d.bounds.items()]
+        if not all(isinstance(gp, GPModel) and isinstance(d.margins[i], Margin) for i, gp, _ in rows):
             return False
-        for i, gp in d.models.items():
+        for i, gp, learned in rows:
             m = d.margins[i]
             if scope == "global":
-                self._drift_rows.append((i, _FastGP(gp), 0.0, 0.0, None))
+                if learned:  # a bounded row adds nothing to the constraint; the global margin holds its bound
+                    self._drift_rows.append((i, _FastGP(gp), 0.0, 0.0, None, True))
             elif m.table is not None:
-                self._drift_rows.append((i, _FastGP(gp), 0.0, 0.0, m.table))
+                self._drift_rows.append((i, _FastGP(gp), 0.0, 0.0, m.table, learned))
             else:
-                self._drift_rows.append((i, _FastGP(gp), float(m.offset), float(m.sd_coefficient), None))
+                self._drift_rows.append(
+                    (i, _FastGP(gp), float(m.offset), float(m.sd_coefficient), None, learned)
+                )
         if scope == "global":
             bar = self.system.barrier
             self._drift_global = d.global_value(bar.gradient, bar.name)
@@ -385,9 +389,12 @@ class Shield:
         else:
             delta = margin = 0.0
         if self._gp is not None and self._drift is not None:  # the learned drift: ∇h·d̂ and its margin
-            for i, fgp, off, coef, table in self._drift_rows:
+            for i, fgp, off, coef, table, learned in self._drift_rows:
                 mu, sd = fgp(xs, coef != 0.0)
-                delta += gr[i] * mu
+                if learned:
+                    delta += gr[i] * mu
+                else:  # a dropped row's GP bound |d_i| ≤ |μ_i| + m_i
+                    margin += abs(gr[i]) * abs(mu)
                 if table is not None:
                     margin += abs(gr[i]) * table.lookup_one(xs)
                 else:

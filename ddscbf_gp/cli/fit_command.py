@@ -64,6 +64,10 @@ def fit(
     drift_structure: str | None = typer.Option(
         None, help="with --drift learn: the rows of f that may be wrong, comma-separated (e.g. 1); unset: all"
     ),
+    drift_bound: str = typer.Option(
+        "gp",
+        help="with --drift learn: how a dropped row is still bounded: gp (a GP band) | bonferroni (per point)",
+    ),
 ) -> None:
     """Fit a learner of Δ (or of Σ with --target sigma) and its margin — one bundle (Learned.load, Shield,
     run --model); with the oracle, evaluate on a grid of C."""
@@ -92,6 +96,7 @@ def fit(
                 basis=basis,
                 drift=drift,
                 drift_structure=_rows(drift_structure),
+                drift_bound=drift_bound,
             )
         except DDSCBFError as exc:
             fail(exc)
@@ -130,6 +135,7 @@ def fit(
                 estimator=ds.estimator,
                 drift=drift,
                 drift_structure=_rows(drift_structure),
+                drift_bound=drift_bound,
             )
         fit_seconds = time.perf_counter() - t0
         model, m = learned.model, learned.margin

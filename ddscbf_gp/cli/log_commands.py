@@ -116,6 +116,7 @@ def fit_log_command(
     basis=None,
     drift="known",
     drift_structure=None,
+    drift_bound="gp",
     max_cells=600,
 ) -> None:
     from ..data.logs import LOG_FORMAT, load_log
@@ -156,6 +157,7 @@ def fit_log_command(
         basis=basis,
         drift=drift,
         drift_structure=drift_structure,
+        drift_bound=drift_bound,
     )
     fit_seconds = time.perf_counter() - t0
     learned.save(out)  # one bundle: `Shield(system, Learned.load(out))`, `run --model out`

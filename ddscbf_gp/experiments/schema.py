@@ -91,6 +91,9 @@ class GPConfig:
     # learned from the same transitions, learners/drift.py)
     drift: str = "known"
     drift_structure: tuple | None = None  # rows of f the model may get wrong (unset: all)
+    # how a row the keep/drop test drops is still bounded: "gp" (a GP band on |d_i|) or "bonferroni" (the
+    # per-point bound at the data points), learners/drift.py
+    drift_bound: str = "gp"
 
     def fit_config(self, *, seed: int, basis: str | None = None) -> GPFitConfig:
         """The :class:`~ddscbf_gp.learners.gp.GPFitConfig` of these options (``basis`` overrides ``self.basis``;
@@ -110,7 +113,7 @@ class GPConfig:
             raise ConfigError(f"gp.drift: got {self.drift!r}, expected 'known' or 'learn'")
         from ..learners.drift import DriftConfig
 
-        DriftConfig(structure=self.drift_structure)
+        DriftConfig(structure=self.drift_structure, dropped_bound=self.drift_bound)
         try:  # kernel, mean, restarts, optimizer, basis, basis_residual: validated where they are used
             self.fit_config(seed=0)
         except ConfigError as e:

@@ -73,6 +73,7 @@ def fit_drift_model(exp: Experiment, system: System, source, *, share: float | N
         source,
         system,
         structure=g.drift_structure,
+        dropped_bound=g.drift_bound,
         delta=g.delta,
         margin=g.margin,
         beta=g.beta,

@@ -12,20 +12,33 @@ Coordinates of d:
   ``θ̇ = ω`` of a mechanical system are exact): d̂_i = 0, nothing paid;
 - **dropped**: the data are consistent with ``d_i = 0`` at the N points (``T_i = Σ_k (d̃_ik/se_ik)²`` below the
   ``1 − α`` quantile of χ²_N, α the coordinate's share of δ: a correct f is taken for a drift with probability
-  ≤ α). Dropping is never trusted blindly — the dangerous error is a drift that is there but too small for the
-  test: the margin still pays ``|∂_i h(x)| · U_i`` with ``U_i = max_k |d̃_ik| + z·se_ik`` (z the Bonferroni normal
-  quantile over the N points at the same share), a simultaneous upper confidence bound on ``|d_i|`` at the
-  data points, so a missed drift stays covered there;
+  ≤ α; on the cells of a log, those with fewer than :data:`TEST_MIN_COUNT` transitions enter as one merged
+  cell, so every term is a self-normalised mean of many transitions); d̂_i = 0, the filter uses the model's f
+  on that row. Dropping is never trusted blindly — the dangerous error is a drift that is there but too small
+  for the test — so the margin still pays a bound on ``|d_i|`` (``DriftConfig.dropped_bound``):
+
+  - ``"gp"`` (default): a GP with an explicit linear basis (the basis' coefficients carry their posterior
+    covariance, so a constant offset the test missed is in the SD, unlike a fitted constant mean) on the row's
+    data, and ``|d_i(x)| ≤ |μ_i(x)| + m_i(x)`` with ``m_i`` the row's margin of the experiment's kind at the
+    row's share of δ. It pools the N points, so it shrinks like the posterior SD rather than like one point's
+    SE; it carries the margin kind's assumptions (d_i a sample of, or bounded in the RKHS of, the fitted prior).
+  - ``"bonferroni"``: ``U_i = max_k |d̃_ik| + z·se_ik`` (z the Bonferroni normal quantile over the N points at
+    the same share), a simultaneous upper confidence bound on ``|d_i|`` at the data points; between them it
+    assumes |d_i| no larger than at the points (the design covers C); on a log's cells it takes each cell's
+    SE as exact, which cells with a handful of transitions make optimistic. No smoothness assumed, but it pays
+    one point's resolution (≈ 5–10 SE) everywhere.
+
+  A row observed without noise (every SE at the floor: the per-point values are d_i itself) pays ``U_i`` under
+  either choice — there it is the exact maximum of |d_i| at the points, and a GP on exact zeros is degenerate;
 - **learned**: a heteroscedastic GP on ``(x_k, d̃_ik, se_ik)`` (the Δ-mode GP of :func:`fit_gp_config`), its margin
   of the experiment's kind at its share of δ (:func:`ddscbf_gp.margins.drift.drift_margins`).
 
-The bound on a dropped coordinate holds at the data points; between them it assumes |d_i| no larger than at
-the points (the design covers C). A learned coordinate carries its margin kind's own assumptions.
+A learned coordinate and a GP-bounded dropped one carry their margin kind's own assumptions.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from statistics import NormalDist
 
 import torch
@@ -39,14 +52,26 @@ __all__ = ["DriftConfig", "DriftModel", "fit_drift", "refine_on_cells"]
 #: e_i/dt = d_i exactly, and its SE is round-off
 SE_FLOOR = 1e-9
 
+#: cells of a log with fewer transitions enter the keep/drop test merged into one: their mean over a standard
+#: error from a handful of transitions is t-distributed with few degrees of freedom (and the noise varies within
+#: a cell), whose heavy tails inflate a χ² statistic of (d̃/se)² far above its nominal level
+TEST_MIN_COUNT = 30
+
+#: how a dropped row's |d_i| is bounded (see the module docstring)
+DROPPED_BOUNDS = ("gp", "bonferroni")
+
 
 @dataclass(frozen=True, kw_only=True)
 class DriftConfig:
-    """How the drift error is learned: ``structure``, the rows of f that may be wrong (None: all)."""
+    """How the drift error is learned: ``structure``, the rows of f that may be wrong (None: all);
+    ``dropped_bound``, how a row the test drops is still bounded (:data:`DROPPED_BOUNDS`)."""
 
     structure: tuple | None = None
+    dropped_bound: str = "gp"
 
     def __post_init__(self) -> None:
+        if self.dropped_bound not in DROPPED_BOUNDS:
+            raise ConfigError(f"gp.drift_bound: got {self.dropped_bound!r}, choose one of {DROPPED_BOUNDS}")
         if self.structure is not None:
             s = tuple(self.structure)
             if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in s):
@@ -68,8 +93,10 @@ class DriftConfig:
 class DriftModel:
     """``d̂(x) (B, n)`` with a margin on ``|∇h·(d − d̂)|`` for any barrier.
 
-    ``models``/``margins``: coordinate → GP and its margin; ``dropped``: coordinate → the bound ``U_i`` paid;
-    ``tests``: per coordinate the decision and its numbers; ``grid``: the points of C the global values use.
+    ``models``: learned coordinate → GP (d̂_i = μ_i); ``bounds``: dropped coordinate → the GP whose
+    ``|μ_i| + m_i`` bounds |d_i| (d̂_i = 0); ``margins``: coordinate of either → its margin; ``dropped``: dropped
+    coordinate → the Bonferroni bound ``U_i`` paid; ``tests``: per coordinate the decision and its numbers;
+    ``grid``: the points of C the global values use.
     """
 
     def __init__(
@@ -81,11 +108,13 @@ class DriftModel:
         tests: dict,
         grid: Tensor,
         data: dict | None = None,
+        bounds: dict | None = None,
     ):
         self.n = n
         self.models, self.margins, self.dropped, self.tests = models, margins, dropped, tests
+        self.bounds: dict = dict(bounds or {})
         self.grid = grid
-        #: coordinate → (X, y, se) the GP was fitted on (for its margin; not saved)
+        #: coordinate → (X, y, se) the GP (learned or bound) was fitted on (for its margin; not saved)
         self.data: dict = dict(data or {})
         self._global: dict = {}
 
@@ -99,7 +128,9 @@ class DriftModel:
         return bool(self.models)
 
     def __repr__(self) -> str:
-        return f"DriftModel(n={self.n}, learned={self.learned}, dropped={sorted(self.dropped)})"
+        return (
+            f"DriftModel(n={self.n}, learned={self.learned}, dropped={sorted([*self.dropped, *self.bounds])})"
+        )
 
     def mean(self, x: Tensor) -> Tensor:
         """``d̂(x)``: ``(B, n)``; zero on declared and dropped coordinates; differentiable in ``x``."""
@@ -117,8 +148,9 @@ class DriftModel:
     def terms(self, x: Tensor, grad: Tensor, *, scope: str = "pointwise", key=None) -> tuple[Tensor, Tensor]:
         """``(∇h·d̂ (B,), m_d (B,))`` at ``x (B, n)`` for a barrier with gradient ``grad (B, n)``.
 
-        ``m_d = Σ_learned |∂_i h| m_i(x) + Σ_dropped |∂_i h| U_i``; ``scope="global"``: its sup over the grid,
-        computed once per ``key`` (a barrier) from ``grad_fn`` — see :meth:`global_value`.
+        ``m_d = Σ_learned |∂_i h| m_i(x) + Σ_GP-bounded |∂_i h| (|μ_i(x)| + m_i(x)) + Σ_Bonferroni |∂_i h| U_i``;
+        ``scope="global"``: its sup over the grid, computed once per ``key`` (a barrier) from ``grad_fn`` — see
+        :meth:`global_value`.
         """
         effect = torch.zeros(x.shape[0], dtype=x.dtype)
         margin = torch.zeros(x.shape[0], dtype=x.dtype)
@@ -128,6 +160,10 @@ class DriftModel:
             if scope == "pointwise":
                 margin = margin + grad[:, i].abs() * self.margins[i].at(x, pred).to(x.dtype)
         if scope == "pointwise":
+            for i, gp in self.bounds.items():
+                pred = gp.predict(x)
+                bound = pred.mean.abs() + self.margins[i].at(x, pred)
+                margin = margin + grad[:, i].abs() * bound.to(x.dtype)
             for i, u in self.dropped.items():
                 margin = margin + grad[:, i].abs() * u
         else:
@@ -141,10 +177,23 @@ class DriftModel:
             self._global[key] = float(self.terms(self.grid, g, scope="pointwise")[1].max()) if len(g) else 0.0
         return self._global[key]
 
+    def row_bound(self, i: int, x: Tensor) -> Tensor:
+        """The bound on ``|d_i − d̂_i|`` at ``x (B, n)``: the margin of a learned row, ``|μ_i| + m_i`` of a
+        GP-bounded dropped one, ``U_i`` of a Bonferroni-bounded one, 0 on a declared zero."""
+        if i in self.models:
+            return self.margins[i].pointwise(x).to(torch.float64)
+        if i in self.bounds:
+            pred = self.bounds[i].predict(x)
+            return (pred.mean.abs() + self.margins[i].at(x, pred)).to(torch.float64)
+        if i in self.dropped:
+            return torch.full((x.shape[0],), float(self.dropped[i]), dtype=torch.float64)
+        return torch.zeros(x.shape[0], dtype=torch.float64)
+
     def summary(self) -> dict:
         return {
             "learned": self.learned,
             "dropped": {str(k): v for k, v in sorted(self.dropped.items())},
+            "bounded": sorted(self.bounds),
             "tests": {str(k): v for k, v in sorted(self.tests.items())},
             "margins": {str(i): m.to_dict() for i, m in sorted(self.margins.items())},
         }
@@ -160,6 +209,7 @@ def fit_drift(
     grid: Tensor,
     grad_sup: Tensor,
     delta: float,
+    cells=None,
 ) -> DriftModel:
     """Fit the drift error from per-point estimates ``d_mean, d_se (N, n)`` at ``X (N, n)``: the keep/drop
     test per coordinate and a GP per kept one. The margins are added by
@@ -167,7 +217,8 @@ def fit_drift(
 
     ``grad_sup (n,)``: ``sup_C |∂_i h|`` over every barrier (reported: the effect bound of a dropped row);
     ``delta``: the share of the confidence given to each coordinate that is tested (the χ² test's level and the
-    Bonferroni bound's).
+    Bonferroni bound's); ``cells``: the :class:`~ddscbf_gp.data.cells.CellData` the estimates come from (a
+    log), whose cells with few transitions the test merges (:data:`TEST_MIN_COUNT`).
     """
     from scipy import stats as sps
 
@@ -176,27 +227,35 @@ def fit_drift(
     N, n = X.shape
     rows = config.rows(n)
     z = NormalDist().inv_cdf(1.0 - delta / (2.0 * N))
-    models, dropped, tests, data = {}, {}, {}, {}
+    models, dropped, tests, data, bounds = {}, {}, {}, {}, {}
     for i in range(n):
         if i not in rows:
             tests[i] = {"decision": "declared zero"}
             continue
         y, se = d_mean[:, i], d_se[:, i].clamp_min(SE_FLOOR)
-        stat = float(((y / se) ** 2).sum())
-        p_value = float(sps.chi2.sf(stat, df=N))
+        stat, df = _chi2_statistic(y, se, cells, i)
+        p_value = float(sps.chi2.sf(stat, df=df))
         upper = float((y.abs() + z * se).max())
         tests[i] = {
             "chi2": stat,
-            "df": N,
+            "df": df,
             "p_value": p_value,
             "level": delta,
             "upper_bound": upper,
             "effect_bound": upper * float(grad_sup[i]),
             "z": z,
         }
-        if p_value > delta:  # consistent with d_i = 0: dropped, its bound U_i still paid in the margin
-            dropped[i] = upper
+        if p_value > delta:  # consistent with d_i = 0: dropped (d̂_i = 0), a bound on |d_i| still paid
             tests[i]["decision"] = "dropped"
+            noise_free = bool((d_se[:, i] <= SE_FLOOR).all())
+            if config.dropped_bound == "bonferroni" or noise_free:
+                dropped[i] = upper
+                tests[i]["bound"] = "bonferroni"
+                continue
+            tests[i]["bound"] = "gp"
+            bound_config = replace(gp_config, basis="linear", mean="zero", basis_residual="test")
+            bounds[i] = fit_gp_config(X, y, se, bound_config)
+            data[i] = (X, y, se)
             continue
         tests[i]["decision"] = "learned"
         scale = float(y.std()) if N > 1 else 1.0
@@ -205,7 +264,29 @@ def fit_drift(
         )  # a noise-free coordinate: e_i/dt is d_i exactly
         models[i] = fit_gp_config(X, y, se_fit, gp_config)
         data[i] = (X, y, se_fit)
-    return DriftModel(n, models, {}, dropped, tests, grid, data)
+    return DriftModel(n, models, {}, dropped, tests, grid, data, bounds)
+
+
+def _chi2_statistic(y: Tensor, se: Tensor, cells, i: int) -> tuple[float, int]:
+    """``(Σ_k (d̃_k/se_k)², degrees of freedom)`` of row ``i``; on ``cells``, the cells with fewer than
+    :data:`TEST_MIN_COUNT` transitions pooled into one term (their transitions' mean over its standard error
+    from their pooled sample variance)."""
+    if cells is None:
+        return float(((y / se) ** 2).sum()), int(y.shape[0])
+    big = cells.count >= TEST_MIN_COUNT
+    stat = float(((y[big] / se[big]) ** 2).sum())
+    df = int(big.sum())
+    small = ~big
+    c = cells.count[small].to(torch.float64)
+    n = float(c.sum())
+    if n >= 2:
+        total = float((c * cells.mean[small, i]).sum())
+        mean = total / n
+        var = max(float(cells.sumsq[small, i].sum()) - n * mean * mean, 0.0) / (n - 1)
+        se_small = max((var / n) ** 0.5, SE_FLOOR)
+        stat += (mean / se_small) ** 2
+        df += 1
+    return stat, max(df, 1)
 
 
 def refine_on_cells(model: DriftModel, cells, gp_config) -> DriftModel:

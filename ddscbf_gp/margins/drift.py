@@ -51,6 +51,7 @@ def fit_drift_with_margins(
     system,
     *,
     structure=None,
+    dropped_bound: str = "gp",
     delta: float = 0.05,
     margin: str = "lederer",
     beta: float | None = None,
@@ -63,7 +64,8 @@ def fit_drift_with_margins(
 ):
     """The drift error of ``system`` learned from ``source`` (see :func:`drift_estimates`) with its margins:
     the keep/drop test and GPs of :func:`~ddscbf_gp.learners.drift.fit_drift` at δ's share
-    (:func:`drift_share`; ``delta`` is the total), the margin kind ``margin`` over ``system.margin_grid(seed)``.
+    (:func:`drift_share`; ``delta`` is the total), the margin kind ``margin`` over ``system.margin_grid(seed)``;
+    ``dropped_bound``: how a dropped row is still bounded (:class:`~ddscbf_gp.learners.drift.DriftConfig`).
     ``seed`` is the root seed: the GPs' restarts and the band's draws use its named child ``drift-gp``.
     ``share``: each tested coordinate's δ when the caller splits δ itself (several barriers: one union bound
     over every barrier's models and the drift rows)."""
@@ -72,7 +74,7 @@ def fit_drift_with_margins(
     from ..learners.gp import GPFitConfig
     from ..sde import named_seed
 
-    cfg = DriftConfig(structure=structure)
+    cfg = DriftConfig(structure=structure, dropped_bound=dropped_bound)
     share = drift_share(delta, structure, system.n) if share is None else float(share)
     grid = system.margin_grid(seed=seed)
     child = named_seed(seed, "drift-gp")
@@ -87,6 +89,7 @@ def fit_drift_with_margins(
         grid=grid,
         grad_sup=system.barrier.gradient(grid).abs().amax(0),
         delta=share,
+        cells=None if isinstance(source, Dataset) else source,
     )
     if not isinstance(
         source, Dataset
@@ -96,8 +99,9 @@ def fit_drift_with_margins(
 
 
 def drift_margins(model, kind: str, *, domain, delta: float, beta: float | None = None, seed: int = 0):
-    """Compute the margin of every learned coordinate of ``model`` in place (over ``model.grid``); returns it."""
-    for i, gp in model.models.items():
+    """Compute the margin of every learned or GP-bounded coordinate of ``model`` in place (over ``model.grid``);
+    returns it."""
+    for i, gp in {**model.models, **model.bounds}.items():
         X, y, se = model.data[i]
         model.margins[i] = compute_margin(
             kind, gp, X=X, y=y, se=se, grid=model.grid, domain=domain, delta=delta, beta=beta, seed=seed
@@ -107,15 +111,20 @@ def drift_margins(model, kind: str, *, domain, delta: float, beta: float | None 
 
 def drift_state(model) -> dict:
     """Plain tensors and primitives of a :class:`~ddscbf_gp.learners.drift.DriftModel` with its margins."""
-    models = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for i, gp in model.models.items():
-            f = Path(tmp) / f"d{i}.pt"
-            gp.save(f)
-            models[str(i)] = torch.load(f, map_location="cpu", weights_only=True)
+
+    def states(gps: dict) -> dict:
+        out = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            for i, gp in gps.items():
+                f = Path(tmp) / f"d{i}.pt"
+                gp.save(f)
+                out[str(i)] = torch.load(f, map_location="cpu", weights_only=True)
+        return out
+
     return {
         "n": model.n,
-        "models": models,
+        "models": states(model.models),
+        "bounds": states(model.bounds),
         "margins": {str(i): margin_state(m) for i, m in model.margins.items()},
         "dropped": {str(i): float(u) for i, u in model.dropped.items()},
         "tests": {str(i): dict(t) for i, t in model.tests.items()},
@@ -128,13 +137,18 @@ def drift_from_state(d: dict):
     from ..learners import load_model
     from ..learners.drift import DriftModel
 
-    models = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for k, st in d["models"].items():
-            f = Path(tmp) / f"d{k}.pt"
-            torch.save(st, f)
-            models[int(k)] = load_model(f, data_hash=None)
-    margins = {int(k): margin_from_state(st, models[int(k)]) for k, st in d["margins"].items()}
+    def gps(states: dict) -> dict:
+        out = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            for k, st in states.items():
+                f = Path(tmp) / f"d{k}.pt"
+                torch.save(st, f)
+                out[int(k)] = load_model(f, data_hash=None)
+        return out
+
+    models, bounds = gps(d["models"]), gps(d.get("bounds", {}))
+    every = {**models, **bounds}
+    margins = {int(k): margin_from_state(st, every[int(k)]) for k, st in d["margins"].items()}
     return DriftModel(
         int(d["n"]),
         models,
@@ -142,4 +156,5 @@ def drift_from_state(d: dict):
         {int(k): float(u) for k, u in d["dropped"].items()},
         {int(k): dict(t) for k, t in d["tests"].items()},
         d["grid"],
+        bounds=bounds,
     )

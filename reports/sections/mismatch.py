@@ -56,6 +56,13 @@ def _decision_text(r: dict) -> str:
             f"{name}: declared zero (gp.drift_structure: the model's row is taken as exact, nothing is paid)"
         )
     test = f"χ² = {r['chi2']:.3g} on {r['df']} degrees of freedom, {_p(r['p_value'])} at level {r['level']:g}"
+    if r["decision"] == "dropped" and r.get("bound") == "gp":
+        return (
+            f"{name}: dropped ({test}: consistent with d_{name} = 0), so d̂_{name} = 0 — and the margin still pays "
+            f"|∂_{name}h|·(|μ_{name}| + m_{name}), a GP band on |d_{name}| (explicit linear basis, its own "
+            f"{r['margin_kind']} margin; sup over C {r['bound_sup']:.3g}, against the per-point Bonferroni bound "
+            f"U_{name} = {r['upper_bound']:.3g})"
+        )
     if r["decision"] == "dropped":
         return (
             f"{name}: dropped ({test}: consistent with d_{name} = 0), so d̂_{name} = 0 — and the margin still pays "

@@ -6,8 +6,8 @@ drift error learned from the same transitions) and ``pendulum-mismatch-logs`` (l
 Payload: the run's summary (every method's safe rate with its Wilson interval, the paired differences to the
 full ``oracle`` and to SCBF, the per-trajectory safe flags, QP fallbacks, timings), ``plant`` (the payload and
 friction the model lacks), ``drift`` (per state coordinate the learner's decision — declared zero, dropped or
-learned — with its χ² statistic, p-value, level and the bound U_i a dropped row pays; the learned rows' own
-global margins), ``margins`` (the Δ/Σ margin's and the drift margin's global value sup over C of the barrier
+learned — with its χ² statistic, p-value, level, the bound a dropped row pays (its kind, sup over C, and the
+Bonferroni U_i); the learned rows' own global margins), ``margins`` (the Δ/Σ margin's and the drift margin's global value sup over C of the barrier
 h, and the confidence each gets) and ``evaluation`` (the learned drift against the true one on a grid of C,
 :func:`true_drift_error`, the only reader of the truth here). Arrays (the unit with ``figure``, for
 :mod:`reports.figures.mismatch`): d and d̂ of the figure's row on a regular grid of the state box (NaN outside C),
@@ -32,12 +32,8 @@ def true_drift_error(system, x: torch.Tensor) -> torch.Tensor:
 
 
 def _row_margin(drift, i: int, x: torch.Tensor) -> torch.Tensor:
-    """The bound on ``|d_i − d̂_i|`` at ``x``: the GP margin of a learned row, U_i of a dropped one, else 0."""
-    if i in drift.margins:
-        return drift.margins[i].pointwise(x).to(torch.float64)
-    if i in drift.dropped:
-        return torch.full((x.shape[0],), float(drift.dropped[i]), dtype=torch.float64)
-    return torch.zeros(x.shape[0], dtype=torch.float64)
+    """The bound on ``|d_i − d̂_i|`` at ``x`` (:meth:`~ddscbf_gp.learners.drift.DriftModel.row_bound`)."""
+    return drift.row_bound(i, x)
 
 
 def drift_payload(run) -> dict:
@@ -53,15 +49,17 @@ def drift_payload(run) -> dict:
                 "decision": t.get("decision"),
                 **{
                     k: t.get(k)
-                    for k in ("chi2", "df", "p_value", "level", "upper_bound", "effect_bound", "z")
+                    for k in ("chi2", "df", "p_value", "level", "upper_bound", "effect_bound", "z", "bound")
                 },
+                "bound_sup": float(_row_margin(drift, i, drift.grid).max()) if len(drift.grid) else None,
                 "margin_kind": str(getattr(drift.margins[i].kind, "value", drift.margins[i].kind))
                 if i in drift.margins
                 else None,
                 "margin_global": float(drift.margins[i].global_value) if i in drift.margins else None,
             }
         )
-    return {"learned": list(drift.learned), "dropped": sorted(int(k) for k in drift.dropped), "rows": rows}
+    dropped = sorted(int(k) for k, t in drift.tests.items() if t.get("decision") == "dropped")
+    return {"learned": list(drift.learned), "dropped": dropped, "rows": rows}
 
 
 def margins_payload(run) -> dict:

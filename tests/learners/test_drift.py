@@ -141,7 +141,26 @@ def test_correct_f_detects_no_drift():
     ds = collect(system, exp.collect_config())
     drift = fit_drift_model(exp, system, ds)
     assert not drift.detected and drift.tests[1]["decision"] == "dropped"
-    assert drift.dropped[1] < 1e-6
+    assert drift.dropped[1] < 1e-6 and drift.tests[1]["bound"] == "bonferroni"  # noise-free: U is exact
+
+
+def test_correct_f_on_log_cells_detects_no_drift(monkeypatch):
+    """The pinned ×10 pendulum's 10⁴ logged transitions, f right and nothing declared: θ's noisy row is dropped.
+    Planted defect: the plain χ² over every cell (TEST_MIN_COUNT = 1). Cells with a handful of transitions give
+    t-statistics with heavy tails (and θ's noise varies inside a cell), and the plain test takes the correct f
+    for a drift (measured p ≈ 1e-31 on this log; merged, p ≈ 0.09)."""
+    from ddscbf_gp.data.cells import drift_cells
+    from ddscbf_gp.experiments.logs import collect_log
+    from ddscbf_gp.learners import drift as drift_mod
+
+    exp = load_experiment("pendulum-x10-logs").with_overrides(**{"gp.drift": "learn", "gp.restarts": 1})
+    system = load_system(exp.system, noise_scale=exp.noise_scale)
+    cells = drift_cells(collect_log(exp, system), system, cells_per_dim=exp.data.cells_per_dim)
+    model = fit_drift_model(exp, system, cells)
+    assert not model.detected and model.tests[0]["decision"] == "dropped"
+    assert model.tests[0]["df"] < int(cells.count.shape[0])  # the small cells were merged
+    monkeypatch.setattr(drift_mod, "TEST_MIN_COUNT", 1)
+    assert fit_drift_model(exp, system, cells).tests[0]["decision"] == "learned"
 
 
 def test_full_oracle_knows_the_drift_and_scbf_does_not():
@@ -218,50 +237,127 @@ def test_learn_with_drift_saves_loads_and_keeps_the_shield_safe(tmp_path):
     assert safe(Shield(system, learned=without)) <= 0.1
 
 
+def _toy_drift_fit(f_true, seed, *, bound="gp", margin="lederer", gp_config=None):
+    """A 1-D plant with noise s = 0.3 (f = 0 in the model), 40 points × 2 000 draws: the drift fit with its
+    margins at δ = 0.025 (``gp_config`` overrides the dropped row's bound GP: a planted defect)."""
+    from ddscbf_gp.learners.drift import DriftConfig, fit_drift
+    from ddscbf_gp.learners.gp import GPFitConfig, fit_gp_config
+    from ddscbf_gp.margins.drift import drift_margins
+
+    sys_ = make_system(
+        name="toy",
+        f=lambda x: torch.zeros_like(x),
+        g=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype),
+        b=lambda x: torch.full((x.shape[0], 1, 1), 0.3, dtype=x.dtype),
+        f_true=f_true,
+        h=lambda x: 1.0 - x[:, 0] ** 2,
+        domain=((-1.5,), (1.5,)),
+        inputs=((-3.0,), (3.0,)),
+    )
+    ds = collect(sys_, CollectConfig(points=40, draws=2000, dt=0.01, seed=seed))
+    d_mean, d_se = ds.drift_estimate()
+    grid = sys_.margin_grid()
+    model = fit_drift(
+        ds.points,
+        d_mean,
+        d_se,
+        config=DriftConfig(dropped_bound=bound),
+        gp_config=GPFitConfig(restarts=1),
+        grid=grid,
+        grad_sup=torch.ones(1, dtype=torch.float64),
+        delta=0.025,
+    )
+    if gp_config is not None and model.bounds:  # the defect: the bound GP refitted with other options
+        X, y, se = model.data[0]
+        model.bounds[0] = fit_gp_config(X, y, se, gp_config)
+    return drift_margins(model, margin, domain=sys_.dynamics.domain, delta=0.025), grid
+
+
+def _covers(model, grid, d: float) -> bool:
+    """A missed drift stays covered: learned, or the dropped row's bound ≥ |d| at every grid point of C."""
+    return model.detected or float(model.row_bound(0, grid).min()) >= d
+
+
+def test_a_gp_bounded_dropped_row_survives_the_bundle_and_the_shields_float_path(tmp_path):
+    """The pinned pendulum with f right and nothing declared: θ's noisy row is dropped and bounded by its GP
+    (d̂ = 0, the margin pays |∂_θ h|·(|μ| + m)), ω's noise-free row pays its round-off U. Catches a bundle that
+    loses the bound GP, a float Shield path that adds μ to the constraint instead of |μ| to the margin (the
+    two paths would differ), and a bound that is not paid (the margin is the Δ margin plus the rows' bounds)."""
+    from ddscbf_gp import Learned, Shield, learn
+
+    system = load_system("pendulum")
+    common = dict(points=60, draws=4000, restarts=1, seed=2)
+    with_d = learn(system, drift="learn", **common)
+    d = with_d.drift
+    assert not d.detected and sorted(d.bounds) == [0] and sorted(d.dropped) == [1]
+    assert d.tests[0]["bound"] == "gp" and d.tests[1]["bound"] == "bonferroni"
+    back = Learned.load(with_d.save(tmp_path / "b.pt"), system=system)
+    assert sorted(back.drift.bounds) == [0]
+    x0 = system.barrier.sample(20, torch.Generator().manual_seed(5), h_min=0.1)
+    grid = system.margin_grid(seed=2)
+    assert torch.allclose(back.drift.row_bound(0, grid), d.row_bound(0, grid))
+    sh = Shield(system, learned=back)
+    batch = sh.filter(x0, system.nominal(x0))
+    one = [sh.filter(x0[i].numpy(), system.nominal(x0[i : i + 1])[0].numpy()) for i in range(20)]
+    assert torch.allclose(
+        torch.tensor([float(o.margin) for o in one], dtype=torch.float64), batch.margin, atol=1e-5
+    )
+    assert torch.allclose(
+        torch.tensor([float(o.delta) for o in one], dtype=torch.float64), batch.delta, atol=1e-5
+    )
+    grad = system.barrier.gradient(x0).abs()
+    bound = grad[:, 0] * d.row_bound(0, x0) + grad[:, 1] * d.dropped[1]
+    delta_part = back.margin.at(x0, back.model.predict(x0))
+    assert float(bound.min()) > 0
+    assert torch.allclose(batch.margin, delta_part + bound, atol=1e-8)
+
+
 @pytest.mark.statistical
 def test_keep_drop_rule_error_rates():
     """The two errors of the keep/drop rule, 30 seeded datasets each of a 1-D plant with noise s = 0.3.
 
     False detection (a correct f taken for a drift): the χ² test at level α = 0.025 keeps a drift model on
     ≤ 5 of 30 (expected 0.75; false failure P[Bin(30, .025) ≥ 6] < 1e-4). The dangerous error (a drift that is
-    there but too small to detect, d = 0.004, ≈ 0.3 SE): whenever it is dropped the bound U paid in the margin
-    covers |d| at every data point, on ≥ 27 of 30 (Bonferroni at α: P[miss] ≤ .025 each; false failure
+    there but too small to detect, d = 0.004, ≈ 0.06 SE of a point): whenever it is dropped the Bonferroni
+    bound U paid in the margin covers |d|, on ≥ 27 of 30 (Bonferroni at α: P[miss] ≤ .025 each; false failure
     P[Bin(30, .025) ≥ 4] < 0.01). A drop rule without the paid bound, or a test at level 0.5, fails these."""
-    from ddscbf_gp.learners.drift import DriftConfig, fit_drift
+    false_keeps = sum(_toy_drift_fit(None, s, bound="bonferroni")[0].detected for s in range(30))
+    assert false_keeps <= 5
+    covered = sum(
+        _covers(*_toy_drift_fit(lambda x: torch.full_like(x, 0.004), 100 + s, bound="bonferroni"), 0.004)
+        for s in range(30)
+    )
+    assert covered >= 27
+
+
+@pytest.mark.statistical
+def test_a_dropped_rows_gp_bound_covers_a_drift_the_test_misses():
+    """The default bound on a dropped row, ``|μ| + m`` of a GP with an explicit linear basis, on a drift the χ²
+    test mostly misses (d = 0.02: 0.3 SE of one point, ≈ 2 SE of the pooled mean), 60 seeded datasets.
+
+    Positive control: learned, or the bound ≥ |d| on all of C, on ≥ 55 of 60 (the lederer margin at
+    δ = 0.025; false failure P[Bin(60, .025) ≥ 6] < 0.01). Negative control, the plausible defect: the same GP
+    with a fitted constant mean and no basis (the mean's uncertainty is then not in the SD): it covers only
+    where μ overshoots d or its SD happens to be wide, measured 22 of 30 at other seeds (≈ 0.7); it must cover
+    on ≤ 50 (P[Bin(60, .7) ≥ 51] < 0.01). The bound pools the points, so on the median dropped seed it is
+    below the Bonferroni U (not on every seed: with 40 points the pooling gain is small)."""
+    import statistics
+
     from ddscbf_gp.learners.gp import GPFitConfig
 
-    def run(f_true, seed):
-        sys_ = make_system(
-            name="toy",
-            f=lambda x: torch.zeros_like(x),
-            g=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype),
-            b=lambda x: torch.full((x.shape[0], 1, 1), 0.3, dtype=x.dtype),
-            f_true=f_true,
-            h=lambda x: 1.0 - x[:, 0] ** 2,
-            domain=((-1.5,), (1.5,)),
-            inputs=((-3.0,), (3.0,)),
-        )
-        ds = collect(sys_, CollectConfig(points=40, draws=2000, dt=0.01, seed=seed))
-        d_mean, d_se = ds.drift_estimate()
-        grid = sys_.margin_grid()
-        return ds, fit_drift(
-            ds.points,
-            d_mean,
-            d_se,
-            config=DriftConfig(),
-            gp_config=GPFitConfig(restarts=1),
-            grid=grid,
-            grad_sup=torch.ones(1, dtype=torch.float64),
-            delta=0.025,
-        )
-
-    false_keeps = sum(run(None, s)[1].detected for s in range(30))
-    assert false_keeps <= 5
-    covered = 0
-    for s in range(30):
-        ds, model = run(lambda x: torch.full_like(x, 0.004), 100 + s)
-        covered += model.detected or model.dropped[0] >= 0.004
-    assert covered >= 27
+    d = lambda x: torch.full_like(x, 0.02)  # noqa: E731
+    good, bad, ratios = 0, 0, []
+    for s in range(60):
+        model, grid = _toy_drift_fit(d, 200 + s)
+        good += _covers(model, grid, 0.02)
+        defect, _ = _toy_drift_fit(d, 200 + s, gp_config=GPFitConfig(restarts=1, mean="constant"))
+        bad += _covers(defect, grid, 0.02)
+        if not model.detected:
+            ratios.append(float(model.row_bound(0, grid).max()) / model.tests[0]["upper_bound"])
+    assert len(ratios) >= 30  # the case the bound is for: the test misses the drift
+    assert good >= 55
+    assert bad <= 50
+    assert statistics.median(ratios) < 0.8
 
 
 def test_cli_fit_and_run_take_the_drift_option(tmp_path):
