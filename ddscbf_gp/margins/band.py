@@ -25,9 +25,15 @@ What it bounds. The filter needs ``Δ(x) ≥ μ(x) − m(x)`` at **every** x of 
    (outside C) the table returns its largest value, which carries no guarantee there.
 5. **Hyper-parameters** (``hyper="laplace"``, default): a Laplace approximation of p(θ | y) in the fit's
    log-hyper-parameters (:mod:`ddscbf_gp.learners._exact_mll`; parameters at a bound stay fixed, SDs capped at
-   :data:`HYPER_SD_CAP`); ``hyper_samples`` values θ_m, S/M draws each, ``e_s = (μ_θm − μ̂) + L_θm z_s``,
-   standardised by the ML-II σ; c is then the quantile under the mixture over those θ_m (an approximation of
-   the hierarchical posterior). The plug-in c (θ fixed at ML-II) is computed beside it and reported.
+   :data:`HYPER_SD_CAP`) as the proposal of a sampling-importance-resampling step: :data:`HYPER_PROPOSALS` ×
+   ``hyper_samples`` proposals, weighted by likelihood over proposal density (a flat prior on the
+   log-hyper-parameters), ``hyper_samples`` resampled. Where the likelihood is flat at the fit (hyper-parameters
+   the data do not identify, e.g. the residual of a basis that fits Σ exactly) the quadratic approximation is
+   poor and the capped Laplace alone puts mass where the likelihood has fallen by e⁻¹⁵; the weights remove it.
+   The posterior is truncated to the proposal's reach (the cap). Each distinct θ_m gets draws in proportion to
+   its count, ``e_s = (μ_θm − μ̂) + L_θm z_s``, standardised by the ML-II σ; c is then the quantile under the
+   mixture over those θ_m (an approximation of the hierarchical posterior). The plug-in c (θ fixed at ML-II)
+   is computed beside it and reported.
 6. **Σ-mode** (a :class:`~ddscbf_gp.learners.sigma.SigmaDelta`): one band on ``e_h = Σ_e w_e e_e``
    (``w_kk = ½∂_kk h``, ``w_kl = ∂_kl h``), entry errors independent, standardised by ``√(Σ_e w_e² σ_e²)``; the
    per-entry draws are cached on the Σ model (:func:`entry_draws`) so a second barrier reuses them, and
@@ -62,6 +68,7 @@ __all__ = [
     "BAND_DRAWS",
     "BAND_MAX_NODES",
     "BAND_HYPER_SAMPLES",
+    "HYPER_PROPOSALS",
     "BAND_DELTA_SPLIT",
     "HYPER_SD_CAP",
     "CellTable",
@@ -89,6 +96,8 @@ ETA_DOMINATES = 1.0
 #: Cap on the Laplace SD of each log-hyper-parameter (a flat likelihood direction would otherwise give
 #: hyper-parameters many orders of magnitude away).
 HYPER_SD_CAP = 1.0
+#: Laplace proposals per resampled hyper-parameter value (each costs one marginal-likelihood evaluation).
+HYPER_PROPOSALS = 8
 _NORMAL = NormalDist()
 
 
@@ -383,7 +392,10 @@ def laplace_hypers(model, samples: int, gen: torch.Generator) -> tuple[list, dic
 
     The Hessian of the negative log marginal likelihood is taken by central differences of its analytic
     gradient (:class:`ddscbf_gp.learners._exact_mll.ExactMLL`); parameters at a box bound stay fixed; the
-    covariance is the inverse Hessian with eigenvalues floored and SDs capped at :data:`HYPER_SD_CAP`.
+    covariance is the inverse Hessian with eigenvalues floored and SDs capped at :data:`HYPER_SD_CAP`. That
+    Gaussian is the proposal: :data:`HYPER_PROPOSALS` × ``samples`` draws, importance weights
+    ``L(θ)/q(θ)`` (flat prior on the log-hyper-parameters), ``samples`` values resampled with replacement (a
+    value drawn twice appears twice).
     """
     from ..learners.gp_fit import _exact_objective
 
@@ -430,19 +442,48 @@ def laplace_hypers(model, samples: int, gen: torch.Generator) -> tuple[list, dic
     scale = np.minimum(1.0, HYPER_SD_CAP / sd)
     cov = cov * np.outer(scale, scale)
     Lc = np.linalg.cholesky(cov + 1e-14 * np.eye(len(free)))
-    z = torch.randn(samples, len(free), generator=gen, dtype=torch.float64).numpy()
-    out = []
-    for s in range(samples):
+    P = HYPER_PROPOSALS * samples
+    z = torch.randn(P, len(free), generator=gen, dtype=torch.float64).numpy()
+    f0 = float(fun(th0)[0])
+    proposals, logw, dnll = [], np.full(P, -np.inf), np.full(P, np.inf)
+    for s in range(P):
         th = th0.copy()
         th[free] += Lc @ z[s]
-        out.append(lay.unpack(lay.clip(th)))
-    info.update({"sd_log": np.sqrt(np.diag(cov)).tolist(), "hessian_min_eig": float(ev.min())})
+        th = lay.clip(th)
+        proposals.append(th)
+        val = fun(th)[0]
+        if val is not None and np.isfinite(val):  # log L(θ)/q(θ) up to a constant (fun is the mean NLL)
+            dnll[s] = N * (float(val) - f0)
+            logw[s] = -dnll[s] + 0.5 * float(z[s] @ z[s])
+    if not np.isfinite(logw).any():
+        return [], {**info, "note": "the marginal likelihood is not finite at any proposal: none sampled"}
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    pick = torch.multinomial(torch.as_tensor(w), samples, replacement=True, generator=gen).tolist()
+    out = [lay.unpack(proposals[k]) for k in sorted(pick)]
+    info.update(
+        {
+            "sd_log": np.sqrt(np.diag(cov)).tolist(),
+            "hessian_min_eig": float(ev.min()),
+            "proposals": P,
+            "effective_sample_size": float(1.0 / (w**2).sum()),
+            "distinct": len(set(pick)),
+            # the total negative log-likelihood above the fit's, over the proposals and the values kept
+            "dnll_max_proposals": float(dnll[np.isfinite(dnll)].max()),
+            "dnll_max_resampled": float(max(dnll[k] for k in pick)),
+        }
+    )
     return out, info
 
 
 # ------------------------------------------------------------------------------------------------
 # draws of one GP's posterior error on the grid
 # ------------------------------------------------------------------------------------------------
+
+
+def _same(a, b) -> bool:
+    """Whether two hyper-parameter components (tensors or floats) are equal."""
+    return bool(torch.equal(torch.as_tensor(a), torch.as_tensor(b)))
 
 
 def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: int, seed: int) -> dict:
@@ -473,9 +514,17 @@ def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: 
         thetas, hinfo2 = laplace_hypers(model, hyper_samples, _generator(seed, "band-hyper"))
         hinfo.update(hinfo2)
         if thetas:
-            per = [draws // len(thetas) + (1 if m < draws % len(thetas) else 0) for m in range(len(thetas))]
+            groups: list = []  # distinct resampled values (consecutive), each with its count
+            for th in thetas:
+                if groups and all(_same(a, b) for a, b in zip(groups[-1][0], th, strict=True)):
+                    groups[-1][1] += 1
+                else:
+                    groups.append([th, 1])
+            M = len(thetas)
+            per = [draws * k // M for _, k in groups]
+            per[0] += draws - sum(per)
             chunks = []
-            for (ls, os_, const, add), S_m in zip(thetas, per, strict=True):
+            for ((ls, os_, const, add), _), S_m in zip(groups, per, strict=True):
                 pm = ExactPosterior(
                     post.kind,
                     post.Z,

@@ -93,6 +93,25 @@ def test_band_with_laplace_hyperparameters_reports_both_constants(gp, grid):
     assert b["hyper_info"]["samples"] >= 1
 
 
+def test_laplace_resampling_drops_hyper_parameters_the_data_reject():
+    """A quadratic truth under a quadratic basis: the residual GP's hyper-parameters are barely identified, so
+    the Laplace curvature is near zero and its (capped) proposals reach values the likelihood rejects. Catches
+    the capped Laplace used as is (the defect the importance weights remove): some proposal lies ≥ 10 nats
+    below the fit, yet every value kept lies within 6 nats, and the weights concentrate (ESS < proposals)."""
+    from ddscbf_gp.margins.band import HYPER_PROPOSALS, laplace_hypers
+
+    g = torch.Generator().manual_seed(3)
+    X = DOMAIN.uniform(100, g)
+    se = 0.2 + torch.rand(100, generator=g, dtype=torch.float64)
+    y = X[:, 1] ** 2 + se * torch.randn(100, generator=g, dtype=torch.float64)
+    model = fit_gp(X, y, se, seed=0, restarts=2, basis="quadratic", basis_residual="keep")
+    thetas, info = laplace_hypers(model, 8, torch.Generator().manual_seed(0))
+    assert len(thetas) == 8 and info["proposals"] == 8 * HYPER_PROPOSALS
+    assert info["dnll_max_proposals"] >= 10.0
+    assert info["dnll_max_resampled"] <= 6.0
+    assert info["effective_sample_size"] < info["proposals"] / 2
+
+
 def test_band_refuses_what_it_cannot_bound(gp, grid):
     X = DOMAIN.uniform(40, torch.Generator().manual_seed(3))
     mlp = fit_mlp(X, X[:, 0], epochs=5, seed=0)
