@@ -460,7 +460,7 @@ def learn(
     estimator: str = "quadratic_variation",
     learner: str = "gp",
     kernel: str = "rbf",
-    margin: str = "lederer",
+    margin: str = "auto",
     delta: float = 0.05,
     beta: float | None = None,
     epsilon: float = 0.0,
@@ -492,8 +492,9 @@ def learn(
             (required); not used with a System.
         estimator: ``quadratic_variation`` (default), ``drift_shifted`` or ``paper`` (Δ on Algorithm-1 data).
         learner: ``gp`` (exact, or sparse above 2 000 points), ``gp-sparse`` or ``mlp`` (Δ on Algorithm-1 data).
-        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``lederer``, ``lederer-patched``, ``band``, ``paper`` (Δ only),
-            ``beta`` or ``none``.
+        kernel: ``rbf`` or ``matern52`` (GPs). margin: ``auto`` (default: ``band`` for a state of dimension
+            ≤ 3, ``lederer`` beyond — the band's grid is too coarse in n ≥ 4), ``band``, ``lederer``,
+            ``lederer-patched``, ``paper`` (Δ only), ``beta`` or ``none``.
         delta: failure probability of the margin; beta: the ``beta`` margin's factor (unset: z_(1−δ), the
             one-sided pointwise quantile — a heuristic band); epsilon: Proposition 1's ε.
         noise_structure, noise_model, basis, basis_residual: the Σ / cell fit's settings
@@ -511,7 +512,9 @@ def learn(
     """
     from .data import CollectConfig, Dataset, collect
     from .data.logs import TransitionLog, check_compatible_log
+    from .margins.core import check_margin_options, resolve_margin_kind
 
+    check_margin_options(margin, delta=delta, beta=beta, epsilon=epsilon)
     if target not in TARGETS:
         raise ConfigError(f"target: got {target!r}, expected one of {', '.join(TARGETS)}")
     if learner not in LEARNERS:
@@ -547,6 +550,7 @@ def learn(
     }
     if target == "sigma" or isinstance(source, TransitionLog):
         assert system is not None  # the source itself, or system= (checked above)
+        margin = drift_opts.margin = resolve_margin_kind(margin, system.n)
         return _learn_cells(
             source,
             system,
@@ -593,6 +597,7 @@ def learn(
         if system.n != ds.points.shape[1]:  # system: given, or loaded from the dataset's spec
             raise ConfigError(f"system: has n={system.n}, the dataset's points have n={ds.points.shape[1]}")
     assert system is not None
+    margin = drift_opts.margin = resolve_margin_kind(margin, system.n)
     drift_model = None
     if drift == "learn":
         if est != "quadratic_variation" or learner == "mlp":

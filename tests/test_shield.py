@@ -27,7 +27,7 @@ def pendulum():
 
 @pytest.fixture(scope="module")
 def learned(pendulum):
-    return learn(pendulum, points=60, draws=2_000, seed=0)
+    return learn(pendulum, points=60, draws=2_000, seed=0, margin="lederer")
 
 
 def _states(system, B, seed):
@@ -235,7 +235,7 @@ def test_learn_from_a_dataset_uses_the_experiments_margin(pendulum):
     exp = load_experiment("pendulum")
     ds = collect(pendulum, CollectConfig(points=40, draws=1_000, seed=4))
     gp, margin = fit_gp_model(exp, pendulum, ds)
-    ld = learn(ds, system=pendulum, seed=exp.seed)
+    ld = learn(ds, system=pendulum, seed=exp.seed, margin=exp.gp.margin)
     assert ld.margin.global_value == margin.global_value
     grid = pendulum.margin_grid(seed=exp.seed)
     again = compute_margin("lederer", ld.model, grid=grid, domain=pendulum.dynamics.domain)
@@ -258,11 +258,20 @@ def test_cli_fit_uses_the_margin_grid(tmp_path, pendulum):
     ds.save(tmp_path / "d.npz")
     res = CliRunner().invoke(
         app,
-        ["fit", str(tmp_path / "d.npz"), "--out", str(tmp_path / "m.pt"), "--json", str(tmp_path / "f.json")],
+        [
+            "fit",
+            str(tmp_path / "d.npz"),
+            "--margin",
+            "lederer",
+            "--out",
+            str(tmp_path / "m.pt"),
+            "--json",
+            str(tmp_path / "f.json"),
+        ],
     )
     assert res.exit_code == 0, res.output
     fit = json.loads((tmp_path / "f.json").read_text())
-    assert fit["global_margin"] == learn(tmp_path / "d.npz", seed=0).margin.global_value
+    assert fit["global_margin"] == learn(tmp_path / "d.npz", seed=0, margin="lederer").margin.global_value
 
 
 # -- the README snippet and the import surface ---------------------------------------------------
@@ -311,7 +320,7 @@ def test_public_names():
 
 
 def test_single_state_path_matern_kernel(pendulum):
-    ld = learn(pendulum, points=40, draws=1_000, seed=3, kernel="matern52", restarts=1)
+    ld = learn(pendulum, points=40, draws=1_000, seed=3, kernel="matern52", restarts=1, margin="lederer")
     shield = Shield(pendulum, ld)
     assert shield._gp is not None and shield._gp.kernel == "matern52"
     x, u = _states(pendulum, 200, seed=11)
@@ -329,7 +338,7 @@ def test_single_state_path_matern_kernel(pendulum):
 def test_single_state_path_several_inputs(R):
     """p = 2 (the examples/ system): the float vector QP equals the batched exact solver."""
     system = load_system(UNICYCLE)
-    ld = learn(system, points=40, draws=1_000, seed=0, restarts=1)
+    ld = learn(system, points=40, draws=1_000, seed=0, restarts=1, margin="lederer")
     for lrn, kw in ((None, {}), (ld, {}), (None, {"mode": "strict", "epsilon": 1.0})):
         shield = Shield(system, lrn, R=R, **kw)
         x, u = _states(system, 300, seed=12)

@@ -24,7 +24,7 @@ def obstacles_sigma():
     """A Σ model of the obstacles system (noise ×2) from a small exploratory log, and its system."""
     system = load_system("obstacles", noise_scale=2.0)
     log = collect_rollouts(system, RolloutConfig(episodes=40, episode_horizon=1.0, exploration=0.5, seed=0))
-    return system, learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1)
+    return system, learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1, margin="lederer")
 
 
 @pytest.mark.slow
@@ -59,7 +59,7 @@ def test_composite_barrier_as_one_degree_one_barrier_is_refused():
 def test_several_barriers_refuse_a_delta_model_strict_mode_and_exact_qp(obstacles_sigma):
     system, _ = obstacles_sigma
     pend = load_system("pendulum")
-    delta_model = learn(pend, points=30, draws=500, seed=0)
+    delta_model = learn(pend, points=30, draws=500, seed=0, margin="lederer")
     with pytest.raises(ModelError, match="does not match"):
         Shield(system, delta_model)
     with pytest.raises(ConfigError, match="target: system obstacles has 6 barriers"):

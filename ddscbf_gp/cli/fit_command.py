@@ -34,7 +34,10 @@ def fit(
     data: Path = typer.Argument(..., help="dataset .npz from `collect`"),
     learner: str = typer.Option("gp", help="gp | gp-sparse | mlp"),
     kernel: str = typer.Option("rbf", help="rbf | matern52"),
-    margin: str = typer.Option("lederer", help="paper | lederer | band | beta | none"),
+    margin: str = typer.Option(
+        "auto",
+        help="auto (band for n ≤ 3, lederer beyond) | band | lederer | lederer-patched | paper | beta | none",
+    ),
     beta: float | None = typer.Option(
         None, help="β of the heuristic `beta` margin (unset: z_(1−δ), the one-sided pointwise bound)"
     ),

@@ -72,7 +72,9 @@ class GPConfig:
 
     kernel: str = GPFitConfig.kernel  # rbf | matern52
     mean: str = GPFitConfig.mean  # constant | zero
-    margin: str = "lederer"  # lederer | paper | beta | none (see the margins' guarantees in the docs)
+    # auto (band for n ≤ 3, lederer beyond) | band | lederer | lederer-patched | paper | beta | none (see the
+    # margins' guarantees in the docs)
+    margin: str = "auto"
     delta: float = 0.05  # the margins' confidence is 1 − δ
     beta: float | None = None  # the `beta` margin's β; unset: z_(1−δ) (margins/core.py resolve_beta)
     epsilon: float = 0.0  # the user ε added to the margin

@@ -113,7 +113,9 @@ def fit_sigma_barrier_terms(
     elif log is not None:
         summary["source"] = {"log": d.source, "transitions": log.num_transitions, "episodes": log.episodes}
     summary["confidence_delta_each"] = delta / max(1, learned)
-    if g.margin == "band":
+    from ..margins.core import resolve_margin_kind
+
+    if resolve_margin_kind(g.margin, system.n) == "band":
         k = margin_family(system)
         summary["union_bound"] = f"{k} bands (each barrier and ψ̂) at δ/{k} each; they hold together"
     else:

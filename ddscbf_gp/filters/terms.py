@@ -370,7 +370,9 @@ def sigma_margin_fn(
     (``beta``, ``none``) carry no probability.
     """
     from ..margins import compute_margin
+    from ..margins.core import resolve_margin_kind
 
+    kind = resolve_margin_kind(kind, int(grid.shape[-1]))
     first: list = []
     d_each = delta / family if kind == "band" else delta
 

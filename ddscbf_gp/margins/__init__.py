@@ -49,7 +49,15 @@ from __future__ import annotations
 
 from .band import CellTable, band_margin
 from .compute import compute_margin, evaluate
-from .core import Margin, MarginKind, check_margin_options, fill_distance, max_grad_norm
+from .core import (
+    AUTO,
+    Margin,
+    MarginKind,
+    check_margin_options,
+    fill_distance,
+    max_grad_norm,
+    resolve_margin_kind,
+)
 from .lederer import derivative_kernel_constants, gp_sample_lipschitz, kernel_lipschitz, log_covering_number
 from .serialise import margin_from_state, margin_state
 
@@ -57,7 +65,9 @@ __all__ = [
     "MarginKind",
     "Margin",
     "compute_margin",
+    "AUTO",
     "check_margin_options",
+    "resolve_margin_kind",
     "evaluate",
     "kernel_lipschitz",
     "derivative_kernel_constants",

@@ -13,7 +13,16 @@ from ..box import Box
 from ..errors import ConfigError, ShapeError
 from ..learners.sigma import SigmaDelta
 from .band import band_margin
-from .core import Margin, MarginKind, as_points, as_vector, check_margin_options, resolve_beta
+from .core import (
+    AUTO,
+    Margin,
+    MarginKind,
+    as_points,
+    as_vector,
+    check_margin_options,
+    resolve_beta,
+    resolve_margin_kind,
+)
 from .heuristic import beta_margin, none_margin
 from .lederer import lederer_margin
 from .paper import paper_margin
@@ -63,7 +72,11 @@ def compute_margin(
     ``none``): c, c_plugin, c_hyper, draws, rank_k, delta_split, grid_nodes, cells, claim, claim_text, …
     (a per-cell table; Δ-mode GPs and Σ models alike).
     """
+    if isinstance(kind, str) and kind == AUTO:
+        dim = domain.dim if domain is not None else (None if grid is None else int(grid.shape[-1]))
+        kind = resolve_margin_kind(kind, dim if dim is not None else getattr(model, "n", None))
     kind = check_margin_options(kind, delta=delta, beta=beta, epsilon=epsilon)
+    assert kind is not None
     if lipschitz_delta is not None and not (float(lipschitz_delta) >= 0.0 and math.isfinite(lipschitz_delta)):
         raise ConfigError(f"lipschitz_delta: got {lipschitz_delta!r}, need a finite value >= 0")
     delta, epsilon = float(delta), float(epsilon)

@@ -17,13 +17,32 @@ from ..provenance import plain
 __all__ = [
     "MarginKind",
     "Margin",
+    "AUTO",
+    "BAND_MAX_DIM",
     "check_margin_options",
+    "resolve_margin_kind",
     "resolve_beta",
     "as_points",
     "as_vector",
     "fill_distance",
     "max_grad_norm",
 ]
+
+
+#: the default margin setting: the ``band`` on systems of dimension ≤ :data:`BAND_MAX_DIM`, ``lederer`` beyond
+#: (under the band's node cap a grid of C in n ≥ 4 has a handful of nodes per axis and its continuum term, not the
+#: data, sets the margin; docs/decisions.md); resolved by :func:`resolve_margin_kind` once n is known
+AUTO = "auto"
+BAND_MAX_DIM = 3
+
+
+def resolve_margin_kind(kind, n: int | None):
+    """``kind`` with :data:`AUTO` resolved for a state of dimension ``n`` (any other kind unchanged)."""
+    if isinstance(kind, str) and kind == AUTO:
+        if n is None:
+            raise ConfigError("margin: 'auto' needs the state dimension; give the grid or the domain")
+        return MarginKind.BAND.value if int(n) <= BAND_MAX_DIM else MarginKind.LEDERER.value
+    return kind
 
 
 class MarginKind(enum.Enum):
@@ -133,12 +152,18 @@ def resolve_beta(beta: float | None, delta: float) -> float:
 
 def check_margin_options(
     kind, *, delta: float = 0.05, beta: float | None = None, epsilon: float = 0.0
-) -> MarginKind:
-    """Validate a margin's kind and numbers (before any fit); returns the :class:`MarginKind`."""
-    try:
-        kind = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
-    except ValueError:
-        raise ConfigError(f"kind: got {kind!r}, choose one of {[k.value for k in MarginKind]}") from None
+) -> MarginKind | None:
+    """Validate a margin's kind and numbers (before any fit); returns the :class:`MarginKind` (None for
+    :data:`AUTO`, which needs the state dimension: :func:`resolve_margin_kind`)."""
+    if isinstance(kind, str) and kind == AUTO:
+        resolved = None
+    else:
+        try:
+            resolved = MarginKind(kind) if not isinstance(kind, MarginKind) else kind
+        except ValueError:
+            raise ConfigError(
+                f"kind: got {kind!r}, choose one of {[AUTO, *(k.value for k in MarginKind)]}"
+            ) from None
     if not (isinstance(delta, (int, float)) and 0.0 < float(delta) < 1.0):
         raise ConfigError(f"delta: got {delta!r}, need 0 < delta < 1 (a failure probability)")
     if beta is not None and not (
@@ -147,7 +172,7 @@ def check_margin_options(
         raise ConfigError(f"beta: got {beta!r}, need a finite beta > 0 (or leave it unset: z_(1-delta))")
     if not (isinstance(epsilon, (int, float)) and float(epsilon) >= 0.0 and math.isfinite(epsilon)):
         raise ConfigError(f"epsilon: got {epsilon!r}, need a finite epsilon >= 0")
-    return kind
+    return resolved
 
 
 def as_points(t, n: int | None, name: str) -> Tensor:

@@ -200,7 +200,7 @@ def test_learn_with_drift_saves_loads_and_keeps_the_shield_safe(tmp_path):
     from ddscbf_gp.montecarlo import rollout
 
     system = load_system("pendulum-mismatch")
-    common = dict(points=60, draws=4000, restarts=1, seed=2)
+    common = dict(points=60, draws=4000, restarts=1, seed=2, margin="lederer")
     with_d = learn(system, drift="learn", drift_structure=[1], **common)
     without = learn(system, **common)
     assert with_d.drift is not None and with_d.drift.learned == [1] and without.drift is None
@@ -286,7 +286,7 @@ def test_a_gp_bounded_dropped_row_survives_the_bundle_and_the_shields_float_path
     from ddscbf_gp import Learned, Shield, learn
 
     system = load_system("pendulum")
-    common = dict(points=60, draws=4000, restarts=1, seed=2)
+    common = dict(points=60, draws=4000, restarts=1, seed=2, margin="lederer")
     with_d = learn(system, drift="learn", **common)
     d = with_d.drift
     assert not d.detected and sorted(d.bounds) == [0] and sorted(d.dropped) == [1]
@@ -469,9 +469,16 @@ def test_sigma_bundle_with_a_drift_serves_several_barriers(tmp_path):
     system = load_system(f"{f}:make", noise_scale=1.0)
     log = collect_rollouts(system, RolloutConfig(episodes=60, exploration=0.5, seed=0, policy="nominal"))
     with_d = learn(
-        log, system=system, target="sigma", cells_per_dim=6, restarts=1, drift="learn", drift_structure=[1]
+        log,
+        system=system,
+        target="sigma",
+        cells_per_dim=6,
+        restarts=1,
+        drift="learn",
+        drift_structure=[1],
+        margin="lederer",
     )
-    without = learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1)
+    without = learn(log, system=system, target="sigma", cells_per_dim=6, restarts=1, margin="lederer")
     assert with_d.drift.learned == [1]
     back = Learned.load(with_d.save(tmp_path / "s.pt"), system=system)
     x = torch.tensor([[1.0, 0.0]], dtype=torch.float64)

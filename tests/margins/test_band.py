@@ -227,3 +227,21 @@ def test_band_warns_when_its_continuum_term_sets_the_margin():
     with pytest.warns(MarginWarning, match="continuum term"):
         m = band_margin(gp, grid=grid, domain=box, delta=0.05, draws=199, max_nodes=81, hyper="none")
     assert m.breakdown["eta_over_band_median"] > 1.0
+
+
+def test_the_default_margin_is_the_band_up_to_three_dimensions():
+    """``margin = "auto"`` (the default of learn, fit and the TOML) resolves to the band for n ≤ 3 and to lederer
+    beyond, where the band's grid is too coarse; without n it is a one-line error, never a silent choice."""
+    import inspect
+
+    from ddscbf_gp.experiments.schema import GPConfig
+    from ddscbf_gp.margins import AUTO, check_margin_options, resolve_margin_kind
+
+    assert [resolve_margin_kind(AUTO, n) for n in (1, 2, 3, 4, 6)] == ["band"] * 3 + ["lederer"] * 2
+    assert resolve_margin_kind("beta", 2) == "beta"
+    with pytest.raises(ConfigError, match="margin: 'auto' needs the state dimension"):
+        resolve_margin_kind(AUTO, None)
+    assert check_margin_options(AUTO) is None
+    with pytest.raises(ConfigError, match="auto"):
+        check_margin_options("wide")
+    assert GPConfig().margin == AUTO and inspect.signature(learn).parameters["margin"].default == AUTO

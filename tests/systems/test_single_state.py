@@ -35,7 +35,7 @@ def test_builtin_float_path_gives_the_torch_path(name):
     system = load_system(name)
     assert system.single_state is not None
     bare = dataclasses.replace(system, single_state=None)
-    ld = learn(system, points=40, draws=1_000, seed=0, restarts=1)
+    ld = learn(system, points=40, draws=1_000, seed=0, restarts=1, margin="lederer")
     gen = torch.Generator().manual_seed(5)
     x = system.barrier.sample(300, gen)
     u = torch.empty(300, 1, dtype=torch.float64).uniform_(-8.0, 8.0, generator=gen)
