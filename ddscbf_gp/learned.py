@@ -627,6 +627,9 @@ def learn(
             basis_residual=basis_residual,
         )
     bias_fn = ds.bias_function(system)
+    from .margins.band import warn_if_few_draws
+
+    warn_if_few_draws(margin, ds.counts)
     m = compute_margin(
         margin,
         model,

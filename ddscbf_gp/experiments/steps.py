@@ -93,7 +93,8 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
     mean innovation (:meth:`Dataset.centred_estimate`: the drift error does not bias them) and the margin
     takes its share of δ (:func:`drift_delta_share`)."""
     from ..learners.gp import fit_gp_config
-    from ..margins import compute_margin
+    from ..margins import compute_margin, resolve_margin_kind
+    from ..margins.band import warn_if_few_draws
 
     if exp.gp.drift == "learn":
         if ds.estimator != "quadratic_variation":
@@ -107,6 +108,7 @@ def fit_gp_model(exp: Experiment, system: System, ds: Dataset):
     gp = fit_gp_config(ds.points, y, se, exp.gp.fit_config(seed=exp.seed))
     grid = system.margin_grid(seed=exp.seed)
     bias_fn = ds.bias_function(system)
+    warn_if_few_draws(resolve_margin_kind(exp.gp.margin, system.n), ds.counts)
     margin = compute_margin(
         exp.gp.margin,
         gp,

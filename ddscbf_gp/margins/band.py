@@ -68,6 +68,7 @@ __all__ = [
     "BAND_DRAWS",
     "BAND_MAX_NODES",
     "BAND_HYPER_SAMPLES",
+    "BAND_MIN_DRAWS",
     "HYPER_PROPOSALS",
     "BAND_DELTA_SPLIT",
     "HYPER_SD_CAP",
@@ -79,6 +80,7 @@ __all__ = [
     "band_constant",
     "posterior_covariance",
     "laplace_hypers",
+    "warn_if_few_draws",
     "entry_draws",
 ]
 
@@ -379,6 +381,28 @@ def _cholesky_with_jitter(C: Tensor, sd: Tensor) -> tuple[Tensor, float]:
         "band margin: the posterior covariance on the grid is not positive definite even with jitter "
         f"{j / 10:.3g}; refit the GP (learn_additional_noise=True) or use margin='lederer'"
     )
+
+
+#: fewest draws per point whose standard errors the band takes as the noise variances (see
+#: :func:`warn_if_few_draws`)
+BAND_MIN_DRAWS = 100
+
+
+def warn_if_few_draws(kind, counts: Tensor) -> None:
+    """A :class:`~ddscbf_gp.errors.MarginWarning` when the ``band`` is built on Algorithm-1 estimates from fewer
+    than :data:`BAND_MIN_DRAWS` draws at some point: the GP takes each point's SE as its known noise SD, but from a
+    handful of draws the SE of a skewed quadratic-variation mean is itself rough and correlated with the mean, so
+    the band's "noise with the stated variances" does not hold and its c is too small (docs/decisions.md)."""
+    kind = getattr(kind, "value", kind)
+    fewest = int(counts.min()) if counts.numel() else 0
+    if kind == "band" and fewest < BAND_MIN_DRAWS:
+        warnings.warn(
+            MarginWarning(
+                f"margin: the band takes the per-point SEs as noise variances, but some point has {fewest} draws "
+                f"(< {BAND_MIN_DRAWS}); collect more draws per point (fewer points) or use margin='lederer'"
+            ),
+            stacklevel=3,
+        )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -808,7 +832,12 @@ def band_margin(
             "Delta (each Sigma entry) is a draw of the fitted GP prior; Gaussian noise with the stated variances; "
             "each input depends only on earlier data",
             "hyper-parameters: "
-            + ("Laplace mixture over fitted log-hyper-parameters" if use_hyper else "ML-II plug-in"),
+            + (
+                "Laplace proposal over the log-hyper-parameters, importance-resampled (flat prior, truncated "
+                "to the proposal's reach)"
+                if use_hyper
+                else "ML-II plug-in"
+            ),
             "the margin grid samples C densely (every point of C within its spacing of a grid point)",
             "crude higher-order term: prior SD of the third derivative at a union quantile (a plug-in, not a sup)",
         ],

@@ -79,7 +79,7 @@ MARGIN_GUARANTEE = {
     "lederer": "lederer: uniform on C at 1 − δ if Δ (each Σ entry) is a sample of the fitted GP prior",
     "lederer-patched": "lederer-patched: uniform on C at 1 − δ if Δ (each Σ entry) is a sample of the fitted GP prior",
     "band": "band: one-sided (Δ̂ − Δ ≤ m) simultaneously on C at 1 − δ if Δ (each Σ entry) is a sample of the GP "
-    "prior, hyper-parameters integrated (Laplace); grid plus continuum term",
+    "prior, hyper-parameters integrated (Laplace, importance-resampled); grid plus continuum term",
     "paper": "paper: the paper's σ construction",
     "none": "none: no margin",
 }

@@ -245,3 +245,16 @@ def test_the_default_margin_is_the_band_up_to_three_dimensions():
     with pytest.raises(ConfigError, match="auto"):
         check_margin_options("wide")
     assert GPConfig().margin == AUTO and inspect.signature(learn).parameters["margin"].default == AUTO
+
+
+def test_band_warns_on_standard_errors_from_a_handful_of_draws():
+    """The band takes Algorithm-1 SEs as noise SDs; from < 100 draws per point they are too rough (on the
+    pendulum ×10 it did not cover at 10 and 30 draws, docs/decisions.md), so it says so and names the fix;
+    lederer and enough draws stay silent (pytest turns warnings into errors)."""
+    from ddscbf_gp.errors import MarginWarning
+    from ddscbf_gp.margins.band import BAND_MIN_DRAWS, warn_if_few_draws
+
+    with pytest.warns(MarginWarning, match="draws"):
+        warn_if_few_draws("band", torch.tensor([BAND_MIN_DRAWS, 10]))
+    warn_if_few_draws("lederer", torch.tensor([10]))
+    warn_if_few_draws(MarginKind.BAND, torch.tensor([BAND_MIN_DRAWS]))
