@@ -40,7 +40,12 @@ def tilted_ellipse(system) -> Barrier:
 
 
 def main(
-    *, episodes: int = 300, transitions: int = 10_000, cells_per_dim: int = 16, out: str = "log.csv"
+    *,
+    episodes: int = 300,
+    transitions: int = 10_000,
+    cells_per_dim: int = 16,
+    margin: str = "auto",
+    out: str = "log.csv",
 ) -> dict:
     system = load_system("pendulum", noise_scale=10.0)
     cfg = RolloutConfig(
@@ -52,13 +57,13 @@ def main(
     print(f"{log.episodes} episodes, {log.num_transitions} transitions")
 
     # targets e eᵀ/dt aggregated per cell, one GP per learned entry of Σ, the margin of the system's barrier
-    learned = learn(log, system=system, target="sigma", cells_per_dim=cells_per_dim, seed=0)
+    learned = learn(log, system=system, target="sigma", cells_per_dim=cells_per_dim, seed=0, margin=margin)
     sigma = learned.model  # the barrier-agnostic Σ model
     grid = system.margin_grid(seed=0)  # (G, n): the grid of C every margin's sup is taken over
     results = {}
     for barrier in (system.barrier, tilted_ellipse(system)):
         model = sigma.for_barrier(barrier)  # Δ̂_h = ½ tr(Σ̂ ∇²h), no refit
-        m = compute_margin("lederer", model, grid=grid, domain=system.dynamics.domain, delta=0.05)
+        m = compute_margin(margin, model, grid=grid, domain=system.dynamics.domain, delta=0.05)
         pred = model.predict(grid)
         results[barrier.name] = {
             "sup_margin": m.global_value,

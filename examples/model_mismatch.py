@@ -18,13 +18,21 @@ from ddscbf_gp import Learned, Shield, learn, load_system
 
 
 def main(
-    *, points: int = 120, draws: int = 10_000, plants: int = 200, steps: int = 650, out: str = "mismatch.pt"
+    *,
+    points: int = 120,
+    draws: int = 10_000,
+    plants: int = 200,
+    steps: int = 650,
+    margin: str = "auto",
+    out: str = "mismatch.pt",
 ) -> dict:
     system = load_system("pendulum-mismatch")
     trusting = learn(
-        system, points=points, draws=draws, seed=0
+        system, points=points, draws=draws, seed=0, margin=margin
     )  # Δ only: the model's f is taken as the plant's
-    learned = learn(system, points=points, draws=draws, seed=0, drift="learn", drift_structure=[1])
+    learned = learn(
+        system, points=points, draws=draws, seed=0, margin=margin, drift="learn", drift_structure=[1]
+    )
     for row, test in learned.drift.tests.items():
         print(
             f"row {row}: {test['decision']}"

@@ -25,12 +25,11 @@ def main(
     draws: int = 2_000,
     plants: int = 64,
     steps: int = 400,
+    margin: str = "auto",
     out: str = "learned.pt",
 ) -> dict:
     system = load_system(system_spec, noise_scale=noise_scale)
-    learned = learn(
-        system, points=points, draws=draws, seed=0
-    )  # data + GP + its uniform margin (the band, n = 2)
+    learned = learn(system, points=points, draws=draws, seed=0, margin=margin)  # auto: the band (n = 2)
     print(learned)
     learned.save(out)  # the deployable bundle: model, margin, config, versions, system fingerprint
     deployed = LearnedDelta.load(out, system=system)  # refuses a bundle fitted for another system

@@ -43,7 +43,7 @@ def test_your_system_runs(tmp_path, monkeypatch):
 
 def test_shield_loop_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    out = _main("shield_loop")(points=30, draws=500, plants=16, steps=60)
+    out = _main("shield_loop")(points=30, draws=500, plants=16, steps=60, margin="lederer")
     assert (tmp_path / "learned.pt").is_file()
     assert set(out["safe"]) == {"no shield", "CBF shield", "DDSCBF-GP shield"}
     assert out["u"].shape == (1,)
@@ -51,7 +51,7 @@ def test_shield_loop_runs(tmp_path, monkeypatch):
 
 def test_logs_to_sigma_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    out = _main("logs_to_sigma")(episodes=100, transitions=2_000, cells_per_dim=8)
+    out = _main("logs_to_sigma")(episodes=100, transitions=2_000, cells_per_dim=8, margin="lederer")
     assert (tmp_path / "log.csv").is_file() and (tmp_path / "sigma.pt").is_file()
     assert len(out) == 2  # the system's barrier and the one written after the data
     for res in out.values():
@@ -60,7 +60,7 @@ def test_logs_to_sigma_runs(tmp_path, monkeypatch):
 
 def test_model_mismatch_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    out = _main("model_mismatch")(points=60, draws=3000, plants=60, steps=300)
+    out = _main("model_mismatch")(points=60, draws=3000, plants=60, steps=300, margin="lederer")
     assert (tmp_path / "mismatch.pt").is_file()
     assert out["tests"][1]["decision"] == "learned" and out["tests"][0]["decision"] == "declared zero"
     assert out["safe"]["Δ and drift learned"] > out["safe"]["Δ model, f trusted"] + 0.3

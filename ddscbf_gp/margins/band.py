@@ -626,8 +626,11 @@ def band_constant(T: Tensor, delta1: float) -> tuple[float, int]:
 
 
 def _statistic(e: Tensor, sd: Tensor) -> Tensor:
-    """``T_s = max_g (−e_s(g))/σ(g)`` for ``e (S, G)``, ``sd (G,)`` (nodes with σ ≈ 0 left out)."""
-    keep = sd > 1e-9 * float(sd.max())
+    """``T_s = max_g (−e_s(g))/σ(g)`` for ``e (S, G)``, ``sd (G,)`` (nodes with σ ≈ 0 left out; 0 when every
+    node has σ = 0: a Δ̂ that no learned entry enters, e.g. Δ_h of an affine h, has nothing to band)."""
+    keep = sd > 1e-9 * float(sd.max()) if sd.numel() else sd > 0
+    if not bool(keep.any()):
+        return torch.zeros(e.shape[0], dtype=torch.float64)
     return (-e[:, keep].double() / sd[keep]).amax(dim=1)
 
 

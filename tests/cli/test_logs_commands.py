@@ -83,7 +83,21 @@ def test_user_system_csv_logs_through_collect_fit_run(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     c = json.loads((tmp_path / "c.json").read_text())
     assert c["rows"] == rows and c["transitions"] > 4000
-    res = runner.invoke(app, ["fit", "log.npz", "--target", "sigma", "--out", "sigma.pt", "--json", "f.json"])
+    res = runner.invoke(
+        app,
+        [
+            "fit",
+            "log.npz",
+            "--target",
+            "sigma",
+            "--margin",
+            "lederer",
+            "--out",
+            "sigma.pt",
+            "--json",
+            "f.json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     f = json.loads((tmp_path / "f.json").read_text())
     assert f["target"] == "sigma" and f["evaluation"]["max_excess"] <= 0.0 and f["global_margin"] > 0
@@ -93,7 +107,9 @@ def test_user_system_csv_logs_through_collect_fit_run(tmp_path, monkeypatch):
         "(1, 1)",
     }  # full Σ learned
     # the same log without --target: the Δ-mode GP for the system's barrier (a log is detected as such)
-    res = runner.invoke(app, ["fit", "log.npz", "--out", "delta.pt", "--json", "fd.json"])
+    res = runner.invoke(
+        app, ["fit", "log.npz", "--margin", "lederer", "--out", "delta.pt", "--json", "fd.json"]
+    )
     assert res.exit_code == 0, res.output
     fd = json.loads((tmp_path / "fd.json").read_text())
     assert fd["target"] == "delta" and fd["evaluation"]["max_excess"] <= 0.0

@@ -384,6 +384,8 @@ def test_cli_fit_and_run_take_the_drift_option(tmp_path):
         "learn",
         "--drift-structure",
         "1",
+        "--margin",
+        "lederer",
         "--out",
         str(out),
         "--json",

@@ -258,3 +258,10 @@ def test_band_warns_on_standard_errors_from_a_handful_of_draws():
         warn_if_few_draws("band", torch.tensor([BAND_MIN_DRAWS, 10]))
     warn_if_few_draws("lederer", torch.tensor([10]))
     warn_if_few_draws(MarginKind.BAND, torch.tensor([BAND_MIN_DRAWS]))
+
+
+def test_band_of_a_delta_no_learned_entry_enters_is_zero():
+    """Δ_h of an affine h (∇²h = 0) has σ = 0 at every node: the rank statistic is 0, not an error."""
+    from ddscbf_gp.margins.band import _statistic
+
+    assert torch.equal(_statistic(torch.randn(5, 7), torch.zeros(7)), torch.zeros(5, dtype=torch.float64))
