@@ -445,7 +445,7 @@ def test_degree_two_barrier_with_a_drift_error(tmp_path):
         system=f"{f}:make",
         noise_scale=0.1,
         data=DataConfig(points=80, draws=4000),
-        gp=GPConfig(restarts=1, target="sigma", drift="learn", drift_structure=(1,)),
+        gp=GPConfig(restarts=1, target="sigma", drift="learn", drift_structure=(1,), margin="lederer"),
     )
     system = load_system(exp.system, noise_scale=exp.noise_scale)
     models = fit_barrier_models(exp, system, ("ddscbf-gp",))

@@ -266,7 +266,7 @@ def _tiny_experiment(tmp_path):
     p = tmp_path / "tiny.toml"
     p.write_text(
         'name = "tiny"\nsystem = "pendulum"\nhorizon = 0.5\ntrajectories = 30\n'
-        "[x0]\nh_min = 0.1\n[data]\npoints = 40\ndraws = 2000\n[gp]\nrestarts = 1\n[mlp]\nepochs = 50\n"
+        "[x0]\nh_min = 0.1\n[data]\npoints = 40\ndraws = 2000\n[gp]\nrestarts = 1\nmargin = 'lederer'\n[mlp]\nepochs = 50\n"
         "[filter]\nalpha = 0.1\n[paper]\nscbf = 92.0\n"
     )
     return p
