@@ -148,7 +148,7 @@ def test_correct_f_on_log_cells_detects_no_drift(monkeypatch):
     """The pinned ×10 pendulum's 10⁴ logged transitions, f right and nothing declared: θ's noisy row is dropped.
     Planted defect: the plain χ² over every cell (TEST_MIN_COUNT = 1). Cells with a handful of transitions give
     t-statistics with heavy tails (and θ's noise varies inside a cell), and the plain test takes the correct f
-    for a drift (measured p ≈ 1e-31 on this log; merged, p ≈ 0.09)."""
+    for a drift (the p-values of both are in docs/decisions.md, "An unknown drift")."""
     from ddscbf_gp.data.cells import drift_cells
     from ddscbf_gp.experiments.logs import collect_log
     from ddscbf_gp.learners import drift as drift_mod
