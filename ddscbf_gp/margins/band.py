@@ -368,35 +368,21 @@ def _third_derivative_prior_sd(post) -> Tensor | None:
 
 
 def _cholesky_with_jitter(C: Tensor, sd: Tensor) -> tuple[Tensor, float]:
-    """``(L, j)`` with ``L Lᵀ = C + jI``, j the smallest of ``1e-8·base·10^k`` (k = 0 … 11; base = min σ² with a
-    floor of 1e-14·max σ²) that factorises. Found by bisection over k (positive definiteness is monotone in
-    j), a handful of G × G factorisations instead of one per step of the ladder."""
+    """``(L, j)`` with ``L Lᵀ = C + jI``, j escalated ×10 from ``1e-8·min σ²`` (a floor of 1e-14·max σ²).
+
+    The rungs are tried in order (a rung that fails usually fails at an early pivot, cheaply; bisecting would
+    pay whole factorisations of the rungs that work) in one work buffer: ``C`` copied in and j added to its
+    diagonal, no G × G temporaries per rung."""
     base = max(float(sd.min()) ** 2, 1e-14 * float(sd.max()) ** 2, 1e-300)
-    ladder = [1e-8 * base]
-    for _ in range(11):
-        ladder.append(ladder[-1] * 10.0)  # the same floats as escalating ×10 step by step
-    tried: dict = {}
-
-    def factor(k: int):
-        if k not in tried:
-            A = C.clone()
-            A.diagonal().add_(ladder[k])
-            L, info = torch.linalg.cholesky_ex(A)
-            tried[k] = L if int(info) == 0 and bool(torch.isfinite(L).all()) else None
-        return tried[k]
-
-    if factor(0) is not None:
-        return tried[0], ladder[0]
-    lo, hi = 0, len(ladder) - 1  # factor(lo) fails; find the smallest k that works
-    if factor(hi) is not None:
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if factor(mid) is not None:
-                hi = mid
-            else:
-                lo = mid
-        return tried[hi], ladder[hi]
-    j = ladder[-1] * 10.0
+    j = 1e-8 * base
+    A = torch.empty_like(C)
+    for _ in range(12):
+        A.copy_(C)
+        A.diagonal().add_(j)
+        L, info = torch.linalg.cholesky_ex(A)
+        if int(info) == 0 and bool(torch.isfinite(L).all()):
+            return L, j
+        j *= 10.0
     raise ModelError(
         "band margin: the posterior covariance on the grid is not positive definite even with jitter "
         f"{j / 10:.3g}; refit the GP (learn_additional_noise=True) or use margin='lederer'"
