@@ -160,10 +160,8 @@ class DriftModel:
             if scope == "pointwise":
                 margin = margin + grad[:, i].abs() * self.margins[i].at(x, pred).to(x.dtype)
         if scope == "pointwise":
-            for i, gp in self.bounds.items():
-                pred = gp.predict(x)
-                bound = pred.mean.abs() + self.margins[i].at(x, pred)
-                margin = margin + grad[:, i].abs() * bound.to(x.dtype)
+            for i in self.bounds:
+                margin = margin + grad[:, i].abs() * self.row_bound(i, x).to(x.dtype)
             for i, u in self.dropped.items():
                 margin = margin + grad[:, i].abs() * u
         else:

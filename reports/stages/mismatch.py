@@ -31,11 +31,6 @@ def true_drift_error(system, x: torch.Tensor) -> torch.Tensor:
     return system.oracle.drift_error(x)
 
 
-def _row_margin(drift, i: int, x: torch.Tensor) -> torch.Tensor:
-    """The bound on ``|d_i − d̂_i|`` at ``x`` (:meth:`~ddscbf_gp.learners.drift.DriftModel.row_bound`)."""
-    return drift.row_bound(i, x)
-
-
 def drift_payload(run) -> dict:
     """Per state coordinate the drift learner's decision and its numbers (from the model, no truth)."""
     drift, n = run.drift, run.system.n
@@ -51,7 +46,7 @@ def drift_payload(run) -> dict:
                     k: t.get(k)
                     for k in ("chi2", "df", "p_value", "level", "upper_bound", "effect_bound", "z", "bound")
                 },
-                "bound_sup": float(_row_margin(drift, i, drift.grid).max()) if len(drift.grid) else None,
+                "bound_sup": float(drift.row_bound(i, drift.grid).max()) if len(drift.grid) else None,
                 "margin_kind": str(getattr(drift.margins[i].kind, "value", drift.margins[i].kind))
                 if i in drift.margins
                 else None,
@@ -93,7 +88,7 @@ def evaluation(run, d_true: torch.Tensor, grid: torch.Tensor) -> dict:
     err = (d_true - d_hat).abs()
     rows = {}
     for i in range(run.system.n):
-        m = _row_margin(drift, i, grid)
+        m = drift.row_bound(i, grid)
         rows[str(i)] = {
             "sup_true": float(d_true[:, i].abs().max()),
             "sup_error": float(err[:, i].max()),
@@ -131,7 +126,7 @@ def figure_arrays(run, truth) -> dict[str, np.ndarray]:
     with torch.no_grad():
         d = truth(x)[:, i].numpy()
         dh = drift.mean(x)[:, i].detach().numpy()
-        m = _row_margin(drift, i, x).numpy()
+        m = drift.row_bound(i, x).numpy()
     # the slice ω = 0 inside C
     ts = np.linspace(box.low[0], box.high[0], 401)
     xs = torch.as_tensor(np.stack([ts, np.zeros_like(ts)], -1), dtype=torch.float64)
@@ -140,7 +135,7 @@ def figure_arrays(run, truth) -> dict[str, np.ndarray]:
     with torch.no_grad():
         s_true = truth(xs)[:, i].numpy()
         s_hat = drift.mean(xs)[:, i].detach().numpy()
-        s_m = _row_margin(drift, i, xs).numpy()
+        s_m = drift.row_bound(i, xs).numpy()
     X = run.dataset.points.numpy() if run.dataset is not None else np.zeros((0, system.n))
     return {
         "fig_theta": th,
