@@ -493,7 +493,7 @@ def learn(
         estimator: ``quadratic_variation`` (default), ``drift_shifted`` or ``paper`` (Δ on Algorithm-1 data).
         learner: ``gp`` (exact, or sparse above 2 000 points), ``gp-sparse`` or ``mlp`` (Δ on Algorithm-1 data).
         kernel: ``rbf`` or ``matern52`` (GPs). margin: ``auto`` (default: ``band`` for a state of dimension
-            ≤ 3, ``lederer`` beyond — the band's grid is too coarse in n ≥ 4), ``band``, ``lederer``,
+            ≤ 3, ``lederer-patched`` beyond — the band's grid is too coarse in n ≥ 4), ``band``, ``lederer``,
             ``lederer-patched``, ``paper`` (Δ only), ``beta`` or ``none``.
         delta: failure probability of the margin; beta: the ``beta`` margin's factor (unset: z_(1−δ), the
             one-sided pointwise quantile — a heuristic band); epsilon: Proposition 1's ε.

@@ -36,7 +36,7 @@ def fit(
     kernel: str = typer.Option("rbf", help="rbf | matern52"),
     margin: str = typer.Option(
         "auto",
-        help="auto (band for n ≤ 3, lederer beyond) | band | lederer | lederer-patched | paper | beta | none",
+        help="auto (band for n ≤ 3, lederer-patched beyond) | band | lederer | lederer-patched | paper | beta | none",
     ),
     beta: float | None = typer.Option(
         None, help="β of the heuristic `beta` margin (unset: z_(1−δ), the one-sided pointwise bound)"

@@ -72,7 +72,7 @@ class GPConfig:
 
     kernel: str = GPFitConfig.kernel  # rbf | matern52
     mean: str = GPFitConfig.mean  # constant | zero
-    # auto (band for n ≤ 3, lederer beyond) | band | lederer | lederer-patched | paper | beta | none (see the
+    # auto (band for n ≤ 3, lederer-patched beyond) | band | lederer | lederer-patched | paper | beta | none (see the
     # margins' guarantees in the docs)
     margin: str = "auto"
     delta: float = 0.05  # the margins' confidence is 1 − δ

@@ -29,9 +29,10 @@ __all__ = [
 ]
 
 
-#: the default margin setting: the ``band`` on systems of dimension ≤ :data:`BAND_MAX_DIM`, ``lederer`` beyond
-#: (under the band's node cap a grid of C in n ≥ 4 has a handful of nodes per axis and its continuum term, not the
-#: data, sets the margin; docs/decisions.md); resolved by :func:`resolve_margin_kind` once n is known
+#: the default margin setting: the ``band`` on systems of dimension ≤ :data:`BAND_MAX_DIM`, ``lederer-patched``
+#: beyond (under the band's node cap a grid of C in n ≥ 4 has a handful of nodes per axis and its continuum term,
+#: not the data, sets the margin; the patched Lederer bound is the tightest uniform margin with a continuum claim
+#: there; docs/decisions.md); resolved by :func:`resolve_margin_kind` once n is known
 AUTO = "auto"
 BAND_MAX_DIM = 3
 
@@ -41,7 +42,7 @@ def resolve_margin_kind(kind, n: int | None):
     if isinstance(kind, str) and kind == AUTO:
         if n is None:
             raise ConfigError("margin: 'auto' needs the state dimension; give the grid or the domain")
-        return MarginKind.BAND.value if int(n) <= BAND_MAX_DIM else MarginKind.LEDERER.value
+        return MarginKind.BAND.value if int(n) <= BAND_MAX_DIM else MarginKind.LEDERER_PATCHED.value
     return kind
 
 

@@ -40,6 +40,7 @@ from torch import Tensor
 
 from ..box import Box
 from ..errors import ConfigError, ModelError, NumericalError
+from ..learners.kernels import kernel_matrix
 from .core import Margin, MarginKind, max_grad_norm
 
 __all__ = [
@@ -51,6 +52,8 @@ __all__ = [
     "lederer_terms",
     "gp_lipschitz_delta",
     "lederer_margin",
+    "mean_lipschitz_rkhs",
+    "patched_modulus",
 ]
 
 _PHI = (1.0 + math.sqrt(5.0)) / 2.0
@@ -225,14 +228,46 @@ def patched_modulus(model, domain: Box) -> tuple[float, dict]:
     return math.sqrt(2.0) * math.hypot(k_stat, k_basis), info
 
 
+def mean_lipschitz_rkhs(model, domain: Box) -> tuple[float, dict]:
+    """A Lipschitz constant of the posterior mean μ on the domain box from the reproducing property (exact GP).
+
+    The stationary part ``μ_s = Σ_j α_j k(·, z_j)`` lies in the kernel's RKHS with ``‖μ_s‖²_H = αᵀKα`` (K without
+    noise or jitter), and ``∂_i μ_s(z) = ⟨μ_s, ∂_i k(z, ·)⟩_H``, so for a unit direction v
+    ``|v·∇μ_s(z)| ≤ ‖μ_s‖_H √(vᵀ ∇∇'k(z, z) v) = ‖μ_s‖_H √(λ₂ s²) ‖D⁻¹v‖ ≤ ‖μ_s‖_H √λ₂ s/ℓ_min`` at every z
+    (∇∇'k(z, z) = λ₂ s² D⁻², D = diag ℓ, λ₂ the kernel's second spectral moment). ``αᵀKα ≤ yᵀK̃⁻¹y`` is set by the
+    fit, not by ‖K̃⁻¹‖, so the constant does not blow up with the conditioning of K̃ as Lederer's
+    ``L_k √N ‖K̃⁻¹y‖`` does. An explicit basis adds ``σ_y ‖w‖ J / w_min`` (w the coefficients' posterior mean,
+    J = sup ‖∂φ/∂z‖_F over the image of X). A constant mean adds nothing."""
+    post = model.exact_posterior
+    K = kernel_matrix(post.kind, post.Z, post.Z, post.lengthscale, post.outputscale)
+    a = post.alpha.to(torch.float64)
+    norm_h = math.sqrt(max(float(a @ (K @ a)), 0.0))
+    ls_x = post.lengthscale.to(torch.float64) * model.x_width.to(torch.float64)
+    lam2 = _LAMBDA2[model.kernel_name]
+    stat = model.y_scale * norm_h * math.sqrt(lam2 * post.outputscale) / float(ls_x.min())
+    info = {"rkhs_norm_normalised": norm_h, "stationary": stat}
+    total = stat
+    if getattr(post, "basis", None) is not None:
+        from ..learners.kernels import basis_jacobian_bound
+
+        lo, hi = domain.tensors(dtype=torch.float64)
+        zc = [(v - model.x_low) / model.x_width - 0.5 for v in (lo, hi)]
+        _, jac = basis_jacobian_bound(torch.maximum(zc[0].abs(), zc[1].abs()), post.basis[0])
+        basis = model.y_scale * float(post.basis_weights.norm()) * jac / float(model.x_width.min())
+        info["basis"] = basis
+        total += basis
+    return total, info
+
+
 def lederer_margin(
     model, *, grid, domain, delta, epsilon, bias_max: float = 0.0, patched: bool = False
 ) -> Margin:
     """The ``lederer`` margin (module docstring), or with ``patched=True`` the ``lederer-patched`` variant: the
-    same cover, Lipschitz constants and δ split, with three changes — the kernel-metric modulus of s
+    same cover, sample Lipschitz constant and δ split, with four changes — the kernel-metric modulus of s
     (:func:`patched_modulus`, ω(τ) = κτ instead of √(2τL_k(1 + N‖K̃⁻¹‖max k))), the two-sided normal quantile
-    ``z(τ) = Φ⁻¹(1 − δ₁/(2·T·M(τ)))`` instead of √(2 log(M/δ₁)), and the union over the T candidate τ paid
-    (δ₁/T), so that choosing τ after seeing the bound is covered."""
+    ``z(τ) = Φ⁻¹(1 − δ₁/(2·T·M(τ)))`` instead of √(2 log(M/δ₁)), the union over the T candidate τ paid
+    (δ₁/T), so that choosing τ after seeing the bound is covered, and the mean's Lipschitz constant from the
+    reproducing property (:func:`mean_lipschitz_rkhs`) where it is smaller than ``L_k √N ‖K̃⁻¹y‖``."""
     from scipy.stats import norm
 
     from ..learners.gp import GPModel, SparseGPModel
@@ -256,6 +291,9 @@ def lederer_margin(
     if bc:
         t["max_k"] += bc["max_k"]
     L_mu = L_k * math.sqrt(N) * t["norm_alpha"]
+    L_mu_rkhs, rkhs_info = mean_lipschitz_rkhs(model, domain) if patched else (None, None)
+    if patched:  # two valid constants of the same μ: the smaller is valid
+        L_mu = min(L_mu, L_mu_rkhs)
     L_mu_grid = max_grad_norm(model, grid)
     diam = math.sqrt(sum(w * w for w in domain.widths))
     L_delta = gp_sample_lipschitz(kern, ls, s2, diameter=diam, delta_L=delta_L / 2.0 if bc else delta_L)
@@ -292,6 +330,8 @@ def lederer_margin(
         "L_k": L_k,
         "L_mu": L_mu,
         "L_mu_grid": L_mu_grid,
+        "L_mu_rkhs": L_mu_rkhs,
+        "L_mu_rkhs_parts": rkhs_info,
         "L_delta": L_delta,
         "omega": omega,
         "norm_Kinv": t["norm_Kinv"],

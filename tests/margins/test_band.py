@@ -237,7 +237,7 @@ def test_the_default_margin_is_the_band_up_to_three_dimensions():
     from ddscbf_gp.experiments.schema import GPConfig
     from ddscbf_gp.margins import AUTO, check_margin_options, resolve_margin_kind
 
-    assert [resolve_margin_kind(AUTO, n) for n in (1, 2, 3, 4, 6)] == ["band"] * 3 + ["lederer"] * 2
+    assert [resolve_margin_kind(AUTO, n) for n in (1, 2, 3, 4, 6)] == ["band"] * 3 + ["lederer-patched"] * 2
     assert resolve_margin_kind("beta", 2) == "beta"
     with pytest.raises(ConfigError, match="margin: 'auto' needs the state dimension"):
         resolve_margin_kind(AUTO, None)

@@ -357,3 +357,30 @@ def test_lederer_patched_is_tighter_and_selectable(gp):
 
     M = math.exp(new.breakdown["log_covering"])
     assert new.breakdown["sqrt_beta"] > float(norm.isf(new.breakdown["delta_thm31"] / (2 * M)))
+
+
+@pytest.mark.parametrize("basis", ["none", "linear"])
+def test_rkhs_mean_lipschitz_bounds_the_gradient_everywhere(basis):
+    """The patched bound's Lipschitz constant of μ (reproducing property, plus the basis part) is above ‖∇μ‖ at
+    every one of 20 000 random points of the domain box (where the basis part's Jacobian bound holds), and far
+    below Lederer's
+    ``L_k √N ‖K̃⁻¹y‖``. Planted defect: the stationary part alone (the basis' slope forgotten) must fall
+    below the gradient of a model with a steep linear trend."""
+    from ddscbf_gp.margins.lederer import mean_lipschitz_rkhs
+
+    g = torch.Generator().manual_seed(2024)
+    N = 120
+    X = DOMAIN.uniform(N, g)
+    se = torch.full((N,), 0.002, dtype=torch.float64)
+    y = 0.4 * X[:, 0] + 0.02 * torch.sin(2.0 * X[:, 1]) + se * torch.randn(N, generator=g, dtype=torch.float64)
+    model = fit_gp(X, y, se, kernel="rbf", seed=0, basis=basis, basis_residual="keep")
+    L, parts = mean_lipschitz_rkhs(model, DOMAIN)
+    pts = DOMAIN.uniform(20_000, g)
+    grad_max = max_grad_norm(model, pts)
+    assert grad_max <= L * (1 + 1e-9)
+    m = compute_margin("lederer-patched", model, grid=DOMAIN.grid(31), domain=DOMAIN)
+    assert m.breakdown["L_mu"] <= m.breakdown["L_mu_rkhs"] * (1 + 1e-12)
+    lederer_L = compute_margin("lederer", model, grid=DOMAIN.grid(31), domain=DOMAIN).breakdown["L_mu"]
+    assert L < lederer_L / 10
+    if basis == "linear":
+        assert parts["stationary"] < grad_max  # the planted defect fails: the slope lives in the basis
