@@ -372,7 +372,11 @@ def test_rkhs_mean_lipschitz_bounds_the_gradient_everywhere(basis):
     N = 120
     X = DOMAIN.uniform(N, g)
     se = torch.full((N,), 0.002, dtype=torch.float64)
-    y = 0.4 * X[:, 0] + 0.02 * torch.sin(2.0 * X[:, 1]) + se * torch.randn(N, generator=g, dtype=torch.float64)
+    y = (
+        0.4 * X[:, 0]
+        + 0.02 * torch.sin(2.0 * X[:, 1])
+        + se * torch.randn(N, generator=g, dtype=torch.float64)
+    )
     model = fit_gp(X, y, se, kernel="rbf", seed=0, basis=basis, basis_residual="keep")
     L, parts = mean_lipschitz_rkhs(model, DOMAIN)
     pts = DOMAIN.uniform(20_000, g)
