@@ -315,20 +315,21 @@ def band_grid(
 
 def posterior_covariance(post, Zg: Tensor) -> tuple[Tensor, Tensor]:
     """``(mean (G,), K_G (G, G))`` of the exact posterior ``post`` at ``Zg (G, n)`` (normalised units; the
-    explicit basis' posterior coefficient covariance included, R&W eq. 2.41)."""
+    explicit basis' posterior coefficient covariance included, R&W eq. 2.41). Formed in place; symmetric up to
+    the rounding of the products (the Cholesky factorisation reads the lower triangle)."""
     from ..learners.kernels import basis_features, kernel_matrix
 
-    K = kernel_matrix(post.kind, Zg, Zg, post.lengthscale, post.outputscale)
+    C = kernel_matrix(post.kind, Zg, Zg, post.lengthscale, post.outputscale)
     k = kernel_matrix(post.kind, post.Z, Zg, post.lengthscale, post.outputscale)  # (N, G)
     mean = post.constant + k.T @ post.alpha
     V = torch.linalg.solve_triangular(post.L, k, upper=False)
-    C = K - V.T @ V
+    C.addmm_(V.T, V, alpha=-1.0)
     if post.basis:
         phi = basis_features(Zg, post.basis[0])
         mean = mean + phi @ post.basis_weights
         R = torch.linalg.solve_triangular(post.LM, phi.T - post.B.T @ V, upper=False)
-        C = C + R.T @ R
-    return mean, 0.5 * (C + C.T)
+        C.addmm_(R.T, R)
+    return mean, C
 
 
 def _second_derivative_sd(post, Zg: Tensor) -> Tensor | None:
@@ -367,20 +368,24 @@ def _third_derivative_prior_sd(post) -> Tensor | None:
     return torch.sqrt(os_ * inv2**2 * (15.0 * inv2 + 3.0 * (inv2.sum() - inv2)))
 
 
-def _cholesky_with_jitter(C: Tensor, sd: Tensor) -> tuple[Tensor, float]:
+def _cholesky_with_jitter(C: Tensor, sd: Tensor, *, skip_below: float = 0.0) -> tuple[Tensor, float]:
     """``(L, j)`` with ``L Lᵀ = C + jI``, j escalated ×10 from ``1e-8·min σ²`` (a floor of 1e-14·max σ²).
 
     The rungs are tried in order (a rung that fails usually fails at an early pivot, cheaply; bisecting would
     pay whole factorisations of the rungs that work) in one work buffer: ``C`` copied in and j added to its
-    diagonal, no G × G temporaries per rung."""
+    diagonal, no G × G temporaries per rung. ``skip_below``: rungs below it are not tried (a covariance of a
+    nearby hyper-parameter value starts near the rung its neighbour needed). A factorisation is accepted when
+    its diagonal is finite: a non-finite entry of row i enters ``L_ii = √(A_ii − Σ_k L_ik²)``."""
     base = max(float(sd.min()) ** 2, 1e-14 * float(sd.max()) ** 2, 1e-300)
     j = 1e-8 * base
+    while j * 10.0 <= skip_below:
+        j *= 10.0
     A = torch.empty_like(C)
     for _ in range(12):
         A.copy_(C)
         A.diagonal().add_(j)
         L, info = torch.linalg.cholesky_ex(A)
-        if int(info) == 0 and bool(torch.isfinite(L).all()):
+        if int(info) == 0 and bool(torch.isfinite(L.diagonal()).all()):
             return L, j
         j *= 10.0
     raise ModelError(
@@ -567,7 +572,9 @@ def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: 
                     basis=post.basis,
                 )
                 mean_m, C_m = posterior_covariance(pm, Zg)
-                L_m, j_m = _cholesky_with_jitter(C_m, C_m.diagonal().clamp_min(0.0).sqrt())
+                L_m, j_m = _cholesky_with_jitter(
+                    C_m, C_m.diagonal().clamp_min(0.0).sqrt(), skip_below=j / 100.0
+                )
                 jit = max(jit, math.sqrt(j_m) * ys)
                 z_m = torch.randn(Zg.shape[0], S_m, generator=gen, dtype=torch.float64)
                 chunks.append(((L_m.float() @ z_m.float()).T + (mean_m - mean_hat).float()) * ys)
