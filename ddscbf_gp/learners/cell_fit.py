@@ -5,9 +5,10 @@ r"""The exact GP of cell means: the noise model of a cell's mean target, the pol
 (homoscedastic) variance — with a basis (the default) the pilot is instead the polynomial alone, fitted by
 IRLS (:func:`_poly_pilots`) — each further iteration (``plugin_iters``) plugs the previous means in
 (diagonals clamped at ≥ 0, a floor of 1e−8·max v) and refits. It is right for Gaussian innovations
-and stable in thin cells. The pilot's |Σ̂_kl| is taken at its upper value ``|μ| + plugin_upper·sd``
-(:data:`PLUGIN_UPPER` = 2): where the logs are thin an underestimated pilot would understate the
-noise and make the GP overconfident. The alternative ``noise="empirical"`` uses each cell's sample variance
+and stable in thin cells. The pilot's |Σ̂_kl| is taken at its upper value ``|μ| + c·sd``: where the logs are
+thin an underestimated pilot would understate the noise and make the GP overconfident. With the polynomial
+pilot c is Scheffé's simultaneous multiplier (:data:`SCHEFFE`, the default; its δ_p joins the margin's union
+bound), otherwise the pointwise :data:`PLUGIN_UPPER` = 2. The alternative ``noise="empirical"`` uses each cell's sample variance
 of the targets (pooled where a cell has < 2 transitions); with few transitions per cell (the
 exploration-log case) those variances are themselves χ²-noisy, often far too small, which makes
 the GP overconfident exactly where the data are thin — ``tests/learners/test_sigma.py``
@@ -18,6 +19,8 @@ would need a non-Gaussian-likelihood GP per entry and is not done.)
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -27,7 +30,16 @@ from .base import Prediction
 from .gp import GPModel, fit_gp
 from .kernels import basis_degree, basis_features
 
-__all__ = ["NOISE_MODELS", "DEFAULT_BASIS", "PLUGIN_UPPER", "fit_cells", "fit_delta_cells"]
+__all__ = [
+    "NOISE_MODELS",
+    "DEFAULT_BASIS",
+    "PLUGIN_UPPER",
+    "PILOT_DELTA",
+    "SCHEFFE",
+    "fit_cells",
+    "fit_delta_cells",
+    "pilot_multiplier",
+]
 
 NOISE_MODELS = ("plugin", "empirical")
 #: Relative variance floor of the plug-in noise model.
@@ -35,13 +47,47 @@ VAR_FLOOR = 1e-8
 
 DEFAULT_BASIS = "quadratic"
 
-#: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target. The pilot is
-#: least accurate where the logs are thin, and there an underestimated Σ̂ gives an underestimated noise
+#: Posterior SDs added to the pilot's |Σ̂_kl| in the plug-in variance of a cell's mean target where the pilot is
+#: a GP (no basis, or a plug-in iteration after the first) and with ``plugin_upper`` given as a number. The pilot
+#: is least accurate where the logs are thin, and there an underestimated Σ̂ gives an underestimated noise
 #: variance 2Σ̂²/n — the GP then trusts a few low targets (χ²₁-distributed, skewed to small values) and is
 #: overconfident. Evaluating the variance at the upper value is pessimistic exactly there and changes
-#: little where the data are dense (sd ≪ μ). With the quadratic basis and its IRLS pilot the choice matters
-#: less. The coverage measured with 0 and 2 is in ``docs/decisions.md`` ("The plug-in variance").
+#: little where the data are dense (sd ≪ μ). This is a pointwise band: the variance can still be understated
+#: at some cells. The coverage measured with 0 and 2 is in ``docs/decisions.md`` ("The plug-in variance").
 PLUGIN_UPPER = 2.0
+#: ``plugin_upper = "scheffe"`` (the default): the polynomial pilot's |Σ̂_kl| at its **simultaneous** upper value,
+#: Scheffé's ``√χ²_p(1 − δ_p/E)`` GLS SDs (p basis features, E learned entries, a union over the entries), so
+#: the plug-in variances bound the true ones at every cell at once with probability ≥ 1 − δ_p when Σ is in the
+#: basis' span (over-stated noise variances keep a Gaussian-prior bound conservative: the posterior's error
+#: variance exceeds the stated one by ``k_xᵀK̃⁻¹(D − D̃)K̃⁻¹k_x`` only when the true D exceeds the stated D̃).
+#: δ_p (``pilot_delta``, :data:`PILOT_DELTA`) is recorded in ``fit_info`` and every uniform margin of the model
+#: spends δ − δ_p (:func:`ddscbf_gp.margins.compute_margin`): one union bound.
+SCHEFFE = "scheffe"
+PILOT_DELTA = 0.0025
+
+
+def pilot_multiplier(plugin_upper, *, features: int, entries: int, pilot_delta: float) -> float:
+    """The SDs added to the pilot's |Σ̂_kl|: ``plugin_upper`` itself (a number), or for :data:`SCHEFFE` the
+    simultaneous ``√χ²_p(1 − δ_p/E)`` of a polynomial pilot with ``features`` = p and ``entries`` = E."""
+    if plugin_upper == SCHEFFE:
+        from scipy.stats import chi2
+
+        return math.sqrt(float(chi2.isf(pilot_delta / max(int(entries), 1), int(features))))
+    return float(plugin_upper)
+
+
+def check_plugin_upper(plugin_upper, pilot_delta) -> None:
+    """One-line errors for the plug-in settings."""
+    if plugin_upper != SCHEFFE and not (
+        isinstance(plugin_upper, int | float) and math.isfinite(plugin_upper) and plugin_upper >= 0
+    ):
+        raise ConfigError(
+            f"plugin_upper: got {plugin_upper!r}, need {SCHEFFE!r} or a finite number >= 0 (posterior SDs)"
+        )
+    if not (isinstance(pilot_delta, int | float) and 0.0 < float(pilot_delta) < 1.0):
+        raise ConfigError(
+            f"pilot_delta: got {pilot_delta!r}, need 0 < pilot_delta < 1 (a failure probability)"
+        )
 
 
 def _plugin_var(
@@ -143,7 +189,8 @@ def fit_delta_cells(
     restarts: int = 2,
     noise: str = "plugin",
     plugin_iters: int = 1,
-    plugin_upper: float = PLUGIN_UPPER,
+    plugin_upper: float | str = SCHEFFE,
+    pilot_delta: float = PILOT_DELTA,
     cell_correction: bool = True,
     seed: int = 0,
     basis: str = DEFAULT_BASIS,
@@ -157,11 +204,14 @@ def fit_delta_cells(
     Plug-in variance of one q: ``½ tr((∇²hΣ)²) ≤ 2Δ²`` when ∇²h is semi-definite (eigenvalues of
     ∇²hΣ share a sign, Σλ² ≤ (Σλ)²; equality for rank-one b), so ``2Δ̂²`` is used there; otherwise
     (indefinite ∇²h) the cells' empirical variance is used and ``fit_info['noise']`` says so. As in
-    :func:`fit_sigma`, the pilot is taken at ``|Δ̂| + plugin_upper·sd`` (:data:`PLUGIN_UPPER`), averaged
-    over each cell's start states (``cell_variance``).
+    :func:`fit_sigma`, the pilot is taken at ``|Δ̂| + c·sd`` (c: :func:`pilot_multiplier`; Scheffé's for the
+    polynomial pilot with ``plugin_upper = "scheffe"``, at ``pilot_delta``), averaged over each cell's start
+    states (``cell_variance``).
     """
     if noise not in NOISE_MODELS:
         raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
+    check_plugin_upper(plugin_upper, pilot_delta)
+    band = {"pilot_band": None, "pilot_delta": 0.0, "pilot_multiplier": None}
     cnt = cells.count.to(torch.float64)
     y = cells.mean[:, 0]
     emp = cells.empirical_var()[:, 0]
@@ -188,12 +238,14 @@ def fit_delta_cells(
         shift = torch.zeros_like(y)
         fits = plugin_iters + 1
 
-        def plug(model) -> Tensor:  # pessimistic plug-in, as in fit_sigma: 2(|Δ̂| + plugin_upper·sd)²
+        def plug(model, c: float) -> Tensor:  # pessimistic plug-in, as in fit_sigma: 2(|Δ̂| + c·sd)²
             def v(x):
                 pr = model.predict(x)
-                return 2.0 * (pr.mean.to(torch.float64).abs() + plugin_upper * pr.sd.to(torch.float64)) ** 2
+                return 2.0 * (pr.mean.to(torch.float64).abs() + c * pr.sd.to(torch.float64)) ** 2
 
             return cells.average_over_starts(v, cell_variance)
+
+        gp_upper = PLUGIN_UPPER if plugin_upper == SCHEFFE else float(plugin_upper)
 
         if basis_degree(basis) >= 0 and plugin_iters >= 1:  # the IRLS pilot of fit_sigma (n = 1, Σ ≡ Δ)
             pilot = _poly_pilots(cells, [0], [(0, 0)], 1, basis_degree(basis), signed=True)[0]
@@ -201,13 +253,22 @@ def fit_delta_cells(
                 cells = cells.refine(pilot.predict(cells.starts).mean.to(torch.float64).abs().unsqueeze(-1))
                 cnt, y = cells.count.to(torch.float64), cells.mean[:, 0]
                 shift = torch.zeros_like(y)
-            var = plug(pilot)
+            c = pilot_multiplier(
+                plugin_upper, features=int(pilot.coef.shape[0]), entries=1, pilot_delta=pilot_delta
+            )
+            var = plug(pilot, c)
+            band = {
+                "pilot_band": "scheffe" if plugin_upper == SCHEFFE else "pointwise",
+                "pilot_delta": float(pilot_delta) if plugin_upper == SCHEFFE else 0.0,
+                "pilot_multiplier": c,
+            }
             shift = cells.correction(pilot) if cell_correction else shift
             fits = plugin_iters
         for it in range(fits):
             gp = fit(cells.x, y - shift, var, cnt)
             if it < fits - 1:
-                var = plug(gp)
+                var = plug(gp, gp_upper)
+                band = {"pilot_band": "pointwise", "pilot_delta": 0.0, "pilot_multiplier": gp_upper}
                 if cell_correction:
                     shift = cells.correction(gp)
     gp.fit_info.update(
@@ -222,6 +283,7 @@ def fit_delta_cells(
             "cells_per_dim": cells.cells_per_dim,
             "refined": cells.meta.get("refined"),
             "max_cell_spread": float(cells.spread.max()),
+            **band,
         }
     )
     return gp

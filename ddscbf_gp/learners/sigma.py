@@ -20,7 +20,6 @@ are *structural zeros*: predicted 0 with margin 0, and listed in ``fit_info``.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
@@ -35,11 +34,16 @@ from .base import Prediction, check_query, save_atomic
 from .cell_fit import (
     DEFAULT_BASIS,
     NOISE_MODELS,
+    PILOT_DELTA,
     PILOT_IRLS_ITERS,
     PLUGIN_UPPER,
+    SCHEFFE,
     _plugin_var,
     _poly_pilots,
+    _PolyPilot,
+    check_plugin_upper,
     fit_cells,
+    pilot_multiplier,
 )
 from .gp import GPModel
 from .kernels import basis_degree
@@ -224,7 +228,8 @@ def fit_sigma(
     restarts: int = 2,
     noise: str = "plugin",
     plugin_iters: int = 1,
-    plugin_upper: float = PLUGIN_UPPER,
+    plugin_upper: float | str = SCHEFFE,
+    pilot_delta: float = PILOT_DELTA,
     zero_tol: float = 1e-16,
     cell_correction: bool = True,
     seed: int = 0,
@@ -237,7 +242,8 @@ def fit_sigma(
 
     ``system_spec``: ``System.spec()`` of the system (n, d and the state box X are stored).
     ``plugin_upper``: the plug-in variance Σ_kkΣ_ll + Σ_kl² of a cell is evaluated at the pilot's
-    ``|μ| + plugin_upper·sd`` (see :data:`PLUGIN_UPPER`). ``basis``: the explicit polynomial basis of every
+    ``|μ| + c·sd``: ``"scheffe"`` (default) is Scheffé's simultaneous c for the polynomial pilot at ``pilot_delta``
+    (:data:`~ddscbf_gp.learners.cell_fit.SCHEFFE`; a GP pilot gets :data:`PLUGIN_UPPER`), a number is c itself. ``basis``: the explicit polynomial basis of every
     entry's GP (:data:`DEFAULT_BASIS`). ``cell_variance``: the variance of a cell's mean target is the
     average of the per-transition plug-in variances over its start states, divided by the count — exact
     under the pilot; False evaluates it at the centroid, which understates it where v is convex (v ∝ Σ²
@@ -246,8 +252,7 @@ def fit_sigma(
     or always (``keep``). ``refine``: after the polynomial pilot, split the cells whose mean target wastes
     information (:meth:`CellData.refine`, the pilot's per-transition SDs); logs only, with a basis.
     """
-    if not isinstance(plugin_upper, int | float) or not math.isfinite(plugin_upper) or plugin_upper < 0:
-        raise ConfigError(f"plugin_upper: got {plugin_upper!r}, need a finite number >= 0 (posterior SDs)")
+    check_plugin_upper(plugin_upper, pilot_delta)
     if noise not in NOISE_MODELS:
         raise ConfigError(f"noise: got {noise!r}, choose one of {NOISE_MODELS}")
     if not isinstance(plugin_iters, int) or plugin_iters < 0:
@@ -299,6 +304,7 @@ def fit_sigma(
 
     degree = basis_degree(basis)
     pilot_kind = None
+    band = {"pilot_band": None, "pilot_delta": 0.0, "pilot_multiplier": None}
     if noise == "empirical":
         fit_all(emp, 0)
     else:
@@ -315,8 +321,23 @@ def fit_sigma(
             pilots = {i: models[i] for i in learn}
             pilot_kind = "GP, pooled variance"
         for it in range(1, plugin_iters + 1):
+            if learn and isinstance(pilots[learn[0]], _PolyPilot):
+                c = pilot_multiplier(
+                    plugin_upper,
+                    features=int(pilots[learn[0]].coef.shape[0]),
+                    entries=len(learn),
+                    pilot_delta=pilot_delta,
+                )
+                band = {
+                    "pilot_band": "scheffe" if plugin_upper == SCHEFFE else "pointwise",
+                    "pilot_delta": float(pilot_delta) if plugin_upper == SCHEFFE else 0.0,
+                    "pilot_multiplier": c,
+                }
+            else:
+                c = PLUGIN_UPPER if plugin_upper == SCHEFFE else float(plugin_upper)
+                band = {"pilot_band": "pointwise", "pilot_delta": 0.0, "pilot_multiplier": c}
             var = cells.average_over_starts(
-                lambda x, p=pilots: _plugin_var(p, x, learn, ent, n, plugin_upper), cell_variance
+                lambda x, p=pilots, c=c: _plugin_var(p, x, learn, ent, n, c), cell_variance
             )
             if cell_correction:
                 for i in learn:
@@ -330,7 +351,10 @@ def fit_sigma(
         "structural_zero_entries": [list(ent[i]) for i in zero],
         "noise": noise,
         "plugin_iters": plugin_iters if noise == "plugin" else 0,
-        "plugin_upper": float(plugin_upper) if noise == "plugin" else None,
+        "plugin_upper": (plugin_upper if plugin_upper == SCHEFFE else float(plugin_upper))
+        if noise == "plugin"
+        else None,
+        **band,
         "plugin_pilot": pilot_kind,
         "cell_variance": "average over starts" if cell_variance and cells.starts is not None else "centroid",
         "cell_correction": bool(cell_correction and noise == "plugin" and cells.starts is not None),

@@ -28,7 +28,7 @@ from .lederer import lederer_margin
 from .paper import paper_margin
 from .sigma import sigma_margin
 
-__all__ = ["compute_margin", "evaluate"]
+__all__ = ["compute_margin", "evaluate", "pilot_delta_of", "UNIFORM_KINDS"]
 
 
 def compute_margin(
@@ -71,7 +71,65 @@ def compute_margin(
     epsilon, total; ``band`` (:mod:`.band`; ``seed`` names its draws' streams, ``band_hyper`` ``laplace`` or
     ``none``): c, c_plugin, c_hyper, draws, rank_k, delta_split, grid_nodes, cells, claim, claim_text, …
     (a per-cell table; Δ-mode GPs and Σ models alike).
+
+    A model fitted with a simultaneous (Scheffé) pilot band (``fit_info["pilot_delta"]`` = δ_p, cell fits of logs)
+    has spent δ_p of the union bound: every uniform kind is computed at δ − δ_p, and its breakdown records
+    ``pilot_delta`` and ``delta_total`` = δ.
     """
+    if isinstance(kind, str) and kind == AUTO:
+        dim = domain.dim if domain is not None else (None if grid is None else int(grid.shape[-1]))
+        kind = resolve_margin_kind(kind, dim if dim is not None else getattr(model, "n", None))
+    kind = check_margin_options(kind, delta=delta, beta=beta, epsilon=epsilon)
+    pilot = pilot_delta_of(model) if kind in UNIFORM_KINDS else 0.0
+    if pilot > 0.0:
+        if not float(delta) > pilot:
+            raise ConfigError(
+                f"delta: got {delta:g}, but the model's Scheffé pilot band spent pilot_delta = {pilot:g}; need "
+                "delta > pilot_delta (refit with a smaller pilot_delta)"
+            )
+        m = _compute_margin(
+            kind, model, X=X, y=y, se=se, bias_bound=bias_bound, grid=grid, domain=domain,
+            delta=float(delta) - pilot, beta=beta, epsilon=epsilon, lipschitz_delta=lipschitz_delta,
+            bias_fn=bias_fn, seed=seed, band_hyper=band_hyper,
+        )  # fmt: skip
+        m.breakdown.update({"pilot_delta": pilot, "delta_total": float(delta)})
+        return m
+    return _compute_margin(
+        kind, model, X=X, y=y, se=se, bias_bound=bias_bound, grid=grid, domain=domain, delta=delta,
+        beta=beta, epsilon=epsilon, lipschitz_delta=lipschitz_delta, bias_fn=bias_fn, seed=seed,
+        band_hyper=band_hyper,
+    )  # fmt: skip
+
+
+#: the kinds that claim a uniform bound with probability ≥ 1 − δ (they spend δ)
+UNIFORM_KINDS = (MarginKind.BAND, MarginKind.LEDERER, MarginKind.LEDERER_PATCHED)
+
+
+def pilot_delta_of(model) -> float:
+    """δ_p a model's fit spent on a simultaneous pilot band (0 if none): a GP's ``fit_info`` or a Σ model's."""
+    info = getattr(getattr(model, "sigma", model), "fit_info", None) or {}
+    return float(info.get("pilot_delta") or 0.0)
+
+
+def _compute_margin(
+    kind: MarginKind,
+    model,
+    *,
+    X,
+    y,
+    se,
+    bias_bound,
+    grid,
+    domain,
+    delta,
+    beta,
+    epsilon,
+    lipschitz_delta,
+    bias_fn,
+    seed,
+    band_hyper,
+) -> Margin:
+    """:func:`compute_margin` after the kind is resolved and δ_p taken off."""
     if isinstance(kind, str) and kind == AUTO:
         dim = domain.dim if domain is not None else (None if grid is None else int(grid.shape[-1]))
         kind = resolve_margin_kind(kind, dim if dim is not None else getattr(model, "n", None))

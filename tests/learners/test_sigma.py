@@ -290,3 +290,63 @@ def test_reach_counts_transitions_where_a_bump_in_sigma_hides_in_thin_logs():
     assert reach["fraction_reached"] < 0.8 and reach["fraction_in_occupied_cells"] > 0.9, reach
     t = learner.sigma.fit_info["basis_residual"][0]
     assert not t["test_kept"]  # the likelihood-ratio test cannot see the bump from these logs
+
+
+@pytest.mark.statistical
+def test_scheffe_pilot_band_is_simultaneous_and_the_pointwise_one_is_not():
+    """The polynomial pilot's upper value |μ| + c·sd bounds Σ at every cell at once (Scheffé's c = √χ²_p(1 − δ_p))
+    on thin, skewed cells (Σ = 0.05 + x², 300 transitions, most near x = −1; R = 400 SeedSequence children).
+    Nominal δ_p = 0.05; measured 0.07 (the GLS covariance is taken at the fitted weights, which are low exactly
+    where the estimate is low), so the check is ≤ 0.10 (false failure ≈ 1 % at a true 0.07). Planted defect:
+    the pointwise 2-SD upper value (the old ``PLUGIN_UPPER``) must fail on ≥ 12 % of the replicates (measured
+    18 %; false failure < 0.1 % at a true 0.18)."""
+    import numpy as np
+
+    from ddscbf_gp.box import Box
+    from ddscbf_gp.learners.cell_fit import _poly_pilots, pilot_multiplier
+
+    dom = Box(low=(-1.0,), high=(1.0,))
+    R, M = 400, 300
+    fails = {"scheffe": 0, "pointwise": 0}
+    c = None
+    for child in np.random.SeedSequence(7).spawn(R):
+        g = torch.Generator().manual_seed(int(child.generate_state(1)[0]))
+        x = torch.rand(M, 1, generator=g, dtype=torch.float64) ** 2 * 2.0 - 1.0
+        truth_fn = lambda z: 0.05 + z[:, 0] ** 2  # noqa: E731
+        t = truth_fn(x) * torch.randn(M, generator=g, dtype=torch.float64) ** 2
+        cells = aggregate(x, t.unsqueeze(-1), domain=dom, cells_per_dim=20, entries=[(0, 0)])
+        pilot = _poly_pilots(cells, [0], [(0, 0)], 1, 2)[0]
+        pr = pilot.predict(cells.x)
+        c = pilot_multiplier("scheffe", features=int(pilot.coef.shape[0]), entries=1, pilot_delta=0.05)
+        truth = truth_fn(cells.x)
+        fails["scheffe"] += int(((pr.mean + c * pr.sd) < truth).any())
+        fails["pointwise"] += int(((pr.mean + 2.0 * pr.sd) < truth).any())
+    assert c == pytest.approx(math.sqrt(7.814727903), rel=1e-6)  # √χ²_3(0.95)
+    assert fails["scheffe"] / R <= 0.10, fails
+    assert fails["pointwise"] / R >= 0.12, fails
+
+
+def test_a_scheffe_pilot_spends_its_delta_in_the_margin(pend10):
+    """A Σ model fitted with the Scheffé pilot records δ_p; every uniform margin of it is computed at δ − δ_p (one
+    union bound) and says so; the pointwise pilot spends nothing; δ ≤ δ_p is a one-line error."""
+    from ddscbf_gp.errors import ConfigError
+
+    system, log, _ = pend10
+    cells = sigma_cells(log, system, cells_per_dim=12)
+    sm = fit_sigma(cells, system_spec=system.spec(), restarts=1, seed=0)
+    assert sm.fit_info["pilot_band"] == "scheffe" and sm.fit_info["pilot_delta"] > 0
+    lr = sm.for_barrier(system.barrier)
+    grid = system.margin_grid(seed=0)
+    m = compute_margin("lederer", lr, grid=grid, domain=system.dynamics.domain, delta=0.05)
+    assert m.breakdown["delta_total"] == 0.05
+    assert m.breakdown["delta"] == pytest.approx(0.05 - sm.fit_info["pilot_delta"])
+    beta = compute_margin("beta", lr, grid=grid, domain=system.dynamics.domain, delta=0.05)
+    assert "pilot_delta" not in beta.breakdown  # a heuristic spends no δ
+    with pytest.raises(ConfigError, match="pilot_delta"):
+        compute_margin("lederer", lr, grid=grid, domain=system.dynamics.domain, delta=0.001)
+    old = fit_sigma(cells, system_spec=system.spec(), restarts=1, seed=0, plugin_upper=2.0)
+    assert old.fit_info["pilot_band"] == "pointwise" and old.fit_info["pilot_delta"] == 0.0
+    m_old = compute_margin(
+        "lederer", old.for_barrier(system.barrier), grid=grid, domain=system.dynamics.domain
+    )
+    assert "pilot_delta" not in m_old.breakdown and m_old.breakdown["delta"] == 0.05
