@@ -35,7 +35,12 @@ What it bounds. The filter needs ``Δ(x) ≥ μ(x) − m(x)`` at **every** x of 
    mixture over those θ_m (an approximation of the hierarchical posterior). The plug-in c (θ fixed at ML-II)
    is computed beside it and reported.
 6. **Σ-mode** (a :class:`~ddscbf_gp.learners.sigma.SigmaDelta`): one band on ``e_h = Σ_e w_e e_e``
-   (``w_kk = ½∂_kk h``, ``w_kl = ∂_kl h``), entry errors independent, standardised by ``√(Σ_e w_e² σ_e²)``; the
+   (``w_kk = ½∂_kk h``, ``w_kl = ∂_kl h``). The entries are fitted to targets of the same transitions, whose noise is
+   correlated (``Cov(T_kl, T_mn) = Σ_kmΣ_ln + Σ_knΣ_lm``, :func:`target_correlation`, at the fitted Σ̂): where a cross
+   term is non-zero each entry's error is drawn as its prior part minus ``A_e√D_e ξ_e`` (:func:`_split_draws`, A the
+   posterior mean's linear smoother, D the fit's noise variances) with ξ correlated across entries cell by cell, and
+   ``σ_h² = Σ_e w_e² σ_e²`` gains the cross terms of the noise parts; otherwise (a diagonal Σ with structural zeros,
+   one learned entry) the entries are independent and standardised by ``√(Σ_e w_e² σ_e²)``; the
    per-entry draws are cached on the Σ model (:func:`entry_draws`) so a second barrier reuses them, and
    :func:`band_margins` puts the max over a family of barriers into T_s (one c, one event for all). The
    continuum term treats w as constant on a cell: exact for a quadratic barrier; when ∇²h varies over a cell
@@ -332,6 +337,38 @@ def posterior_covariance(post, Zg: Tensor) -> tuple[Tensor, Tensor]:
     return mean, C
 
 
+def posterior_smoother(post, Zg: Tensor) -> Tensor:
+    """``A (G, N)`` with ``μ(z_g) − c = A (y − c)`` for the exact posterior ``post`` at ``Zg (G, n)`` (normalised
+    units; with an explicit basis ``A = [Vᵀ + R_gᵀ M⁻¹ B_Φᵀ] L⁻¹``, ``V = L⁻¹k``, ``R_g = φ_g − B_Φᵀ V``, the
+    posterior mean of R&W eq. 2.41 being linear in the targets)."""
+    from ..learners.kernels import basis_features, kernel_matrix
+
+    k = kernel_matrix(post.kind, post.Z, Zg, post.lengthscale, post.outputscale)  # (N, G)
+    V = torch.linalg.solve_triangular(post.L, k, upper=False)
+    X = V.T
+    if post.basis:
+        phi = basis_features(Zg, post.basis[0])
+        Rg = phi.T - post.B.T @ V  # (p, G)
+        MinvBt = torch.cholesky_solve(post.B.T, post.LM)  # (p, N)
+        X = X + Rg.T @ MinvBt
+    return torch.linalg.solve_triangular(post.L.T, X.T, upper=True).T
+
+
+def _split_draws(post, Zg: Tensor, C: Tensor, z: Tensor, noise: Tensor, skip_below: float = 0.0):
+    """Posterior error draws ``(S, G)`` (normalised) as ``u − A(√D ∘ ξ)``: the error of the posterior mean is the
+    prior part ``u = (f − c)(z_g) − A (f − c)(Z)``, independent of the targets' noise ε, minus ``A ε``; so
+    ``Cov(u) = C − A D Aᵀ`` (D the noise variances of the fit, jitter included) and ``ξ = noise (S, N)`` may be
+    correlated with another entry's (targets of the same transitions). Returns ``(draws, √j, A √D)``."""
+    A = posterior_smoother(post, Zg)
+    D = post.noise + post.jitter
+    P = C.clone()
+    P.addmm_(A * D, A.T, alpha=-1.0)
+    L, j = _cholesky_with_jitter(P, P.diagonal().clamp_min(0.0).sqrt(), skip_below=skip_below)
+    load = A * D.sqrt()
+    e = (L.float() @ z.float()) - load.float() @ noise.T.float()
+    return e.T, j, load
+
+
 def _second_derivative_sd(post, Zg: Tensor) -> Tensor | None:
     """Posterior SD of ``∂²e/∂z_i²`` at ``Zg (G, n)`` → ``(G, n)`` (RBF only; None otherwise)."""
     from ..learners.kernels import kernel_matrix
@@ -521,13 +558,25 @@ def _same(a, b) -> bool:
     return bool(torch.equal(torch.as_tensor(a), torch.as_tensor(b)))
 
 
-def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: int, seed: int) -> dict:
+def _gp_draws(
+    model,
+    x_nodes: Tensor,
+    *,
+    draws: int,
+    hyper: str,
+    hyper_samples: int,
+    seed: int,
+    noise: Tensor | None = None,
+) -> dict:
     """Posterior error draws of the exact GP ``model`` at ``x_nodes (G, n)`` in original units.
 
     Returns ``plugin (S, G)`` (θ at ML-II), ``hyper (S, G)`` or None (the Laplace mixture), ``sd (G,)`` (ML-II
     posterior SD), ``jitter`` (max √j over the factorisations, original units), ``d2 (G, n)`` and ``d3 (n,)``
     (second-derivative posterior SD and third-derivative prior SD, z units, max over the θ used; or None) and
-    ``x_width (n,)``, ``y_scale``.
+    ``x_width (n,)``, ``y_scale``. ``noise (S, N)``: standard-normal noise of the targets, shared draw by draw with
+    the other entries of a Σ model whose targets are correlated with these (:func:`entry_draws`); the draws are
+    then split into prior part and noise part (:func:`_split_draws`) and ``loading (G, N)`` = A√D (original
+    units) gives the cross-covariances.
     """
     from ..learners.posterior import ExactPosterior
 
@@ -536,14 +585,27 @@ def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: 
     ys = float(model.y_scale)
     mean_hat, C = posterior_covariance(post, Zg)
     sd_n = C.diagonal().clamp_min(0.0).sqrt()
-    L, j = _cholesky_with_jitter(C, sd_n)
     gen = _generator(seed, "band-draws")
-    z = torch.randn(Zg.shape[0], draws, generator=gen, dtype=torch.float64)
-    plugin = (L.float() @ z.float()).T * ys  # float32: the draws enter only a max statistic
+    load = None
+    if noise is None:
+        L, j = _cholesky_with_jitter(C, sd_n)
+        z = torch.randn(Zg.shape[0], draws, generator=gen, dtype=torch.float64)
+        plugin = (L.float() @ z.float()).T * ys  # float32: the draws enter only a max statistic
+    else:
+        z = torch.randn(Zg.shape[0], draws, generator=gen, dtype=torch.float64)
+        e, j, load = _split_draws(post, Zg, C, z, noise)
+        plugin, load = e * ys, load * ys
     jit = math.sqrt(j) * ys
     d2 = _second_derivative_sd(post, Zg)
     d3 = _third_derivative_prior_sd(post)
-    out = {"plugin": plugin, "hyper": None, "sd": sd_n * ys, "x_width": model.x_width, "y_scale": ys}
+    out = {
+        "plugin": plugin,
+        "hyper": None,
+        "sd": sd_n * ys,
+        "x_width": model.x_width,
+        "y_scale": ys,
+        "loading": load,
+    }
     hinfo: dict = {"mode": hyper}
     if hyper == "laplace":
         thetas, hinfo2 = laplace_hypers(model, hyper_samples, _generator(seed, "band-hyper"))
@@ -559,6 +621,7 @@ def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: 
             per = [draws * k // M for _, k in groups]
             per[0] += draws - sum(per)
             chunks = []
+            row = 0
             for ((ls, os_, const, add), _), S_m in zip(groups, per, strict=True):
                 pm = ExactPosterior(
                     post.kind,
@@ -572,12 +635,17 @@ def _gp_draws(model, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples: 
                     basis=post.basis,
                 )
                 mean_m, C_m = posterior_covariance(pm, Zg)
-                L_m, j_m = _cholesky_with_jitter(
-                    C_m, C_m.diagonal().clamp_min(0.0).sqrt(), skip_below=j / 100.0
-                )
-                jit = max(jit, math.sqrt(j_m) * ys)
                 z_m = torch.randn(Zg.shape[0], S_m, generator=gen, dtype=torch.float64)
-                chunks.append(((L_m.float() @ z_m.float()).T + (mean_m - mean_hat).float()) * ys)
+                if noise is None:
+                    L_m, j_m = _cholesky_with_jitter(
+                        C_m, C_m.diagonal().clamp_min(0.0).sqrt(), skip_below=j / 100.0
+                    )
+                    e_m = (L_m.float() @ z_m.float()).T
+                else:
+                    e_m, j_m, _ = _split_draws(pm, Zg, C_m, z_m, noise[row : row + S_m], skip_below=j / 100.0)
+                row += S_m
+                jit = max(jit, math.sqrt(j_m) * ys)
+                chunks.append((e_m + (mean_m - mean_hat).float()) * ys)
                 if d2 is not None:
                     d2 = torch.maximum(d2, _second_derivative_sd(pm, Zg))
                     d3 = torch.maximum(d3, _third_derivative_prior_sd(pm))
@@ -604,6 +672,21 @@ def entry_draws(sigma, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples
         sigma._band_cache = cache
     if key not in cache:
         cache.clear()  # one grid at a time: the draws are E × S × G numbers
+        corr = target_correlation(sigma)
+        noise = None
+        if (
+            corr is not None
+        ):  # targets of the same transitions: one noise vector per draw, shared by the entries
+            vals, vecs = torch.linalg.eigh(corr)  # (N, E), (N, E, E); R may be singular (rank-one b)
+            F = vecs * vals.clamp_min(0.0).sqrt().unsqueeze(-2)
+            xi = torch.randn(
+                draws,
+                corr.shape[0],
+                corr.shape[1],
+                generator=_generator(seed, "band-noise"),
+                dtype=torch.float64,
+            )
+            noise = torch.einsum("nab,snb->sna", F, xi)  # (S, N, E): Cov over a = R(cell)
         cache[key] = {
             i: _gp_draws(
                 sigma.models[i],
@@ -612,13 +695,51 @@ def entry_draws(sigma, x_nodes: Tensor, *, draws: int, hyper: str, hyper_samples
                 hyper=hyper,
                 hyper_samples=hyper_samples,
                 seed=int(np.random.SeedSequence(seed, spawn_key=(i,)).generate_state(1)[0]),
+                noise=None if noise is None else noise[:, :, a],
             )
-            for i in sigma.learned
+            for a, i in enumerate(sigma.learned)
         }
         cache[key]["reused"] = 0
+        cache[key]["corr"] = corr
     else:
         cache[key]["reused"] += 1
     return cache[key]
+
+
+def target_correlation(sigma) -> Tensor | None:
+    """``R (N, E, E)``: per cell, the correlation between the learned entries' targets ``T_kl = e_k e_l/dt`` (one
+    transition's, Isserlis: ``Cov(T_kl, T_mn) = Σ_kmΣ_ln + Σ_knΣ_lm``, at the fitted Σ̂ of the cell centroid, projected
+    onto the PSD cone), or None where every cross term vanishes (e.g. a diagonal Σ whose off-diagonal entries are
+    structural zeros: entries then independent) or a single entry is learned. The entry GPs share the cells (they
+    are fitted on the same aggregation)."""
+    learned = sigma.learned
+    if len(learned) < 2:
+        return None
+    ents = [sigma.entries[i] for i in learned]
+    m0 = sigma.models[learned[0]]
+    X = m0.x_low + m0._post.Z * m0.x_width
+    for i in learned[1:]:
+        mi = sigma.models[i]
+        if mi._post.Z.shape != m0._post.Z.shape or not torch.allclose(mi.x_low + mi._post.Z * mi.x_width, X):
+            raise ModelError(
+                "band margin: the Σ entries' GPs are not fitted on the same cells; refit with fit_sigma"
+            )
+    S = sigma.matrix(X)
+    vals, vecs = torch.linalg.eigh(0.5 * (S + S.transpose(-1, -2)))
+    S = (vecs * vals.clamp_min(0.0).unsqueeze(-2)) @ vecs.transpose(-1, -2)
+    V = torch.stack(
+        [
+            torch.stack([S[:, k, m] * S[:, l_, n_] + S[:, k, n_] * S[:, l_, m] for (m, n_) in ents], -1)
+            for (k, l_) in ents
+        ],
+        -2,
+    )  # (N, E, E)
+    d = V.diagonal(dim1=-2, dim2=-1).clamp_min(1e-300).sqrt()
+    R = V / (d.unsqueeze(-1) * d.unsqueeze(-2))
+    off = R - torch.diag_embed(R.diagonal(dim1=-2, dim2=-1))
+    if float(off.abs().max()) <= 1e-12:
+        return None
+    return R.clamp(-1.0, 1.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -647,12 +768,20 @@ def _statistic(e: Tensor, sd: Tensor) -> Tensor:
     return (-e[:, keep].double() / sd[keep]).amax(dim=1)
 
 
-def _sigma_combination(model, pe: list, learned: list, bg: BandGrid):
+def _sigma_combination(model, pe: list, learned: list, bg: BandGrid, corr: Tensor | None = None):
     """``(sd (G,), e_plug (S, G), e_hyp (S, G) | None, jitter, w_const, w_abs (Q, E))`` of Δ_h for the barrier of
-    the Σ-mode learner ``model`` from the per-entry draws ``pe``: ``e_h = Σ_e w_e e_e``, ``σ_h = √(Σ_e w_e² σ_e²)``
-    (entries independent)."""
+    the Σ-mode learner ``model`` from the per-entry draws ``pe``: ``e_h = Σ_e w_e e_e``, ``σ_h² = Σ_e w_e² σ_e²`` plus,
+    where the entries' targets are correlated (``corr``, :func:`target_correlation`), the cross terms
+    ``Σ_{e≠e'} w_e w_e' Σ_c A_e√D_e(g, c) R_ee'(c) A_e'√D_e'(g, c)`` of the noise parts."""
     w = model.weights(bg.nodes)[:, learned]  # (G, E_learned)
-    sd = torch.sqrt(sum((w[:, a] * p["sd"]) ** 2 for a, p in enumerate(pe)))
+    var = sum((w[:, a] * p["sd"]) ** 2 for a, p in enumerate(pe))
+    if corr is not None:
+        for a in range(len(pe)):
+            for b in range(len(pe)):
+                if a != b:
+                    cross = (pe[a]["loading"] * corr[:, a, b] * pe[b]["loading"]).sum(-1)
+                    var = var + w[:, a] * w[:, b] * cross
+    sd = var.clamp_min(0.0).sqrt()
     e_plug = sum(w[:, a].float() * p["plugin"] for a, p in enumerate(pe))
     use_hyper = all(p["hyper"] is not None for p in pe)
     e_hyp = sum(w[:, a].float() * p["hyper"] for a, p in enumerate(pe)) if use_hyper else None
@@ -733,7 +862,7 @@ def band_margin(
         reused = parts["reused"]
         learned = model.sigma.learned
         pe = [parts[i] for i in learned]
-        sd, e_plug, e_hyp, jit, w_const, w_abs = _sigma_combination(model, pe, learned, bg)
+        sd, e_plug, e_hyp, jit, w_const, w_abs = _sigma_combination(model, pe, learned, bg, parts["corr"])
         use_hyper = e_hyp is not None
         hyper_info = {str(tuple(model.sigma.entries[i])): parts[i]["hyper_info"] for i in learned}
         others = [f for f in (family or ()) if f is not model]
@@ -760,7 +889,7 @@ def band_margin(
         if (
             held is None or held[0] is not f
         ):  # (the strong reference in the cache keeps ids from being reused)
-            sd_f, ep_f, eh_f, _, _, _ = _sigma_combination(f, pe, learned, bg)
+            sd_f, ep_f, eh_f, _, _, _ = _sigma_combination(f, pe, learned, bg, parts["corr"])
             held = (f, _statistic(ep_f, sd_f), _statistic(eh_f, sd_f) if use_hyper else None)
             member_T[id(f)] = held
         T_plug = torch.maximum(T_plug, held[1])

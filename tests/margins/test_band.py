@@ -265,3 +265,85 @@ def test_band_of_a_delta_no_learned_entry_enters_is_zero():
     from ddscbf_gp.margins.band import _statistic
 
     assert torch.equal(_statistic(torch.randn(5, 7), torch.zeros(7)), torch.zeros(5, dtype=torch.float64))
+
+
+def _coupled_system():
+    """Rank-one noise entering both states (Σ = a(x)² [[1, 1], [1, 1]]): the three entries' targets are perfectly
+    correlated, and h = 1 − |x|² weights Σ_00 and Σ_11 with the same sign."""
+    from ddscbf_gp.systems.base import make_system
+
+    def f(x):
+        return torch.stack([x[:, 1], -x[:, 0] - 0.5 * x[:, 1]], -1)
+
+    def g(x):
+        out = x.new_zeros(x.shape[0], 2, 1)
+        out[:, 1, 0] = 1.0
+        return out
+
+    def b(x):
+        out = x.new_zeros(x.shape[0], 2, 1)
+        amp = 0.3 * (1.0 + 0.5 * x[:, 0] ** 2)
+        out[:, 0, 0] = amp
+        out[:, 1, 0] = amp
+        return out
+
+    return make_system(
+        name="coupled",
+        f=f,
+        g=g,
+        b=b,
+        h=lambda x: 1.0 - x[:, 0] ** 2 - x[:, 1] ** 2,
+        domain=((-1.2, -1.2), (1.2, 1.2)),
+        inputs=((-2.0,), (2.0,)),
+        nominal=lambda x: torch.zeros(x.shape[0], 1, dtype=x.dtype),
+    )
+
+
+def test_sigma_band_draws_carry_the_entries_shared_noise(monkeypatch):
+    """Entries fitted to targets of the same transitions have correlated errors (Cov(T_kl, T_mn) = Σ_kmΣ_ln +
+    Σ_knΣ_lm): the Σ-mode band draws each entry's error as its prior part minus A·noise with the noise shared
+    across entries, and standardises by the SD with the cross terms. Checks: the draws' variance of e_h at the
+    nodes matches that SD (S = 1 999; the relative SE of a variance is √(2/S) = 3 %, so 15 % is > 4 SE); the SD
+    without the cross terms (the planted defect: entries taken as independent) is ≥ 25 % below it; and the margin
+    covers Δ_h on a grid of C."""
+    import warnings
+
+    from ddscbf_gp.data import RolloutConfig, collect_rollouts
+    from ddscbf_gp.data.cells import sigma_cells
+    from ddscbf_gp.learners.sigma import fit_sigma
+    from ddscbf_gp.margins import evaluate
+    from ddscbf_gp.margins import band as band_mod
+
+    system = _coupled_system()
+    log = collect_rollouts(
+        system, RolloutConfig(episodes=100, episode_horizon=2.0, exploration=1.0, seed=0, transitions=3000)
+    )
+    sm = fit_sigma(sigma_cells(log, system, cells_per_dim=10), system_spec=system.spec(), restarts=1, seed=0)
+    assert len(sm.learned) == 3
+    corr = band_mod.target_correlation(sm)
+    assert corr is not None and float(corr[:, 0, 2].min()) > 0.99
+    lr = sm.for_barrier(system.barrier)
+    seen = []
+    real = band_mod._sigma_combination
+
+    def spy(model, pe, learned, bg, corr=None):
+        seen.append((pe, learned, bg, corr))
+        return real(model, pe, learned, bg, corr)
+
+    monkeypatch.setattr(band_mod, "_sigma_combination", spy)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", band_mod.MarginWarning)
+        m = compute_margin(
+            "band", lr, grid=system.margin_grid(seed=0), domain=system.dynamics.domain, band_hyper="none"
+        )
+    pe, learned, bg, corr_used = seen[0]
+    assert corr_used is not None
+    sd, e_plug, *_ = real(lr, pe, learned, bg, corr_used)
+    sd_indep, *_ = real(lr, pe, learned, bg, None)
+    keep = sd > 0.1 * float(sd.max())
+    ratio = e_plug.double().var(0)[keep] / sd[keep] ** 2
+    assert float((ratio - 1.0).abs().median()) < 0.15, ratio.median()
+    assert float((sd_indep[keep] / sd[keep]).median()) < 0.8
+    grid = system.barrier.grid(60)
+    ev = evaluate(lr, m, grid, system.oracle.delta(grid, system.barrier))
+    assert ev["max_excess"] <= 0.0
