@@ -311,8 +311,8 @@ def test_sigma_band_draws_carry_the_entries_shared_noise(monkeypatch):
     from ddscbf_gp.data import RolloutConfig, collect_rollouts
     from ddscbf_gp.data.cells import sigma_cells
     from ddscbf_gp.learners.sigma import fit_sigma
-    from ddscbf_gp.margins import evaluate
     from ddscbf_gp.margins import band as band_mod
+    from ddscbf_gp.margins import evaluate
 
     system = _coupled_system()
     log = collect_rollouts(
