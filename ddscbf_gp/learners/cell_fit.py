@@ -152,6 +152,33 @@ def _poly_pilots(
     return out
 
 
+def pilot_hessian(pilot, n: int) -> Tensor:
+    """∇²p ``(n, n)`` of a polynomial pilot (constant for a basis of degree ≤ 2), by autograd at one point."""
+    x0 = pilot.low.to(torch.float64).unsqueeze(0) + 0.5 * pilot.width.to(torch.float64).unsqueeze(0)
+    H = torch.autograd.functional.hessian(lambda v: pilot.predict(v.unsqueeze(0)).mean.sum(), x0[0])
+    return H.reshape(n, n).detach()
+
+
+def record_cell_bias_inputs(gp: GPModel, cells: CellData, pilot_H: Tensor | None, corrected: bool) -> None:
+    """What the margin needs for the cell-target bias bound (:func:`ddscbf_gp.margins.cells.cell_bias_sup`), in
+    ``gp.fit_info``: ``cell_spread (C,)`` (mean ‖x − x̄_c‖² of each cell's starts; zeros for replicates),
+    ``cell_cov (C, n, n)`` (their covariance about the centroid) and
+    ``pilot_hessian``: ∇² of the pilot whose cell average was subtracted (a polynomial's constant matrix; zeros
+    when nothing was subtracted; None for a GP pilot, whose Hessian the bound takes at the fitted mean's)."""
+    n = int(cells.x.shape[1])
+    gp.fit_info["cell_spread"] = cells.spread.to(torch.float64).clone()
+    cov = torch.zeros(cells.x.shape[0], n, n, dtype=torch.float64)
+    if cells.starts is not None and cells.inv is not None:  # within-cell covariance of the starts (C, n, n)
+        d = cells.starts.to(torch.float64) - cells.x.to(torch.float64)[cells.inv]
+        cov.index_add_(0, cells.inv, d.unsqueeze(-1) * d.unsqueeze(-2))
+        cov /= cells.count.to(torch.float64).clamp_min(1.0).view(-1, 1, 1)
+    gp.fit_info["cell_cov"] = cov
+    if not corrected:
+        gp.fit_info["pilot_hessian"] = torch.zeros(n, n, dtype=torch.float64)
+    else:
+        gp.fit_info["pilot_hessian"] = None if pilot_H is None else pilot_H.clone()
+
+
 def fit_cells(
     x,
     y,
@@ -231,6 +258,7 @@ def fit_delta_cells(
             residual_region=cells.box,
         )
 
+    shift_from = None  # the model whose cell averages were subtracted from the targets (the correction)
     if used.startswith("empirical"):
         gp = fit(cells.x, y, emp, cnt)
     else:
@@ -263,6 +291,7 @@ def fit_delta_cells(
                 "pilot_multiplier": c,
             }
             shift = cells.correction(pilot) if cell_correction else shift
+            shift_from = pilot if cell_correction else None
             fits = plugin_iters
         for it in range(fits):
             gp = fit(cells.x, y - shift, var, cnt)
@@ -271,6 +300,14 @@ def fit_delta_cells(
                 band = {"pilot_band": "pointwise", "pilot_delta": 0.0, "pilot_multiplier": gp_upper}
                 if cell_correction:
                     shift = cells.correction(gp)
+                    shift_from = gp
+    corrected = shift_from is not None and cells.starts is not None
+    record_cell_bias_inputs(
+        gp,
+        cells,
+        pilot_hessian(shift_from, int(cells.x.shape[1])) if isinstance(shift_from, _PolyPilot) else None,
+        corrected,
+    )
     gp.fit_info.update(
         {
             "target": "delta",

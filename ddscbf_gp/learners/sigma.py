@@ -43,7 +43,9 @@ from .cell_fit import (
     _PolyPilot,
     check_plugin_upper,
     fit_cells,
+    pilot_hessian,
     pilot_multiplier,
+    record_cell_bias_inputs,
 )
 from .gp import GPModel
 from .kernels import basis_degree
@@ -276,6 +278,7 @@ def fit_sigma(
     history = []
 
     shift = torch.zeros_like(mean)  # plug-in cell-average corrections (CellData.correction)
+    shift_from: dict = {}  # per entry, the model whose cell averages were subtracted
     # where a dropped basis residual must be negligible: the state box X (the margin is judged on C ⊂ X)
     dom = system_spec.get("domain")
     region = cells.box if cells.box is not None else ((dom["low"], dom["high"]) if dom else None)
@@ -342,8 +345,17 @@ def fit_sigma(
             if cell_correction:
                 for i in learn:
                     shift[:, i] = cells.correction(pilots[i])
+                    shift_from[i] = pilots[i]
             fit_all(var, it)
             pilots = {i: models[i] for i in learn}
+    for i in learn:  # what the margin's cell-target bias bound needs (margins/cells.py)
+        sf = shift_from.get(i)
+        record_cell_bias_inputs(
+            models[i],
+            cells,
+            pilot_hessian(sf, n) if isinstance(sf, _PolyPilot) else None,
+            sf is not None and cells.starts is not None,
+        )
     info = {
         "target": "sigma",
         "entries": [list(e) for e in ent],

@@ -13,6 +13,7 @@ from ..box import Box
 from ..errors import ConfigError, ShapeError
 from ..learners.sigma import SigmaDelta
 from .band import band_margin
+from .cells import cell_bias_sup
 from .core import (
     AUTO,
     Margin,
@@ -156,16 +157,19 @@ def _compute_margin(
                 "bias_fn: the band margin needs the estimator's bias as a function of x (its sup over C), "
                 "not bias_bound at the training points"
             )
-        return band_margin(
+        cb = cell_bias_sup(model, grid_b)
+        m = band_margin(
             model,
             grid=grid_b,
             domain=domain,
             delta=delta,
             epsilon=epsilon,
-            bias_max=bias_max,
+            bias_max=bias_max + cb,
             seed=seed,
             hyper=band_hyper,
         )
+        m.breakdown["cell_bias"] = cb
+        return m
     if isinstance(model, SigmaDelta):  # Δ̂_h of a Σ model: per-entry bounds (margins/sigma.py)
         m = sigma_margin(
             kind,
@@ -224,15 +228,18 @@ def _compute_margin(
                     "bias_fn: the lederer margin needs the estimator's bias as a function of x (its sup over C, "
                     "e.g. Dataset.bias_function(system)), not bias_bound at the training points"
                 )
-    return lederer_margin(
+    cb = cell_bias_sup(model, grid)
+    m = lederer_margin(
         model,
         grid=grid,
         domain=domain,
         delta=delta,
         epsilon=epsilon,
-        bias_max=bias_max,
+        bias_max=bias_max + cb,
         patched=kind is MarginKind.LEDERER_PATCHED,
     )
+    m.breakdown["cell_bias"] = cb
+    return m
 
 
 def evaluate(model, margin: Margin, grid: Tensor, true_delta: Tensor) -> dict:

@@ -147,6 +147,7 @@ def sigma_margin(
             "global": mi.global_value,
             "tau": mi.breakdown["tau"],
             "gamma": mi.breakdown["gamma"],
+            "cell_bias": mi.breakdown.get("cell_bias", 0.0),
         }
     mm = SigmaMargin(
         kind=kind,

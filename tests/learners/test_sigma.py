@@ -100,12 +100,17 @@ def test_uniform_margin_holds_at_every_grid_point(name, M):
 @pytest.mark.statistical
 def test_plugin_noise_model_vs_empirical(pend10):
     """At 10⁴ exploration transitions (≈ 37 per cell) the empirical per-cell variance makes the GP overconfident:
-    its margin is exceeded; the plug-in model's holds everywhere. Seeded (deterministic); the plug-in side fails
-    with probability ≤ δ = 0.05 under Thm 3.1's assumptions."""
+    its posterior band is exceeded; the plug-in model's margin holds everywhere. Seeded (deterministic); the
+    plug-in side fails with probability ≤ δ = 0.05 under Thm 3.1's assumptions. The empirical fit is compared without
+    the cell-target bias term (margins/cells.py): that term is a plug-in of the fitted curvature, which on the
+    empirical fit is its residual GP's wiggle through the χ² scatter, and it would hide the overconfidence."""
     system, log, (sm, _) = pend10
     grid = system.barrier.dense_points(4000)
+    emp = _fit(system, log, noise="empirical")[0]
+    for i in emp.learned:
+        emp.models[i].fit_info.pop("cell_spread", None)
     ev = {}
-    for noise, model in (("plugin", sm), ("empirical", _fit(system, log, noise="empirical")[0])):
+    for noise, model in (("plugin", sm), ("empirical", emp)):
         learner = model.for_barrier(system.barrier)
         ev[noise] = _excess(
             system, learner, compute_margin("lederer", learner, grid=grid, domain=system.dynamics.domain)
@@ -350,3 +355,39 @@ def test_a_scheffe_pilot_spends_its_delta_in_the_margin(pend10):
         "lederer", old.for_barrier(system.barrier), grid=grid, domain=system.dynamics.domain
     )
     assert "pilot_delta" not in m_old.breakdown and m_old.breakdown["delta"] == 0.05
+
+
+def test_cell_bias_term_covers_the_centroid_bias_of_uncorrected_cells(pend10):
+    """The margins' cell-target bias term (margins/cells.py) against the truth: fitted without the centroid
+    correction, a cell's target is biased by r_c = avg_j Σ(x_j) − Σ(x̄_c) (computed from the true Σ at the logged
+    starts), and the posterior mean by A(x)·r. The term b(x) = ½|tr(H̄ Σ_c A Cov_c)| + ½V Σ_c|A| s_c² must cover it at
+    every grid point (its H̄, V are plug-ins from the fit; the truth's Σ = s²θ² is in the basis). Planted defect:
+    the constant part H̄ left out (the basis' curvature forgotten) must fall below the true effect."""
+    from ddscbf_gp.margins.band import posterior_smoother
+    from ddscbf_gp.margins.cells import cell_bias
+
+    system, log, _ = pend10
+    cells = sigma_cells(log, system, cells_per_dim=12)
+    sm = fit_sigma(cells, system_spec=system.spec(), restarts=1, seed=0, cell_correction=False, refine=False)
+    (i,) = sm.learned
+    gp = sm.models[i]
+    k, l_ = sm.entries[i]
+
+    def sig(x):
+        b = system.oracle.b(x)
+        return (b @ b.transpose(-1, -2))[:, k, l_]
+
+    r = torch.zeros(cells.x.shape[0], dtype=torch.float64).index_add_(0, cells.inv, sig(cells.starts))
+    r = r / cells.count.to(torch.float64) - sig(cells.x)
+    grid = system.barrier.grid(40)
+    true_effect = (posterior_smoother(gp.exact_posterior, gp._to_z(grid)) @ r).abs()
+    b = cell_bias(gp, grid)
+    assert float(true_effect.max()) > 0
+    assert bool((b >= true_effect).all()), float((true_effect - b).max())
+    from ddscbf_gp.margins.cells import _hessians
+
+    # defect: the pilot's curvature taken as the fit's (as if a correction had removed it): H̄ = 0, V from the
+    # (dropped) residual only
+    gp.fit_info["pilot_hessian"] = _hessians(gp, grid[:1])[0]
+    weak = cell_bias(gp, grid)
+    assert not bool((weak >= true_effect).all())

@@ -1,0 +1,121 @@
+r"""The cell-target bias term of a GP fitted to cell means of logged transitions (Σ entries, Δ on logs).
+
+A cell's mean target estimates the average of Σ (or Δ) over the cell's start states x_j, and the fit takes it, after
+subtracting the pilot p's cell average minus its centroid value (:meth:`~ddscbf_gp.data.cells.CellData.correction`),
+as a target at the centroid x̄_c. What is left is ``r_c = avg_j g(x_j) − g(x̄_c)`` with ``g = Σ − p``; the
+first-order term averages out at the centroid, and Taylor's second-order term gives
+``r_c = ½ tr(H̄ Cov_c) + ρ_c``, ``|ρ_c| ≤ ½ V s_c²``, for ``∇²g = H̄ + (a varying part of norm ≤ V)``, with
+``Cov_c`` the starts' covariance about x̄_c and ``s_c² = tr Cov_c``. The posterior mean is linear in the targets,
+``μ(x) = … + Σ_c A(x, c) y_c`` (:func:`~ddscbf_gp.margins.band.posterior_smoother`), so the targets' bias moves it
+by at most
+
+    b(x) = ½ |tr(H̄ Σ_c A(x, c) Cov_c)| + ½ V Σ_c |A(x, c)| s_c²
+
+(the first sum keeps the smoother's cancellations: its weights sum to 1 but their absolute values to 20–100 with a
+polynomial basis). Every uniform margin adds ``sup_C b``.
+
+H̄ and V are **plug-ins**: H̄ = ∇² of the fitted basis part minus the pilot's (both constant for a quadratic
+basis), its error bounded, where the residual GP was dropped, by :data:`HESSIAN_SDS` posterior SDs of the basis
+Hessian (a term ``HESSIAN_SDS·‖SD‖_F ‖Σ_c A Cov_c‖_F`` beside the first), V = the max over the grid of C of ‖∇²‖₂ of the fitted
+stationary (residual) part — 0 where the residual GP was dropped. A GP pilot's Hessian is not kept: then H̄ = 0 and V = 2·max‖∇²μ‖₂. The term is of second order in
+the cell width. Zero for exact replicates (Algorithm 1) and for models fitted without cells.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["HESSIAN_SDS", "cell_bias", "cell_bias_sup"]
+
+
+def _hessians(gp, x: Tensor) -> tuple[Tensor, Tensor]:
+    """``(∇² of the basis part (n, n), ∇² of the rest at x (B, n, n))`` of the posterior mean, original units."""
+    from ..learners.kernels import basis_mean_hessian
+
+    n = x.shape[1]
+    Hmu = gp.mean_hessian(x)
+    if Hmu is None:  # no closed-form Hessian (Matérn): autograd per point
+        Hmu = torch.stack(
+            [torch.autograd.functional.hessian(lambda v: gp.mean(v.unsqueeze(0)).sum(), xi) for xi in x]
+        )
+    post = gp.exact_posterior
+    Hb = torch.zeros(n, n, dtype=torch.float64)
+    if post.basis is not None:
+        w = 1.0 / gp.x_width.to(torch.float64)
+        Hb = gp.y_scale * basis_mean_hessian(post.basis_weights, post.basis[0], n) * w[:, None] * w[None, :]
+    return Hb, Hmu.to(torch.float64) - Hb
+
+
+#: posterior SDs of the basis part's Hessian added to its plug-in (the curvature of Σ is estimated, not known)
+HESSIAN_SDS = 3.0
+
+
+def _basis_hessian_sd(gp) -> Tensor:
+    """Posterior SD ``(n, n)`` of the basis part's Hessian (original units): linear in the coefficients w, whose
+    posterior covariance is M⁻¹ (:class:`~ddscbf_gp.learners.posterior.ExactPosterior`)."""
+    from ..learners.kernels import basis_mean_hessian
+
+    post = gp.exact_posterior
+    n = int(gp.x_width.shape[0])
+    if post.basis is None or post.basis[0] < 2:
+        return torch.zeros(n, n, dtype=torch.float64)
+    p = int(post.Phi.shape[1])
+    Hf = torch.stack(
+        [basis_mean_hessian(torch.eye(p, dtype=torch.float64)[f], post.basis[0], n) for f in range(p)]
+    )
+    Minv = torch.cholesky_inverse(post.LM)
+    var = torch.einsum("fij,fg,gij->ij", Hf, Minv, Hf).clamp_min(0.0)
+    w = 1.0 / gp.x_width.to(torch.float64)
+    return gp.y_scale * var.sqrt() * w[:, None] * w[None, :]
+
+
+def cell_bias(gp, grid: Tensor) -> Tensor | None:
+    """``b (G,)`` at ``grid (G, n)`` for a GP whose ``fit_info`` has its cells' spreads (None otherwise)."""
+    info = getattr(gp, "fit_info", None) or {}
+    spread, cov = info.get("cell_spread"), info.get("cell_cov")
+    if spread is None or cov is None:
+        return None
+    spread = torch.as_tensor(spread, dtype=torch.float64)
+    cov = torch.as_tensor(cov, dtype=torch.float64)
+    if not bool((spread > 0).any()):
+        return torch.zeros(grid.shape[0], dtype=torch.float64)
+    from .band import posterior_smoother
+
+    x = grid.to(torch.float64)
+    Hb, Hrest = _hessians(gp, x)
+    Hp = info.get("pilot_hessian")
+    if Hp is None:  # a GP pilot: no constant part known
+        Hbar = torch.zeros_like(Hb)
+        V = 2.0 * float(torch.linalg.matrix_norm(Hrest + Hb, ord=2).max())
+    else:
+        Hbar = Hb - torch.as_tensor(Hp, dtype=torch.float64)
+        V = float(torch.linalg.matrix_norm(Hrest, ord=2).max())
+    resid = (info.get("basis_residual") or {}).get("kept", True)
+    # the basis alone (residual dropped): its coefficients' SD is the honest uncertainty of H̄; with a residual GP
+    # the basis/residual split is not identified (the basis SD is then inflated) and V carries the varying part
+    u = HESSIAN_SDS * float(_basis_hessian_sd(gp).norm()) if Hp is not None and not resid else 0.0
+    post = gp.exact_posterior
+    out = torch.empty(x.shape[0], dtype=torch.float64)
+    for s in range(0, x.shape[0], 4096):
+        A = posterior_smoother(post, gp._to_z(x[s : s + 4096]))
+        Mx = torch.einsum("gc,cij->gij", A, cov)  # Σ_c A(x, c) Cov_c (G, n, n)
+        first = torch.einsum("ij,gij->g", Hbar, Mx).abs() + u * torch.linalg.matrix_norm(Mx)
+        out[s : s + 4096] = 0.5 * first + 0.5 * V * (A.abs() @ spread)
+    return out
+
+
+def cell_bias_sup(model, grid: Tensor) -> float:
+    """``sup_grid`` of the cell-target bias of a GP (Δ-mode) or of ``Δ̂_h = Σ_e w_e Σ̂_e`` for a Σ model's barrier
+    (``Σ_e |w_e(x)| b_e(x)``); 0 where no model was fitted to cells."""
+    sigma = getattr(model, "sigma", None)
+    if sigma is None:
+        b = cell_bias(model, grid)
+        return 0.0 if b is None else float(b.max())
+    w = model.weights(grid.to(torch.float64))
+    total = torch.zeros(grid.shape[0], dtype=torch.float64)
+    for i in sigma.learned:
+        b = cell_bias(sigma.models[i], grid)
+        if b is not None:
+            total = total + w[:, i].abs() * b
+    return float(total.max())
