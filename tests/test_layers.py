@@ -109,7 +109,7 @@ SUBLAYERS = {
         "sigma",
         "drift",
     ],
-    "margins": ["core", "heuristic", "lederer", "paper", "sigma", "band", "serialise", "compute", "drift"],
+    "margins": ["core", "heuristic", "lederer", "paper", "sigma", "band", "cells", "serialise", "compute", "drift"],
     "barriers": ["core", "specs"],
     "data": ["algorithm1", "logs", "cells"],
     "filters": ["config", "terms", "safety_filter"],
