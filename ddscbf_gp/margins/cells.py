@@ -23,6 +23,8 @@ the cell width. Zero for exact replicates (Algorithm 1) and for models fitted wi
 
 from __future__ import annotations
 
+import zlib
+
 import torch
 from torch import Tensor
 
@@ -71,7 +73,22 @@ def _basis_hessian_sd(gp) -> Tensor:
 
 
 def cell_bias(gp, grid: Tensor) -> Tensor | None:
-    """``b (G,)`` at ``grid (G, n)`` for a GP whose ``fit_info`` has its cells' spreads (None otherwise)."""
+    """``b (G,)`` at ``grid (G, n)`` for a GP whose ``fit_info`` has its cells' spreads (None otherwise); cached on
+    the GP per grid (every margin kind and control of one fit shares it)."""
+    key = (zlib.crc32(grid.detach().to(torch.float64).contiguous().numpy().tobytes()), tuple(grid.shape))
+    info = getattr(gp, "fit_info", None) or {}
+    inputs = tuple(
+        info.get(k) for k in ("cell_spread", "cell_cov", "pilot_hessian")
+    )  # held: `is` stays sound
+    held = getattr(gp, "_cell_bias_cache", None)
+    if held is not None and held[0] == key and all(a is b for a, b in zip(held[1], inputs, strict=True)):
+        return held[2]
+    out = _cell_bias(gp, grid)
+    gp._cell_bias_cache = (key, inputs, out)
+    return out
+
+
+def _cell_bias(gp, grid: Tensor) -> Tensor | None:
     info = getattr(gp, "fit_info", None) or {}
     spread, cov = info.get("cell_spread"), info.get("cell_cov")
     if spread is None or cov is None:
