@@ -62,10 +62,11 @@ SIZES = {
     "full": {
         "trajectories": None,
         # the budget of `make report` (≤ 10 min on a fresh 2-core clone, bootstrap included): the obstacles unit (four
-        # methods, eight constraints, 800 steps) at K = 600 instead of its TOML's 1 000 (`ddscbf-gp run obstacles`
-        # runs the 1 000), and the strict certificate on the pendulum only (on polynomial-s010 it is judged by
-        # tests/verification/test_checks.py and `ddscbf-gp verify polynomial-s010 --check prob_bound_strict`)
-        "obstacles_trajectories": 600,
+        # methods, eight constraints, 800 steps) at K = 400 instead of its TOML's 1 000 (`ddscbf-gp run obstacles`
+        # runs the 1 000; docs/decisions.md, "The report's budget"), and the strict certificate on the pendulum only
+        # (on polynomial-s010 it is judged by tests/verification/test_checks.py and
+        # `ddscbf-gp verify polynomial-s010 --check prob_bound_strict`)
+        "obstacles_trajectories": 400,
         "verify_skip": (("polynomial-s010", "prob_bound_strict"),),
         "overrides": {},
         "sweep_trajectories": None,
