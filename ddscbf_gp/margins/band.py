@@ -93,8 +93,9 @@ __all__ = [
 BAND_DRAWS = 1999
 #: Largest number of grid nodes (one dense G × G Cholesky per hyper-parameter value).
 BAND_MAX_NODES = 4000
-#: Laplace hyper-parameter values θ_m (each costs one Cholesky of K_G).
-BAND_HYPER_SAMPLES = 8
+#: Laplace hyper-parameter values θ_m (each costs one Cholesky of K_G; 4 against 8 moved c by its seed-to-seed
+#: spread and halved the construction: docs/decisions.md).
+BAND_HYPER_SAMPLES = 4
 #: δ = δ₁ (the band on the grid) + δ₂ (the continuum term) + δ₃ (the jitter term), as shares of δ.
 BAND_DELTA_SPLIT = {"grid": 0.89, "continuum": 0.10, "jitter": 0.01}
 #: the band warns (:class:`~ddscbf_gp.errors.MarginWarning`) when its continuum term exceeds the posterior band
