@@ -11,8 +11,8 @@ by at most
 
     b(x) = ½ |tr(H̄ Σ_c A(x, c) Cov_c)| + ½ V Σ_c |A(x, c)| s_c²
 
-(the first sum keeps the smoother's cancellations: its weights sum to 1 but their absolute values to 20–100 with a
-polynomial basis). Every uniform margin adds ``sup_C b``.
+(the first sum keeps the smoother's cancellations: its weights sum to 1, their absolute values to far more with a
+polynomial basis; docs/decisions.md). Every uniform margin adds ``sup_C b``.
 
 H̄ and V are **plug-ins**: H̄ = ∇² of the fitted basis part minus the pilot's (both constant for a quadratic
 basis), its error bounded, where the residual GP was dropped, by :data:`HESSIAN_SDS` posterior SDs of the basis
