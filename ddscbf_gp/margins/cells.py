@@ -3,22 +3,22 @@ r"""The cell-target bias term of a GP fitted to cell means of logged transitions
 A cell's mean target estimates the average of Σ (or Δ) over the cell's start states x_j, and the fit takes it, after
 subtracting the pilot p's cell average minus its centroid value (:meth:`~ddscbf_gp.data.cells.CellData.correction`),
 as a target at the centroid x̄_c. What is left is ``r_c = avg_j g(x_j) − g(x̄_c)`` with ``g = Σ − p``; the
-first-order term averages out at the centroid, and Taylor's second-order term gives
-``r_c = ½ tr(H̄ Cov_c) + ρ_c``, ``|ρ_c| ≤ ½ V s_c²``, for ``∇²g = H̄ + (a varying part of norm ≤ V)``, with
-``Cov_c`` the starts' covariance about x̄_c and ``s_c² = tr Cov_c``. The posterior mean is linear in the targets,
-``μ(x) = … + Σ_c A(x, c) y_c`` (:func:`~ddscbf_gp.margins.band.posterior_smoother`), so the targets' bias moves it
-by at most
+first-order term averages out at the centroid, so to second order ``r_c = ½ tr(∇²g(x̄_c) Cov_c)`` (``Cov_c`` the
+starts' covariance about x̄_c). The posterior mean is linear in the targets, ``μ(x) = … + Σ_c A(x, c) y_c``
+(:func:`~ddscbf_gp.margins.band.posterior_smoother`), so the targets' bias moves it by
 
-    b(x) = ½ |tr(H̄ Σ_c A(x, c) Cov_c)| + ½ V Σ_c |A(x, c)| s_c²
+    b(x) = ½ |Σ_c A(x, c) tr(H_c Cov_c)| + ½ u ‖Σ_c A(x, c) Cov_c‖_F
 
-(the first sum keeps the smoother's cancellations: its weights sum to 1, their absolute values to far more with a
-polynomial basis; docs/decisions.md). Every uniform margin adds ``sup_C b``.
+(signed through the smoother: its weights sum to 1, their absolute values to far more with a polynomial basis, so
+a bound through |A| would be loose by that factor; docs/decisions.md). Every uniform margin adds ``sup_C b``.
 
-H̄ and V are **plug-ins**: H̄ = ∇² of the fitted basis part minus the pilot's (both constant for a quadratic
-basis), its error bounded, where the residual GP was dropped, by :data:`HESSIAN_SDS` posterior SDs of the basis
-Hessian (a term ``HESSIAN_SDS·‖SD‖_F ‖Σ_c A Cov_c‖_F`` beside the first), V = the max over the grid of C of ‖∇²‖₂ of the fitted
-stationary (residual) part — 0 where the residual GP was dropped. A GP pilot's Hessian is not kept: then H̄ = 0 and V = 2·max‖∇²μ‖₂. The term is of second order in
-the cell width. Zero for exact replicates (Algorithm 1) and for models fitted without cells.
+``H_c`` is a **plug-in**: the fitted basis part's Hessian minus the pilot's (both constant for a quadratic basis)
+plus the residual GP's Hessian at x̄_c; where the residual GP was dropped, ``u`` = :data:`HESSIAN_SDS` posterior
+SDs (Frobenius) of the basis part's Hessian covers the error of its constant part; beside a residual GP (whose
+split from the basis is not identified) u is that many posterior SDs of the whole model's diagonal second
+derivatives, at their max over the centroids. It is a second-order estimate, not a proven sup. A GP pilot's Hessian
+is not kept: then ``b = V Σ_c |A(x, c)| s_c²`` with V = max‖∇²μ‖₂ on the grid (``s_c² = tr Cov_c``). Zero for exact
+replicates (Algorithm 1) and for models fitted without cells.
 """
 
 from __future__ import annotations
@@ -100,25 +100,41 @@ def _cell_bias(gp, grid: Tensor) -> Tensor | None:
     from .band import posterior_smoother
 
     x = grid.to(torch.float64)
-    Hb, Hrest = _hessians(gp, x)
-    Hp = info.get("pilot_hessian")
-    if Hp is None:  # a GP pilot: no constant part known
-        Hbar = torch.zeros_like(Hb)
-        V = 2.0 * float(torch.linalg.matrix_norm(Hrest + Hb, ord=2).max())
-    else:
-        Hbar = Hb - torch.as_tensor(Hp, dtype=torch.float64)
-        V = float(torch.linalg.matrix_norm(Hrest, ord=2).max())
-    resid = (info.get("basis_residual") or {}).get("kept", True)
-    # the basis alone (residual dropped): its coefficients' SD is the honest uncertainty of H̄; with a residual GP
-    # the basis/residual split is not identified (the basis SD is then inflated) and V carries the varying part
-    u = HESSIAN_SDS * float(_basis_hessian_sd(gp).norm()) if Hp is not None and not resid else 0.0
     post = gp.exact_posterior
+    Hp = info.get("pilot_hessian")
     out = torch.empty(x.shape[0], dtype=torch.float64)
+    if (
+        Hp is None
+    ):  # a GP pilot: its Hessian is not kept, so the curvature's sup bounds both (no cancellations)
+        Hb, Hrest = _hessians(gp, x)
+        V = 2.0 * float(torch.linalg.matrix_norm(Hrest + Hb, ord=2).max())
+        for s in range(0, x.shape[0], 4096):
+            A = posterior_smoother(post, gp._to_z(x[s : s + 4096]))
+            out[s : s + 4096] = 0.5 * V * (A.abs() @ spread)
+        return out
+    # the curvature left at each cell centroid: the basis part minus the pilot's, plus the residual GP's there
+    Xc = gp.x_low + post.Z * gp.x_width  # the cells' centroids (the GP's training inputs)
+    Hb, Hres_c = _hessians(gp, Xc.to(torch.float64))
+    Hcell = (Hb - torch.as_tensor(Hp, dtype=torch.float64)) + Hres_c  # (C, n, n)
+    hc = torch.einsum("cij,cij->c", Hcell, cov)  # tr(H_c Cov_c)
+    # the basis' coefficient SD is the uncertainty of the constant curvature where the basis is the whole model; with a
+    # residual GP beside it the split between the two is not identified (the basis SD is then inflated), and the
+    # residual's own curvature enters H_c
+    resid = (info.get("basis_residual") or {}).get("kept", False)
+    u = HESSIAN_SDS * float(_basis_hessian_sd(gp).norm())
+    if (
+        resid
+    ):  # the whole model's curvature: the posterior SD of ∂²μ/∂x_i² at the centroids (RBF; diagonal terms)
+        from .band import _second_derivative_sd
+
+        sd2 = _second_derivative_sd(post, post.Z)  # (C, n), z units
+        if sd2 is not None:
+            w2 = gp.x_width.to(torch.float64) ** 2
+            u = HESSIAN_SDS * gp.y_scale * float((sd2 / w2).norm(dim=-1).max())
     for s in range(0, x.shape[0], 4096):
         A = posterior_smoother(post, gp._to_z(x[s : s + 4096]))
         Mx = torch.einsum("gc,cij->gij", A, cov)  # Σ_c A(x, c) Cov_c (G, n, n)
-        first = torch.einsum("ij,gij->g", Hbar, Mx).abs() + u * torch.linalg.matrix_norm(Mx)
-        out[s : s + 4096] = 0.5 * first + 0.5 * V * (A.abs() @ spread)
+        out[s : s + 4096] = 0.5 * (A @ hc).abs() + 0.5 * u * torch.linalg.matrix_norm(Mx)
     return out
 
 
