@@ -359,7 +359,7 @@ def _split_draws(post, Zg: Tensor, C: Tensor, z: Tensor, noise: Tensor, skip_bel
     """Posterior error draws ``(S, G)`` (normalised) as ``u − A(√D ∘ ξ)``: the error of the posterior mean is the
     prior part ``u = (f − c)(z_g) − A (f − c)(Z)``, independent of the targets' noise ε, minus ``A ε``; so
     ``Cov(u) = C − A D Aᵀ`` (D the noise variances of the fit, jitter included) and ``ξ = noise (S, N)`` may be
-    correlated with another entry's (targets of the same transitions). Returns ``(draws, √j, A √D)``."""
+    correlated with another entry's (targets of the same transitions). Returns ``(draws (S, G), j (the jitter of the prior part's factor), A√D (G, N))``."""
     A = posterior_smoother(post, Zg)
     D = post.noise + post.jitter
     P = C.clone()

@@ -37,10 +37,14 @@ def _hessians(gp, x: Tensor) -> tuple[Tensor, Tensor]:
 
     n = x.shape[1]
     Hmu = gp.mean_hessian(x)
-    if Hmu is None:  # no closed-form Hessian (Matérn): autograd per point
-        Hmu = torch.stack(
-            [torch.autograd.functional.hessian(lambda v: gp.mean(v.unsqueeze(0)).sum(), xi) for xi in x]
-        )
+    if (
+        Hmu is None
+    ):  # no closed-form Hessian (Matérn): μ(x_b) depends on x_b alone, so n backward passes give every row
+        with torch.enable_grad():
+            xr = x.detach().clone().requires_grad_(True)
+            (g,) = torch.autograd.grad(gp.mean(xr).sum(), xr, create_graph=True)
+            rows = [torch.autograd.grad(g[:, k].sum(), xr, retain_graph=k < n - 1)[0] for k in range(n)]
+        Hmu = torch.stack(rows, 1).detach()  # (B, n, n)
     post = gp.exact_posterior
     Hb = torch.zeros(n, n, dtype=torch.float64)
     if post.basis is not None:

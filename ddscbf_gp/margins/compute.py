@@ -130,12 +130,7 @@ def _compute_margin(
     seed,
     band_hyper,
 ) -> Margin:
-    """:func:`compute_margin` after the kind is resolved and δ_p taken off."""
-    if isinstance(kind, str) and kind == AUTO:
-        dim = domain.dim if domain is not None else (None if grid is None else int(grid.shape[-1]))
-        kind = resolve_margin_kind(kind, dim if dim is not None else getattr(model, "n", None))
-    kind = check_margin_options(kind, delta=delta, beta=beta, epsilon=epsilon)
-    assert kind is not None
+    """:func:`compute_margin` after the kind is resolved and checked and δ_p taken off."""
     if lipschitz_delta is not None and not (float(lipschitz_delta) >= 0.0 and math.isfinite(lipschitz_delta)):
         raise ConfigError(f"lipschitz_delta: got {lipschitz_delta!r}, need a finite value >= 0")
     delta, epsilon = float(delta), float(epsilon)

@@ -304,7 +304,7 @@ def test_sigma_band_draws_carry_the_entries_shared_noise(monkeypatch):
     Σ_knΣ_lm): the Σ-mode band draws each entry's error as its prior part minus A·noise with the noise shared
     across entries, and standardises by the SD with the cross terms. Checks: the draws' variance of e_h at the
     nodes matches that SD (S = 1 999; the relative SE of a variance is √(2/S) = 3 %, so 15 % is > 4 SE); the SD
-    without the cross terms (the planted defect: entries taken as independent) is ≥ 25 % below it; and the margin
+    without the cross terms (the planted defect: entries taken as independent) is ≥ 20 % below it; and the margin
     covers Δ_h on a grid of C."""
     import warnings
 
